@@ -1,0 +1,1 @@
+"""The ``oodd-logs`` command line: thin click commands over the library."""

@@ -1,0 +1,1 @@
+"""Gymnasium wrappers and scenario environments that write episodes to MCAP."""
