@@ -7,16 +7,44 @@ on stderr and exit code 1; usage errors exit 2 (click's convention).
 
 from __future__ import annotations
 
+import importlib
 import sys
 
 import click
 
-from oodd_logs.cli.info import info
 from oodd_logs.errors import OoddError
+
+#: command name -> "module:attribute". Modules are imported only when listed or run, and each
+#: keeps its heavy imports (torch, rerun) inside the command body.
+_COMMANDS = {
+    "record": "oodd_logs.cli.record:record",
+    "info": "oodd_logs.cli.info:info",
+    "train": "oodd_logs.cli.train:train",
+    "fit": "oodd_logs.cli.fit:fit",
+    "scan": "oodd_logs.cli.scan:scan",
+    "annotations": "oodd_logs.cli.annotations:annotations",
+    "evaluate": "oodd_logs.cli.evaluate:evaluate",
+    "topics": "oodd_logs.cli.topics:topics",
+}
 
 
 class _Group(click.Group):
-    """A group that turns project errors into one-line messages instead of tracebacks."""
+    """Lazily loaded commands; project errors become one-line messages instead of tracebacks."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return [name for name in _COMMANDS if self.get_command(ctx, name) is not None]
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        target = _COMMANDS.get(name)
+        if target is None:
+            return None
+        module, attr = target.split(":")
+        try:
+            return getattr(importlib.import_module(module), attr)
+        except ModuleNotFoundError as exc:
+            if exc.name == module:  # command not part of this build
+                return None
+            raise
 
     def invoke(self, ctx: click.Context):  # type: ignore[override]
         try:
@@ -38,8 +66,6 @@ def main() -> None:
     then `scan` new logs and open the results in Rerun or Foxglove.
     """
 
-
-main.add_command(info)
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
