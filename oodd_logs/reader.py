@@ -420,7 +420,8 @@ class EpisodeLog:
                 valid &= finite
         acts = None
         if header.action_space is not None:
-            filler = np.zeros(header.action_space.shape, dtype=header.action_space.dtype).tolist()
+            # JSON values are flat; the final observation's missing action becomes zeros
+            filler = np.zeros(header.action_space.flat_size, dtype=header.action_space.dtype).tolist()
             if header.action_space.kind == "discrete":
                 filler = header.action_space.start
             try:
