@@ -1,0 +1,102 @@
+"""``oodd-logs fit``: choose inference masks and fit their detectors on validation logs."""
+
+from __future__ import annotations
+
+import click
+from oodd_logs.cli.output import console, err_console, print_json
+
+_METHODS = ["intervals", "mean_std", "max"]
+
+
+@click.command()
+@click.argument("model", type=click.Path(dir_okay=False))
+@click.argument("val_files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="Fitted artifact to write (default: MODEL with suffix .fitted.pt; MODEL itself only if named here).")
+@click.option("--threshold", type=click.Choice(_METHODS), help="Default threshold method for scan.  [default: intervals]")
+@click.option("--num-inf-masks", type=click.IntRange(min=1), help="M: inference masks (one detector each).")
+@click.option("--min-unmasked", type=click.IntRange(min=0), help="Fewest visible reconstruction steps of a candidate.")
+@click.option("--max-unmasked", type=click.IntRange(min=0), help="Most visible reconstruction steps of a candidate.")
+@click.option("--num-per-unmasked", type=click.IntRange(min=1), help="Candidate masks drawn per visible count.")
+@click.option("--pwr", type=click.FloatRange(min=0), help="β in eps_adj = N^β · eps (0 = no adjustment).")
+@click.option("--detection-err-rate", type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
+              help="Share of validation errors taken as low-density, per detector.")
+@click.option("--min-error-dist", type=click.FloatRange(min=0), help="Narrowest finite OOD interval kept.")
+@click.option("--min-error-dist-mode", type=click.Choice(["relative", "absolute"]),
+              help="relative: fraction of the errors' central 90% range; absolute: error units.  [default: relative]")
+@click.option("--mean-std-k", type=float, help="k of the mu + k·sigma threshold.  [default: 3]")
+@click.option("--max-c", type=click.FloatRange(min=0, min_open=True), help="c of the c·max threshold.  [default: 1]")
+@click.option("--seed", type=int, help="Seed of the candidate masks.  [default: 0]")
+@click.option("--stride", type=click.IntRange(min=1), help="Steps between validation snippet starts (default: the model's val_stride).")
+@click.option("--batch-size", type=click.IntRange(min=1), help="(snippet, mask) pairs per forward pass.  [default: 2048]")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to run (auto: cuda if available).")
+@click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default).  [default: 2]")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
+def fit(model, val_files, output, as_json, **options) -> None:
+    """Fit inference masks and detectors of MODEL on VAL_FILES (logs of normal episodes).
+
+    Unset options come from the preset MODEL was trained with. Writes a new artifact; MODEL is
+    left untouched unless `-o MODEL` is given.
+    """
+    from oodd_logs.fitting import fit_from_files
+
+    err = err_console()
+    overrides = {k: v for k, v in options.items() if v is not None}
+    if overrides.get("num_threads") == 0:
+        overrides["num_threads"] = None  # CLI 0 = leave torch's default (None in FitConfig)
+
+    def warn(text: str) -> None:
+        err.print(f"warning: {text}", markup=False, highlight=False)
+
+    result = fit_from_files(model, val_files, output, overrides=overrides, warn=warn)
+    doc = result.to_dict()
+    if as_json:
+        print_json(doc)
+        return
+    _print_tables(doc)
+
+
+def _fmt_intervals(intervals) -> str:
+    parts = []
+    for lo, hi in intervals:
+        a = lo if isinstance(lo, str) else f"{lo:.4g}"
+        b = "+inf" if hi == "inf" else f"{hi:.4g}"
+        parts.append(f"[{'-inf' if a == '-inf' else a}, {b})")
+    return " ".join(parts)
+
+
+def _print_tables(doc: dict) -> None:
+    from rich.table import Table
+
+    out = console()
+    method = doc["default_method"]
+    out.print(f"wrote {doc['output']}", markup=False, highlight=False)
+    cfg = doc["config"]
+    out.print(
+        f"{doc['num_snippets']} validation snippets from {doc['num_episodes']} episode(s) (stride {cfg['stride']}); "
+        f"{doc['num_candidates']} candidate masks, kept {len(doc['masks'])} (pwr {cfg['pwr']}); "
+        f"{doc['error_seconds']:.1f} s in the model",
+        markup=False, highlight=False,
+    )
+    if doc["too_short"]:
+        out.print(f"{len(doc['too_short'])} validation episode(s) shorter than a snippet gave none",
+                  markup=False, highlight=False)
+    table = Table(title=f"inference masks and {method} detectors (c context, . visible, # masked)")
+    for col, justify in (("#", "right"), ("mask", "left"), ("N", "right"), ("eps", "right"), ("eps_adj", "right"),
+                         ("OOD intervals", "left"), ("val flagged", "right")):
+        table.add_column(col, justify=justify)
+    for m, row in enumerate(doc["masks"]):
+        table.add_row(
+            str(m), row["mask"], str(row["visible"]), f"{row['eps']:.4g}", f"{row['eps_adj']:.4g}",
+            _fmt_intervals(row["intervals"][method]), f"{row['val_flag_share'][method]:.1%}",
+        )
+    out.print(table)
+    shares = doc["val_flag_share"]
+    text = ", ".join(f"{meth} {shares[meth]:.1%}" + (" (default)" if meth == method else "") for meth in _METHODS)
+    out.print(f"validation snippets flagged by any detector: {text}", markup=False, highlight=False)
+    if method == "intervals":
+        out.print(
+            f"(each interval detector flags at most {cfg['detection_err_rate']:.1%} of validation snippets; "
+            "the combined share grows with the number of masks)",
+            markup=False, highlight=False,
+        )

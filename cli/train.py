@@ -1,0 +1,104 @@
+"""``oodd-logs train``: learn the dynamics of normal episodes."""
+
+from __future__ import annotations
+
+import click
+from oodd_logs.cli.output import console, err_console, print_json
+
+_PRESETS = ["auto", "thesis-classic", "thesis-grid", "cpu-classic", "cpu-grid", "tiny"]
+
+
+def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    try:
+        out = tuple(float(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated numbers, got {value!r}") from None
+    if not out or any(not 0 < r <= 1 for r in out):
+        raise click.BadParameter("ratios must be in (0, 1]")
+    return out
+
+
+@click.command()
+@click.argument("train_files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--val", "val_files", multiple=True, required=True, type=click.Path(dir_okay=False),
+              help="Validation log (repeat for several). Picks the checkpoint to keep.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Model artifact to write.")
+@click.option("--preset", type=click.Choice(_PRESETS), default="auto", show_default=True,
+              help="Starting settings; auto = cpu-grid for discrete observations, else cpu-classic.")
+@click.option("--context-len", type=click.IntRange(min=0), help="C: always-visible steps per snippet.")
+@click.option("--recon-len", type=click.IntRange(min=1), help="R: reconstruction steps per snippet.")
+@click.option("--n-blocks", type=click.IntRange(min=1), help="L: gMLP blocks.")
+@click.option("--d-model", type=click.IntRange(min=1), help="Model width.")
+@click.option("--d-ffn", type=click.IntRange(min=2), help="FFN width (even).")
+@click.option("--mask-ratios", callback=_ratios, help="Training masking ratios, comma-separated, e.g. 0.9.")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Learning rate.")
+@click.option("--batch-size", type=click.IntRange(min=1), help="Snippets per step.")
+@click.option("--epochs", type=click.IntRange(min=1), help="Passes over the training snippets.")
+@click.option("--weight-decay", type=click.FloatRange(min=0), help="AdamW weight decay.")
+@click.option("--early-stop-patience", type=click.IntRange(min=0),
+              help="Stop after this many epochs without a better validation loss (0 = off).")
+@click.option("--stride", type=click.IntRange(min=1), help="Steps between training snippet starts.")
+@click.option("--val-stride", type=click.IntRange(min=1), help="Steps between validation snippet starts.")
+@click.option("--actions/--no-actions", "use_actions", default=None, help="Use actions as inputs.")
+@click.option("--seed", type=int, help="Seed of weights, shuffling and masks.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to train (auto: cuda if available).")
+@click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default).")
+@click.option("--autocast/--no-autocast", default=None, help="bf16 autocast.")
+@click.option("--grad-clip", type=click.FloatRange(min=0), help="Gradient-norm clip (0 = off).")
+@click.option("--cosine-lr/--no-cosine-lr", default=None, help="Cosine learning-rate decay.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of a summary.")
+@click.option("-q", "--quiet", is_flag=True, help="No per-epoch progress on stderr.")
+def train(train_files, val_files, output, preset, as_json, quiet, **options) -> None:
+    """Train a dynamics model on TRAIN_FILES (logs of normal episodes)."""
+    from oodd_logs.train import train_from_files
+
+    err = err_console()
+    # On the command line 0 means "off" for the optional fields (None in TrainConfig).
+    overrides = {}
+    for key, value in options.items():
+        if value is None:
+            continue
+        overrides[key] = None if key in ("early_stop_patience", "grad_clip", "num_threads") and value == 0 else value
+
+    def show(stats) -> None:
+        if quiet:
+            return
+        mark = " *" if stats.best else ""
+        err.print(
+            f"epoch {stats.epoch}/{stats.epochs}  train {stats.train_loss:.5f}  val {stats.val_loss:.5f}  "
+            f"val(masked) {stats.val_masked_error:.5f}  {stats.snippets_per_s:,.0f} snippets/s{mark}",
+            markup=False, highlight=False,
+        )
+
+    def warn(text: str) -> None:
+        err.print(f"warning: {text}", markup=False, highlight=False)
+
+    artifact = train_from_files(train_files, val_files, preset=preset, overrides=overrides, progress=show, warn=warn)
+    artifact.save(output)
+    s = artifact.summary
+    if as_json:
+        print_json({
+            "output": output,
+            "sha256": artifact.sha256(),
+            "preset": artifact.preset,
+            "config": artifact.config.to_dict(),
+            "summary": s,
+            "history": artifact.history,
+        })
+        return
+    rate = sum(h["snippets_per_s"] for h in artifact.history) / max(1, len(artifact.history))
+    out = console()
+    out.print(f"wrote {output}", markup=False, highlight=False)
+    out.print(
+        f"preset {artifact.preset}; {s['epochs_run']} epochs, best val loss {s['best_val_loss']:.5f} "
+        f"(epoch {s['best_epoch']}); {s['train_snippets']} train / {s['val_snippets']} val snippets; "
+        f"{s['seconds']:.1f} s, {rate:,.0f} snippets/s on {s['device']}",
+        markup=False, highlight=False,
+    )
+    short = s["too_short_train"] + s["too_short_val"]
+    if short:
+        out.print(f"{short} episode(s) shorter than {artifact.snippet_len} steps gave no snippets",
+                  markup=False, highlight=False)
+

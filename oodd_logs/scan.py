@@ -1,0 +1,419 @@
+"""Scan logs offline: every snippet of every episode through every detector.
+
+The scan streams: one episode is read, encoded, cut into snippets (stride 1 by default), run
+through the dynamics model under all inference masks in batched forward passes, judged by each
+detector, merged into flagged spans, handed to the sinks (sidecar MCAP, Rerun), and then dropped
+unless the caller asked to keep the arrays. Memory is bounded by one episode plus batches.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from oodd_logs.errors import ConfigError
+from oodd_logs.reader import Episode, EpisodeLog
+from oodd_logs.results import EpisodeScan, FileScan, Span
+
+__all__ = [
+    "ScanConfig",
+    "ScanSink",
+    "EpisodeSummary",
+    "ScanTimings",
+    "scan_file",
+    "scan_episode",
+    "merge_spans",
+    "file_sha256",
+]
+
+
+@dataclass
+class ScanConfig:
+    """How to scan.
+
+    Attributes:
+        stride: steps between snippet starts; 1 scores every step, larger trades resolution for speed.
+        threshold: detector family (``intervals``, ``mean_std``, ``max``); None = the artifact's default.
+        batch_size: snippets per forward pass (each pass runs all masks, so B x M sequences).
+        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
+        keep_arrays: keep every episode's per-snippet arrays and observations in the returned
+            :class:`FileScan` (evaluation wants them; a scan of a huge log does not).
+    """
+
+    stride: int = 1
+    threshold: str | None = None
+    batch_size: int = 512
+    device: str = "auto"
+    keep_arrays: bool = False
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ConfigError(f"stride must be >= 1, got {self.stride}")
+        if self.batch_size < 1:
+            raise ConfigError(f"batch size must be >= 1, got {self.batch_size}")
+
+
+class ScanSink(Protocol):
+    """Something that consumes a scan as it streams (sidecar writer, Rerun logger)."""
+
+    def begin_file(self, scan: FileScan) -> None: ...
+    def add_episode(self, scan: FileScan, episode: EpisodeScan) -> None: ...
+    def finish_file(self, scan: FileScan) -> None: ...
+    def abort(self) -> None: ...
+
+
+@dataclass
+class EpisodeSummary:
+    """The per-episode line of the scan summary."""
+
+    episode_id: int
+    first_step: int
+    steps: int
+    snippets: int
+    flagged: int
+    first_detection_step: int | None
+    first_detection_ns: int | None
+    longest_span: int
+    spans: list[Span]
+    onset_step: int | None = None
+
+    @property
+    def flagged_share(self) -> float:
+        return self.flagged / self.snippets if self.snippets else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "episode_id": self.episode_id,
+            "first_step": self.first_step,
+            "steps": self.steps,
+            "snippets": self.snippets,
+            "flagged": self.flagged,
+            "flagged_share": self.flagged_share,
+            "first_detection_step": self.first_detection_step,
+            "first_detection_ns": self.first_detection_ns,
+            "longest_span": self.longest_span,
+            "onset_step": self.onset_step,
+            "spans": [
+                {
+                    "first_step": s.first_step,
+                    "last_step": s.last_step,
+                    "start_ns": s.start_ns,
+                    "end_ns": s.end_ns,
+                    "length": s.length,
+                    "num_snippets": s.num_snippets,
+                    "peak_score": s.peak_score,
+                }
+                for s in self.spans
+            ],
+        }
+
+
+@dataclass
+class ScanTimings:
+    """Wall time per stage, s."""
+
+    read: float = 0.0
+    inference: float = 0.0
+    write: float = 0.0
+    total: float = 0.0
+
+
+@dataclass
+class ScanOutcome:
+    """A finished scan of one file: the scan, its summary lines and its timings."""
+
+    scan: FileScan
+    summaries: list[EpisodeSummary] = field(default_factory=list)
+    timings: ScanTimings = field(default_factory=ScanTimings)
+
+    @property
+    def flagged(self) -> int:
+        return sum(s.flagged for s in self.summaries)
+
+    @property
+    def snippets(self) -> int:
+        return sum(s.snippets for s in self.summaries)
+
+    @property
+    def steps(self) -> int:
+        return sum(s.steps for s in self.summaries)
+
+    def to_dict(self) -> dict[str, Any]:
+        sc = self.scan
+        return {
+            "file": sc.path,
+            "episodes": len(self.summaries),
+            "steps": self.steps,
+            "snippets": self.snippets,
+            "flagged": self.flagged,
+            "flagged_share": self.flagged / self.snippets if self.snippets else 0.0,
+            "spans": sum(len(s.spans) for s in self.summaries),
+            "threshold_method": sc.threshold_method,
+            "detectors": sc.detector_names,
+            "unscanned": [{"episode_id": e, "observations": n} for e, n in sc.unscanned],
+            "damaged": sc.damaged,
+            "warnings": sc.warnings,
+            "timings_s": vars(self.timings),
+            "per_episode": [s.to_dict() for s in self.summaries],
+        }
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def merge_spans(
+    episode_id: int,
+    snippet_start: np.ndarray,
+    flagged: np.ndarray,
+    score: np.ndarray,
+    snippet_len: int,
+    steps: np.ndarray,
+    log_times_ns: np.ndarray,
+) -> list[Span]:
+    """Merge flagged snippets whose windows overlap or touch into spans of steps.
+
+    Args:
+        snippet_start: ``(S,)`` first step of each snippet (recorded-episode index).
+        flagged: ``(S,)`` bool combined verdicts.
+        score: ``(S,)`` combined scores.
+        snippet_len: Δ.
+        steps: ``(n+1,)`` step index of each observation; ``log_times_ns`` their times.
+    """
+    idx = np.flatnonzero(flagged)
+    if idx.size == 0:
+        return []
+    first = snippet_start[idx]
+    last = first + snippet_len - 1
+    # A new span starts where a flagged window begins after the previous one ended (+1: touching merges).
+    new = np.ones(idx.size, dtype=bool)
+    new[1:] = first[1:] > np.maximum.accumulate(last)[:-1] + 1
+    groups = np.cumsum(new) - 1
+    spans = []
+    base = int(steps[0])
+    for g in range(int(groups[-1]) + 1):
+        sel = groups == g
+        a, b = int(first[sel].min()), int(last[sel].max())
+        spans.append(
+            Span(
+                episode_id=int(episode_id),
+                first_step=a,
+                last_step=b,
+                start_ns=int(log_times_ns[a - base]),
+                end_ns=int(log_times_ns[b - base]),
+                num_snippets=int(sel.sum()),
+                peak_score=float(score[idx[sel]].max()),
+            )
+        )
+    return spans
+
+
+class _Scanner:
+    """The artifact's model, masks and detectors, ready to judge episodes."""
+
+    def __init__(self, artifact: Any, config: ScanConfig) -> None:
+        from oodd_logs.fitting import load_detectors
+
+        if getattr(artifact, "inference", None) is None:
+            raise ConfigError(
+                "the model has no inference masks or detectors yet; run `oodd-logs fit MODEL VAL.mcap` first"
+            )
+        self.artifact = artifact
+        self.config = config
+        self.context_len = int(artifact.config.context_len)
+        self.snippet_len = int(artifact.config.context_len + artifact.config.recon_len)
+        self.masks, self.detectors = load_detectors(artifact.inference, config.threshold)
+        self.method = config.threshold or artifact.inference.get("default_method", "intervals")
+        self.device = _device(config.device)
+        artifact.model.to(self.device)
+        artifact.model.eval()
+
+    def judge(self, ep: Episode) -> EpisodeScan:
+        from oodd_logs.dynamics import snippet_errors
+        from oodd_logs.snippets import make_snippets, snippet_starts
+
+        tokens = self.artifact.encoder.encode(ep)  # (n+1, F)
+        snippets = make_snippets(tokens, self.snippet_len, self.config.stride)  # (S, Δ, F)
+        starts = snippet_starts(len(tokens), self.snippet_len, self.config.stride) + ep.first_step
+        errors = snippet_errors(
+            self.artifact.model, snippets, self.masks, batch_size=self.config.batch_size, device=self.device
+        )  # (S, M)
+        verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
+        scores = np.stack([d.decision_function(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
+        flagged = verdicts.any(axis=1)
+        score = scores.max(axis=1)
+        n_obs = ep.num_observations
+        steps = np.arange(ep.first_step, ep.first_step + n_obs)
+        spans = merge_spans(ep.episode_id, starts, flagged, score, self.snippet_len, steps, ep.log_times_ns)
+        acts = None if ep.actions is None else ep.actions.reshape(len(ep.actions), -1).astype(np.float64)
+        return EpisodeScan(
+            episode_id=ep.episode_id,
+            first_step=ep.first_step,
+            observations=ep.observations.reshape(n_obs, -1).astype(np.float64),
+            actions=acts,
+            log_times_ns=ep.log_times_ns,
+            snippet_start=starts.astype(np.int64),
+            errors=errors.astype(np.float64),
+            verdicts=verdicts,
+            scores=scores.astype(np.float64),
+            flagged=flagged,
+            score=score.astype(np.float64),
+            spans=spans,
+            observation_perturbed=ep.observation_perturbed,
+        )
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was asked for, but torch sees no CUDA device")
+    if name not in ("cpu", "cuda"):
+        raise ConfigError(f"unknown device {name!r}; use auto, cpu or cuda")
+    return name
+
+
+def _feature_names(space: Any, prefix: str) -> list[str]:
+    if space is None:
+        return []
+    if space.kind == "discrete":
+        return [prefix]
+    return [f"{prefix}/{i}" for i in range(space.flat_size)]
+
+
+def scan_episode(artifact: Any, episode: Episode, config: ScanConfig | None = None) -> EpisodeScan:
+    """Judge one episode (at least Δ observations) with a fitted artifact."""
+    return _Scanner(artifact, config or ScanConfig()).judge(episode)
+
+
+def scan_file(
+    path: str | os.PathLike[str],
+    artifact: Any,
+    config: ScanConfig | None = None,
+    *,
+    sinks: Iterable[ScanSink] = (),
+    on_episode: Callable[[EpisodeSummary], None] | None = None,
+    artifact_sha256: str = "",
+) -> ScanOutcome:
+    """Scan one log with a fitted artifact, streaming each episode to the sinks.
+
+    Raises:
+        LogFormatError: the file cannot be read at all.
+        ConfigError / ArtifactError: the log's spaces do not match the artifact's, or no detectors.
+    """
+    config = config or ScanConfig()
+    t_start = time.perf_counter()
+    timings = ScanTimings()
+    log = EpisodeLog(path)
+    header = log.header
+    compat_warnings = artifact.check_compatible(header, source=log.path)
+    scanner = _Scanner(artifact, config)
+    dets = scanner.detectors
+    scan = FileScan(
+        path=log.path,
+        snippet_len=scanner.snippet_len,
+        context_len=scanner.context_len,
+        detector_names=[f"mask{m}" for m in range(len(dets))],
+        masks=np.asarray(scanner.masks, dtype=bool),
+        intervals=[[(float(a), float(b)) for a, b in d.intervals_] for d in dets],
+        thresholds=[float(d.threshold_) for d in dets],
+        threshold_method=scanner.method,
+        observation_names=_feature_names(header.observation_space, "obs"),
+        action_names=_feature_names(header.action_space, "action"),
+        artifact_sha256=artifact_sha256,
+        input_sha256=file_sha256(log.path),
+    )
+    sinks = list(sinks)
+    outcome = ScanOutcome(scan, timings=timings)
+    try:
+        for s in sinks:
+            s.begin_file(scan)
+        episodes = log.iter_episodes()
+        while True:
+            t0 = time.perf_counter()
+            ep = next(episodes, None)
+            timings.read += time.perf_counter() - t0
+            if ep is None:
+                break
+            if ep.num_observations < scanner.snippet_len:
+                scan.unscanned.append((ep.episode_id, ep.num_observations))
+                continue
+            t0 = time.perf_counter()
+            es = scanner.judge(ep)
+            timings.inference += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for s in sinks:
+                s.add_episode(scan, es)
+            timings.write += time.perf_counter() - t0
+            summary = _summarise(es, ep)
+            outcome.summaries.append(summary)
+            if on_episode is not None:
+                on_episode(summary)
+            if config.keep_arrays:
+                scan.episodes.append(es)
+            else:  # keep the spans, drop the arrays: memory stays bounded by one episode
+                scan.episodes.append(_light(es))
+        scan.warnings = list(compat_warnings) + list(log.report.warnings)
+        scan.damaged = log.report.damaged
+        t0 = time.perf_counter()
+        for s in sinks:
+            s.finish_file(scan)
+        timings.write += time.perf_counter() - t0
+    except BaseException:
+        for s in sinks:
+            s.abort()
+        raise
+    timings.total = time.perf_counter() - t_start
+    return outcome
+
+
+def _summarise(es: EpisodeScan, ep: Episode) -> EpisodeSummary:
+    hit = np.flatnonzero(es.flagged)
+    first_step = first_ns = None
+    if hit.size:
+        # where the first flagged window begins: the earliest step the evidence covers
+        first_step = int(es.snippet_start[hit[0]])
+        first_ns = int(es.log_times_ns[first_step - es.first_step])
+    return EpisodeSummary(
+        episode_id=es.episode_id,
+        first_step=es.first_step,
+        steps=ep.num_steps,
+        snippets=es.num_snippets,
+        flagged=int(es.flagged.sum()),
+        first_detection_step=first_step,
+        first_detection_ns=first_ns,
+        longest_span=max((s.length for s in es.spans), default=0),
+        spans=es.spans,
+        onset_step=ep.onset_step,
+    )
+
+
+def _light(es: EpisodeScan) -> EpisodeScan:
+    empty = np.zeros(0)
+    return EpisodeScan(
+        episode_id=es.episode_id,
+        first_step=es.first_step,
+        observations=empty,
+        actions=None,
+        log_times_ns=np.zeros(0, dtype=np.int64),
+        snippet_start=np.zeros(0, dtype=np.int64),
+        errors=np.zeros((0, es.errors.shape[1])),
+        verdicts=np.zeros((0, es.errors.shape[1]), dtype=bool),
+        scores=np.zeros((0, es.errors.shape[1])),
+        flagged=np.zeros(0, dtype=bool),
+        score=empty,
+        spans=es.spans,
+        observation_perturbed=None,
+    )

@@ -1,0 +1,156 @@
+"""The fit stage on a tiny trained model: masks, detectors, the artifact's inference section, the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from conftest import write_toy_log
+from oodd_logs.cli.main import main
+
+from oodd_logs.artifact import Artifact
+from oodd_logs.detectors import METHODS
+from oodd_logs.dynamics import snippet_errors
+from oodd_logs.errors import ConfigError
+from oodd_logs.fitting import FitConfig, default_output_path, fit_inference, load_detectors
+from oodd_logs.presets import get_preset
+from oodd_logs.reader import read_log
+from oodd_logs.snippets import build_snippets
+from oodd_logs.train import train_model
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny model (C=3, R=5) trained on toy oscillator logs, saved, plus its validation log."""
+    d = tmp_path_factory.mktemp("fit")
+    write_toy_log(d / "train.mcap", episodes=6, steps=30, seed=1)
+    write_toy_log(d / "val.mcap", episodes=4, steps=30, seed=2)
+    train = read_log(d / "train.mcap")
+    val = read_log(d / "val.mcap")
+    cfg = get_preset("tiny").train_config(epochs=2, num_threads=1)
+    art = train_model(train.episodes, val.episodes, train.header, cfg, preset="tiny")
+    path = art.save(d / "model.pt")
+    return {"dir": d, "model": path, "val": d / "val.mcap", "val_episodes": val.episodes}
+
+
+def small_config(**kw) -> FitConfig:
+    base = dict(num_inf_masks=4, min_unmasked=1, max_unmasked=3, num_per_unmasked=3, pwr=0.27,
+                detection_err_rate=0.05, min_error_dist=0.0, num_threads=1, device="cpu")
+    base.update(kw)
+    return FitConfig(**base)
+
+
+def test_fit_inference_fills_the_artifact(trained):
+    art = Artifact.load(trained["model"])
+    res = fit_inference(art, trained["val_episodes"], small_config())
+    inf = art.inference
+    masks = np.asarray(inf["masks"], dtype=bool)
+    assert masks.shape == (4, 8)
+    assert not masks[:, :3].any()
+    visible = (~masks[:, 3:]).sum(axis=1)
+    assert visible.tolist() == inf["visible_counts"] and ((1 <= visible) & (visible <= 3)).all()
+    assert len(res.selection.candidates) == 9  # 3 visible counts x 3 each
+    # chosen = the lowest eps_adj of all candidates
+    assert max(inf["eps_adj"]) <= np.delete(res.selection.candidate_eps_adj, res.selection.index).min()
+    np.testing.assert_allclose(inf["eps_adj"], np.asarray(inf["eps"]) * visible**0.27)
+    assert set(inf["detectors"]) == set(METHODS) and all(len(v) == 4 for v in inf["detectors"].values())
+    assert inf["val_errors"].shape == (res.num_snippets, 4) and inf["val_errors"].dtype == torch.float32
+    assert res.num_snippets == 4 * (31 - 8 + 1)
+    for method in METHODS:
+        share = inf["val_flag_share"][method]
+        assert share["combined"] >= max(share["per_detector"])
+        assert share["combined"] <= sum(share["per_detector"]) + 1e-12
+    # each interval detector flags at most 2 * floor(rate * S / 2) of its own validation errors
+    cap = 2 * max(1, int(0.5 * 0.05 * res.num_snippets)) / res.num_snippets
+    assert all(s <= cap + 1e-12 for s in inf["val_flag_share"]["intervals"]["per_detector"])
+    for dets in res.detectors.values():
+        for d in dets:
+            assert d.intervals_[-1][1] == math.inf
+
+
+def test_saved_detectors_reproduce_the_validation_verdicts(trained, tmp_path):
+    art = Artifact.load(trained["model"])
+    res = fit_inference(art, trained["val_episodes"], small_config())
+    back = Artifact.load(art.save(tmp_path / "fitted.pt"))  # weights_only load of the inference dict
+    snippets = build_snippets(trained["val_episodes"], back.encoder, back.snippet_len).snippets
+    for method in METHODS:
+        masks, dets = load_detectors(back.inference, method)
+        np.testing.assert_array_equal(masks, res.selection.masks)
+        errors = snippet_errors(back.model, snippets, masks)  # (S, M)
+        np.testing.assert_allclose(errors, back.inference["val_errors"].numpy(), rtol=1e-5)
+        verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(dets)], axis=1)
+        assert verdicts.any(axis=1).mean() == pytest.approx(res.val_flag_share[method]["combined"], abs=1.5 / len(errors))
+    masks, dets = load_detectors(back.inference)  # default method
+    assert type(dets[0]).__name__ == "IntervalDetector"
+
+
+def test_same_seed_same_fit(trained):
+    a = fit_inference(Artifact.load(trained["model"]), trained["val_episodes"], small_config(seed=5))
+    b = fit_inference(Artifact.load(trained["model"]), trained["val_episodes"], small_config(seed=5))
+    np.testing.assert_array_equal(a.selection.candidates, b.selection.candidates)
+    assert a.inference["masks"] == b.inference["masks"]
+    assert a.inference["detectors"] == b.inference["detectors"]
+    c = fit_inference(Artifact.load(trained["model"]), trained["val_episodes"], small_config(seed=6))
+    assert not np.array_equal(a.selection.candidates, c.selection.candidates)
+
+
+def test_fit_errors_are_clear(trained):
+    art = Artifact.load(trained["model"])
+    with pytest.raises(ConfigError, match="exceeds"):
+        fit_inference(art, trained["val_episodes"], small_config(num_inf_masks=50))
+    e = trained["val_episodes"][0]
+    e_short = dataclasses.replace(
+        e, observations=e.observations[:5], actions=e.actions[:4], rewards=e.rewards[:4],
+        terminations=e.terminations[:4], truncations=e.truncations[:4], perturbed=e.perturbed[:4],
+        log_times_ns=e.log_times_ns[:5],
+    )  # 5 observations < Δ = 8: no snippet
+    with pytest.raises(ConfigError, match="at least 2"):
+        fit_inference(art, [e_short], small_config(), source="short.mcap")
+    with pytest.raises(ConfigError, match="invalid fit config"):
+        fit_inference(art, trained["val_episodes"], small_config(threshold="median"))
+    with pytest.raises(ConfigError, match="run `oodd-logs fit"):
+        load_detectors(None)
+
+
+def test_cli_fit_writes_a_new_artifact(trained, tmp_path):
+    model = trained["model"]
+    before = hashlib.sha256(open(model, "rb").read()).hexdigest()
+    r = CliRunner().invoke(main, ["fit", str(model), str(trained["val"]), "--json", "--num-threads", "1",
+                                  "--threshold", "mean_std", "--pwr", "0.5"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)  # one JSON document, nothing else on stdout
+    out = default_output_path(model)
+    assert doc["output"] == out and out.endswith("model.fitted.pt")
+    assert hashlib.sha256(open(model, "rb").read()).hexdigest() == before  # input untouched
+    assert Artifact.load(model).inference is None
+    fitted = Artifact.load(out)
+    assert fitted.inference["default_method"] == "mean_std"
+    # unset options come from the model's preset (tiny: 3 masks of 1..2 visible steps), set ones win
+    tiny = get_preset("tiny").fit
+    assert len(doc["masks"]) == tiny.num_inf_masks and doc["config"]["pwr"] == 0.5
+    assert all(row["mask"].startswith("ccc") and len(row["mask"]) == 8 for row in doc["masks"])
+    assert set(doc["val_flag_share"]) == set(METHODS)
+    assert doc["masks"][0]["intervals"]["intervals"][-1][1] == "inf"
+
+
+def test_cli_fit_tables_and_errors(trained, tmp_path):
+    out = tmp_path / "custom.pt"
+    r = CliRunner().invoke(main, ["fit", str(trained["model"]), str(trained["val"]), "-o", str(out),
+                                  "--num-threads", "1"])
+    assert r.exit_code == 0, r.output
+    assert out.exists() and f"wrote {out}" in r.stdout
+    assert "ccc" in r.stdout and "+inf)" in r.stdout and "flagged by any detector" in r.stdout
+    r = CliRunner().invoke(main, ["fit", str(tmp_path / "missing.pt"), str(trained["val"])])
+    assert r.exit_code == 1 and "missing.pt" in r.stderr and "Traceback" not in r.output
+    r = CliRunner().invoke(main, ["fit", str(trained["model"]), str(trained["val"]), "-o", str(tmp_path / "x.pt"),
+                                  "--num-inf-masks", "40"])
+    assert r.exit_code == 1 and "num_inf_masks" in r.stderr
+    assert not (tmp_path / "x.pt").exists()  # nothing half-written
+    r = CliRunner().invoke(main, ["fit", str(trained["model"]), str(trained["val"]), "--threshold", "median"])
+    assert r.exit_code == 2
