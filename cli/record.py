@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import click
+
 from oodd_logs.cli.output import console, print_json, progress
 
 

@@ -35,6 +35,7 @@ __all__ = [
     "LogHeader",
     "EpisodeWriter",
     "encode_value",
+    "encode_step",
 ]
 
 FORMAT_VERSION = "1"
@@ -82,8 +83,64 @@ def encode_value(space: SpaceSpec, value: Any) -> Any:
         return int(value)
     arr = np.asarray(value)
     if space.kind == "box":
-        return arr.astype(np.float64).ravel().tolist()
+        # tolist() of float32/float64 already gives exact Python floats; skip the copy then
+        if arr.dtype != np.float32 and arr.dtype != np.float64:
+            arr = arr.astype(np.float64)
+        return arr.ravel().tolist()
     return arr.astype(np.int64).ravel().tolist()
+
+
+_STEP_JSON = (
+    '{"episode_id":%d,"step":%d,"observation":%s,"action":%s,"reward":%s,'
+    '"terminated":%s,"truncated":%s,"perturbed":%s}'
+)
+_BOOL_JSON = ("false", "true")
+
+
+def _json_value(v: Any) -> str:
+    """``json.dumps(v)`` for the values :func:`encode_value` makes (None, int, float, flat lists).
+
+    The JSON encoder writes numbers with ``repr``; doing the same here, without its generic
+    machinery, is the hot spot of recording. Non-finite floats (``repr`` gives ``nan``/``inf``,
+    JSON wants ``NaN``/``Infinity``) and any other type go through ``json.dumps``.
+    """
+    t = type(v)
+    if v is None:
+        return "null"
+    if t is int:
+        return repr(v)
+    if t is float:
+        r = repr(v)
+        return r if "n" not in r else json.dumps(v)
+    if t is list:
+        # Lists come from encode_value (tolist() of float64/int64 arrays): plain floats and ints,
+        # whose repr is their JSON; 'n' appears only in nan/inf.
+        r = ",".join(map(repr, v))
+        if "n" not in r:
+            return f"[{r}]"
+    return json.dumps(v, separators=(",", ":"))
+
+
+def encode_step(
+    episode_id: int, step: int, observation: Any, action: Any, reward: Any, terminated: bool, truncated: bool, perturbed: bool
+) -> bytes:
+    """One step message's bytes: exactly ``json.dumps(msg, separators=(",", ":")).encode()``.
+
+    ``observation`` and ``action`` are already encoded (:func:`encode_value`, or None).
+    """
+    return (
+        _STEP_JSON
+        % (
+            int(episode_id),
+            int(step),
+            _json_value(observation),
+            _json_value(action),
+            _json_value(reward),
+            _BOOL_JSON[bool(terminated)],
+            _BOOL_JSON[bool(truncated)],
+            _BOOL_JSON[bool(perturbed)],
+        )
+    ).encode()
 
 
 @dataclass(frozen=True)
@@ -181,6 +238,11 @@ class EpisodeWriter:
     def dt_ns(self) -> int:
         return self.header.dt_ns
 
+    @property
+    def finished(self) -> bool:
+        """``finish()`` or ``abort()`` has run; the file is closed."""
+        return self._finished
+
     def begin_episode(self, metadata: dict[str, str] | None = None, episode_id: int | None = None) -> int:
         """Open an episode and write its ``oodd.episode`` metadata record; returns its id."""
         if self._episode is not None:
@@ -196,24 +258,18 @@ class EpisodeWriter:
         return eid
 
     def _write(self, obs: Any, action: Any, reward: Any, terminated: bool, truncated: bool, perturbed: bool) -> None:
-        msg = {
-            "episode_id": self._episode,
-            "step": self._step,
-            "observation": encode_value(self.header.observation_space, obs),
-            "action": action,
-            "reward": reward,
-            "terminated": bool(terminated),
-            "truncated": bool(truncated),
-            "perturbed": bool(perturbed),
-        }
-        t = self._clock_ns
-        self._writer.add_message(
-            channel_id=self._channel,
-            log_time=t,
-            data=json.dumps(msg, separators=(",", ":")).encode(),
-            publish_time=t,
-            sequence=self._step,
+        data = encode_step(
+            self._episode,  # type: ignore[arg-type]
+            self._step,
+            encode_value(self.header.observation_space, obs),
+            action,
+            reward,
+            terminated,
+            truncated,
+            perturbed,
         )
+        t = self._clock_ns
+        self._writer.add_message(channel_id=self._channel, log_time=t, data=data, publish_time=t, sequence=self._step)
         self._clock_ns += self.header.dt_ns
         self._step += 1
         self.steps_written += 1
