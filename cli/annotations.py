@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import click
+
 from oodd_logs.cli.output import console, err_console, print_json
 
 

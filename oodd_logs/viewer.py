@@ -1,0 +1,501 @@
+"""Stream a scan to the Rerun viewer: error timelines, OOD intervals, verdicts, observations.
+
+This is the only module that imports ``rerun``. Library code takes an explicit
+:class:`rerun.RecordingStream`; where the data goes (an ``.rrd`` file, a spawned viewer, a running
+viewer) is the caller's choice, parsed from one string by :func:`open_recording`. Every timeline
+goes out in one ``send_columns`` call per entity.
+
+Two timelines: ``step`` (the recorded-episode step index, a sequence) and ``log_time`` (the log's
+MCAP log time, a timestamp), so the views line up with the log in either unit. Rerun's own
+automatic ``log_time`` (the wall clock of the logging call) is switched off on the streams
+:func:`open_recording` makes, so it cannot collide with the log's; :func:`log_scan` only sends
+columns and static data, so it never adds wall-clock times either.
+
+**Snippet-level values (errors, scores, verdicts) sit at the snippet's last step**: that is the
+first moment an online detector could have known them. Spans and their text entries sit at the
+span's first step, the start of the steps the flagged windows cover.
+
+Entity layout (``<log>`` is the log's file name without ``.mcap``, made path-safe)::
+
+    /oodd/<log>/summary                          scan parameters (markdown, static)
+    /oodd/<log>/episode_<id>/observations        one series per observation feature
+    /oodd/<log>/episode_<id>/actions             one series per action component
+    /oodd/<log>/episode_<id>/score               combined score (max over detectors)
+    /oodd/<log>/episode_<id>/flagged             combined verdict, 0/1, step-after
+    /oodd/<log>/episode_<id>/errors/<det>/error  detector error
+    /oodd/<log>/episode_<id>/errors/<det>/bounds its OOD intervals' finite ends, constant lines
+    /oodd/<log>/episode_<id>/verdict/combined    StateChange lanes: ID / OOD
+    /oodd/<log>/episode_<id>/verdict/<det>       one lane per detector
+    /oodd/<log>/episode_<id>/verdict/ground_truth normal / perturbed, when the log has labels
+    /oodd/<log>/episode_<id>/detections          TextLog at each span start
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import uuid
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from oodd_logs.errors import ConfigError
+from oodd_logs.results import EpisodeScan, FileScan
+
+if TYPE_CHECKING:
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+__all__ = [
+    "APPLICATION_ID",
+    "ROOT",
+    "STEP_TIMELINE",
+    "LOG_TIME_TIMELINE",
+    "open_recording",
+    "finish_recording",
+    "recording",
+    "recording_id_for",
+    "file_entity",
+    "episode_entity",
+    "log_scan",
+    "RerunSink",
+    "scan_blueprint",
+]
+
+APPLICATION_ID = "oodd-logs"
+ROOT = "/oodd"
+STEP_TIMELINE = "step"
+LOG_TIME_TIMELINE = "log_time"
+#: Episodes laid out as their own tab in the default blueprint (flagged ones first); the rest
+#: are in the recording and one click away in the streams panel. A tab per episode of a
+#: thousand-episode file would make the viewer crawl.
+MAX_EPISODE_TABS = 12
+
+_ID, _OOD = "ID", "OOD"
+_NORMAL, _PERTURBED = "normal", "perturbed"
+_GREEN, _RED, _GREY = 0x4CAF50FF, 0xE53935FF, 0x9E9E9EFF
+_BOUND_COLOR = 0xFF9800FF
+
+
+def _colors(*rgba: int) -> np.ndarray:
+    """0xRRGGBBAA colours as uint32, so rerun cannot mistake 3 or 4 of them for one RGB(A)."""
+    return np.asarray(rgba, dtype=np.uint32)
+
+
+_TARGETS = "save:PATH.rrd, spawn, connect, connect:URL or none"
+
+
+# ------------------------------------------------------------------------------ where data goes
+def _parse_target(target: str) -> tuple[str, str]:
+    kind, _, arg = target.strip().partition(":")
+    kind = kind.lower()
+    if kind in ("none", "spawn") and not arg:
+        return kind, ""
+    if kind == "connect":
+        return kind, arg
+    if kind == "save":
+        if not arg:
+            raise ConfigError(f"viewer target {target!r}: save needs a file name (save:PATH.rrd)")
+        return kind, arg
+    raise ConfigError(f"viewer target {target!r}: expected {_TARGETS}")
+
+
+def _tmp_path(path: str) -> str:
+    return path + ".tmp"
+
+
+def open_recording(
+    target: str, application_id: str = APPLICATION_ID, recording_id: str | None = None
+) -> rr.RecordingStream | None:
+    """A recording stream sending where ``target`` says, or None for ``none``.
+
+    Args:
+        target: ``save:PATH.rrd`` (a file, written under ``PATH.rrd.tmp`` until
+            :func:`finish_recording` renames it), ``spawn`` (start a native viewer; needs a
+            display), ``connect`` / ``connect:URL`` (a running viewer, default
+            ``rerun+http://127.0.0.1:9876/proxy``), or ``none``.
+        application_id: Rerun application id.
+        recording_id: stable id, e.g. :func:`recording_id_for`; data sent under one id goes into
+            one recording in the viewer, so re-running a scan does not pile up new recordings.
+
+    Raises:
+        ConfigError: the target is malformed, its folder does not exist, or the viewer cannot
+            be reached.
+    """
+    kind, arg = _parse_target(target)
+    if kind == "none":
+        return None
+    if kind == "save":
+        folder = os.path.dirname(os.path.abspath(arg))
+        if not os.path.isdir(folder):
+            raise ConfigError(f"{arg}: folder {folder} does not exist")
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    # The log's own clock is our log_time timeline; rerun's wall-clock one would clash by name.
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    try:
+        if kind == "save":
+            rec.save(_tmp_path(arg))
+        elif kind == "spawn":
+            rec.spawn()
+        else:
+            rec.connect_grpc(arg or None)
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise ConfigError(f"viewer target {target!r}: {exc}") from None
+    return rec
+
+
+def finish_recording(rec: rr.RecordingStream | None, target: str) -> None:
+    """Flush and close ``rec``; for ``save:PATH`` rename the finished file into place."""
+    if rec is None:
+        return
+    rec.flush()
+    rec.disconnect()
+    kind, arg = _parse_target(target)
+    if kind == "save":
+        os.replace(_tmp_path(arg), arg)
+
+
+@contextmanager
+def recording(
+    target: str, *, application_id: str = APPLICATION_ID, recording_id: str | None = None
+) -> Iterator[rr.RecordingStream | None]:
+    """:func:`open_recording` for a ``with`` block: finished on success; on an error the stream
+    is closed and a partial ``.rrd`` removed."""
+    rec = open_recording(target, application_id, recording_id)
+    try:
+        yield rec
+    except BaseException:
+        if rec is not None:
+            rec.disconnect()
+            kind, arg = _parse_target(target)
+            if kind == "save" and os.path.exists(_tmp_path(arg)):
+                os.remove(_tmp_path(arg))
+        raise
+    finish_recording(rec, target)
+
+
+def recording_id_for(scan: FileScan) -> str:
+    """A recording id fixed by the scanned log and the artifact (UUID5 of their hashes)."""
+    key = scan.input_sha256 or os.path.abspath(scan.path)
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"oodd-logs:{key}:{scan.artifact_sha256}"))
+
+
+# -------------------------------------------------------------------------------- entity paths
+def _safe(name: str) -> str:
+    """A readable entity-path part: runs of anything but letters, digits, ``_`` and ``-`` become ``_``."""
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") or "_"
+
+
+def _stem(scan: FileScan) -> str:
+    base = os.path.basename(scan.path) or "log"
+    return base[: -len(".mcap")] if base.endswith(".mcap") else base
+
+
+def file_entity(scan: FileScan) -> str:
+    """``/oodd/<log>``: where one scanned file's entities live."""
+    return f"{ROOT}/{_safe(_stem(scan))}"
+
+
+def episode_entity(scan: FileScan, episode_id: int) -> str:
+    return f"{file_entity(scan)}/episode_{int(episode_id)}"
+
+
+# --------------------------------------------------------------------------------------- logging
+def _indexes(ep: EpisodeScan, steps: np.ndarray) -> list[rr.TimeColumn]:
+    """Both timelines at the given recorded-episode steps."""
+    import rerun as rr
+
+    times = np.asarray(ep.log_times_ns, dtype=np.int64)[steps - ep.first_step]
+    return [
+        rr.TimeColumn(STEP_TIMELINE, sequence=steps),
+        # timestamp= reads plain numbers as seconds; datetime64[ns] keeps the integer ns exact
+        rr.TimeColumn(LOG_TIME_TIMELINE, timestamp=times.astype("datetime64[ns]")),
+    ]
+
+
+def _changes(values: np.ndarray) -> np.ndarray:
+    """Indices where a 1-D sequence takes a new value (always including 0)."""
+    if len(values) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.r_[True, values[1:] != values[:-1]])
+
+
+def _lane(rec: rr.RecordingStream, path: str, ep: EpisodeScan, steps: np.ndarray, on: np.ndarray, labels) -> None:
+    """A StateChange lane with a state entry only where the state changes."""
+    import rerun as rr
+
+    off_label, on_label = labels
+    rec.log(
+        path,
+        rr.StateConfiguration(values=[off_label, on_label], colors=_colors(_GREEN, _RED)),
+        static=True,
+    )
+    at = _changes(on)
+    if at.size:
+        states = np.where(on[at], on_label, off_label).tolist()
+        rec.send_columns(path, indexes=_indexes(ep, steps[at]), columns=rr.StateChange.columns(state=states))
+
+
+def _feature_names(names: Sequence[str], width: int, prefix: str) -> list[str]:
+    return list(names) if len(names) == width else [f"{prefix}/{i}" for i in range(width)]
+
+
+def _bounds(intervals: Sequence[tuple[float, float]], name: str) -> tuple[list[float], list[str]]:
+    """The finite ends of a detector's OOD intervals, with a legend name each."""
+    values, labels = [], []
+    for i, (lo, hi) in enumerate(intervals):
+        for what, v in (("start", lo), ("end", hi)):
+            if math.isfinite(v):
+                values.append(float(v))
+                labels.append(f"{name} OOD interval {i} {what} ({v:.4g})")
+    return values, labels
+
+
+def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan) -> None:
+    import rerun as rr
+
+    e = episode_entity(scan, ep.episode_id)
+    steps = ep.steps
+    obs = np.asarray(ep.observations, dtype=np.float64).reshape(len(steps), -1)
+    rec.log(
+        f"{e}/observations",
+        rr.SeriesLines(names=_feature_names(scan.observation_names, obs.shape[1], "obs")),
+        static=True,
+    )
+    rec.send_columns(f"{e}/observations", indexes=_indexes(ep, steps), columns=rr.Scalars.columns(scalars=obs))
+    if ep.actions is not None and len(ep.actions):
+        act = np.asarray(ep.actions, dtype=np.float64).reshape(len(ep.actions), -1)
+        names = _feature_names(scan.action_names, act.shape[1], "action")
+        # a discrete action holds until the next step: draw it as steps, not ramps
+        rec.log(f"{e}/actions", rr.SeriesLines(names=names, interpolation_mode="StepAfter"), static=True)
+        rec.send_columns(
+            f"{e}/actions", indexes=_indexes(ep, steps[: len(act)]), columns=rr.Scalars.columns(scalars=act)
+        )
+    if ep.observation_perturbed is not None:
+        truth = np.asarray(ep.observation_perturbed, dtype=bool)
+        _lane(rec, f"{e}/verdict/ground_truth", ep, steps, truth, (_NORMAL, _PERTURBED))
+
+    if ep.num_snippets == 0:
+        return
+    last = np.asarray(ep.snippet_start, dtype=np.int64) + scan.snippet_len - 1
+    ix = _indexes(ep, last)
+    rec.log(
+        f"{e}/score",
+        rr.SeriesLines(names=[f"episode {ep.episode_id} combined score"]),
+        static=True,
+    )
+    rec.send_columns(
+        f"{e}/score", indexes=ix, columns=rr.Scalars.columns(scalars=np.asarray(ep.score, dtype=np.float64))
+    )
+    rec.log(
+        f"{e}/flagged",
+        rr.SeriesLines(
+            names=["OOD verdict (any detector), 0/1"], colors=_colors(_GREY), interpolation_mode="StepAfter"
+        ),
+        static=True,
+    )
+    flagged = np.asarray(ep.flagged, dtype=bool)
+    rec.send_columns(f"{e}/flagged", indexes=ix, columns=rr.Scalars.columns(scalars=flagged.astype(np.float64)))
+    _lane(rec, f"{e}/verdict/combined", ep, last, flagged, (_ID, _OOD))
+
+    errors = np.asarray(ep.errors, dtype=np.float64).reshape(ep.num_snippets, -1)
+    verdicts = np.asarray(ep.verdicts, dtype=bool).reshape(ep.num_snippets, -1)
+    for j, name in enumerate(scan.detector_names):
+        d = f"{e}/errors/{_safe(name)}"
+        rec.log(f"{d}/error", rr.SeriesLines(names=[f"{name} error"]), static=True)
+        rec.send_columns(f"{d}/error", indexes=ix, columns=rr.Scalars.columns(scalars=errors[:, j]))
+        values, labels = _bounds(scan.intervals[j] if j < len(scan.intervals) else [], name)
+        if values:
+            rec.log(
+                f"{d}/bounds",
+                rr.SeriesLines(names=labels, colors=_colors(*[_BOUND_COLOR] * len(values)), widths=[1.0] * len(values)),
+                static=True,
+            )
+            # A constant line needs only its two ends: the first and the last snippet.
+            ends = np.unique(last[[0, -1]])
+            grid = np.tile(np.asarray(values), (len(ends), 1))
+            rec.send_columns(f"{d}/bounds", indexes=_indexes(ep, ends), columns=rr.Scalars.columns(scalars=grid))
+        _lane(rec, f"{e}/verdict/{_safe(name)}", ep, last, verdicts[:, j], (_ID, _OOD))
+
+    if ep.spans:
+        texts = [
+            f"OOD dynamics: steps {s.first_step}-{s.last_step} ({s.length} steps, "
+            f"{s.num_snippets} flagged snippets, peak score {s.peak_score:.4g})"
+            for s in ep.spans
+        ]
+        first = np.asarray([s.first_step for s in ep.spans], dtype=np.int64)
+        rec.send_columns(
+            f"{e}/detections",
+            indexes=_indexes(ep, first),
+            columns=rr.TextLog.columns(text=texts, level=["WARN"] * len(texts)),
+        )
+
+
+def _fmt_interval(lo: float, hi: float) -> str:
+    a = "(-inf" if math.isinf(lo) else f"[{lo:.4g}"
+    b = "+inf)" if math.isinf(hi) else f"{hi:.4g}]"
+    return f"{a}, {b}"
+
+
+def _summary(scan: FileScan) -> str:
+    """The scan's parameters as markdown for a TextDocument."""
+    lines = [
+        f"# Scan of `{os.path.basename(scan.path)}`",
+        "",
+        f"- input sha256: `{scan.input_sha256 or '?'}`",
+        f"- artifact sha256: `{scan.artifact_sha256 or '?'}`",
+        f"- snippet length Δ = {scan.snippet_len}, context C = {scan.context_len}",
+        f"- threshold method: {scan.threshold_method}",
+        f"- episodes scanned: {len(scan.episodes)}, flagged spans: {len(scan.spans)}",
+        "- snippet values are drawn at each snippet's **last** step (when an online detector would know them)",
+        "",
+        "| detector | mask (1 = masked) | OOD intervals on the error axis | threshold |",
+        "|---|---|---|---|",
+    ]
+    masks = np.asarray(scan.masks, dtype=bool).reshape(len(scan.detector_names), -1)
+    for j, name in enumerate(scan.detector_names):
+        ivs = scan.intervals[j] if j < len(scan.intervals) else []
+        thr = scan.thresholds[j] if j < len(scan.thresholds) else math.nan
+        mask = "".join("1" if b else "0" for b in masks[j])
+        lines.append(f"| {name} | `{mask}` | {', '.join(_fmt_interval(lo, hi) for lo, hi in ivs)} | {thr:.4g} |")
+    if scan.unscanned:
+        short = ", ".join(f"{e} ({n} obs)" for e, n in scan.unscanned)
+        lines += ["", f"Not scanned (shorter than a snippet): {short}"]
+    if scan.warnings:
+        lines += ["", "Warnings:", *[f"- {w}" for w in scan.warnings]]
+    return "\n".join(lines)
+
+
+class RerunSink:
+    """Streams each episode to ``rec`` as a scan goes; a :class:`oodd_logs.scan.ScanSink`.
+
+    ``finish_file`` adds the file's summary document and (re)sends the default blueprint
+    covering every file this sink has seen, so several files can share one recording. The
+    stream itself belongs to the caller (see :func:`recording`), so ``abort`` leaves it open.
+
+    Args:
+        rec: where to send (see :func:`open_recording`).
+        blueprint: send :func:`scan_blueprint` at the end of each file.
+        max_episode_tabs: passed to :func:`scan_blueprint`.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, *, blueprint: bool = True, max_episode_tabs: int = MAX_EPISODE_TABS):
+        self.rec = rec
+        self.blueprint = blueprint
+        self.max_episode_tabs = max_episode_tabs
+        self._scans: list[FileScan] = []
+
+    def begin_file(self, scan: FileScan) -> None:
+        pass  # nothing is known yet that the episodes do not carry
+
+    def add_episode(self, scan: FileScan, episode: EpisodeScan) -> None:
+        _log_episode(self.rec, scan, episode)
+
+    def finish_file(self, scan: FileScan) -> None:
+        import rerun as rr
+
+        doc = rr.TextDocument(_summary(scan), media_type="text/markdown")
+        self.rec.log(f"{file_entity(scan)}/summary", doc, static=True)
+        self._scans.append(scan)
+        if self.blueprint:
+            self.rec.send_blueprint(scan_blueprint(self._scans, max_episode_tabs=self.max_episode_tabs))
+
+    def abort(self) -> None:
+        pass
+
+
+def log_scan(rec: rr.RecordingStream, scan: FileScan, *, blueprint: bool = True) -> None:
+    """Send one whole file's scan to ``rec``: per episode its observations, actions, errors with
+    interval bounds, scores, verdict series and lanes, and detection texts; plus a summary.
+
+    Args:
+        rec: where to send (see :func:`open_recording`).
+        scan: the scan result, with its episodes' arrays.
+        blueprint: also send :func:`scan_blueprint` of this scan as the default layout (turn off
+            when logging several files into one recording, then send one blueprint for all).
+    """
+    sink = RerunSink(rec, blueprint=blueprint)
+    sink.begin_file(scan)
+    for ep in scan.episodes:
+        sink.add_episode(scan, ep)
+    sink.finish_file(scan)
+
+
+# ------------------------------------------------------------------------------------- blueprint
+def _episode_layout(scan: FileScan, ep: EpisodeScan) -> rrb.Container:
+    import rerun.blueprint as rrb
+
+    e = episode_entity(scan, ep.episode_id)
+    names = scan.detector_names
+    error_views = [
+        rrb.TimeSeriesView(
+            origin=f"{e}/errors",
+            contents=[f"$origin/{_safe(n)}/error" for n in names],
+            name="errors of all detectors",
+        )
+    ]
+    error_views += [
+        rrb.TimeSeriesView(origin=f"{e}/errors/{_safe(n)}", name=f"{n}: error vs its OOD interval bounds")
+        for n in names
+    ]
+    rows: list[rrb.Container | rrb.View] = [
+        rrb.TimeSeriesView(
+            origin=e,
+            contents=["$origin/score", "$origin/flagged"],
+            name="combined OOD score and verdict (at each snippet's last step)",
+        ),
+        rrb.Tabs(*error_views, name="detector errors"),
+        rrb.StateTimelineView(origin=f"{e}/verdict", name="OOD verdicts: combined, per detector, ground truth"),
+        rrb.TimeSeriesView(origin=f"{e}/observations", name="observations"),
+    ]
+    shares = [2.0, 2.0, 1.5, 2.0]
+    # action_names too: a streamed scan keeps only spans of its episodes, not their arrays
+    if ep.actions is not None or scan.action_names:
+        rows.append(rrb.TimeSeriesView(origin=f"{e}/actions", name="actions"))
+        shares.append(1.0)
+    rows.append(rrb.TextLogView(origin=f"{e}/detections", name="detections"))
+    shares.append(1.0)
+    n = len(ep.spans)
+    title = f"episode {ep.episode_id}" + (f" ({n} OOD span{'s' if n > 1 else ''})" if n else "")
+    return rrb.Vertical(*rows, row_shares=shares, name=title)
+
+
+def scan_blueprint(scans: Sequence[FileScan], *, max_episode_tabs: int = MAX_EPISODE_TABS) -> rrb.Blueprint:
+    """The default layout: per file an overview tab (every episode's combined score, all
+    detections, the scan parameters), then a tab per episode (flagged episodes first, at most
+    ``max_episode_tabs`` per file) with error timelines above the observations."""
+    import rerun.blueprint as rrb
+
+    tabs: list[rrb.Container] = []
+    for scan in scans:
+        base, stem = file_entity(scan), _stem(scan)
+        tabs.append(
+            rrb.Vertical(
+                rrb.TimeSeriesView(
+                    origin=base,
+                    contents=[f"{episode_entity(scan, e.episode_id)}/score" for e in scan.episodes],
+                    name=f"{stem}: combined OOD score of every episode",
+                ),
+                rrb.Horizontal(
+                    rrb.TextLogView(origin=base, name=f"{stem}: detections"),
+                    rrb.TextDocumentView(origin=f"{base}/summary", name="scan parameters"),
+                ),
+                row_shares=[2.0, 1.0],
+                name=f"{stem}: overview",
+            )
+        )
+        ranked = sorted(scan.episodes, key=lambda e: (not e.spans, e.episode_id))[:max_episode_tabs]
+        tabs.extend(_episode_layout(scan, e) for e in sorted(ranked, key=lambda e: e.episode_id))
+    return rrb.Blueprint(
+        rrb.Tabs(*tabs),
+        # the plots need the width more than the blueprint / selection panels do; both reopen
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=STEP_TIMELINE, state="collapsed"),
+    )

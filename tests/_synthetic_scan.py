@@ -1,0 +1,114 @@
+"""A small hand-built FileScan for the annotation and viewer tests (no model, no scan run)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from oodd_logs.results import EpisodeScan, FileScan, Span
+
+START_NS = 1_767_225_600_000_000_000
+DT_NS = 20_000_000
+
+
+def merge_spans(ep: EpisodeScan, snippet_len: int) -> list[Span]:
+    """Union of the windows of consecutive/overlapping flagged snippets, like the scan does."""
+    spans: list[Span] = []
+    cur: list[int] | None = None  # [first, last, n, snippet idx...]
+    for k in np.flatnonzero(ep.flagged):
+        a, b = int(ep.snippet_start[k]), int(ep.snippet_start[k]) + snippet_len - 1
+        if cur is not None and a <= cur[1] + 1:
+            cur[1] = max(cur[1], b)
+            cur.append(int(k))
+        else:
+            if cur is not None:
+                spans.append(_span(ep, cur))
+            cur = [a, b, int(k)]
+    if cur is not None:
+        spans.append(_span(ep, cur))
+    return spans
+
+
+def _span(ep: EpisodeScan, cur: list[int]) -> Span:
+    a, b, ks = cur[0], cur[1], cur[2:]
+    return Span(
+        episode_id=ep.episode_id,
+        first_step=a,
+        last_step=b,
+        start_ns=int(ep.log_times_ns[a - ep.first_step]),
+        end_ns=int(ep.log_times_ns[b - ep.first_step]),
+        num_snippets=len(ks),
+        peak_score=float(ep.score[ks].max()),
+    )
+
+
+def make_episode(
+    rng: np.random.Generator,
+    episode_id: int,
+    n_obs: int,
+    *,
+    first_step: int = 0,
+    onset: int | None = None,
+    snippet_len: int = 8,
+    thresholds: tuple[float, ...] = (1.0, 2.0),
+    t0_ns: int = START_NS,
+    with_actions: bool = True,
+) -> EpisodeScan:
+    steps = np.arange(first_step, first_step + n_obs)
+    obs = np.stack([np.sin(steps / 5.0), np.cos(steps / 7.0), steps * 0.01], axis=1)
+    acts = rng.integers(0, 3, size=(n_obs - 1, 1)).astype(np.float64) if with_actions else None
+    starts = np.arange(first_step, first_step + n_obs - snippet_len + 1, dtype=np.int64)
+    m = len(thresholds)
+    base = rng.uniform(0.1, 0.8, size=(len(starts), m)) * np.asarray(thresholds)
+    if onset is not None:
+        # snippets whose last step reaches past the onset see the change: errors jump
+        late = starts + snippet_len - 1 >= onset
+        base[late] *= 3.0
+    scores = base / np.asarray(thresholds)
+    verdicts = scores >= 1.0
+    pert = None
+    if onset is not None:
+        pert = steps >= onset
+    ep = EpisodeScan(
+        episode_id=episode_id,
+        first_step=first_step,
+        observations=obs,
+        actions=acts,
+        log_times_ns=(t0_ns + steps * DT_NS).astype(np.int64),
+        snippet_start=starts,
+        errors=base,
+        verdicts=verdicts,
+        scores=scores,
+        flagged=verdicts.any(axis=1),
+        score=scores.max(axis=1),
+        observation_perturbed=pert,
+    )
+    ep.spans = merge_spans(ep, snippet_len)
+    return ep
+
+
+def make_scan(path: str = "run.mcap", seed: int = 0) -> FileScan:
+    """Two scanned episodes (one normal, one perturbed from step 30, starting at step 3) and one too short."""
+    rng = np.random.default_rng(seed)
+    thresholds = (1.0, 2.0)
+    ep0 = make_episode(rng, 0, 40, thresholds=thresholds)
+    ep2 = make_episode(rng, 2, 50, first_step=3, onset=30, thresholds=thresholds, t0_ns=START_NS + 100 * DT_NS)
+    masks = np.zeros((2, 8), dtype=bool)
+    masks[0, [3, 5, 6, 7]] = True
+    masks[1, [4, 5, 7]] = True
+    return FileScan(
+        path=path,
+        snippet_len=8,
+        context_len=3,
+        detector_names=["mask0", "mask1"],
+        masks=masks,
+        intervals=[[(0.5, 0.6), (1.0, float("inf"))], [(float("-inf"), 0.01), (2.0, float("inf"))]],
+        thresholds=list(thresholds),
+        threshold_method="intervals",
+        episodes=[ep0, ep2],
+        unscanned=[(1, 5)],
+        warnings=[],
+        observation_names=["obs/x", "obs/v", "obs/t"],
+        action_names=["action"],
+        artifact_sha256="a" * 64,
+        input_sha256="b" * 64,
+    )
