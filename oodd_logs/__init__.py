@@ -5,8 +5,6 @@ Data flow, one module per stage: ``logformat`` / ``reader`` (MCAP episodes) -> `
 ``annotations`` (sidecar MCAP) and ``viewer`` (Rerun) -> ``metrics`` / ``evaluate``.
 """
 
-from __future__ import annotations
-
 from importlib.metadata import PackageNotFoundError, version
 
 try:

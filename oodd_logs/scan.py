@@ -82,6 +82,7 @@ class EpisodeSummary:
     longest_span: int
     spans: list[Span]
     onset_step: int | None = None
+    start_ns: int = 0  #: log time of the episode run's first observation, ns
 
     @property
     def flagged_share(self) -> float:
@@ -99,6 +100,7 @@ class EpisodeSummary:
             "first_detection_ns": self.first_detection_ns,
             "longest_span": self.longest_span,
             "onset_step": self.onset_step,
+            "start_ns": self.start_ns,
             "spans": [
                 {
                     "first_step": s.first_step,
@@ -397,6 +399,7 @@ def _summarise(es: EpisodeScan, ep: Episode) -> EpisodeSummary:
         longest_span=max((s.length for s in es.spans), default=0),
         spans=es.spans,
         onset_step=ep.onset_step,
+        start_ns=int(es.log_times_ns[0]),
     )
 
 
