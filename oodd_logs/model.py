@@ -1,0 +1,147 @@
+"""The network: a gMLP (Liu et al. 2021, "Pay Attention to MLPs") that maps token sequences to
+state predictions, with the thesis's SELU inside the spatial gate.
+
+This module is the backbone only; :mod:`oodd_logs.dynamics` owns masking, the loss and inference.
+
+Shapes: ``B`` batch, ``Δ`` snippet length (``seq_len``), ``d`` model width, ``f`` FFN width.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["SpatialGatingUnit", "GMLPBlock", "GMLP"]
+
+
+class SpatialGatingUnit(nn.Module):
+    """``Z1 ⊙ SELU(W · LayerNorm(Z2) + b)`` with a learned ``Δ×Δ`` matrix ``W`` across positions.
+
+    ``W`` starts uniform in ``±init_eps / Δ`` (lucidrains' choice, default ``1e-3``) and ``b`` at
+    one, so the gate starts at ``SELU(1) ≈ 1.05`` everywhere and each block behaves like a plain
+    MLP until the spatial mixing is learned.
+    """
+
+    def __init__(self, *, d_ffn: int, seq_len: int, init_eps: float = 1e-3):
+        super().__init__()
+        if d_ffn % 2:
+            raise ValueError(f"d_ffn must be even (it is split in two halves), got {d_ffn}")
+        self.seq_len = seq_len
+        self.init_eps = init_eps
+        self.norm = nn.LayerNorm(d_ffn // 2)
+        self.weight = nn.Parameter(torch.empty(seq_len, seq_len))
+        self.bias = nn.Parameter(torch.empty(seq_len))
+        self.reset_parameters()
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        eps = self.init_eps / self.seq_len
+        with torch.no_grad():
+            self.weight.uniform_(-eps, eps, generator=generator)
+            self.bias.fill_(1.0)
+        self.norm.reset_parameters()
+
+    def forward(self, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
+        """``z1, z2``: the two halves ``(Δ, B, f/2)`` (sequence-first, see :class:`GMLP`)."""
+        D, B, c = z2.shape
+        z2 = self.norm(z2)
+        # Sequence-first makes the spatial projection ONE (Δ, Δ) @ (Δ, B·f/2) matmul, no copies.
+        z2 = torch.mm(self.weight, z2.reshape(D, B * c)).view(D, B, c) + self.bias[:, None, None]  # (Δ, B, f/2)
+        return z1 * F.selu(z2)  # (Δ, B, f/2)
+
+
+class GMLPBlock(nn.Module):
+    """``x + V(SGU(GELU(U(LayerNorm(x)))))``; ``U: d -> f``, ``V: f/2 -> d``."""
+
+    def __init__(self, *, d_model: int, d_ffn: int, seq_len: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(d_model)
+        self.proj_in = nn.Linear(d_model, d_ffn)  # U
+        self.sgu = SpatialGatingUnit(d_ffn=d_ffn, seq_len=seq_len)
+        self.proj_out = nn.Linear(d_ffn // 2, d_model)  # V
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.norm(x)  # (Δ, B, d)
+        half = self.proj_in.out_features // 2
+        w, b = self.proj_in.weight, self.proj_in.bias
+        # U's two output halves as two matmuls on contiguous row blocks of its weight: the same
+        # map as U followed by a channel split, without copying the non-contiguous halves.
+        z1 = F.gelu(F.linear(h, w[:half], b[:half]))  # (Δ, B, f/2)
+        z2 = F.gelu(F.linear(h, w[half:], b[half:]))  # (Δ, B, f/2)
+        return x + self.proj_out(self.sgu(z1, z2))  # (Δ, B, d)
+
+
+class GMLP(nn.Module):
+    """Encoder ``Linear(d_in -> d)``, ``n_blocks`` gMLP blocks, decoder ``Linear(d -> d_out)``.
+
+    No positional embeddings: each block's ``W`` is position-specific.
+
+    Args:
+        d_in: token width including the mask channel (``F + 1``).
+        d_out: output width (continuous state features + logits of every discrete group).
+        seq_len: ``Δ``; fixed, since ``W`` is ``Δ×Δ``.
+        n_blocks: ``L``.
+        d_model: ``d``.
+        d_ffn: ``f`` (even).
+        generator: seeds the initial weights; None uses torch's default generator.
+    """
+
+    def __init__(
+        self,
+        *,
+        d_in: int,
+        d_out: int,
+        seq_len: int,
+        n_blocks: int,
+        d_model: int,
+        d_ffn: int,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        self.seq_len = seq_len
+        self.encoder = nn.Linear(d_in, d_model)
+        self.blocks = nn.ModuleList(
+            GMLPBlock(d_model=d_model, d_ffn=d_ffn, seq_len=seq_len) for _ in range(n_blocks)
+        )
+        # The blocks are pre-norm, so the residual stream grows with depth; norm it once before
+        # decoding (as lucidrains' to_logits does).
+        self.norm = nn.LayerNorm(d_model)
+        self.decoder = nn.Linear(d_model, d_out)
+        self.reset_parameters(generator)
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """(Re)initialise every weight from ``generator``: Linear layers as torch does by default
+        (uniform ``±1/sqrt(fan_in)``), LayerNorms to identity, SGUs as documented there."""
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                bound = 1.0 / math.sqrt(m.in_features)
+                with torch.no_grad():
+                    m.weight.uniform_(-bound, bound, generator=generator)
+                    m.bias.uniform_(-bound, bound, generator=generator)
+            elif isinstance(m, SpatialGatingUnit):
+                m.reset_parameters(generator)
+            elif isinstance(m, nn.LayerNorm):
+                m.reset_parameters()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x``: ``(B, Δ, d_in)`` -> ``(B, Δ, d_out)``."""
+        if x.dim() != 3 or x.shape[1] != self.seq_len:
+            raise ValueError(f"expected (B, {self.seq_len}, d_in) input, got {tuple(x.shape)}: sequence length must be the model's")
+        # Internally sequence-first (Δ, B, ·): Linear layers do not care, and the spatial
+        # projection becomes a single matmul (see SpatialGatingUnit.forward).
+        h = self.encoder(x.transpose(0, 1).contiguous())  # (Δ, B, d)
+        for block in self.blocks:
+            h = block(h)  # (Δ, B, d)
+        return self.decoder(self.norm(h)).transpose(0, 1)  # (B, Δ, d_out)
+
+    def flops_per_sequence(self) -> int:
+        """Multiply-adds x 2 of one forward pass over one sequence (matmuls only), for GFLOP/s."""
+        d_in, d = self.encoder.in_features, self.encoder.out_features
+        n = self.seq_len
+        total = n * d_in * d + n * d * self.decoder.out_features
+        for b in self.blocks:
+            f = b.proj_in.out_features
+            total += n * d * f + n * (f // 2) * d + n * n * (f // 2)
+        return 2 * total

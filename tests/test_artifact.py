@@ -1,0 +1,130 @@
+"""The artifact: exact round trip, refuses what is not an artifact, never runs code from a file."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from _dynamics_data import GRID_HEADER, OSC_HEADER, grid_episodes, oscillator_episodes
+
+from oodd_logs.artifact import FORMAT_VERSION, Artifact
+from oodd_logs.dynamics import snippet_errors, training_masks
+from oodd_logs.errors import ArtifactError, ConfigError
+from oodd_logs.logformat import LogHeader
+from oodd_logs.presets import get_preset
+from oodd_logs.snippets import build_snippets
+from oodd_logs.spaces import SpaceSpec
+from oodd_logs.train import train_model
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def grid_artifact():
+    cfg = get_preset("tiny").train_config(epochs=1, use_actions=True, num_threads=1)
+    return train_model(grid_episodes(4, 15, 0), grid_episodes(2, 15, 1), GRID_HEADER, cfg, preset="tiny")
+
+
+def test_round_trip_is_exact(tmp_path, grid_artifact):
+    art = grid_artifact
+    art.inference = {
+        "masks": torch.tensor([[0, 0, 0, 1, 1, 0, 1, 1]], dtype=torch.bool),
+        "detectors": [{"intervals": [(0.5, float("inf"))], "threshold": 0.5}],
+        "default_method": "intervals",
+    }
+    path = art.save(tmp_path / "m.pt")
+    assert os.listdir(tmp_path) == ["m.pt"]  # no temporary file left behind
+    back = Artifact.load(path)
+    sd, sb = art.model.state_dict(), back.model.state_dict()
+    assert sd.keys() == sb.keys() and all(torch.equal(sd[k], sb[k]) for k in sd)
+    assert back.config == art.config and back.preset == "tiny" and back.history == art.history
+    assert back.header.observation_space == GRID_HEADER.observation_space and back.header.env_id == "Grid-v0"
+    assert back.encoder.to_dict() == art.encoder.to_dict()
+    assert back.summary == art.summary and back.software_version == art.software_version
+    assert torch.equal(back.inference["masks"], art.inference["masks"])
+    assert back.inference["detectors"] == art.inference["detectors"]
+    snip = build_snippets(grid_episodes(2, 15, 3), back.encoder, back.snippet_len).snippets
+    masks = training_masks(4, 3, 5, (0.8,), np.random.default_rng(0))
+    np.testing.assert_array_equal(snippet_errors(back.model, snip, masks), snippet_errors(art.model, snip, masks))
+    assert back.sha256() == hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+def test_refuses_a_crafted_pickle_without_running_it(tmp_path):
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    for name, dump in (("raw.pt", lambda f: pickle.dump({"format": "x", "p": Payload()}, f)),
+                       ("zip.pt", lambda f: torch.save({"format": "oodd-logs/artifact", "p": Payload()}, f))):
+        path = tmp_path / name
+        with open(path, "wb") as f:
+            dump(f)
+        with pytest.raises(ArtifactError, match=rf"{name}: not an oodd-logs model artifact"):
+            Artifact.load(path)
+        assert not marker.exists()
+    with open(tmp_path / "raw.pt", "rb") as f:  # the payload is live: plain pickle runs it
+        pickle.load(f)
+    assert marker.exists()
+
+
+def test_refuses_other_files_and_versions(tmp_path, grid_artifact):
+    with pytest.raises(ArtifactError, match="no such file"):
+        Artifact.load(tmp_path / "missing.pt")
+    text = tmp_path / "notes.txt"
+    text.write_text("hello")
+    with pytest.raises(ArtifactError, match="notes.txt: not an oodd-logs model artifact"):
+        Artifact.load(text)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(ArtifactError, match="other.pt: not an oodd-logs model artifact"):
+        Artifact.load(other)
+    doc = grid_artifact.to_dict()
+    doc["format_version"] = FORMAT_VERSION + 1
+    future = tmp_path / "future.pt"
+    torch.save(doc, future)
+    with pytest.raises(ArtifactError, match=rf"future.pt: artifact format version {FORMAT_VERSION + 1}"):
+        Artifact.load(future)
+    doc = grid_artifact.to_dict()
+    doc["state_dict"].pop("net.decoder.weight")
+    broken = tmp_path / "broken.pt"
+    torch.save(doc, broken)
+    with pytest.raises(ArtifactError, match="broken.pt: damaged model artifact"):
+        Artifact.load(broken)
+    cut = tmp_path / "cut.pt"
+    grid_artifact.save(cut)
+    data = cut.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ArtifactError, match="cut.pt"):
+        Artifact.load(cut)
+
+
+def test_inference_payload_must_load_safely(tmp_path, grid_artifact):
+    grid_artifact.inference = {"masks": np.zeros((2, 8), bool)}
+    with pytest.raises(ConfigError, match=r"artifact inference\['masks'\] is a numpy.ndarray"):
+        grid_artifact.save(tmp_path / "m.pt")
+    assert os.listdir(tmp_path) == []
+    grid_artifact.inference = None
+
+
+def test_check_compatible_names_both_spaces():
+    cfg = get_preset("tiny").train_config(epochs=1, num_threads=1)
+    art = train_model(oscillator_episodes(3, 12, 0), oscillator_episodes(1, 12, 1), OSC_HEADER, cfg)
+    same = LogHeader("Oscillator-v0", SpaceSpec.box([-1, -1], [1, 1]), SpaceSpec.discrete(2), 5, {})
+    assert art.check_compatible(same, source="run.mcap") == []  # bounds differ, actions unused: fine
+    other = LogHeader("Other-v0", SpaceSpec.box([-1] * 4, [1] * 4), None, 5, {})
+    with pytest.raises(ArtifactError, match=r"run.mcap: observation space Box\(4,\) float32 .*Box\(2,\) float32"):
+        art.check_compatible(other, source="run.mcap")
+    renamed = LogHeader("Renamed-v0", OSC_HEADER.observation_space, None, 5, {})
+    assert "Renamed-v0" in art.check_compatible(renamed)[0]
+
+
+def test_check_compatible_checks_actions_when_used(grid_artifact):
+    wrong = LogHeader("Grid-v0", GRID_HEADER.observation_space, SpaceSpec.discrete(5), 5, {})
+    with pytest.raises(ArtifactError, match=r"action space Discrete\(5\) .*Discrete\(4\)"):
+        grid_artifact.check_compatible(wrong, source="g.mcap")

@@ -1,0 +1,156 @@
+"""Masking, losses and batched masked errors of MaskedDynamics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _dynamics_data import grid_episodes, oscillator_episodes
+
+from oodd_logs.dynamics import MaskedDynamics, check_masks, num_masked, snippet_errors, training_masks
+from oodd_logs.errors import ConfigError
+from oodd_logs.snippets import FeatureEncoder, build_snippets
+from oodd_logs.spaces import SpaceSpec
+
+torch.set_num_threads(1)
+C, R = 3, 6
+D = C + R
+
+
+def _box_model(seed: int = 0) -> tuple[MaskedDynamics, torch.Tensor]:
+    eps = oscillator_episodes(4, 30, seed=seed)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    model = MaskedDynamics(
+        enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32,
+        generator=torch.Generator().manual_seed(seed),
+    )
+    return model.eval(), torch.from_numpy(build_snippets(eps, enc, D).snippets[:20])
+
+
+def _grid_model() -> tuple[MaskedDynamics, torch.Tensor]:
+    eps = grid_episodes(4, 20, seed=0)
+    enc = FeatureEncoder(SpaceSpec.discrete(16), SpaceSpec.discrete(4), use_actions=True).fit(eps)
+    model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32,
+                           generator=torch.Generator().manual_seed(0))
+    return model.eval(), torch.from_numpy(build_snippets(eps, enc, D).snippets[:12])
+
+
+def test_masked_inputs_are_hidden_from_the_network():
+    model, x = _box_model()
+    mask = torch.zeros(len(x), D, dtype=torch.bool)
+    mask[:, [4, 6, 7]] = True
+    changed = x.clone()
+    changed[:, [4, 6, 7]] = torch.randn(len(x), 3, x.shape[-1]) * 100
+    with torch.no_grad():
+        torch.testing.assert_close(model(changed, mask), model(x, mask), rtol=0, atol=0)
+        changed_visible = x.clone()
+        changed_visible[:, 5] += 1.0
+        assert not torch.allclose(model(changed_visible, mask), model(x, mask))
+
+
+def test_mask_channel_distinguishes_masked_from_zero_tokens():
+    model, x = _box_model()
+    zero = x.clone()
+    zero[:, 5] = 0.0
+    visible = torch.zeros(len(x), D, dtype=torch.bool)
+    masked = visible.clone()
+    masked[:, 5] = True
+    with torch.no_grad():
+        assert not torch.allclose(model(zero, visible), model(zero, masked))
+
+
+def test_training_masks_never_touch_context_and_mask_the_ratio():
+    rng = np.random.default_rng(0)
+    m = training_masks(2000, 5, 27, (0.9,), rng)
+    assert m.shape == (2000, 32) and m.dtype == bool
+    assert not m[:, :5].any()
+    assert (m.sum(1) == 24).all()  # round(0.9 * 27) = 24
+    m2 = training_masks(3000, 5, 8, (0.5, 0.8), np.random.default_rng(1))
+    counts = m2.sum(1)
+    assert set(np.unique(counts)) == {4, 6} and not m2[:, :5].any()
+    assert abs((counts == 4).mean() - 0.5) < 0.05
+    # positions are uniform over the reconstruction window
+    freq = m[:, 5:].mean(0)
+    assert np.all(np.abs(freq - 24 / 27) < 0.03)
+    np.testing.assert_array_equal(training_masks(10, 2, 4, (0.5,), np.random.default_rng(3)),
+                                  training_masks(10, 2, 4, (0.5,), np.random.default_rng(3)))
+    assert num_masked(0.01, 8) == 1 and num_masked(1.0, 8) == 8 and num_masked(0.8, 8) == 6
+    with pytest.raises(ConfigError):
+        training_masks(1, 2, 4, (1.5,), rng)
+
+
+def test_loss_covers_the_whole_snippet():
+    model, x = _box_model()
+    mask = torch.from_numpy(training_masks(len(x), C, R, (0.5,), np.random.default_rng(0)))
+    with torch.no_grad():
+        pred = model(x, mask)
+        pos = model.position_losses(pred, x)
+        manual = ((pred - x) ** 2).mean()
+        torch.testing.assert_close(model.loss(x, mask), manual)
+        torch.testing.assert_close(pos.mean(), manual)
+
+
+def test_discrete_loss_is_cross_entropy_over_state_groups_only():
+    model, x = _grid_model()
+    with torch.no_grad():
+        pred = model(x, torch.zeros(len(x), D, dtype=torch.bool))
+        assert pred.shape == (len(x), D, 16)
+        expected = torch.nn.functional.cross_entropy(pred.reshape(-1, 16), x[..., :16].argmax(-1).reshape(-1),
+                                                     reduction="none").view(len(x), D)
+        torch.testing.assert_close(model.position_losses(pred, x), expected)
+        perfect = (x[..., :16] * 50 - 25)  # huge logit on the right cell
+        assert model.position_losses(perfect, x).max() < 1e-6
+
+
+def _loop_errors(model, x, masks):
+    out = torch.zeros(len(x), len(masks))
+    with torch.no_grad():
+        for j, m in enumerate(masks):
+            mm = m.expand(len(x), -1)
+            pos = model.position_losses(model(x, mm), x)
+            out[:, j] = pos[:, m].mean(dim=1)
+    return out
+
+
+@pytest.mark.parametrize("which", ["box", "grid"])
+def test_masked_errors_match_a_per_mask_loop_and_chunking(which):
+    model, x = _box_model() if which == "box" else _grid_model()
+    masks = torch.from_numpy(training_masks(5, C, R, (0.3, 0.6, 0.9), np.random.default_rng(2)))
+    with torch.no_grad():
+        batched = model.masked_errors(x, masks)
+        small_chunks = model.masked_errors(x, masks, chunk_rows=7)
+    assert batched.shape == (len(x), 5)
+    torch.testing.assert_close(batched, _loop_errors(model, x, masks), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(small_chunks, batched, rtol=1e-5, atol=1e-6)
+    np_err = snippet_errors(model, x.numpy(), masks.numpy(), batch_size=3)
+    assert np_err.dtype == np.float64 and np_err.shape == (len(x), 5)
+    np.testing.assert_allclose(np_err, batched.numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_masked_errors_reject_bad_masks():
+    model, x = _box_model()
+    bad = torch.zeros(2, D, dtype=torch.bool)
+    bad[0, 1] = True  # a context position
+    bad[1, 5] = True
+    with pytest.raises(ConfigError, match="context"):
+        model.masked_errors(x, bad)
+    with pytest.raises(ConfigError, match="mask nothing"):
+        check_masks(np.zeros((1, D), bool), C, D)
+    with pytest.raises(ConfigError, match="shape"):
+        snippet_errors(model, x.numpy(), np.ones((1, D + 1), bool))
+    with pytest.raises(ConfigError, match="snippets must have shape"):
+        snippet_errors(model, x.numpy()[:, :-1], np.eye(D, dtype=bool)[C:C + 1])
+
+
+def test_reconstruct_returns_raw_units():
+    model, x = _box_model()
+    enc = model.encoder
+    mask = torch.zeros(D, dtype=torch.bool)
+    out = model.reconstruct(x, mask)
+    assert out.shape == (len(x), D, 2) and out.dtype == np.float64
+    with torch.no_grad():
+        pred = model(x, mask.expand(len(x), -1)).numpy()
+    np.testing.assert_allclose(out, pred * enc.obs_std_ + enc.obs_mean_, rtol=1e-6)
+    gm, gx = _grid_model()
+    cells = gm.reconstruct(gx, mask)
+    assert cells.shape == (len(gx), D, 1) and set(np.unique(cells)) <= set(range(16))

@@ -1,0 +1,67 @@
+"""The gMLP backbone: shapes, initialisation, position information only through W."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from oodd_logs.model import GMLP, SpatialGatingUnit
+
+torch.set_num_threads(1)
+
+
+def _net(seed: int = 0, **kw) -> GMLP:
+    args = dict(d_in=5, d_out=3, seq_len=7, n_blocks=3, d_model=16, d_ffn=32)
+    args.update(kw)
+    return GMLP(**args, generator=torch.Generator().manual_seed(seed))
+
+
+def test_shapes_and_layers():
+    net = _net()
+    out = net(torch.randn(4, 7, 5))
+    assert out.shape == (4, 7, 3)
+    b = net.blocks[0]
+    assert (b.proj_in.in_features, b.proj_in.out_features) == (16, 32)  # U: d -> f
+    assert (b.proj_out.in_features, b.proj_out.out_features) == (16, 16)  # V: f/2 -> d
+    assert b.sgu.weight.shape == (7, 7) and b.sgu.bias.shape == (7,)
+    assert not any("pos" in name for name, _ in net.named_parameters())
+    with pytest.raises(ValueError, match="sequence length"):
+        net(torch.randn(2, 6, 5))
+
+
+def test_sgu_starts_near_identity_gate():
+    sgu = SpatialGatingUnit(d_ffn=8, seq_len=10)
+    assert sgu.weight.abs().max() <= 1e-3 / 10
+    assert torch.all(sgu.bias == 1.0)
+    with pytest.raises(ValueError, match="even"):
+        SpatialGatingUnit(d_ffn=7, seq_len=3)
+
+
+def test_initialisation_is_seeded():
+    a, b, c = _net(1), _net(1), _net(2)
+    for (n, p), (_, q) in zip(a.named_parameters(), b.named_parameters(), strict=True):
+        assert torch.equal(p, q), n
+    assert any(not torch.equal(p, r) for p, r in zip(a.parameters(), c.parameters(), strict=True))
+
+
+def test_without_spatial_weights_the_network_is_position_blind():
+    """No positional embeddings: with W = 0 (and a uniform bias) the network is equivariant to
+    permuting positions; learned W is the only source of position information."""
+    net = _net(3)
+    x = torch.randn(2, 7, 5)
+    perm = torch.randperm(7, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for blk in net.blocks:
+            blk.sgu.weight.zero_()
+        y, yp = net(x), net(x[:, perm])
+        torch.testing.assert_close(yp, y[:, perm])
+        for blk in net.blocks:
+            blk.sgu.weight.normal_(0, 0.5, generator=torch.Generator().manual_seed(1))
+        y, yp = net(x), net(x[:, perm])
+    assert not torch.allclose(yp, y[:, perm], atol=1e-4)
+
+
+def test_flop_count_matches_layer_sizes():
+    net = _net(d_in=5, d_out=3, seq_len=7, n_blocks=1, d_model=16, d_ffn=32)
+    expected = 2 * (7 * 5 * 16 + 7 * 16 * 3 + 7 * 16 * 32 + 7 * 16 * 16 + 7 * 7 * 16)
+    assert net.flops_per_sequence() == expected

@@ -1,0 +1,152 @@
+"""Training: learns known dynamics (continuous and discrete), seeded, keeps the best checkpoint; the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from _dynamics_data import GRID_HEADER, OSC_HEADER, grid_episodes, oscillator_episodes
+from click.testing import CliRunner
+from conftest import write_toy_log
+from oodd_logs.cli.main import main
+
+from oodd_logs.artifact import Artifact
+from oodd_logs.dynamics import snippet_errors, training_masks
+from oodd_logs.errors import ConfigError
+from oodd_logs.logformat import EpisodeWriter, LogHeader
+from oodd_logs.presets import PRESETS, fit_defaults_for, get_preset
+from oodd_logs.snippets import build_snippets
+from oodd_logs.spaces import SpaceSpec
+from oodd_logs.train import TrainConfig, train_model
+
+torch.set_num_threads(1)
+
+
+def _tiny(**kw) -> TrainConfig:
+    return get_preset("tiny").train_config(num_threads=1, **kw)
+
+
+@pytest.fixture(scope="module")
+def osc_artifact():
+    return train_model(oscillator_episodes(16, 40, 0), oscillator_episodes(4, 40, 1), OSC_HEADER, _tiny(epochs=8))
+
+
+def test_learns_a_damped_oscillator_far_below_the_mean_baseline(osc_artifact):
+    art = osc_artifact
+    test = build_snippets(oscillator_episodes(4, 40, 2), art.encoder, art.snippet_len).snippets
+    masks = training_masks(10, 3, 5, (0.8,), np.random.default_rng(0))
+    err = snippet_errors(art.model, test, masks)  # (S, 10)
+    # Predicting the training mean is 0 in standardised units: its error is the masked tokens' mean square.
+    baseline = np.array([[np.mean(s[m] ** 2) for m in masks] for s in test])
+    assert err.mean() < 0.05 * baseline.mean()
+    # the losses fell and the kept weights are those of the lowest validation loss
+    h = art.history
+    assert h[-1]["train_loss"] < 0.2 * h[0]["train_loss"]
+    assert art.summary["best_val_loss"] == min(e["val_loss"] for e in h)
+
+
+def test_discrete_walk_reconstructs_the_right_cells():
+    cfg = _tiny(epochs=40, use_actions=True, mask_ratios=(0.2, 0.4), lr=1e-2)
+    art = train_model(grid_episodes(16, 30, 0), grid_episodes(4, 30, 1), GRID_HEADER, cfg)
+    eps = grid_episodes(4, 30, 2)
+    ss = build_snippets(eps, art.encoder, art.snippet_len)
+    truth = np.stack([eps[e].observations[s : s + art.snippet_len] for e, s in zip(ss.episode, ss.start, strict=True)])
+    hits = []
+    for p in range(3, 8):  # mask one reconstruction step: its cell follows from the visible previous cell + action
+        m = torch.zeros(art.snippet_len, dtype=torch.bool)
+        m[p] = True
+        rec = art.model.reconstruct(torch.from_numpy(ss.snippets), m)[:, p, 0]
+        hits.append(rec == truth[:, p])
+    assert np.mean(hits) > 0.95
+    assert art.history[-1]["val_loss"] < 0.2 * art.history[0]["val_loss"]  # cross-entropy fell
+
+
+def test_training_is_seeded():
+    tr, va = oscillator_episodes(6, 20, 0), oscillator_episodes(2, 20, 1)
+    a = train_model(tr, va, OSC_HEADER, _tiny(epochs=2, seed=5))
+    b = train_model(tr, va, OSC_HEADER, _tiny(epochs=2, seed=5))
+    c = train_model(tr, va, OSC_HEADER, _tiny(epochs=2, seed=6))
+    sa, sb, sc = a.model.state_dict(), b.model.state_dict(), c.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert any(not torch.equal(sa[k], sc[k]) for k in sa)
+    assert [h["val_loss"] for h in a.history] == [h["val_loss"] for h in b.history]
+
+
+def test_early_stopping_and_restored_best_weights():
+    tr, va = oscillator_episodes(6, 20, 0), oscillator_episodes(2, 20, 1)
+    # lr so high that validation cannot keep improving: training must stop after `patience` bad epochs
+    art = train_model(tr, va, OSC_HEADER, _tiny(epochs=30, lr=0.5, early_stop_patience=2, grad_clip=None, cosine_lr=False))
+    h = art.history
+    best = int(np.argmin([e["val_loss"] for e in h]))
+    assert len(h) == best + 1 + 2 < 30
+    assert art.summary["best_epoch"] == best + 1 and h[-1]["val_loss"] > h[best]["val_loss"]
+    # the returned weights are the best epoch's: recompute the validation loss with the run's fixed
+    # validation masks (the 4th stream spawned from the seed, as train.py documents)
+    cfg = art.config
+    val = build_snippets(va, art.encoder, cfg.snippet_len)
+    rng = np.random.default_rng(np.random.SeedSequence(cfg.seed).spawn(4)[3])
+    masks = torch.from_numpy(training_masks(len(val), cfg.context_len, cfg.recon_len, cfg.mask_ratios, rng))
+    with torch.no_grad():
+        loss = float(art.model.loss(torch.from_numpy(val.snippets), masks))
+    assert loss == pytest.approx(h[best]["val_loss"], rel=1e-5)
+
+
+def test_bad_configs_and_short_episodes_are_clear_errors():
+    tr, va = oscillator_episodes(3, 20, 0), oscillator_episodes(1, 20, 1)
+    with pytest.raises(ConfigError, match="d_ffn must be even"):
+        train_model(tr, va, OSC_HEADER, TrainConfig(d_ffn=33))
+    with pytest.raises(ConfigError, match="shorter than the snippet length 32"):
+        train_model(oscillator_episodes(3, 10, 0), va, OSC_HEADER, TrainConfig(epochs=1))
+    with pytest.raises(ConfigError, match="no validation episodes"):
+        train_model(tr, [], OSC_HEADER, _tiny())
+    with pytest.raises(ConfigError, match="unknown preset"):
+        get_preset("nope")
+
+
+def test_presets_are_valid_and_carry_fit_defaults():
+    for p in PRESETS.values():
+        p.train_config()  # validates
+        assert p.fit.min_unmasked <= p.fit.max_unmasked < p.train.recon_len
+    assert get_preset("thesis-classic").train.n_blocks == 24 and get_preset("thesis-classic").train.snippet_len == 32
+    grid = get_preset("thesis-grid")
+    assert (grid.train.n_blocks, grid.train.snippet_len, grid.train.mask_ratios) == (48, 13, (0.8,))
+    assert (grid.fit.pwr, grid.fit.detection_err_rate, grid.fit.num_per_unmasked) == (0.27, 0.01, 6)
+    assert fit_defaults_for("", SpaceSpec.discrete(100)) == grid.fit
+
+
+# ----------------------------------------------------------------------------- CLI
+def test_train_cli_writes_a_loadable_artifact(tmp_path):
+    train, val, out = tmp_path / "train.mcap", tmp_path / "val.mcap", tmp_path / "model.pt"
+    write_toy_log(train, episodes=6, steps=30, seed=0)
+    write_toy_log(val, episodes=2, steps=30, seed=1)
+    args = ["train", str(train), "--val", str(val), "-o", str(out), "--preset", "tiny", "--epochs", "3",
+            "--actions", "--num-threads", "1", "--early-stop-patience", "0"]
+    res = CliRunner().invoke(main, args + ["--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)  # stdout holds the JSON document only
+    assert doc["summary"]["epochs_run"] == 3 and doc["config"]["use_actions"] is True
+    assert doc["config"]["early_stop_patience"] is None
+    assert "epoch 3/3" in res.stderr
+    art = Artifact.load(out)
+    assert art.sha256() == doc["sha256"] and art.preset == "tiny" and art.encoder.layout.action_width == 3
+    res = CliRunner().invoke(main, args + ["-q"])
+    assert res.exit_code == 0 and "best val loss" in res.stdout and res.stderr == ""
+
+
+def test_train_cli_refuses_logs_with_different_spaces(tmp_path):
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_toy_log(a, episodes=2, steps=20)
+    header = LogHeader("Other-v0", SpaceSpec.box([-1, -1, -1], [1, 1, 1]), SpaceSpec.discrete(3), 1000, {})
+    with EpisodeWriter(b, header) as w:
+        w.begin_episode()
+        for _ in range(20):
+            w.add_step(np.zeros(3), 0, 0.0, False, False, False)
+        w.end_episode(np.zeros(3))
+    res = CliRunner().invoke(main, ["train", str(a), "--val", str(b), "-o", str(tmp_path / "m.pt"), "--preset", "tiny"])
+    assert res.exit_code == 1
+    assert "b.mcap" in res.stderr and "a.mcap" in res.stderr and "Box(3,)" in res.stderr and "Box(2,)" in res.stderr
+    assert not (tmp_path / "m.pt").exists()
+    res = CliRunner().invoke(main, ["train", str(a), "--val", str(a), "-o", str(tmp_path / "m.pt"), "--mask-ratios", "2"])
+    assert res.exit_code == 2
