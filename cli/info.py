@@ -6,21 +6,26 @@ import json
 
 import click
 
+from oodd_logs.cli.logspec import logspec_options
 from oodd_logs.cli.output import console, err_console, print_json
 
 
 @click.command()
 @click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
-def info(files: tuple[str, ...], as_json: bool) -> None:
-    """Describe episode logs: environment, spaces, episodes, steps, times, labels, damage."""
+def info(files: tuple[str, ...], as_json: bool, log_spec: dict | None = None) -> None:
+    """Describe episode logs: environment, spaces, episodes, steps, times, labels, damage.
+
+    Logs another tool recorded are described as the log spec reads them (--state ... or --spec FILE).
+    """
     from oodd_logs.errors import OoddError
     from oodd_logs.loginfo import describe_log
 
     results, failed = [], []
     for f in files:
         try:
-            results.append(describe_log(f))
+            results.append(describe_log(f, log_spec))
         except OoddError as exc:
             if len(files) == 1:
                 raise
@@ -46,6 +51,9 @@ def _table(r: dict) -> None:
     sp = r["steps_per_episode"]
     t.add_row("environment", r["env_id"])
     t.add_row("observation space", _space(r["observation_space"]))
+    if r.get("fields"):
+        t.add_row("state fields", ", ".join(r["fields"]["state"]))
+        t.add_row("action fields", ", ".join(r["fields"]["action"]) or "none")
     t.add_row("action space", _space(r["action_space"]) if r["action_space"] else "none")
     t.add_row("time step", f"{r['dt_ns'] / 1e6:g} ms")
     t.add_row("episodes", f"{r['episodes']}" + (f" ({r['segments']} runs)" if r["segments"] != r["episodes"] else ""))

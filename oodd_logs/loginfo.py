@@ -7,18 +7,21 @@ from typing import Any
 
 import numpy as np
 
-from oodd_logs.reader import EpisodeLog
+from oodd_logs.sources import ForeignLog, open_log
 
 __all__ = ["describe_log"]
 
 
-def describe_log(path: str | os.PathLike[str]) -> dict[str, Any]:
+def describe_log(path: str | os.PathLike[str], spec: Any = None) -> dict[str, Any]:
     """Summarise one episode log as a JSON-ready dict.
 
-    Streams the file (one episode in memory at a time). Raises
+    Streams the file (one episode in memory at a time). ``spec`` (log-spec fields, see
+    :mod:`oodd_logs.sources`) describes a log another tool recorded as the spec reads it. Raises
     :class:`~oodd_logs.errors.LogFormatError` for files that cannot be read at all.
     """
-    log = EpisodeLog(path)
+    from oodd_logs.sources import resolve_spec
+
+    log = open_log(path, resolve_spec(spec))
     header = log.header
     lengths: list[int] = []
     ids: set[int] = set()
@@ -60,4 +63,7 @@ def describe_log(path: str | os.PathLike[str]) -> dict[str, Any]:
         "damage": rep.summary() or None,
         "warnings": rep.warnings,
         "topics": rep.topics,
+        "source": "mcap" if isinstance(log, ForeignLog) else "oodd-logs",
+        "log_spec": log.resolved_spec.to_dict() if isinstance(log, ForeignLog) else None,
+        "fields": {"state": log.state_names, "action": log.action_names} if isinstance(log, ForeignLog) else None,
     }

@@ -1,0 +1,110 @@
+"""A robot's odometry log that oodd-logs did not record: train -> fit -> scan through the CLI.
+
+``/odom`` (50 Hz, nav_msgs-shaped JSON) follows a damped oscillator driven by ``/cmd_vel``
+(10 Hz); in the test log its stiffness changes half-way. Train and fit name the fields once; the
+spec travels in the model, so fit and scan need no spec options; the scan must flag clearly more
+after the change, and its sidecar and Rerun recording must carry the log's own times.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from _foreign_logs import T0, odometry, write_json_log
+from click.testing import CliRunner
+
+from oodd_logs.cli.main import main
+
+SECOND = 10**9
+TEST_START = T0 + 200 * SECOND
+CHANGE_S = 8.0
+SPEC = ["--state", "/odom:pose.pose.position.x", "--state", "/odom:twist.twist.linear.x",
+        "--action", "/cmd_vel:linear.x", "--episode-gap", "1s"]
+
+
+def _run(args: list[str]):
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, f"{args[0]} exited {r.exit_code}: {r.output}\n{r.exception!r}"
+    return r
+
+
+@pytest.fixture(scope="module")
+def robot(tmp_path_factory):
+    d = tmp_path_factory.mktemp("robot")
+    # two driving sessions with 3 s of silence between them -> two training episodes
+    write_json_log(d / "train.mcap", odometry(27.0, seed=1, gaps=[(12.0, 15.0)]))
+    write_json_log(d / "val.mcap", odometry(8.0, seed=2, start_ns=T0 + 100 * SECOND))
+    test_msgs = odometry(16.0, seed=3, change_at=CHANGE_S, start_ns=TEST_START)
+    write_json_log(d / "test.mcap", test_msgs)
+    # one thread: on a shared 2-core machine two busy-waiting threads run this tiny model 10x slower
+    train = _run(["train", str(d / "train.mcap"), "--val", str(d / "val.mcap"), "-o", str(d / "m.pt"), *SPEC,
+                  "--preset", "tiny", "--actions", "--stride", "2", "--val-stride", "2", "--batch-size", "16",
+                  "--seed", "0", "--num-threads", "1", "-q", "--json"])
+    _run(["fit", str(d / "m.pt"), str(d / "val.mcap"), "-o", str(d / "m.fitted.pt"), "--num-threads", "1", "--json"])
+    scan = _run(["scan", str(d / "test.mcap"), "--model", str(d / "m.fitted.pt"), "--out-dir", str(d), "--json"])
+    odom_times = np.array([t for topic, t, _m in test_msgs if topic == "/odom"])
+    return d, json.loads(train.stdout), json.loads(scan.stdout), odom_times
+
+
+def test_train_stores_the_spec_with_the_rate_it_found(robot):
+    from oodd_logs.artifact import Artifact
+
+    d, train, _scan, _t = robot
+    spec = Artifact.load(d / "m.fitted.pt").log_spec
+    assert spec == train["log_spec"]
+    assert spec["state"] == ["/odom:pose.pose.position.x", "/odom:twist.twist.linear.x"]
+    assert spec["action"] == ["/cmd_vel:linear.x"] and spec["rate"] == pytest.approx(50.0) and spec["episode_gap"] == 1.0
+    # 27 s with a 3 s gap: two sessions of 600 /odom steps, each losing its first 2 steps to the
+    # wait for the first /cmd_vel; Δ = 8 (tiny), stride 2
+    assert train["summary"]["train_snippets"] == 2 * ((598 - 8) // 2 + 1)
+
+
+def test_scan_flags_clearly_more_after_the_change(robot):
+    from oodd_logs.annotations import read_sidecar
+
+    d, _train, scan, _t = robot
+    (f,) = scan["files"]
+    assert f["error"] is None and f["episodes"] == 1
+    side = read_sidecar(d / "test.oodd.mcap")
+    change = TEST_START + int(CHANGE_S * SECOND)
+    before = side.last_log_time_ns < change
+    after = side.first_log_time_ns >= change
+    assert before.sum() > 300 and after.sum() > 300
+    assert side.flagged[after].mean() > 0.4
+    assert side.flagged[after].mean() > 4 * side.flagged[before].mean()
+    assert np.median(side.score[after]) > 3 * np.median(side.score[before])
+
+
+def test_sidecar_and_rerun_carry_the_logs_own_times(robot):
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    from oodd_logs.annotations import read_sidecar
+
+    d, _train, scan, odom_times = robot
+    side = read_sidecar(d / "test.oodd.mcap")
+    # every snippet starts and ends on an /odom message's own log time (the grid is anchored there)
+    assert np.isin(side.first_log_time_ns, odom_times).all() and np.isin(side.last_log_time_ns, odom_times).all()
+    assert side.first_log_time_ns.min() >= TEST_START
+    # step 0 has no /cmd_vel yet (first command 40 ms later): the grid starts at the first step with every field
+    assert side.first_log_time_ns.min() == TEST_START + 40_000_000 and side.first_step.min() == 2
+    rrd = scan["files"][0]["rerun"][len("save:"):]
+    stamps = []
+    for c in RrdReader(rrd).stream().filter(content="/oodd/**").to_chunks():
+        b = c.to_record_batch()
+        if "log_time" in b.schema.names and pa.types.is_timestamp(b.schema.field("log_time").type):
+            stamps.append(b.column("log_time").cast(pa.int64()).to_numpy())
+    stamps = np.concatenate(stamps)
+    assert stamps.size and np.isin(stamps, odom_times).all()
+
+
+def test_info_and_topics_describe_the_foreign_log(robot):
+    d, _train, _scan, _t = robot
+    r = _run(["info", str(d / "test.mcap"), *SPEC, "--json"])
+    (doc,) = json.loads(r.stdout)["files"]
+    assert doc["source"] == "mcap" and doc["observation_space"]["shape"] == [2]
+    assert doc["time_range_ns"][0] == TEST_START + 40_000_000
+    r = _run(["topics", str(d / "test.mcap")])
+    assert "/odom:pose.pose.position.x" in r.stdout and "50 Hz" in r.stdout
