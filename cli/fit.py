@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import click
+
+from oodd_logs.cli.logspec import logspec_options
 from oodd_logs.cli.output import console, err_console, print_json
 
 _METHODS = ["intervals", "mean_std", "max"]
@@ -31,12 +33,14 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--batch-size", type=click.IntRange(min=1), help="(snippet, mask) pairs per forward pass.  [default: 2048]")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to run (auto: cuda if available).")
 @click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default).  [default: 2]")
+@logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
-def fit(model, val_files, output, as_json, **options) -> None:
+def fit(model, val_files, output, as_json, log_spec=None, **options) -> None:
     """Fit inference masks and detectors of MODEL on VAL_FILES (logs of normal episodes).
 
     Unset options come from the preset MODEL was trained with. Writes a new artifact; MODEL is
-    left untouched unless `-o MODEL` is given.
+    left untouched unless `-o MODEL` is given. Logs another tool recorded are read with the log
+    spec stored in MODEL; the spec options override its keys for this run.
     """
     from oodd_logs.fitting import fit_from_files
 
@@ -48,7 +52,7 @@ def fit(model, val_files, output, as_json, **options) -> None:
     def warn(text: str) -> None:
         err.print(f"warning: {text}", markup=False, highlight=False)
 
-    result = fit_from_files(model, val_files, output, overrides=overrides, warn=warn)
+    result = fit_from_files(model, val_files, output, overrides=overrides, warn=warn, spec=log_spec)
     doc = result.to_dict()
     if as_json:
         print_json(doc)

@@ -6,13 +6,14 @@ import sys
 
 import click
 
+from oodd_logs.cli.logspec import logspec_options
 from oodd_logs.cli.output import console, err_console, print_json, progress
 
 EXIT_OOD = 3
 
 
 @click.command()
-@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.argument("files", nargs=-1, required=True, metavar="LOG_DIR_OR_GLOB...", type=click.Path())
 @click.option("--model", "-m", "model", required=True, type=click.Path(dir_okay=False), help="Fitted artifact (from `oodd-logs fit`).")
 @click.option("-o", "--out", default=None, type=click.Path(dir_okay=False), help="Sidecar path (one input file only). Default: RUN.oodd.mcap beside the log.")
 @click.option("--out-dir", default=None, type=click.Path(file_okay=False), help="Write sidecars (and .rrd files) into this folder.")
@@ -24,33 +25,63 @@ EXIT_OOD = 3
 @click.option("--batch-size", default=512, show_default=True, type=click.IntRange(min=1), help="Snippets per forward pass (each runs every mask).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--no-steps", is_flag=True, help="Leave the per-step /oodd/steps topic out of the sidecar.")
-@click.option("--fail-on-ood", is_flag=True, help=f"Exit {EXIT_OOD} when anything was flagged (to gate a pipeline).")
+@click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
+              help="auto: bf16 autocast on CUDA, float32 on CPU.")
+@click.option("--workers", "-j", default=1, show_default=True, type=click.IntRange(min=1),
+              help="Files scanned at once by a pool of processes on this machine (the model loaded once per worker).")
+@click.option("--threads", default=None, type=click.IntRange(min=1),
+              help="torch threads per scanning process. Default: 1 with --workers > 1 or --scheduler, else torch's default.")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Scan on a Dask cluster (tcp://HOST:8786); its workers must see the files at the same paths. Needs oodd-logs[dask].")
+@click.option("--force", is_flag=True, help="Rescan files whose sidecar is already up to date (same input, model and options).")
+@click.option("--fail-on-ood", is_flag=True, help=f"Exit {EXIT_OOD} when anything was flagged and no file failed (to gate a pipeline).")
+@logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
-def scan(files, model, out, out_dir, rerun, stride, threshold, batch_size, device, no_steps, fail_on_ood, as_json):
+def scan(files, model, out, out_dir, rerun, stride, threshold, batch_size, device, no_steps, precision, workers, threads,
+         scheduler, force, fail_on_ood, as_json, log_spec=None):
     """Scan logs for out-of-distribution dynamics.
 
     Writes RUN.oodd.mcap (per-snippet annotations; open it with the log in Foxglove) and a Rerun
     recording (RUN.oodd.rrd unless a viewer is running; open it with `rerun RUN.oodd.rrd`).
+
+    LOG_DIR_OR_GLOB: log files, folders (every *.mcap below, sidecars excepted) or quoted globs.
+    A sidecar already up to date is skipped unless --force. Exit 1 when any file failed (the
+    others are still scanned and listed); 3 with --fail-on-ood when something was flagged.
+
+    Logs another tool recorded are read with the log spec stored in the model (the spec options
+    override its keys); the annotations carry the log's own times, so they line up with it.
     """
     from oodd_logs.scan import ScanConfig
     from oodd_logs.scanjob import ScanJob, run_scan
 
     job = ScanJob(
         model=model,
-        config=ScanConfig(stride=stride, threshold=threshold, batch_size=batch_size, device=device),
+        config=ScanConfig(stride=stride, threshold=threshold, batch_size=batch_size, device=device, precision=precision,
+                          log_spec=log_spec),
         out=out,
         out_dir=out_dir,
         rerun=rerun,
         sidecar_steps=not no_steps,
+        workers=workers,
+        threads=threads,
+        scheduler=scheduler,
+        force=force,
     )
     err = err_console()
     with progress() as bar:
         task = bar.add_task("scanning", total=None)
 
-        def on_episode(path, summary):
-            bar.update(task, advance=1, description=f"{path} episode {summary.episode_id}")
+        def on_start(paths):
+            bar.update(task, total=len(paths), description=f"scanning {len(paths)} file(s)")
 
-        results = run_scan(list(files), job, on_episode=on_episode)
+        def on_episode(path, summary):
+            bar.update(task, description=f"{path} episode {summary.episode_id}")
+
+        def on_file(result):
+            bar.update(task, advance=1, description=f"{result.path}: {result.status}")
+
+        report = run_scan(list(files), job, on_start=on_start, on_episode=on_episode, on_file=on_file)
+    results = report.files
     for r in results:
         if r.error:
             err.print(f"error: {r.error}", markup=False, highlight=False)
@@ -61,15 +92,54 @@ def scan(files, model, out, out_dir, rerun, stride, threshold, batch_size, devic
                 n = len(r.outcome.scan.unscanned)
                 err.print(f"note: {r.path}: {n} episode run(s) shorter than a snippet were not scanned", markup=False, highlight=False)
     if as_json:
-        print_json({"files": [r.to_dict() for r in results]})
-    else:
+        print_json(report.to_dict())
+    elif len(results) == 1 and results[0].outcome is not None:
         _tables(results)
-    failed = any(r.error for r in results)
-    flagged = any(r.outcome is not None and r.outcome.flagged for r in results)
-    if failed:
+    else:
+        _summary_table(report)
+    # skipped files count too: their flags come from their up-to-date sidecars
+    if report.failed:
         sys.exit(1)
-    if fail_on_ood and flagged:
+    if fail_on_ood and report.flagged:
         sys.exit(EXIT_OOD)
+
+
+def _summary_table(report) -> None:
+    """One line per file, then the totals: what a fleet scan needs to see."""
+    from rich.table import Table
+
+    out = console()
+    t = Table(title=f"{len(report.files)} file(s), {report.backend}, {report.workers} worker(s)", title_justify="left")
+    for col in ("file", "episodes", "steps", "flagged", "spans", "status"):
+        t.add_column(col, justify="left" if col in ("file", "status") else "right")
+    for r in report.files:
+        c = r.counts
+
+        def num(key, _c=c):
+            v = _c.get(key)
+            return "-" if v is None else str(v)
+
+        if r.status == "failed":
+            status = "failed (below)"
+        elif r.status == "skipped":
+            status = "skipped (up to date)"
+        else:
+            status = f"scanned in {r.seconds:.1f} s"
+        share = f"{r.flagged_share:.1%}" if c.get("snippets") else "-"
+        t.add_row(r.path, num("episodes"), num("steps"), share, num("spans"), status)
+    out.print(t)
+    for r in report.failed:  # the whole message, unwrapped: it names the file and the problem
+        out.print(f"failed: {r.error}", markup=False, highlight=False)
+    tot = report.totals()
+    rate = f", {tot['steps_per_s']:.0f} steps/s" if tot["steps_per_s"] else ""
+    out.print(
+        f"{tot['scanned']} scanned, {tot['skipped']} skipped (up to date), {tot['failed']} failed; "
+        f"{tot['flagged_files']} file(s) with flagged snippets; {tot['wall_s']:.1f} s{rate}",
+        markup=False,
+        highlight=False,
+    )
+    if any(r.rerun and r.rerun.startswith("save:") for r in report.files):
+        out.print("rerun:       each file's .rrd is beside its sidecar (open with: rerun FILE.oodd.rrd)", markup=False, highlight=False)
 
 
 def _tables(results) -> None:
@@ -100,7 +170,7 @@ def _tables(results) -> None:
         share = o.flagged / o.snippets if o.snippets else 0.0
         out.print(
             f"{len(o.summaries)} episodes, {o.steps} steps, {o.snippets} snippets, {share:.1%} flagged, "
-            f"{len(o.scan.spans)} spans; {o.timings.total:.1f} s",
+            f"{sum(len(s.spans) for s in o.summaries)} spans; {o.timings.total:.1f} s",
             markup=False,
             highlight=False,
         )

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import click
+
+from oodd_logs.cli.logspec import logspec_options
 from oodd_logs.cli.output import console, err_console, print_json
 
 _PRESETS = ["auto", "thesis-classic", "thesis-grid", "cpu-classic", "cpu-grid", "tiny"]
@@ -41,6 +43,8 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
               help="Stop after this many epochs without a better validation loss (0 = off).")
 @click.option("--stride", type=click.IntRange(min=1), help="Steps between training snippet starts.")
 @click.option("--val-stride", type=click.IntRange(min=1), help="Steps between validation snippet starts.")
+@click.option("--max-epoch-snippets", type=click.IntRange(min=0),
+              help="Training snippets per epoch, a fresh random subset each epoch (0 = all).")
 @click.option("--actions/--no-actions", "use_actions", default=None, help="Use actions as inputs.")
 @click.option("--seed", type=int, help="Seed of weights, shuffling and masks.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to train (auto: cuda if available).")
@@ -48,10 +52,15 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @click.option("--autocast/--no-autocast", default=None, help="bf16 autocast.")
 @click.option("--grad-clip", type=click.FloatRange(min=0), help="Gradient-norm clip (0 = off).")
 @click.option("--cosine-lr/--no-cosine-lr", default=None, help="Cosine learning-rate decay.")
+@logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of a summary.")
 @click.option("-q", "--quiet", is_flag=True, help="No per-epoch progress on stderr.")
-def train(train_files, val_files, output, preset, as_json, quiet, **options) -> None:
-    """Train a dynamics model on TRAIN_FILES (logs of normal episodes)."""
+def train(train_files, val_files, output, preset, as_json, quiet, log_spec=None, **options) -> None:
+    """Train a dynamics model on TRAIN_FILES (logs of normal episodes).
+
+    Logs another tool recorded are read through a log spec (--state/--action/--rate/... or
+    --spec FILE); the spec is stored in the model, so fit and scan read logs the same way.
+    """
     from oodd_logs.train import train_from_files
 
     err = err_console()
@@ -60,7 +69,7 @@ def train(train_files, val_files, output, preset, as_json, quiet, **options) -> 
     for key, value in options.items():
         if value is None:
             continue
-        overrides[key] = None if key in ("early_stop_patience", "grad_clip", "num_threads") and value == 0 else value
+        overrides[key] = None if key in ("early_stop_patience", "grad_clip", "num_threads", "max_epoch_snippets") and value == 0 else value
 
     def show(stats) -> None:
         if quiet:
@@ -75,7 +84,9 @@ def train(train_files, val_files, output, preset, as_json, quiet, **options) -> 
     def warn(text: str) -> None:
         err.print(f"warning: {text}", markup=False, highlight=False)
 
-    artifact = train_from_files(train_files, val_files, preset=preset, overrides=overrides, progress=show, warn=warn)
+    artifact = train_from_files(
+        train_files, val_files, preset=preset, overrides=overrides, progress=show, warn=warn, spec=log_spec
+    )
     artifact.save(output)
     s = artifact.summary
     if as_json:
@@ -86,6 +97,7 @@ def train(train_files, val_files, output, preset, as_json, quiet, **options) -> 
             "config": artifact.config.to_dict(),
             "summary": s,
             "history": artifact.history,
+            "log_spec": artifact.log_spec,
         })
         return
     rate = sum(h["snippets_per_s"] for h in artifact.history) / max(1, len(artifact.history))

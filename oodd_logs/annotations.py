@@ -58,6 +58,7 @@ __all__ = [
     "sidecar_path",
     "write_sidecar",
     "read_sidecar",
+    "read_sidecar_metadata",
     "summarize_sidecar",
 ]
 
@@ -681,6 +682,49 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
         warnings=warnings,
         damaged=damaged,
     )
+
+
+def read_sidecar_metadata(path: str | os.PathLike[str]) -> tuple[dict[str, str], dict[str, int]]:
+    """A finished sidecar's ``oodd`` record and its message count per topic, from the MCAP
+    summary section alone (no message is decoded): what a scan needs to tell whether a sidecar
+    is up to date, in milliseconds however large the sidecar.
+
+    Returns:
+        ``(metadata, topic_counts)``: the ``oodd`` records merged in file order (the closing one
+        wins), and messages per topic from the summary statistics.
+
+    Raises:
+        LogFormatError: naming the file, when it is missing, not MCAP, has no readable summary
+            (a cut or unfinished file) or no ``oodd`` record.
+    """
+    import zstandard
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    p = os.fspath(path)
+    if not os.path.isfile(p):
+        raise LogFormatError(f"{p}: no such file")
+    errors = (McapError, struct.error, ValueError, EOFError, OSError, zstandard.ZstdError)
+    md: dict[str, str] | None = None
+    counts: dict[str, int] = {}
+    try:
+        with open(p, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise LogFormatError(f"{p}: no MCAP summary section (cut, or written without one)")
+            stats = summary.statistics
+            per_channel = stats.channel_message_counts if stats is not None else {}
+            for cid, ch in summary.channels.items():
+                counts[ch.topic] = counts.get(ch.topic, 0) + int(per_channel.get(cid, 0))
+            for rec in reader.iter_metadata():
+                if rec.name == SIDECAR_METADATA:
+                    md = {**(md or {}), **rec.metadata}
+    except errors as exc:
+        raise LogFormatError(f"{p}: cannot read the sidecar's summary ({type(exc).__name__}: {exc})") from None
+    if md is None:
+        raise LogFormatError(f"{p}: not an oodd-logs sidecar (no {SIDECAR_METADATA!r} metadata record)")
+    return md, counts
 
 
 def summarize_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:

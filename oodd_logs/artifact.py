@@ -14,6 +14,8 @@ The file is ``torch.save`` of a plain dict (strings, numbers, lists, dicts, tens
 ``history``         per-epoch training statistics
 ``summary``         training summary (epochs run, best validation loss, ...)
 ``inference``       what ``fit`` adds (masks, detectors), plain types and tensors; None before fit
+``log_spec``        how the training logs were read when they were not oodd-logs' own (topics,
+                    fields, rate: ``oodd_logs.sources.LogSpec.to_dict()``); None for our logs
 =================== ==========================================================================
 
 :meth:`Artifact.load` uses ``torch.load(weights_only=True)``, whose unpickler accepts only those
@@ -68,7 +70,9 @@ def _check_payload(value: Any, where: str) -> None:
     """``inference`` must hold only what ``torch.load(weights_only=True)`` reads back."""
     import torch
 
-    if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
+    # Exact types: numpy scalars subclass float but pickle as numpy objects, which the safe
+    # loader refuses, so they must be caught here, before a file that cannot be read is written.
+    if value is None or type(value) in (bool, int, float, str) or isinstance(value, torch.Tensor):
         return
     if isinstance(value, (list, tuple)):
         for i, v in enumerate(value):
@@ -76,7 +80,7 @@ def _check_payload(value: Any, where: str) -> None:
         return
     if isinstance(value, dict):
         for k, v in value.items():
-            if not isinstance(k, (str, int)):
+            if type(k) not in (str, int):
                 raise ConfigError(f"{where} has a key of type {type(k).__name__}; use str keys")
             _check_payload(v, f"{where}[{k!r}]")
         return
@@ -101,6 +105,8 @@ class Artifact:
         preset: preset the config came from, "" if none.
         summary: training summary (epochs run, best epoch, best validation loss, sizes, time).
         path: file it was loaded from or last saved to.
+        log_spec: the log spec the training logs were read with (plain dict, rate fixed), so
+            ``fit`` and ``scan`` read other logs the same way; None for oodd-logs' own logs.
     """
 
     config: TrainConfig
@@ -113,6 +119,7 @@ class Artifact:
     preset: str = ""
     summary: dict[str, Any] = field(default_factory=dict)
     path: str | None = None
+    log_spec: dict[str, Any] | None = None
 
     @property
     def context_len(self) -> int:
@@ -138,6 +145,7 @@ class Artifact:
             "history": list(self.history),
             "summary": dict(self.summary),
             "inference": self.inference,
+            "log_spec": self.log_spec,
         }
 
     def save(self, path: str | os.PathLike[str]) -> str:
@@ -225,6 +233,7 @@ class Artifact:
             preset=str(doc.get("preset", "")),
             summary=dict(doc.get("summary", {})),
             path=path,
+            log_spec=doc.get("log_spec"),
         )
 
     def sha256(self) -> str:

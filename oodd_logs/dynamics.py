@@ -30,6 +30,10 @@ from oodd_logs.errors import ConfigError
 from oodd_logs.model import GMLP
 from oodd_logs.snippets import FeatureEncoder
 
+#: (snippet, mask) rows per forward pass in :meth:`MaskedDynamics.masked_errors` by default.
+CPU_CHUNK_ROWS = 1024
+GPU_CHUNK_ROWS = 16384
+
 __all__ = ["MaskedDynamics", "snippet_errors", "training_masks", "num_masked", "check_masks", "autocast_context"]
 
 
@@ -167,12 +171,14 @@ class MaskedDynamics(nn.Module):
         included, as the thesis does) and the batch. Scalar."""
         return self.position_losses(self(tokens, mask), tokens).mean()
 
-    def masked_errors(self, tokens: torch.Tensor, masks: torch.Tensor, *, chunk_rows: int = 8192) -> torch.Tensor:
+    def masked_errors(self, tokens: torch.Tensor, masks: torch.Tensor, *, chunk_rows: int | None = None) -> torch.Tensor:
         """Each snippet's error under each mask, on MASKED positions only: ``(B, M)`` float32.
 
         The same loss as training, averaged over the masked positions of each mask. All ``B·M``
         (snippet, mask) pairs go through the network as one batch of ``(B·M, Δ, F)``, cut into
-        chunks of at most ``chunk_rows`` rows to bound memory. Grad mode is the caller's.
+        chunks of at most ``chunk_rows`` rows. Default: :data:`CPU_CHUNK_ROWS` on CPU, where
+        activations beyond the caches run about 2x slower per row (benchmarks/results/model_speed.md),
+        :data:`GPU_CHUNK_ROWS` on a GPU. Grad mode is the caller's.
 
         Args:
             tokens: ``(B, Δ, F)``.
@@ -182,6 +188,8 @@ class MaskedDynamics(nn.Module):
         masks = masks.to(device=tokens.device, dtype=torch.bool)
         B, D, Fw = tokens.shape
         M = masks.shape[0]
+        if chunk_rows is None:
+            chunk_rows = CPU_CHUNK_ROWS if tokens.device.type == "cpu" else GPU_CHUNK_ROWS
         per = max(1, chunk_rows // M)  # snippets per chunk
         counts = masks.sum(dim=1).to(torch.float32)  # (M,)
         out = []
@@ -230,7 +238,8 @@ def snippet_errors(
         model: the dynamics model (put in eval mode here).
         snippets: ``(S, Δ, F)`` tokens (from :func:`~oodd_logs.snippets.make_snippets`).
         masks: ``(M, Δ)`` bool, ``True`` = masked.
-        batch_size: snippets per forward pass (each pass runs ``batch_size · M`` rows).
+        batch_size: snippets moved to the device at a time; the forward passes inside are cut
+            into chunks of efficient size (see :meth:`MaskedDynamics.masked_errors`).
         device: where to run; default the model's device.
         autocast: bf16 autocast (see ``benchmarks/results/model_speed.md`` for its effect).
     """
@@ -251,5 +260,5 @@ def snippet_errors(
     with torch.inference_mode(), autocast_context(dev, autocast):
         for i in range(0, len(snippets), batch_size):
             t = torch.from_numpy(snippets[i : i + batch_size]).to(dev)
-            out[i : i + len(t)] = model.masked_errors(t, m, chunk_rows=batch_size * M).double().cpu().numpy()
+            out[i : i + len(t)] = model.masked_errors(t, m).double().cpu().numpy()
     return out

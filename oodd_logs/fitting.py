@@ -362,6 +362,7 @@ def fit_from_files(
     *,
     overrides: dict[str, Any] | None = None,
     warn: Callable[[str], None] | None = None,
+    spec: Any = None,
 ) -> FitResult:
     """Load a model, read validation logs, fit, and write the fitted artifact to a NEW file.
 
@@ -372,9 +373,11 @@ def fit_from_files(
             unless given explicitly). Written atomically.
         overrides: :class:`FitConfig` fields over the preset's defaults (None values ignored).
         warn: receives warnings (damaged logs, other env id, perturbed validation steps).
+        spec: log-spec fields over the model's stored spec (``oodd_logs.sources``), for logs other
+            tools recorded; None: the model's spec (None for models trained on oodd-logs' own logs).
     """
     from oodd_logs.artifact import Artifact
-    from oodd_logs.reader import read_log
+    from oodd_logs.sources import read_any, resolve_spec
 
     if not val_files:
         raise ConfigError("no validation logs given")
@@ -390,10 +393,11 @@ def fit_from_files(
         if warn is not None:
             warn(text)
 
+    log_spec = resolve_spec(spec, artifact.log_spec)
     episodes: list[Episode] = []
     for f in val_files:
         f = os.fspath(f)
-        log = read_log(f)
+        log = read_any(f, log_spec)
         for w in log.report.warnings:
             note(w if w.startswith(f) else f"{f}: {w}")
         for w in artifact.check_compatible(log.header, source=f):

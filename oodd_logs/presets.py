@@ -87,8 +87,9 @@ PRESETS: dict[str, Preset] = {
             "cpu-classic",
             "classic control sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
             TrainConfig(
-                context_len=5, recon_len=27, n_blocks=8, d_model=64, d_ffn=256, mask_ratios=(0.9,),
-                lr=2e-3, batch_size=256, epochs=10, stride=4, val_stride=4, use_actions=False,
+                context_len=5, recon_len=27, n_blocks=8, d_model=32, d_ffn=128, mask_ratios=(0.9,),
+                lr=4e-3, batch_size=128, epochs=20, stride=1, val_stride=4, max_epoch_snippets=12_000,
+                use_actions=False, num_threads=1,
             ),
             _CLASSIC_FIT,
         ),

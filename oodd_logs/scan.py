@@ -18,8 +18,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from oodd_logs.errors import ConfigError
-from oodd_logs.reader import Episode, EpisodeLog
+from oodd_logs.reader import Episode
 from oodd_logs.results import EpisodeScan, FileScan, Span
+from oodd_logs.sources import open_log, resolve_spec
 
 __all__ = [
     "ScanConfig",
@@ -42,8 +43,13 @@ class ScanConfig:
         threshold: detector family (``intervals``, ``mean_std``, ``max``); None = the artifact's default.
         batch_size: snippets per forward pass (each pass runs all masks, so B x M sequences).
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
+        precision: ``auto`` (bf16 autocast on CUDA, float32 on CPU), ``fp32`` or ``bf16``
+            (bf16 autocast on any device; see ``benchmarks/results/scan_speed.md`` for its
+            speed and error on this CPU).
         keep_arrays: keep every episode's per-snippet arrays and observations in the returned
             :class:`FileScan` (evaluation wants them; a scan of a huge log does not).
+        log_spec: log-spec fields over the artifact's stored spec (``oodd_logs.sources``); None =
+            the artifact's spec, which is None for models trained on oodd-logs' own logs.
     """
 
     stride: int = 1
@@ -51,8 +57,12 @@ class ScanConfig:
     batch_size: int = 512
     device: str = "auto"
     keep_arrays: bool = False
+    precision: str = "auto"
+    log_spec: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ConfigError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.stride < 1:
             raise ConfigError(f"stride must be >= 1, got {self.stride}")
         if self.batch_size < 1:
@@ -237,6 +247,9 @@ class _Scanner:
         self.masks, self.detectors = load_detectors(artifact.inference, config.threshold)
         self.method = config.threshold or artifact.inference.get("default_method", "intervals")
         self.device = _device(config.device)
+        # bf16 by default only on CUDA, where it is the usual inference mode; on CPU only when asked
+        # (its speed and error cost there: benchmarks/results/scan_speed.md)
+        self.autocast = config.precision == "bf16" or (config.precision == "auto" and self.device == "cuda")
         artifact.model.to(self.device)
         artifact.model.eval()
 
@@ -248,7 +261,12 @@ class _Scanner:
         snippets = make_snippets(tokens, self.snippet_len, self.config.stride)  # (S, Δ, F)
         starts = snippet_starts(len(tokens), self.snippet_len, self.config.stride) + ep.first_step
         errors = snippet_errors(
-            self.artifact.model, snippets, self.masks, batch_size=self.config.batch_size, device=self.device
+            self.artifact.model,
+            snippets,
+            self.masks,
+            batch_size=self.config.batch_size,
+            device=self.device,
+            autocast=self.autocast,
         )  # (S, M)
         verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
         scores = np.stack([d.decision_function(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
@@ -318,7 +336,7 @@ def scan_file(
     config = config or ScanConfig()
     t_start = time.perf_counter()
     timings = ScanTimings()
-    log = EpisodeLog(path)
+    log = open_log(path, resolve_spec(config.log_spec, getattr(artifact, "log_spec", None)))
     header = log.header
     compat_warnings = artifact.check_compatible(header, source=log.path)
     scanner = _Scanner(artifact, config)

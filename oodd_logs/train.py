@@ -60,6 +60,10 @@ class TrainConfig:
     stride: int = 1
     #: steps between validation snippet starts; validation snippets are fixed for the whole run.
     val_stride: int = 1
+    #: cap on training snippets per epoch: a fresh random subset each epoch when there are more.
+    #: Windows of long episodes overlap heavily, so this bounds the time per epoch by the budget,
+    #: not by the data size (CartPole gives 4x MountainCar's snippets); None = all every epoch.
+    max_epoch_snippets: int | None = None
     #: append actions to the tokens as inputs (the thesis did for grid world, not classic control).
     use_actions: bool = False
     #: seeds the weights, the shuffling and the training / validation masks.
@@ -98,6 +102,7 @@ class TrainConfig:
             (self.weight_decay >= 0, "weight_decay must be >= 0"),
             (self.early_stop_patience is None or self.early_stop_patience >= 1, "early_stop_patience must be >= 1"),
             (self.stride >= 1 and self.val_stride >= 1, "stride and val_stride must be >= 1"),
+            (self.max_epoch_snippets is None or self.max_epoch_snippets >= 1, "max_epoch_snippets must be >= 1"),
             (self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda"),
             (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
             (self.grad_clip is None or self.grad_clip > 0, "grad_clip must be > 0"),
@@ -251,7 +256,8 @@ def _train(
             training_masks(len(val_set), config.context_len, config.recon_len, config.mask_ratios, val_rng)
         ).to(dev),
     )
-    S, B = len(x_train), config.batch_size
+    S_all, B = len(x_train), config.batch_size
+    S = min(S_all, config.max_epoch_snippets or S_all)  # snippets per epoch
     steps_per_epoch = math.ceil(S / B)
     total_steps = steps_per_epoch * config.epochs
 
@@ -268,11 +274,11 @@ def _train(
     for epoch in range(1, config.epochs + 1):
         model.train()
         t0 = time.perf_counter()
-        perm = torch.from_numpy(shuffle_rng.permutation(S)).to(dev)
+        perm = torch.from_numpy(shuffle_rng.permutation(S_all)[:S]).to(dev)
         masks = torch.from_numpy(
             training_masks(S, config.context_len, config.recon_len, config.mask_ratios, mask_rng)
         ).to(dev)  # (S, Δ), one per snippet, fresh each epoch
-        loss_sum = 0.0
+        loss_sum = torch.zeros((), device=dev)  # summed on the device: no host sync per step on a GPU
         for i in range(0, S, B):
             idx = perm[i : i + B]
             for g in opt.param_groups:
@@ -284,7 +290,7 @@ def _train(
             if config.grad_clip is not None:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             opt.step()
-            loss_sum += float(loss.detach()) * len(idx)
+            loss_sum += loss.detach() * len(idx)
             step += 1
         train_time = time.perf_counter() - t0
         val_loss, val_masked = _evaluate(model, val, config.autocast)
@@ -297,7 +303,7 @@ def _train(
         stats = EpochStats(
             epoch=epoch,
             epochs=config.epochs,
-            train_loss=loss_sum / S,
+            train_loss=float(loss_sum) / S,
             val_loss=val_loss,
             val_masked_error=val_masked,
             best=improved,
@@ -326,7 +332,8 @@ def _train(
             "epochs_run": len(history),
             "best_epoch": best_epoch,
             "best_val_loss": best_loss,
-            "train_snippets": int(S),
+            "train_snippets": int(S_all),
+            "epoch_snippets": int(S),
             "val_snippets": int(len(val_set)),
             "too_short_train": len(train_set.too_short),
             "too_short_val": len(val_set.too_short),
@@ -338,19 +345,26 @@ def _train(
 
 
 def read_training_logs(
-    files: Sequence[str], role: str, reference: tuple[str, LogHeader] | None = None, warn: Callable[[str], None] | None = None
+    files: Sequence[str],
+    role: str,
+    reference: tuple[str, LogHeader] | None = None,
+    warn: Callable[[str], None] | None = None,
+    spec: Any = None,
 ) -> tuple[list[Episode], tuple[str, LogHeader]]:
     """Read logs and check that all have the same spaces as ``reference`` (the first file read).
+
+    ``spec`` (a :class:`~oodd_logs.sources.LogSpec`) reads logs other tools recorded; None reads
+    oodd-logs' own format.
 
     Returns:
         the episodes of all files, and ``(file, header)`` of the reference.
     """
     from oodd_logs.artifact import spaces_compatible
-    from oodd_logs.reader import read_log
+    from oodd_logs.sources import read_any
 
     episodes: list[Episode] = []
     for f in files:
-        log = read_log(f)
+        log = read_any(f, spec)
         for w in log.report.warnings:
             if warn is not None:
                 warn(w if w.startswith(str(f)) else f"{f}: {w}")
@@ -380,6 +394,7 @@ def train_from_files(
     overrides: dict[str, Any] | None = None,
     progress: Callable[[EpochStats], None] | None = None,
     warn: Callable[[str], None] | None = None,
+    spec: Any = None,
 ) -> Artifact:
     """Read training and validation logs, pick the preset, apply overrides, train.
 
@@ -390,15 +405,20 @@ def train_from_files(
         overrides: TrainConfig fields to set over the preset (None values ignored).
         progress: per-epoch callback.
         warn: receives reader warnings (damaged files, salvage), each naming its file.
+        spec: how to read logs other tools recorded (:class:`~oodd_logs.sources.LogSpec` or its
+            dict form); its rate is fixed on the first training log and it is stored in the
+            artifact, so fit and scan read logs the same way. None: oodd-logs' own logs.
     """
     from oodd_logs.presets import default_preset_for, get_preset
+    from oodd_logs.sources import resolve_rate, resolve_spec
 
     if not train_files:
         raise ConfigError("no training logs given")
     if not val_files:
         raise ConfigError("no validation logs given (--val)")
-    train_eps, ref = read_training_logs(train_files, "train", None, warn)
-    val_eps, _ = read_training_logs(val_files, "validate", ref, warn)
+    spec = resolve_rate(resolve_spec(spec), train_files[0])  # one step grid for every log of the run
+    train_eps, ref = read_training_logs(train_files, "train", None, warn, spec)
+    val_eps, _ = read_training_logs(val_files, "validate", ref, warn, spec)
     header = ref[1]
     name = default_preset_for(header.observation_space) if preset == "auto" else preset
     overrides = dict(overrides or {})
@@ -408,4 +428,6 @@ def train_from_files(
     config = get_preset(name).train_config(**overrides)
     if config.use_actions and header.action_space is None:
         raise ConfigError(f"{ref[0]}: the log records no actions but preset {name!r} uses them; pass --no-actions")
-    return train_model(train_eps, val_eps, header, config, progress, preset=name)
+    artifact = train_model(train_eps, val_eps, header, config, progress, preset=name)
+    artifact.log_spec = spec.to_dict() if spec is not None else None
+    return artifact

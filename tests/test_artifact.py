@@ -108,6 +108,9 @@ def test_inference_payload_must_load_safely(tmp_path, grid_artifact):
     grid_artifact.inference = {"masks": np.zeros((2, 8), bool)}
     with pytest.raises(ConfigError, match=r"artifact inference\['masks'\] is a numpy.ndarray"):
         grid_artifact.save(tmp_path / "m.pt")
+    grid_artifact.inference = {"detectors": [{"threshold": np.float64(0.5)}]}
+    with pytest.raises(ConfigError, match=r"\['detectors'\]\[0\]\['threshold'\] is a numpy.float64"):
+        grid_artifact.save(tmp_path / "m.pt")
     assert os.listdir(tmp_path) == []
     grid_artifact.inference = None
 

@@ -74,6 +74,17 @@ def test_training_is_seeded():
     assert [h["val_loss"] for h in a.history] == [h["val_loss"] for h in b.history]
 
 
+def test_max_epoch_snippets_caps_each_epoch():
+    tr, va = oscillator_episodes(6, 20, 0), oscillator_episodes(2, 20, 1)
+    seen = []
+    art = train_model(tr, va, OSC_HEADER, _tiny(epochs=2, max_epoch_snippets=40), progress=seen.append)
+    assert art.summary["train_snippets"] == 6 * 14 and art.summary["epoch_snippets"] == 40
+    full = train_model(tr, va, OSC_HEADER, _tiny(epochs=2))
+    assert full.summary["epoch_snippets"] == 84
+    assert len(seen) == 2 and seen[0].epoch == 1 and seen[1].epochs == 2
+    assert art.history[0]["train_loss"] != full.history[0]["train_loss"]
+
+
 def test_early_stopping_and_restored_best_weights():
     tr, va = oscillator_episodes(6, 20, 0), oscillator_episodes(2, 20, 1)
     # lr so high that validation cannot keep improving: training must stop after `patience` bad epochs

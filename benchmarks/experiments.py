@@ -1,0 +1,479 @@
+"""The thesis's three experiments at CPU scale: record, train, fit, evaluate (ours and PEDM), tabulate.
+
+One command runs one cell or a whole grid (SPEC section 7, issue 7)::
+
+    python benchmarks/experiments.py --env mountaincar --noise 0.01 --perturb force=0.5
+    python benchmarks/experiments.py --env gridworld --stochasticity 0.2
+    python benchmarks/experiments.py --grid minimal                 # every required cell, budget order
+    python benchmarks/experiments.py --grid minimal --only cartpole
+    python benchmarks/experiments.py --tables-only                  # rebuild tables and figures
+
+For each group (env, noise level or slip p) it records seeded logs (train seed 0, val 1, perturbed
+test 2, unperturbed test 3) under ``--work`` (default ``/tmp/oodd-exp``, never the repository),
+trains ONE model and fits it once (all three threshold methods), then for each perturbation of the
+group records the perturbed test set, scans it once and judges it with every threshold method
+(:func:`oodd_logs.evaluate.scan_for_evaluation`), and runs the PEDM baseline
+(``benchmarks/pedm.py``) on the same logs. Everything cached is reused: a second run only
+re-evaluates what is missing (``--redo`` re-evaluates, ``--retrain`` retrains).
+
+Results go to ``docs/results/<env>.json`` (one entry per cell, updated atomically after each
+cell) and from there to ``docs/results/<env>.md`` and ``docs/results/<env>.png``
+(:mod:`experiments_report`). Sizes, reductions and thesis values: :mod:`experiments_spec`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, replace
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from experiments_report import load_results, save_results, write_reports  # noqa: E402
+from experiments_spec import ENVS, EnvSpec, cells_of_grid, level_label, thesis_value  # noqa: E402
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DEFAULT_WORK = "/tmp/oodd-exp"
+DEFAULT_RESULTS = os.path.join(REPO, "docs", "results")
+
+#: seeds of the four logs of a group (docs/scenarios.md: different seeds share no episodes)
+SEED_TRAIN, SEED_VAL, SEED_TEST_OOD, SEED_TEST_ID = 0, 1, 2, 3
+
+#: PEDM snippet rules reported (aggregate of a window's step scores, threshold rule): PEDM's
+#: default, and the median, which benchmarks/results/pedm.md shows is robust to rare huge ID steps.
+PEDM_RULES = (("mean", "quantile"), ("median", "quantile"))
+
+_T0 = time.perf_counter()
+
+
+def log(msg: str) -> None:
+    print(f"[{time.perf_counter() - _T0:7.1f}s] {msg}", file=sys.stderr, flush=True)
+
+
+def _fmt_level(level: float) -> str:
+    return f"{level:g}"
+
+
+def group_dir(work: str, env: str, level: float) -> str:
+    spec = ENVS[env]
+    tag = "p" if spec.level_name == "stochasticity" else "noise"
+    d = os.path.join(work, env, f"{tag}{_fmt_level(level)}")
+    os.makedirs(d, exist_ok=True)
+    return d
+
+
+# --------------------------------------------------------------------------- data
+def record(path: str, spec: EnvSpec, level: float, *, seed: int, episodes: int, perturb: str | None = None) -> str:
+    """Record one seeded log unless it is cached (the recorder writes atomically, so a file that
+    exists is complete)."""
+    from oodd_logs.recorders.scenarios import record_scenario
+
+    if os.path.exists(path):
+        return path
+    kw: dict[str, Any] = {}
+    if spec.level_name == "noise":
+        kw["noise"] = level
+    else:
+        kw["stochasticity"] = level
+    t0 = time.perf_counter()
+    s = record_scenario(
+        spec.name, path, episodes=episodes, seed=seed, perturb=perturb, onset=spec.onset if perturb else None, **kw
+    )
+    log(f"recorded {path}: {s.episodes} episodes, {s.steps} steps ({time.perf_counter() - t0:.1f} s)")
+    return path
+
+
+def record_command(spec: EnvSpec, level: float, out: str, *, seed: int, episodes: int, perturb: str | None = None) -> str:
+    """The ``oodd-logs record`` command that makes the same file."""
+    opt = f"--noise {level:g}" if spec.level_name == "noise" else f"--stochasticity {level:g}"
+    cmd = f"oodd-logs record {spec.name} -o {out} --episodes {episodes} --seed {seed} {opt}"
+    if perturb:
+        cmd += f" --perturb {perturb} --onset {spec.onset[0]}:{spec.onset[1]}"
+    return cmd
+
+
+# --------------------------------------------------------------------------- ours
+def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
+    """Train (cached) and fit (cached) the group's model; returns the fitted artifact's path and
+    a summary of both stages."""
+    from oodd_logs.artifact import Artifact
+    from oodd_logs.fitting import fit_from_files
+    from oodd_logs.train import train_from_files
+
+    train, val = os.path.join(gdir, "train.mcap"), os.path.join(gdir, "val.mcap")
+    model, fitted = os.path.join(gdir, "model.pt"), os.path.join(gdir, "model.fitted.pt")
+    info_path = os.path.join(gdir, "model.json")
+    overrides = dict(spec.train_overrides)
+    overrides["num_threads"] = args.threads
+    if args.epochs is not None:
+        overrides["epochs"] = args.epochs
+    elif spec.train_budget is not None:
+        overrides["epochs"] = budget_epochs(train, spec, overrides)
+    if args.retrain or not os.path.exists(model):
+        t0 = time.perf_counter()
+
+        def progress(st: Any) -> None:
+            log(f"  epoch {st.epoch}/{st.epochs}: train {st.train_loss:.4g}, val {st.val_loss:.4g}")
+
+        art = train_from_files([train], [val], preset=spec.preset, overrides=overrides, progress=progress)
+        art.save(model)
+        log(f"trained {model} in {time.perf_counter() - t0:.1f} s")
+        if os.path.exists(fitted):
+            os.remove(fitted)
+    fit_over = dict(spec.fit_overrides)
+    fit_over["num_threads"] = args.threads
+    if not os.path.exists(fitted):
+        t0 = time.perf_counter()
+        fr = fit_from_files(model, [val], fitted, overrides=fit_over)
+        log(f"fitted {fitted} in {time.perf_counter() - t0:.1f} s; validation flag share "
+            + ", ".join(f"{m} {v['combined']:.3f}" for m, v in fr.val_flag_share.items()))
+    art = Artifact.load(fitted)
+    inf = art.inference or {}
+    info = {
+        "preset": art.preset,
+        "train_config": art.config.to_dict(),
+        "train_overrides": overrides,
+        "train_summary": art.summary,
+        "fit_config": inf.get("fit_config"),
+        "fit_overrides": fit_over,
+        "masks": inf.get("mask_strings"),
+        "val_flag_share": {m: v["combined"] for m, v in (inf.get("val_flag_share") or {}).items()},
+        "val_flag_share_per_detector": {m: v["per_detector"] for m, v in (inf.get("val_flag_share") or {}).items()},
+        "num_val_snippets": inf.get("num_val_snippets"),
+    }
+    with open(info_path + ".tmp", "w") as f:
+        json.dump(info, f, indent=1, default=str)
+    os.replace(info_path + ".tmp", info_path)
+    return fitted, info
+
+
+def budget_epochs(train_file: str, spec: EnvSpec, overrides: dict[str, Any]) -> int:
+    """The preset's epochs, cut so that epochs x training snippets stays within ``spec.train_budget``."""
+    from oodd_logs.presets import get_preset
+    from oodd_logs.reader import read_log
+
+    cfg = get_preset(spec.preset).train_config(**overrides)
+    delta = cfg.context_len + cfg.recon_len
+    n = sum(max(0, (e.num_observations - delta) // cfg.stride + 1) for e in read_log(train_file).episodes)
+    epochs = max(3, min(cfg.epochs, int(spec.train_budget // max(n, 1))))
+    log(f"{train_file}: {n} training snippets per epoch -> {epochs} epochs (budget {spec.train_budget})")
+    return epochs
+
+
+def _error_diagnostics(ood_scan: Any, id_scans: Sequence[Any], val_errors: np.ndarray | None) -> dict[str, Any]:
+    """Why a cell scores as it does: per-mask error levels on ID vs OOD snippets.
+
+    Returns per mask: the median validation error, the median error of the test's ID snippets and
+    of its OOD snippets, and the AUROC of the raw error (OOD vs ID snippets; < 0.5 means the
+    perturbation made the dynamics *easier* to reconstruct), plus the share of OOD snippets whose
+    error is below the smallest validation error (only a low-side interval can flag those).
+    """
+    from oodd_logs.metrics import ID, OOD, auroc, snippet_labels
+
+    errs, labs = [], []
+    for fs in [ood_scan, *id_scans]:
+        for es in fs.episodes:
+            if es.observation_perturbed is None or es.num_snippets == 0:
+                continue
+            labs.append(snippet_labels(es.observation_perturbed, es.snippet_start, fs.snippet_len, fs.context_len,
+                                       es.first_step))
+            errs.append(es.errors)
+    if not errs:
+        return {}
+    e = np.concatenate(errs)  # (S, M)
+    lab = np.concatenate(labs)
+    is_id, is_ood = lab == ID, lab == OOD
+    out: dict[str, Any] = {"per_mask": []}
+    for m in range(e.shape[1]):
+        row: dict[str, Any] = {
+            "id_median": float(np.median(e[is_id, m])) if is_id.any() else None,
+            "ood_median": float(np.median(e[is_ood, m])) if is_ood.any() else None,
+            "error_auroc": _nan_none(auroc(e[is_id | is_ood, m], is_ood[is_id | is_ood])),
+        }
+        if val_errors is not None:
+            row["val_median"] = float(np.median(val_errors[:, m]))
+            row["ood_below_val_min"] = float((e[is_ood, m] < val_errors[:, m].min()).mean()) if is_ood.any() else None
+            row["id_above_val_max"] = float((e[is_id, m] > val_errors[:, m].max()).mean()) if is_id.any() else None
+        out["per_mask"].append(row)
+    return out
+
+
+def _nan_none(x: float) -> float | None:
+    return None if isinstance(x, float) and math.isnan(x) else x
+
+
+#: per-detector rates the validation calibration chooses from
+CAL_RATES = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
+CALIBRATED = "intervals_cal"
+
+
+def calibrated_detectors(art: Any) -> tuple[list[Any], dict[str, Any]]:
+    """Interval detectors whose COMBINED validation false-alarm rate matches the fit's rate.
+
+    The fit's ``detection_err_rate`` r is a per-detector share, but a snippet is OOD if any of
+    the M detectors flags it, so the scan flags more than r of ID snippets. This rule, fixed
+    before any test result was seen and using validation data only, picks the largest rate in
+    :data:`CAL_RATES` whose held-out combined flag share (first half of the validation snippets
+    fits, second half is judged; :func:`experiments_analysis.rate_sweep`) is at most r, then
+    refits every mask's detector at that rate on all validation errors.
+    """
+    from experiments_analysis import rate_sweep
+
+    from oodd_logs.detectors import IntervalDetector
+
+    inf = art.inference
+    errs = inf["val_errors"].double().numpy()  # (S, M)
+    fc = inf["fit_config"]
+    target = float(fc["detection_err_rate"])
+    kw = {"min_dist": fc["min_error_dist"], "min_dist_mode": fc["min_error_dist_mode"]}
+    sweep = rate_sweep(errs, CAL_RATES, **kw)
+    ok = [s["rate"] for s in sweep if s["combined"] <= target]
+    rate = max(ok) if ok else min(CAL_RATES)
+    dets = [IntervalDetector(rate=rate, **kw).fit(errs[:, m]) for m in range(errs.shape[1])]
+    return dets, {"rate": rate, "target": target, "sweep": sweep}
+
+
+def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], spec: EnvSpec, args: argparse.Namespace,
+                  calibrated: list[Any] | None = None) -> dict[str, Any]:
+    """Every threshold method's report for one cell; the model runs once over the perturbed file.
+
+    ``calibrated``: detectors from :func:`calibrated_detectors`, judged as one more method.
+    """
+    from oodd_logs.artifact import Artifact
+    from oodd_logs.evaluate import rejudge, scan_for_evaluation
+    from oodd_logs.metrics import evaluate_scans
+
+    art = Artifact.load(fitted)
+    t0 = time.perf_counter()
+    ood = scan_for_evaluation([ood_file], art, stride=spec.scan_stride, batch_size=args.batch_size)
+    if calibrated is not None:
+        ood[CALIBRATED] = [rejudge(ood["intervals"][0], CALIBRATED, calibrated)]
+    seconds = time.perf_counter() - t0
+    ours, fa = {}, {}
+    for m, (ood_scan,) in ood.items():
+        comp = [ood_scan, *id_scans[m]] if spec.pool_id_in_snippet_metrics else [ood_scan]
+        ours[m] = evaluate_scans(comp).to_dict(episodes=False)
+        clean = evaluate_scans([ood_scan, *id_scans[m]])  # every unperturbed episode, for the false-alarm rates
+        fa[m] = {
+            "episodes": clean.num_unperturbed_episodes,
+            "episode_rate": _nan_none(clean.episode_false_alarm_rate),
+            "snippet_rate": _nan_none(clean.snippet_false_alarm_rate),
+        }
+    val_errors = None
+    if art.inference is not None and "val_errors" in art.inference:
+        val_errors = art.inference["val_errors"].double().numpy()
+    first = next(iter(ood))
+    diag = _error_diagnostics(ood[first][0], id_scans[first], val_errors)
+    return {"ours": ours, "false_alarms": fa, "diagnostics": diag, "scan_seconds": seconds}
+
+
+# --------------------------------------------------------------------------- PEDM
+def fit_pedm(gdir: str, spec: EnvSpec, snippet_len: int, context_len: int, args: argparse.Namespace) -> tuple[Any, Any, dict]:
+    """Fit the PEDM baseline on the group's training log (not cached: it has no file format)."""
+    import torch
+    from pedm import PEDM, PEDMConfig
+
+    from oodd_logs.reader import read_log
+
+    torch.set_num_threads(args.threads)
+    train, val = read_log(os.path.join(gdir, "train.mcap")), read_log(os.path.join(gdir, "val.mcap"))
+    train_eps = train.episodes[: spec.pedm_train_episodes] if spec.pedm_train_episodes else train.episodes
+    overrides = dict(spec.pedm)
+    if args.pedm_epochs is not None:
+        overrides["epochs"] = args.pedm_epochs
+    cfg = PEDMConfig(snippet_len=snippet_len, context_len=context_len, **overrides)
+    t0 = time.perf_counter()
+    model = PEDM(cfg).fit(train_eps, val.episodes, observation_space=train.header.observation_space,
+                          action_space=train.header.action_space)
+    seconds = time.perf_counter() - t0
+    log(f"PEDM fitted on {len(train_eps)} episodes in {seconds:.1f} s ({model.epochs_run_} epochs)")
+    info = {"config": asdict(cfg), "fit_seconds": round(seconds, 1), "epochs_run": model.epochs_run_,
+            "train_episodes": len(train_eps)}
+    return model, val.episodes, info
+
+
+def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, spec: EnvSpec, info: dict) -> dict[str, Any]:
+    from pedm import evaluate_pedm
+
+    from oodd_logs.reader import read_log
+
+    ood_eps = read_log(ood_file).episodes
+    id_eps = read_log(id_file).episodes
+    comp = ood_eps + id_eps if spec.pool_id_in_snippet_metrics else ood_eps
+    cfg = model.config
+    rules: dict[str, Any] = {}
+    native = None
+    for agg, thr in PEDM_RULES:
+        model.config = replace(cfg, snippet_aggregate=agg, threshold=thr)
+        model.fit_threshold(val_eps)
+        report, nat = evaluate_pedm(model, comp)
+        clean, _ = evaluate_pedm(model, ood_eps + id_eps)
+        native = _nan_none(nat)
+        rules[f"{agg}/{thr}"] = {
+            "threshold": float(model.threshold_),
+            "metrics": report.to_dict(episodes=False),
+            "false_alarms": {
+                "episodes": clean.num_unperturbed_episodes,
+                "episode_rate": _nan_none(clean.episode_false_alarm_rate),
+                "snippet_rate": _nan_none(clean.snippet_false_alarm_rate),
+            },
+        }
+    model.config = cfg
+    return {**info, "native_step_auroc": native, "rules": rules}
+
+
+# --------------------------------------------------------------------------- driver
+def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Namespace) -> None:
+    """One model: record, train, fit, then every requested perturbation cell (ours + PEDM)."""
+    from oodd_logs.evaluate import rejudge, scan_for_evaluation
+
+    spec = ENVS[env]
+    gdir = group_dir(args.work, env, level)
+    results = load_results(args.results, env)
+    key = lambda p: f"{level_label(env, level)} {p}"  # noqa: E731
+    todo = [p for p in perts if args.redo or args.redo_pedm or key(p) not in results["cells"] or
+            (not args.no_pedm and not results["cells"][key(p)].get("pedm"))]
+    if not todo and not args.retrain:
+        log(f"{env} {level_label(env, level)}: all {len(perts)} cell(s) done (use --redo to re-evaluate)")
+        return
+    log(f"== {env} {level_label(env, level)}: cells {', '.join(todo)} (work dir {gdir})")
+    files = {
+        "train": (SEED_TRAIN, spec.n_train, None),
+        "val": (SEED_VAL, spec.n_val, None),
+        "test-id": (SEED_TEST_ID, spec.n_test_id, None),
+    }
+    for name, (seed, n, _p) in files.items():
+        record(os.path.join(gdir, f"{name}.mcap"), spec, level, seed=seed, episodes=n)
+    t0 = time.perf_counter()
+    fitted, model_info = train_and_fit(gdir, spec, args)
+    model_info["seconds_train_and_fit_this_run"] = round(time.perf_counter() - t0, 1)
+    id_file = os.path.join(gdir, "test-id.mcap")
+    from oodd_logs.artifact import Artifact
+
+    art = Artifact.load(fitted)
+    id_scans = scan_for_evaluation([id_file], art, stride=spec.scan_stride, batch_size=args.batch_size)
+    cal_dets, cal_info = calibrated_detectors(art)
+    model_info["calibration"] = cal_info
+    log(f"validation calibration: per-detector rate {cal_info['rate']} (combined held-out target {cal_info['target']})")
+    id_scans[CALIBRATED] = [rejudge(id_scans["intervals"][0], CALIBRATED, cal_dets)]
+    pedm_model = pedm_val = pedm_info = None
+    for pert in todo:
+        ood_file = record(os.path.join(gdir, f"test-{pert}.mcap"), spec, level, seed=SEED_TEST_OOD,
+                          episodes=spec.n_test_ood, perturb=pert)
+        t0 = time.perf_counter()
+        cell = dict(results["cells"].get(key(pert), {}))
+        ours = evaluate_ours(fitted, ood_file, id_scans, spec, args, cal_dets)
+        cell.update({
+            "env": env,
+            "level_name": spec.level_name,
+            "level": level,
+            "perturbation": pert,
+            "test": {
+                "ood_file": ood_file, "id_file": id_file, "n_test_ood": spec.n_test_ood, "n_test_id": spec.n_test_id,
+                "onset": list(spec.onset), "stride": spec.scan_stride,
+                "id_episodes_in_snippet_metrics": spec.pool_id_in_snippet_metrics,
+            },
+            "commands": {
+                "train": record_command(spec, level, "train.mcap", seed=SEED_TRAIN, episodes=spec.n_train),
+                "val": record_command(spec, level, "val.mcap", seed=SEED_VAL, episodes=spec.n_val),
+                "test_id": record_command(spec, level, "test-id.mcap", seed=SEED_TEST_ID, episodes=spec.n_test_id),
+                "test_ood": record_command(spec, level, f"test-{pert}.mcap", seed=SEED_TEST_OOD,
+                                           episodes=spec.n_test_ood, perturb=pert),
+            },
+            "thesis": {k: asdict(v) for k, v in thesis_value(env, level, pert).items()},
+            "model": model_info,
+            **ours,
+        })
+        log(f"{env} {level_label(env, level)} {pert}: ours "
+            + ", ".join(f"{m} F1 {r['ood']['f1'] if r['ood']['f1'] is not None else float('nan'):.3f}"
+                        for m, r in ours["ours"].items())
+            + f" ({time.perf_counter() - t0:.1f} s)")
+        if not args.no_pedm and (args.redo_pedm or not cell.get("pedm")):
+            if pedm_model is None:
+                pedm_model, pedm_val, pedm_info = fit_pedm(gdir, spec, art.snippet_len, art.context_len, args)
+            cell["pedm"] = evaluate_pedm_cell(pedm_model, pedm_val, ood_file, id_file, spec, pedm_info)
+        if cell.get("pedm"):
+            r = cell["pedm"]["rules"]
+            log("  PEDM " + ", ".join(f"{k} F1 {v['metrics']['ood']['f1']}" for k, v in r.items())
+                + f", native step AUROC {cell['pedm']['native_step_auroc']}")
+        cell["updated"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        results["cells"][key(pert)] = cell
+        results["machine"] = f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, torch threads {args.threads}"
+        results.setdefault("commands", [])
+        cmd = "python benchmarks/experiments.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        if cmd not in results["commands"]:
+            results["commands"].append(cmd)
+        save_results(args.results, env, results)
+        write_reports(args.results, [env])
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", choices=sorted(ENVS), help="run cells of one experiment")
+    p.add_argument("--noise", type=float, nargs="+", help="noise level(s) σ (classic control)")
+    p.add_argument("--stochasticity", type=float, nargs="+", help="slip p (grid world)")
+    p.add_argument("--perturb", nargs="+", help="perturbation(s), e.g. force=0.5 (default: the required ones)")
+    p.add_argument("--grid", choices=["minimal", "full"], help="run a named grid of cells")
+    p.add_argument("--only", nargs="+", choices=sorted(ENVS), help="with --grid: only these experiments")
+    p.add_argument("--work", default=DEFAULT_WORK, help="cache of logs and models (default %(default)s)")
+    p.add_argument("--results", default=DEFAULT_RESULTS, help="where tables and figures go (default docs/results)")
+    p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
+    p.add_argument("--pedm-epochs", type=int, help="PEDM epochs (default: experiments_spec)")
+    p.add_argument("--no-pedm", action="store_true", help="skip the PEDM baseline")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
+    p.add_argument("--batch-size", type=int, default=512, help="snippets per forward pass when scanning")
+    p.add_argument("--redo", action="store_true", help="re-evaluate our method on cells already in the results")
+    p.add_argument("--redo-pedm", action="store_true", help="also refit and re-evaluate PEDM on them")
+    p.add_argument("--retrain", action="store_true", help="retrain and refit the models of the cells run")
+    p.add_argument("--tables-only", action="store_true", help="only rebuild tables and figures from the results")
+    args = p.parse_args(argv)
+    if not args.tables_only and not args.grid and not args.env:
+        p.error("give --grid, --env or --tables-only")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from oodd_logs.errors import OoddError
+
+    args = parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    os.makedirs(args.work, exist_ok=True)
+    os.makedirs(args.results, exist_ok=True)
+    if args.tables_only:
+        write_reports(args.results, sorted(ENVS))
+        return 0
+    if args.grid:
+        cells = cells_of_grid(args.grid, set(args.only) if args.only else None)
+    else:
+        spec = ENVS[args.env]
+        levels = (args.stochasticity if spec.level_name == "stochasticity" else args.noise) or list(spec.minimal)
+        perts = args.perturb or list(spec.minimal_perturbations)
+        cells = [(args.env, float(lv), pt) for lv in levels for pt in perts]
+    groups: dict[tuple[str, float], list[str]] = {}
+    for env, lv, pt in cells:
+        groups.setdefault((env, lv), []).append(pt)
+    try:
+        for (env, lv), perts in groups.items():
+            run_group(env, lv, perts, args)
+    except OoddError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    log("done")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,107 @@
+"""Validation-only analysis of the detectors: how many ID snippets M detectors at rate r flag.
+
+A snippet is OOD if ANY of the M detectors says so (SPEC 5), so the combined false-alarm rate of
+M detectors that each flag a share r of ID errors lies between r (all masks flag the same
+snippets) and ``1 - (1 - r)^M`` (independent masks): for the classic-control default r = 0.05 and
+M = 10, between 5% and 40%. This script measures where the fitted models sit, on validation data
+only (never the test sets): it refits each mask's interval detector on the first half of the
+validation snippets at several rates and counts what they flag on the held-out second half.
+
+    python benchmarks/experiments_analysis.py --work /tmp/oodd-exp --out docs/results/false_alarms.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+__all__ = ["rate_sweep", "main"]
+
+RATES = (0.002, 0.005, 0.01, 0.02, 0.05)
+
+
+def rate_sweep(val_errors: np.ndarray, rates: Sequence[float], *, min_dist: float, min_dist_mode: str,
+               method: str = "intervals") -> list[dict[str, Any]]:
+    """Held-out false-alarm rates of interval detectors fitted at each rate.
+
+    Args:
+        val_errors: ``(S, M)`` validation errors of the M inference masks (``artifact.inference``),
+            snippets in episode order; the first half fits, the second half is held out.
+        rates: per-detector ``detection_err_rate`` values to try.
+        min_dist, min_dist_mode: as in the fit.
+
+    Returns:
+        one dict per rate: ``rate``, ``per_detector`` (mean held-out share flagged by one detector),
+        ``combined`` (held-out share flagged by any), ``independent`` (``1 - prod(1 - p_m)`` of the
+        per-detector shares: what the combined rate would be if the masks were independent).
+    """
+    from oodd_logs.detectors import IntervalDetector
+
+    e = np.asarray(val_errors, dtype=np.float64)
+    half = len(e) // 2
+    fit, held = e[:half], e[half:]
+    out = []
+    for r in rates:
+        v = np.stack([IntervalDetector(rate=r, min_dist=min_dist, min_dist_mode=min_dist_mode).fit(fit[:, m])
+                      .predict(held[:, m]) for m in range(e.shape[1])], axis=1)  # (S/2, M)
+        p = v.mean(axis=0)
+        out.append({"rate": r, "per_detector": float(p.mean()), "combined": float(v.any(axis=1).mean()),
+                    "independent": float(1 - np.prod(1 - p))})
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from oodd_logs.artifact import Artifact
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work", default="/tmp/oodd-exp")
+    ap.add_argument("--out", default=None, help="markdown file to write (default: stdout)")
+    ap.add_argument("--rates", type=float, nargs="+", default=list(RATES))
+    args = ap.parse_args(argv)
+    lines = [
+        "# Held-out validation false alarms of M interval detectors at rate r",
+        "",
+        "Validation data only. Each fitted model's M validation-error columns are split in half (episode",
+        "order); each mask's interval detector is refitted on the first half at rate r and applied to the",
+        "second. per-det = mean share one detector flags; any = share flagged by at least one (what a scan",
+        "reports as OOD); indep. = `1 - prod(1 - p_m)`, the share if the masks were independent.",
+        "",
+        "Command: `python benchmarks/experiments_analysis.py --work /tmp/oodd-exp --out docs/results/false_alarms.md`",
+        "",
+        "| model | M | S val | " + " | ".join(f"r={r:g}: per-det / any / indep." for r in args.rates) + " |",
+        "|---|---|---|" + "---|" * len(args.rates),
+    ]
+    for path in sorted(glob.glob(os.path.join(args.work, "*", "*", "model.fitted.pt"))):
+        art = Artifact.load(path)
+        inf = art.inference or {}
+        if "val_errors" not in inf:
+            continue
+        fc = inf.get("fit_config", {})
+        errs = inf["val_errors"].double().numpy()
+        rows = rate_sweep(errs, args.rates, min_dist=fc.get("min_error_dist", 0.05),
+                          min_dist_mode=fc.get("min_error_dist_mode", "relative"))
+        name = os.path.relpath(os.path.dirname(path), args.work)
+        lines.append(f"| {name} | {errs.shape[1]} | {errs.shape[0]} | "
+                     + " | ".join(f"{r['per_detector']:.3f} / {r['combined']:.3f} / {r['independent']:.3f}" for r in rows)
+                     + " |")
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, args.out)
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,167 @@
+"""Training and inference speed of the dynamics model on this machine.
+
+For each preset (or size given on the command line) it measures
+
+* training snippets/s: forward + backward + AdamW step on random tokens with training masks;
+* inference snippets/s: ``masked_errors`` with M inference masks batched in one pass
+  (what ``fit`` and ``scan`` run), under ``torch.inference_mode``;
+* achieved GFLOP/s of both (matmul FLOPs of the gMLP, backward counted as 2x forward), beside a
+  large ``torch.mm`` measured in the same run (fp32 and bf16), i.e. what the CPU can reach.
+
+Each variant (fp32 / bf16 autocast, threads, batch size, torch.compile) is timed for a few
+seconds after a warm-up. Run::
+
+    python benchmarks/model_speed.py --threads 2 --seconds 4 > benchmarks/results/model_speed.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import platform
+import time
+
+import numpy as np
+import torch
+
+from oodd_logs.dynamics import MaskedDynamics, autocast_context, training_masks
+from oodd_logs.presets import get_preset
+from oodd_logs.reader import Episode
+from oodd_logs.snippets import FeatureEncoder
+from oodd_logs.spaces import SpaceSpec
+
+#: token layouts of the thesis scenarios: CartPole / MountainCar Box states, GridWorld 10x10 cells + 4 actions
+_SPACES = {
+    "classic": (SpaceSpec.box([-5] * 4, [5] * 4), None, False),
+    "grid": (SpaceSpec.discrete(100), SpaceSpec.discrete(4), True),
+}
+
+
+def _encoder(kind: str) -> FeatureEncoder:
+    obs, act, use = _SPACES[kind]
+    n = 50
+    o = np.zeros((n + 1, 4), np.float32) if kind == "classic" else np.arange(n + 1) % 100
+    a = None if act is None else np.arange(n) % 4
+    ep = Episode(0, np.asarray(o), a, np.zeros(n), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.arange(n + 1))
+    return FeatureEncoder(obs, act, use_actions=use).fit([ep])
+
+
+def _tokens(enc: FeatureEncoder, num: int, length: int, rng: np.random.Generator) -> torch.Tensor:
+    lay = enc.layout
+    x = np.zeros((num, length, lay.token_width), np.float32)
+    if lay.continuous:
+        x[..., : lay.state_width] = rng.normal(size=(num, length, lay.state_width))
+    for col, size in lay.groups:
+        x[np.arange(num)[:, None], np.arange(length)[None, :], col + rng.integers(0, size, (num, length))] = 1
+    return torch.from_numpy(x)
+
+
+def _timeit(fn, seconds: float, warmup: int = 3) -> float:
+    """Calls per second of ``fn`` over about ``seconds`` (after ``warmup`` calls)."""
+    for _ in range(warmup):
+        fn()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        fn()
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def matmul_gflops(dtype: torch.dtype, seconds: float, size: int = 2048) -> float:
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(size, size, generator=g).to(dtype)
+    b = torch.randn(size, size, generator=g).to(dtype)
+    rate = _timeit(lambda: torch.mm(a, b), seconds, warmup=2)
+    return rate * 2 * size**3 / 1e9
+
+
+def bench(
+    preset: str, *, batch: int, autocast: bool, compile_: bool, seconds: float, masks: int, infer_batch: int,
+    n_blocks: int | None = None, d_model: int | None = None, d_ffn: int | None = None,
+) -> dict:
+    cfg = get_preset(preset).train
+    kind = "grid" if cfg.use_actions else "classic"
+    enc = _encoder(kind)
+    arch = dict(n_blocks=n_blocks or cfg.n_blocks, d_model=d_model or cfg.d_model, d_ffn=d_ffn or cfg.d_ffn)
+    model = MaskedDynamics(
+        enc, context_len=cfg.context_len, recon_len=cfg.recon_len, generator=torch.Generator().manual_seed(0), **arch
+    )
+    rng = np.random.default_rng(0)
+    D = cfg.snippet_len
+    x = _tokens(enc, batch, D, rng)
+    m = torch.from_numpy(training_masks(batch, cfg.context_len, cfg.recon_len, cfg.mask_ratios, rng))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    net = model
+    if compile_:
+        model.net = torch.compile(model.net, dynamic=False)
+
+    def train_step() -> None:
+        with autocast_context("cpu", autocast):
+            loss = net.loss(x, m)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    model.train()
+    train_rate = _timeit(train_step, seconds) * batch
+    model.eval()
+    xi = _tokens(enc, infer_batch, D, rng)
+    mi = torch.from_numpy(training_masks(masks, cfg.context_len, cfg.recon_len, (0.7,), rng))
+
+    def infer() -> None:
+        with torch.inference_mode(), autocast_context("cpu", autocast):
+            model.masked_errors(xi, mi)  # default chunking, as snippet_errors runs it
+
+    infer_rate = _timeit(infer, seconds) * infer_batch
+    fwd = model.net._orig_mod.flops_per_sequence() if compile_ else model.net.flops_per_sequence()
+    return {
+        "preset": preset, **arch, "delta": D, "batch": batch, "autocast": autocast, "compile": compile_,
+        "train_sps": train_rate, "train_gflops": train_rate * 3 * fwd / 1e9,
+        "infer_sps": infer_rate, "infer_gflops": infer_rate * masks * fwd / 1e9,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--presets", default="thesis-classic,thesis-grid,cpu-classic,cpu-grid")
+    ap.add_argument("--threads", default="2", help="comma-separated thread counts")
+    ap.add_argument("--batches", default="128,256", help="comma-separated training batch sizes")
+    ap.add_argument("--autocast", default="0,1", help="0 = fp32, 1 = bf16 autocast; comma-separated")
+    ap.add_argument("--compile", action="store_true", help="also try torch.compile")
+    ap.add_argument("--masks", type=int, default=10, help="M, inference masks per snippet")
+    ap.add_argument("--infer-batch", type=int, default=256, help="snippets per masked_errors call (x M rows, chunked)")
+    ap.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
+    args = ap.parse_args()
+
+    print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
+          f"{torch.backends.mkldnn.is_available() and 'oneDNN'}; M = {args.masks} inference masks, "
+          f"inference batch {args.infer_batch} snippets\n")
+    print("| threads | preset | L | d_model | d_ffn | Δ | batch | dtype | compile | train snippets/s | train GFLOP/s "
+          "| infer snippets/s | infer GFLOP/s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    refs = {}
+    for threads in (int(t) for t in args.threads.split(",")):
+        torch.set_num_threads(threads)
+        refs[threads] = (matmul_gflops(torch.float32, args.seconds), matmul_gflops(torch.bfloat16, args.seconds))
+        compiles = (False, True) if args.compile else (False,)
+        for preset, batch, ac, comp in itertools.product(
+            args.presets.split(","), (int(b) for b in args.batches.split(",")),
+            (bool(int(a)) for a in args.autocast.split(",")), compiles,
+        ):
+            try:
+                r = bench(preset, batch=batch, autocast=ac, compile_=comp, seconds=args.seconds,
+                          masks=args.masks, infer_batch=args.infer_batch)
+            except Exception as exc:  # torch.compile may be unavailable; report, do not stop the table
+                print(f"| {threads} | {preset} | | | | | {batch} | {'bf16' if ac else 'fp32'} | {comp} | failed: "
+                      f"{type(exc).__name__} | | | |")
+                continue
+            print(f"| {threads} | {preset} | {r['n_blocks']} | {r['d_model']} | {r['d_ffn']} | {r['delta']} | {batch} "
+                  f"| {'bf16' if ac else 'fp32'} | {'yes' if comp else 'no'} | {r['train_sps']:,.0f} | {r['train_gflops']:.1f} "
+                  f"| {r['infer_sps']:,.0f} | {r['infer_gflops']:.1f} |", flush=True)
+    print()
+    for threads, (f32, bf16) in refs.items():
+        print(f"Reference, {threads} thread(s): torch.mm 2048x2048 fp32 {f32:.0f} GFLOP/s, bf16 {bf16:.0f} GFLOP/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,290 @@
+"""Scan speed and memory: one file, many files on a pool and on Dask, and a million-step log.
+
+Usage (artifacts from ``oodd-logs train`` + ``fit``; logs from ``oodd-logs record``)::
+
+    # (a) one file: steps/s and the share of reading, inference and writing (sidecar + .rrd),
+    #     per batch size and precision, interleaved repeats, medians; bf16's error against fp32
+    python benchmarks/scan_speed.py single --model cc.fitted.pt --log big.mcap --label cpu-classic
+    # (b) many files: 1 process (torch's threads), 1 process x 1 thread, a pool of 2 x 1 thread,
+    #     Dask LocalCluster 2 x 1 thread (cold: first use; warm: the model already loaded)
+    python benchmarks/scan_speed.py workers --model cc.fitted.pt --like big.mcap --files 6 --episodes 2 --steps 500
+    # (c) peak RSS of a scan in a fresh subprocess, for a 100k- and a 1M-step synthetic log
+    python benchmarks/scan_speed.py memory --model tiny.fitted.pt --like big.mcap --episodes 200,2000 --steps 500
+
+Every mode prints markdown table rows and the load average at its start and end: the machine is
+shared, so prefer the ratios inside one run to absolute numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def _load() -> str:
+    a, b, c = os.getloadavg()
+    return f"load {a:.2f} {b:.2f} {c:.2f}"
+
+
+def _header_of(log: str):
+    from oodd_logs.reader import EpisodeLog
+
+    return EpisodeLog(log).header
+
+
+def synth_log(path: str, like: str, episodes: int, steps: int, seed: int = 0) -> int:
+    """A log with ``like``'s header (spaces) whose Box states follow a stable linear system with
+    noise, ``episodes`` x ``steps`` steps, written with the real writer. Returns its steps."""
+    from oodd_logs.logformat import EpisodeWriter
+
+    header = _header_of(like)
+    obs_shape = header.observation_space.shape
+    dim = int(np.prod(obs_shape))
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
+    a = 0.97 * q  # a rotation, slowly damped: bounded, never constant
+    act_space = header.action_space
+    w = EpisodeWriter(path, header)
+    for _ in range(episodes):
+        w.begin_episode({"onset_step": ""})
+        x = rng.normal(scale=0.05, size=dim)
+        for _t in range(steps):
+            act = int(rng.integers(act_space.n)) if act_space is not None and act_space.kind == "discrete" else None
+            w.add_step(x.reshape(obs_shape).astype(np.float32), act, 1.0, False, False, False)
+            x = a @ x + rng.normal(scale=0.01, size=dim)
+        w.end_episode(x.reshape(obs_shape).astype(np.float32), False)
+    w.finish()
+    return episodes * steps
+
+
+# ------------------------------------------------------------------------------- (a) one file
+def _scan_once(model, log, batch_size, precision, out_dir, threads, keep=False):
+    import torch
+
+    from oodd_logs.annotations import SidecarWriter
+    from oodd_logs.scan import ScanConfig, scan_file
+    from oodd_logs.viewer import RerunSink, finish_recording, open_recording
+
+    torch.set_num_threads(threads)
+    side = os.path.join(out_dir, "bench.oodd.mcap")
+    target = f"save:{os.path.join(out_dir, 'bench.oodd.rrd')}"
+    rec = open_recording(target)
+    cfg = ScanConfig(batch_size=batch_size, precision=precision, device="cpu", keep_arrays=keep)
+    o = scan_file(log, model, cfg, sinks=[SidecarWriter(side), RerunSink(rec)], artifact_sha256="bench")
+    t0 = time.perf_counter()
+    finish_recording(rec, target)
+    o.timings.write += time.perf_counter() - t0  # flushing the .rrd is writing too
+    o.timings.total += time.perf_counter() - t0
+    return o
+
+
+def cmd_single(args) -> None:
+    from oodd_logs.artifact import Artifact
+
+    art = Artifact.load(args.model)
+    out = tempfile.mkdtemp(prefix="scan_speed_")
+    combos = [(b, p) for b in args.batch_sizes for p in args.precisions]
+    print(f"<!-- single: {args.label}, {args.log}, threads {args.threads}, start {_load()} -->")
+    runs: dict[tuple[int, str], list] = {c: [] for c in combos}
+    if args.warmup:
+        _scan_once(art, args.log, combos[0][0], combos[0][1], out, args.threads)  # caches, allocator
+    for _ in range(args.repeats):
+        for c in combos:  # interleaved: a change of load hits every setting alike
+            # arrays kept: the bf16 / fp32 comparison below reuses the last repeat's errors
+            runs[c].append(_scan_once(art, args.log, c[0], c[1], out, args.threads, keep=True))
+    print("| preset | log steps | batch | precision | steps/s (median) | read | inference | writing | 180k steps in |")
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|")
+    for (b, p), os_ in runs.items():
+        steps = os_[0].steps
+        tot = statistics.median(o.timings.total for o in os_)
+        share = {k: statistics.median(getattr(o.timings, k) / o.timings.total for o in os_) for k in ("read", "inference", "write")}
+        print(
+            f"| {args.label} | {steps} | {b} | {p} | {steps / tot:.0f} | {share['read']:.1%} | {share['inference']:.1%} "
+            f"| {share['write']:.1%} | {180_000 / (steps / tot):.0f} s |"
+        )
+    if "bf16" in args.precisions and "fp32" in args.precisions:
+        a, b = runs[(args.batch_sizes[0], "fp32")][-1], runs[(args.batch_sizes[0], "bf16")][-1]
+        ea = np.concatenate([e.errors for e in a.scan.episodes])
+        eb = np.concatenate([e.errors for e in b.scan.episodes])
+        fa = np.concatenate([e.flagged for e in a.scan.episodes])
+        fb = np.concatenate([e.flagged for e in b.scan.episodes])
+        rel = np.abs(eb - ea) / np.maximum(np.abs(ea), 1e-12)
+        print(
+            f"\nbf16 vs fp32 on {len(fa)} snippets x {ea.shape[1]} detectors: relative error of the errors "
+            f"median {np.median(rel):.2e}, p99 {np.quantile(rel, 0.99):.2e}, max {rel.max():.2e}; "
+            f"combined verdict differs on {np.mean(fa != fb):.2%} of snippets ({int((fa != fb).sum())}); "
+            f"flagged {fa.mean():.2%} (fp32) vs {fb.mean():.2%} (bf16)"
+        )
+    print(f"<!-- end {_load()} -->")
+    shutil.rmtree(out, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------- (b) many files
+def cmd_workers(args) -> None:
+    from oodd_logs.scan import ScanConfig
+    from oodd_logs.scanjob import ScanJob, run_scan
+
+    root = tempfile.mkdtemp(prefix="scan_workers_")
+    logs, out = os.path.join(root, "logs"), os.path.join(root, "out")
+    os.makedirs(logs)
+    os.makedirs(out)
+    steps = sum(
+        synth_log(os.path.join(logs, f"run{i:03d}.mcap"), args.like, args.episodes, args.steps, seed=i)
+        for i in range(args.files)
+    )
+    print(f"<!-- workers: {args.files} files, {steps} steps, model {args.model}, start {_load()} -->")
+
+    def job(**kw):
+        return ScanJob(model=args.model, config=ScanConfig(device="cpu"), out_dir=out, rerun="save", force=True, **kw)
+
+    settings = {
+        "1 process, torch default threads": job(),
+        "1 process, 1 thread": job(threads=1),
+        f"pool, {args.pool} workers x 1 thread": job(workers=args.pool),
+    }
+    dask_name = f"Dask LocalCluster, {args.pool} workers x 1 thread, cold (first use)"
+    if args.dask:
+        settings[dask_name] = None
+    walls: dict[str, list[float]] = {k: [] for k in settings}
+    warm: list[float] = []
+    starts: list[float] = []
+    for _ in range(args.repeats):
+        for name, j in settings.items():  # interleaved repeats
+            if j is not None:
+                rep = run_scan([logs], j)
+                assert not rep.failed, [r.error for r in rep.failed]
+                walls[name].append(rep.wall_s)
+                continue
+            from distributed import LocalCluster
+
+            # an "existing" cluster: its start-up is reported, not counted; cold = the workers'
+            # first files (torch import, model load), warm = the same scan again
+            t0 = time.perf_counter()
+            with LocalCluster(
+                n_workers=args.pool, threads_per_worker=1, processes=True, dashboard_address=None,
+                worker_dashboard_address=None,
+            ) as cluster:
+                starts.append(time.perf_counter() - t0)
+                dj = job(scheduler=cluster.scheduler_address)
+                rep = run_scan([logs], dj)
+                assert not rep.failed, [r.error for r in rep.failed]
+                walls[name].append(rep.wall_s)
+                warm.append(run_scan([logs], dj).wall_s)
+    if starts:
+        print(f"<!-- Dask LocalCluster({args.pool} workers) start-up {statistics.median(starts):.1f} s (median, not counted) -->")
+    base = statistics.median(walls[f"pool, {args.pool} workers x 1 thread"])
+    print("| how | files | steps | wall s (median) | files/s | steps/s | vs pool |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, w in walls.items():
+        m = statistics.median(w)
+        print(f"| {name} | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x |")
+    if warm:
+        m = statistics.median(warm)
+        print(f"| Dask, warm (model already loaded in the workers) | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x |")
+    print(f"<!-- end {_load()} -->")
+    shutil.rmtree(root, ignore_errors=True)
+
+
+# -------------------------------------------------------------------------------- (c) memory
+_CHILD = r"""
+import json, os, resource, sys, time
+import torch
+torch.set_num_threads(int(sys.argv[5]))
+from oodd_logs.artifact import Artifact
+from oodd_logs.annotations import SidecarWriter
+from oodd_logs.scan import ScanConfig, scan_file
+from oodd_logs.viewer import RerunSink, finish_recording, open_recording
+model, log, out, rrd = sys.argv[1:5]
+art = Artifact.load(model)
+def rss_kb():
+    with open("/proc/self/status") as f:
+        return next(int(l.split()[1]) for l in f if l.startswith("VmRSS:"))
+base = rss_kb()
+sinks = [SidecarWriter(out)]
+rec = None
+if rrd != "none":
+    rec = open_recording("save:" + rrd)
+    sinks.append(RerunSink(rec))
+t = time.perf_counter()
+o = scan_file(log, art, ScanConfig(stride=1, device="cpu"), sinks=sinks, artifact_sha256="bench")
+if rec is not None:
+    finish_recording(rec, "save:" + rrd)
+print(json.dumps({"steps": o.steps, "snippets": o.snippets, "seconds": time.perf_counter() - t,
+                  "rss_before_kb": base, "peak_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+"""
+
+
+def cmd_memory(args) -> None:
+    root = tempfile.mkdtemp(prefix="scan_memory_")
+    print(f"<!-- memory: model {args.model}, start {_load()} -->")
+    print("| log | steps | file MB | outputs | scan s | RSS before scan MB | peak RSS MB | growth MB |")
+    print("|---|---:|---:|---|---:|---:|---:|---:|")
+    for n_ep in args.episodes:
+        log = os.path.join(root, f"log{n_ep}.mcap")
+        steps = synth_log(log, args.like, n_ep, args.steps, seed=n_ep)
+        for with_rrd in args.rrd:
+            side = os.path.join(root, f"log{n_ep}.oodd.mcap")
+            rrd = os.path.join(root, f"log{n_ep}.oodd.rrd") if with_rrd else "none"
+            p = subprocess.run(
+                [sys.executable, "-c", _CHILD, args.model, log, side, rrd, str(args.threads)],
+                check=True, capture_output=True, text=True,
+            )
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            outs = "sidecar + .rrd" if with_rrd else "sidecar"
+            print(
+                f"| {n_ep} x {args.steps} | {steps} | {os.path.getsize(log) / 2**20:.0f} | {outs} | {r['seconds']:.0f} "
+                f"| {r['rss_before_kb'] / 1024:.0f} | {r['peak_kb'] / 1024:.0f} | {(r['peak_kb'] - r['rss_before_kb']) / 1024:.0f} |"
+            )
+            for f in (side, rrd):
+                if os.path.exists(f):
+                    os.remove(f)
+        os.remove(log)
+    print(f"<!-- end {_load()} -->")
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    ints = lambda s: [int(x) for x in s.split(",")]  # noqa: E731
+    s = sub.add_parser("single")
+    s.add_argument("--model", required=True)
+    s.add_argument("--log", required=True)
+    s.add_argument("--label", default="")
+    s.add_argument("--batch-sizes", type=ints, default=[512])
+    s.add_argument("--precisions", type=lambda t: t.split(","), default=["fp32", "bf16"])
+    s.add_argument("--threads", type=int, default=2)
+    s.add_argument("--repeats", type=int, default=3)
+    s.add_argument("--warmup", action="store_true", help="one untimed scan first")
+    w = sub.add_parser("workers")
+    w.add_argument("--model", required=True)
+    w.add_argument("--like", required=True, help="a log whose header (spaces) the synthetic files copy")
+    w.add_argument("--files", type=int, default=6)
+    w.add_argument("--episodes", type=int, default=2)
+    w.add_argument("--steps", type=int, default=500)
+    w.add_argument("--pool", type=int, default=os.cpu_count() or 2)
+    w.add_argument("--repeats", type=int, default=2)
+    w.add_argument("--no-dask", dest="dask", action="store_false")
+    m = sub.add_parser("memory")
+    m.add_argument("--model", required=True)
+    m.add_argument("--like", required=True)
+    m.add_argument("--episodes", type=ints, default=[200, 2000])
+    m.add_argument("--steps", type=int, default=500)
+    m.add_argument("--threads", type=int, default=2)
+    m.add_argument("--rrd", type=lambda t: [x == "1" for x in t.split(",")], default=[False, True],
+                   help="0,1: without and with the .rrd output")
+    args = ap.parse_args()
+    {"single": cmd_single, "workers": cmd_workers, "memory": cmd_memory}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
