@@ -165,6 +165,9 @@ def budget_epochs(train_file: str, spec: EnvSpec, overrides: dict[str, Any]) -> 
     cfg = get_preset(spec.preset).train_config(**overrides)
     delta = cfg.context_len + cfg.recon_len
     n = sum(max(0, (e.num_observations - delta) // cfg.stride + 1) for e in read_log(train_file).episodes)
+    cap = getattr(cfg, "max_epoch_snippets", None)
+    if cap:  # the preset draws at most this many snippets per epoch
+        n = min(n, int(cap))
     epochs = max(3, min(cfg.epochs, int(spec.train_budget // max(n, 1))))
     log(f"{train_file}: {n} training snippets per epoch -> {epochs} epochs (budget {spec.train_budget})")
     return epochs

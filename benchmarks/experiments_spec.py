@@ -121,9 +121,10 @@ ENVS: dict[str, EnvSpec] = {
         n_test_id=50,
         pool_id_in_snippet_metrics=True,
         preset="cpu-classic",
-        # ~40k snippet passes: 200 episodes at cpu-classic's stride 4 give ~4.5k snippets, so
-        # about 9 of its 10 epochs (the thesis trained 100 epochs at stride 1).
-        train_budget=40_000,
+        # ~100k snippet passes: 8 of cpu-classic's 20 epochs of 12k snippets (the thesis trained
+        # 100 epochs over all ~18k); the smaller d_model=32 model makes a pass about 3x cheaper
+        # than the grid world's d_model=64 one.
+        train_budget=100_000,
         # stride 2: halves the test scan (~10k snippets x 10 masks per cell at stride 1 took too
         # long on the shared machine); delay resolution 2 steps.
         scan_stride=2,
@@ -151,8 +152,8 @@ ENVS: dict[str, EnvSpec] = {
         # 200 episodes at stride 4 give 23k snippets per epoch; at stride 12 (~7.8k) each step is
         # still inside ~2.7 training windows per epoch.
         train_overrides={"stride": 12},
-        # ~40k snippet passes: 5 epochs of ~7.8k snippets (the thesis: 30 epochs at stride 1).
-        train_budget=40_000,
+        # ~100k snippet passes: 12 epochs of ~7.8k snippets (the thesis: 30 epochs at stride 1).
+        train_budget=100_000,
         # stride 4: a quarter of the test scan; the labels, F1 and AUROC are per snippet and need
         # no stride 1, the delay resolution becomes 4 steps.
         scan_stride=4,

@@ -10,6 +10,8 @@ Usage (artifacts from ``oodd-logs train`` + ``fit``; logs from ``oodd-logs recor
     python benchmarks/scan_speed.py workers --model cc.fitted.pt --like big.mcap --files 6 --episodes 2 --steps 500
     # (c) peak RSS of a scan in a fresh subprocess, for a 100k- and a 1M-step synthetic log
     python benchmarks/scan_speed.py memory --model tiny.fitted.pt --like big.mcap --episodes 200,2000 --steps 500
+    # (d) eager vs torch.compile, fp32 vs bf16, on the model call alone (an experiment, not in the scan)
+    python benchmarks/scan_speed.py compile --model cc.fitted.pt --threads 1
 
 Every mode prints markdown table rows and the load average at its start and end: the machine is
 shared, so prefer the ratios inside one run to absolute numbers.
@@ -77,6 +79,7 @@ def _scan_once(model, log, batch_size, precision, out_dir, threads, keep=False):
     torch.set_num_threads(threads)
     side = os.path.join(out_dir, "bench.oodd.mcap")
     target = f"save:{os.path.join(out_dir, 'bench.oodd.rrd')}"
+    cpu0 = time.process_time()
     rec = open_recording(target)
     cfg = ScanConfig(batch_size=batch_size, precision=precision, device="cpu", keep_arrays=keep)
     o = scan_file(log, model, cfg, sinks=[SidecarWriter(side), RerunSink(rec)], artifact_sha256="bench")
@@ -84,6 +87,9 @@ def _scan_once(model, log, batch_size, precision, out_dir, threads, keep=False):
     finish_recording(rec, target)
     o.timings.write += time.perf_counter() - t0  # flushing the .rrd is writing too
     o.timings.total += time.perf_counter() - t0
+    # CPU seconds of this process (all its threads): on a shared machine, steps per CPU-second
+    # says what the scan costs, wall time says how much of the CPU it was given
+    o.cpu_s = time.process_time() - cpu0
     return o
 
 
@@ -101,15 +107,19 @@ def cmd_single(args) -> None:
         for c in combos:  # interleaved: a change of load hits every setting alike
             # arrays kept: the bf16 / fp32 comparison below reuses the last repeat's errors
             runs[c].append(_scan_once(art, args.log, c[0], c[1], out, args.threads, keep=True))
-    print("| preset | log steps | batch | precision | steps/s (median) | read | inference | writing | 180k steps in |")
-    print("|---|---:|---:|---|---:|---:|---:|---:|---:|")
+    print(
+        "| preset | log steps | threads | batch | precision | steps/s wall (median) | steps per CPU-s | read | inference "
+        "| writing | 180k steps: wall at this rate |"
+    )
+    print("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
     for (b, p), os_ in runs.items():
         steps = os_[0].steps
         tot = statistics.median(o.timings.total for o in os_)
+        cpu = statistics.median(o.cpu_s for o in os_)
         share = {k: statistics.median(getattr(o.timings, k) / o.timings.total for o in os_) for k in ("read", "inference", "write")}
         print(
-            f"| {args.label} | {steps} | {b} | {p} | {steps / tot:.0f} | {share['read']:.1%} | {share['inference']:.1%} "
-            f"| {share['write']:.1%} | {180_000 / (steps / tot):.0f} s |"
+            f"| {args.label} | {steps} | {args.threads} | {b} | {p} | {steps / tot:.0f} | {steps / cpu:.0f} | {share['read']:.1%} "
+            f"| {share['inference']:.1%} | {share['write']:.1%} | {180_000 / (steps / tot):.0f} s |"
         )
     if "bf16" in args.precisions and "fp32" in args.precisions:
         a, b = runs[(args.batch_sizes[0], "fp32")][-1], runs[(args.batch_sizes[0], "bf16")][-1]
@@ -252,6 +262,58 @@ def cmd_memory(args) -> None:
     shutil.rmtree(root, ignore_errors=True)
 
 
+# ------------------------------------------------------------------- (d) what compile would buy
+def cmd_compile(args) -> None:
+    """Eager vs ``torch.compile`` (inductor), fp32 vs bf16, on the model's masked-error call with
+    fixed-size chunks (a compiled graph is specialised to its shapes). Not used by the scan yet."""
+    import torch
+
+    from oodd_logs.artifact import Artifact
+
+    torch.set_num_threads(args.threads)
+    art = Artifact.load(args.model)
+    m = art.model.eval()
+    masks = torch.from_numpy(np.array(art.inference["masks"], dtype=bool))
+    per = max(1, 1024 // len(masks))  # snippets per chunk, as masked_errors cuts them on CPU
+    x = torch.from_numpy(
+        np.random.default_rng(0).normal(size=(per * args.chunks, m.snippet_len, m.layout.token_width)).astype(np.float32)
+    )
+
+    def rate(bf16: bool) -> float:
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else torch.autocast("cpu", enabled=False)
+        with torch.inference_mode(), ctx:
+            m.masked_errors(x[:per], masks)
+            ts = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                m.masked_errors(x, masks)
+                ts.append(time.perf_counter() - t0)
+        return len(x) / statistics.median(ts)
+
+    print(f"<!-- compile: {args.model}, threads {args.threads}, start {_load()} -->")
+    print("| model call | snippets (steps)/s | vs eager fp32 | first call (compile) s |")
+    print("|---|---:|---:|---:|")
+    eager = {bf: rate(bf) for bf in (False, True)}
+    net = m.net
+    m.net = torch.compile(net, dynamic=False)
+    first = {}
+    comp = {}
+    for bf in (False, True):
+        t0 = time.perf_counter()
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf else torch.autocast("cpu", enabled=False)
+        with torch.inference_mode(), ctx:
+            m.masked_errors(x[:per], masks)
+        first[bf] = time.perf_counter() - t0
+        comp[bf] = rate(bf)
+    m.net = net
+    base = eager[False]
+    for bf in (False, True):
+        print(f"| eager {'bf16' if bf else 'fp32'} | {eager[bf]:.0f} | {eager[bf] / base:.2f}x | - |")
+    for bf in (False, True):
+        print(f"| compiled {'bf16' if bf else 'fp32'} | {comp[bf]:.0f} | {comp[bf] / base:.2f}x | {first[bf]:.0f} |")
+    print(f"<!-- end {_load()} -->")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -282,8 +344,13 @@ def main() -> None:
     m.add_argument("--threads", type=int, default=2)
     m.add_argument("--rrd", type=lambda t: [x == "1" for x in t.split(",")], default=[False, True],
                    help="0,1: without and with the .rrd output")
+    c = sub.add_parser("compile")
+    c.add_argument("--model", required=True)
+    c.add_argument("--threads", type=int, default=1)
+    c.add_argument("--chunks", type=int, default=5, help="full chunks per timed call")
+    c.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    {"single": cmd_single, "workers": cmd_workers, "memory": cmd_memory}[args.cmd](args)
+    {"single": cmd_single, "workers": cmd_workers, "memory": cmd_memory, "compile": cmd_compile}[args.cmd](args)
 
 
 if __name__ == "__main__":

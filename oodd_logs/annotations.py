@@ -26,7 +26,6 @@ import json
 import math
 import os
 import struct
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from oodd_logs.errors import ConfigError, LogFormatError
+from oodd_logs.fileio import temp_beside
 from oodd_logs.logformat import EPISODE_TOPIC
 from oodd_logs.results import EpisodeScan, FileScan, Span
 
@@ -361,7 +361,7 @@ class SidecarWriter:
         folder = os.path.dirname(os.path.abspath(out))
         if not os.path.isdir(folder):
             raise ConfigError(f"{out}: folder {folder} does not exist")
-        fd, self._tmp = tempfile.mkstemp(prefix="." + os.path.basename(out) + ".", suffix=".tmp", dir=folder)
+        fd, self._tmp = temp_beside(out, hidden=True)
         self._stream = os.fdopen(fd, "wb")
         w = self._writer = Writer(self._stream, chunk_size=self.chunk_size)
         w.start(profile="", library=f"oodd-logs {__version__}")

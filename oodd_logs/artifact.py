@@ -24,14 +24,13 @@ types: a crafted pickle cannot run code, it fails to load with :class:`ArtifactE
 
 from __future__ import annotations
 
-import hashlib
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from oodd_logs.errors import ArtifactError, ConfigError
+from oodd_logs.fileio import sha256_file, temp_beside
 from oodd_logs.logformat import LogHeader
 from oodd_logs.snippets import FeatureEncoder
 from oodd_logs.spaces import SpaceSpec
@@ -157,7 +156,7 @@ class Artifact:
         folder = os.path.dirname(os.path.abspath(path))
         if not os.path.isdir(folder):
             raise ArtifactError(f"{path}: folder {folder} does not exist")
-        fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+        fd, tmp = temp_beside(path)
         try:
             with os.fdopen(fd, "wb") as f:
                 torch.save(doc, f)
@@ -240,11 +239,7 @@ class Artifact:
         """Hex SHA-256 of the artifact file (saved or loaded)."""
         if self.path is None:
             raise ArtifactError("artifact has not been saved; no file to hash")
-        h = hashlib.sha256()
-        with open(self.path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        return h.hexdigest()
+        return sha256_file(self.path)
 
     # ----------------------------------------------------------------- compatibility
     def check_compatible(self, header: LogHeader, source: str = "log") -> list[str]:

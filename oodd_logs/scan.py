@@ -8,7 +8,6 @@ unless the caller asked to keep the arrays. Memory is bounded by one episode plu
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -18,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from oodd_logs.errors import ConfigError
+from oodd_logs.fileio import sha256_file
 from oodd_logs.reader import Episode
 from oodd_logs.results import EpisodeScan, FileScan, Span
 from oodd_logs.sources import open_log, resolve_spec
@@ -177,11 +177,8 @@ class ScanOutcome:
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    """Hex SHA-256 of a file (the input log's identity in the sidecar)."""
+    return sha256_file(path)
 
 
 def merge_spans(

@@ -12,9 +12,9 @@ import pytest
 import torch
 from click.testing import CliRunner
 from conftest import write_toy_log
-from oodd_logs.cli.main import main
 
 from oodd_logs.artifact import Artifact
+from oodd_logs.cli.main import main
 from oodd_logs.detectors import METHODS
 from oodd_logs.dynamics import snippet_errors
 from oodd_logs.errors import ConfigError

@@ -22,7 +22,7 @@ def test_round_trip_is_exact(toy_log):
     assert data.header.dt_ns == 20_000_000
     assert data.header.metadata["scenario"] == "toy"
     assert len(data.episodes) == 4
-    for ep, obs, act in zip(data.episodes, written["obs"], written["act"]):
+    for ep, obs, act in zip(data.episodes, written["obs"], written["act"], strict=True):
         np.testing.assert_array_equal(ep.observations, obs)
         assert ep.observations.dtype == np.float32
         np.testing.assert_array_equal(ep.actions, act)

@@ -188,3 +188,20 @@ def test_a_rerun_after_an_interruption_picks_up_where_it_stopped(tmp_path, model
     rep = run_scan([str(tmp_path)], _job(model))
     assert [r.status for r in rep.files] == [SKIPPED, SCANNED, SCANNED]
     assert rep.totals()["scanned"] == 2 and rep.totals()["skipped"] == 1
+
+
+def test_a_cut_or_foreign_sidecar_is_not_up_to_date(tmp_path, model):
+    log = tmp_path / "a.mcap"
+    write_toy_log(log, episodes=2, steps=30)
+    run_scan([str(log)], _job(model))
+    side = tmp_path / "a.oodd.mcap"
+    data = side.read_bytes()
+    side.write_bytes(data[: len(data) // 2])  # cut: no summary, no closing record
+    with pytest.raises(LogFormatError, match="a.oodd.mcap"):
+        read_sidecar_metadata(side)
+    assert run_scan([str(log)], _job(model)).files[0].status == SCANNED
+    assert read_sidecar_metadata(side)[0]["complete"] == "true"
+    write_toy_log(side, episodes=1, steps=5)  # an episode log where the sidecar should be
+    with pytest.raises(LogFormatError, match="not an oodd-logs sidecar"):
+        read_sidecar_metadata(side)
+    assert run_scan([str(log)], _job(model)).files[0].status == SCANNED

@@ -10,9 +10,9 @@ import torch
 from _dynamics_data import GRID_HEADER, OSC_HEADER, grid_episodes, oscillator_episodes
 from click.testing import CliRunner
 from conftest import write_toy_log
-from oodd_logs.cli.main import main
 
 from oodd_logs.artifact import Artifact
+from oodd_logs.cli.main import main
 from oodd_logs.dynamics import snippet_errors, training_masks
 from oodd_logs.errors import ConfigError
 from oodd_logs.logformat import EpisodeWriter, LogHeader
