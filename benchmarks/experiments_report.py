@@ -300,9 +300,13 @@ def plot_env(env: str, doc: dict, out: str) -> bool:
                 ax.set_xticks(mults)
                 ax.set_xticklabels([f"{x:g}" for x in mults])
                 ax.minorticks_off()
-        axes[0][-1].legend(fontsize=7, loc="lower right")
-        fig.suptitle(f"{_TITLES[env]} (CPU scale): ours = intervals detector (dashed: rate calibrated on validation); "
-                     "x = thesis's value where its text gives one", fontsize=10)
+        handles: dict[str, Any] = {}
+        for ax in axes.ravel():  # one legend for every line of every panel
+            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+                handles.setdefault(lab, h)
+        axes[0][-1].legend(handles.values(), handles.keys(), fontsize=7, loc="lower right")
+        fig.suptitle(f"{_TITLES[env]} (CPU scale)\nours = intervals detector (dashed: rate calibrated on validation); "
+                     "x = the thesis's value where its text gives one", fontsize=10)
     fig.tight_layout()
     tmp = out + ".tmp.png"
     fig.savefig(tmp, dpi=110)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import platform
 import time
 
@@ -112,7 +113,7 @@ def bench(
         with torch.inference_mode(), autocast_context("cpu", autocast):
             model.masked_errors(xi, mi)  # default chunking, as snippet_errors runs it
 
-    infer_rate = _timeit(infer, seconds) * infer_batch
+    infer_rate = _timeit(infer, seconds, warmup=1) * infer_batch
     fwd = model.net._orig_mod.flops_per_sequence() if compile_ else model.net.flops_per_sequence()
     return {
         "preset": preset, **arch, "delta": D, "batch": batch, "autocast": autocast, "compile": compile_,
@@ -131,36 +132,56 @@ def main() -> None:
     ap.add_argument("--masks", type=int, default=10, help="M, inference masks per snippet")
     ap.add_argument("--infer-batch", type=int, default=256, help="snippets per masked_errors call (x M rows, chunked)")
     ap.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repetitions of every variant (median shown)")
     args = ap.parse_args()
 
-    print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
-          f"{torch.backends.mkldnn.is_available() and 'oneDNN'}; M = {args.masks} inference masks, "
+    print(f"torch {torch.__version__}, {platform.machine()}, {os.cpu_count()} CPUs, load average at the start "
+          f"{os.getloadavg()[0]:.1f}; M = {args.masks} inference masks, "
           f"inference batch {args.infer_batch} snippets\n")
-    print("| threads | preset | L | d_model | d_ffn | Δ | batch | dtype | compile | train snippets/s | train GFLOP/s "
+    print("| threads | preset | L | d_model | d_ffn | Δ | batch | dtype | compile | train snippets/s (range) | train GFLOP/s "
           "| infer snippets/s | infer GFLOP/s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    refs = {}
-    for threads in (int(t) for t in args.threads.split(",")):
-        torch.set_num_threads(threads)
-        refs[threads] = (matmul_gflops(torch.float32, args.seconds), matmul_gflops(torch.bfloat16, args.seconds))
-        compiles = (False, True) if args.compile else (False,)
-        for preset, batch, ac, comp in itertools.product(
-            args.presets.split(","), (int(b) for b in args.batches.split(",")),
-            (bool(int(a)) for a in args.autocast.split(",")), compiles,
-        ):
+    refs: dict[int, tuple[list[float], list[float]]] = {}
+    rows: dict[tuple, list[dict]] = {}
+    compiles = (False, True) if args.compile else (False,)
+    variants = list(itertools.product(
+        (int(t) for t in args.threads.split(",")), args.presets.split(","), (int(b) for b in args.batches.split(",")),
+        (bool(int(a)) for a in args.autocast.split(",")), compiles,
+    ))
+    # Repeats are the outer loop, so every variant is sampled across the run: on a shared machine
+    # the load changes by the minute, and interleaving keeps the comparison fair. Medians reported.
+    for _ in range(args.repeats):
+        for key in variants:
+            threads, preset, batch, ac, comp = key
+            torch.set_num_threads(threads)
+            if threads not in refs or len(refs[threads][0]) < _ + 1:
+                f32, b16 = matmul_gflops(torch.float32, args.seconds), matmul_gflops(torch.bfloat16, args.seconds)
+                refs.setdefault(threads, ([], []))[0].append(f32)
+                refs[threads][1].append(b16)
             try:
                 r = bench(preset, batch=batch, autocast=ac, compile_=comp, seconds=args.seconds,
                           masks=args.masks, infer_batch=args.infer_batch)
             except Exception as exc:  # torch.compile may be unavailable; report, do not stop the table
-                print(f"| {threads} | {preset} | | | | | {batch} | {'bf16' if ac else 'fp32'} | {comp} | failed: "
-                      f"{type(exc).__name__} | | | |")
-                continue
-            print(f"| {threads} | {preset} | {r['n_blocks']} | {r['d_model']} | {r['d_ffn']} | {r['delta']} | {batch} "
-                  f"| {'bf16' if ac else 'fp32'} | {'yes' if comp else 'no'} | {r['train_sps']:,.0f} | {r['train_gflops']:.1f} "
-                  f"| {r['infer_sps']:,.0f} | {r['infer_gflops']:.1f} |", flush=True)
+                r = {"error": f"{type(exc).__name__}: {str(exc)[:60]}"}
+            rows.setdefault(key, []).append(r)
+    for key in variants:
+        threads, preset, batch, ac, comp = key
+        runs = [r for r in rows[key] if "error" not in r]
+        if not runs:
+            print(f"| {threads} | {preset} | | | | | {batch} | {'bf16' if ac else 'fp32'} | {comp} | failed: "
+                  f"{rows[key][0]['error']} | | | |")
+            continue
+        r = runs[0]
+        med = {k: float(np.median([x[k] for x in runs])) for k in ("train_sps", "train_gflops", "infer_sps", "infer_gflops")}
+        spread = f" ({min(x['train_sps'] for x in runs):,.0f}-{max(x['train_sps'] for x in runs):,.0f})" if len(runs) > 1 else ""
+        print(f"| {threads} | {preset} | {r['n_blocks']} | {r['d_model']} | {r['d_ffn']} | {r['delta']} | {batch} "
+              f"| {'bf16' if ac else 'fp32'} | {'yes' if comp else 'no'} | {med['train_sps']:,.0f}{spread} "
+              f"| {med['train_gflops']:.1f} | {med['infer_sps']:,.0f} | {med['infer_gflops']:.1f} |", flush=True)
     print()
     for threads, (f32, bf16) in refs.items():
-        print(f"Reference, {threads} thread(s): torch.mm 2048x2048 fp32 {f32:.0f} GFLOP/s, bf16 {bf16:.0f} GFLOP/s")
+        print(f"Reference, {threads} thread(s): torch.mm 2048x2048 fp32 {np.median(f32):.0f} GFLOP/s, "
+              f"bf16 {np.median(bf16):.0f} GFLOP/s (medians of {len(f32)})")
+    print(f"\nLoad average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} (1, 5, 15 min)")
 
 
 if __name__ == "__main__":

@@ -89,7 +89,7 @@ PRESETS: dict[str, Preset] = {
             TrainConfig(
                 context_len=5, recon_len=27, n_blocks=8, d_model=32, d_ffn=128, mask_ratios=(0.9,),
                 lr=4e-3, batch_size=128, epochs=20, stride=1, val_stride=4, max_epoch_snippets=12_000,
-                use_actions=False, num_threads=1,
+                use_actions=False,
             ),
             _CLASSIC_FIT,
         ),
@@ -98,7 +98,7 @@ PRESETS: dict[str, Preset] = {
             "grid world sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
             TrainConfig(
                 context_len=5, recon_len=8, n_blocks=12, d_model=64, d_ffn=256, mask_ratios=(0.8,),
-                lr=2e-3, batch_size=128, epochs=30, stride=1, use_actions=True,
+                lr=2e-3, batch_size=128, epochs=30, early_stop_patience=8, stride=1, use_actions=True,
             ),
             _GRID_FIT,
         ),

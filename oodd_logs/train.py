@@ -71,7 +71,9 @@ class TrainConfig:
     #: "auto" (cuda when available), "cpu" or "cuda".
     device: str = "auto"
     #: torch intra-op threads for this run (restored afterwards); None = leave torch's setting.
-    num_threads: int | None = 2
+    #: 1 by default: these small matmuls gain little from a second thread, and on a 2-core machine
+    #: with other work running, 2 threads ran 4-10x SLOWER than 1 (benchmarks/results/model_speed.md).
+    num_threads: int | None = 1
     #: bf16 autocast for the forward pass; faster on CPUs with AMX (see benchmarks/results/model_speed.md).
     autocast: bool = False
     #: clip the gradient norm (deep residual stacks occasionally spike early); None = no clipping.
