@@ -8,6 +8,7 @@ unless the caller asked to keep the arrays. Memory is bounded by one episode plu
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable, Iterable
@@ -302,9 +303,18 @@ def _device(name: str) -> str:
     return name
 
 
-def _feature_names(space: Any, prefix: str) -> list[str]:
+def _feature_names(space: Any, prefix: str, given: str | None = None) -> list[str]:
+    """Viewer names of a space's features: the log's own (a foreign log's field paths) if it
+    names them, else ``prefix/i``."""
     if space is None:
         return []
+    if given:
+        try:
+            names = json.loads(given)
+        except ValueError:
+            names = None
+        if isinstance(names, list) and len(names) == space.flat_size:
+            return [f"{prefix}/{n}" for n in map(str, names)]
     if space.kind == "discrete":
         return [prefix]
     return [f"{prefix}/{i}" for i in range(space.flat_size)]
@@ -347,8 +357,8 @@ def scan_file(
         intervals=[[(float(a), float(b)) for a, b in d.intervals_] for d in dets],
         thresholds=[float(d.threshold_) for d in dets],
         threshold_method=scanner.method,
-        observation_names=_feature_names(header.observation_space, "obs"),
-        action_names=_feature_names(header.action_space, "action"),
+        observation_names=_feature_names(header.observation_space, "obs", header.metadata.get("observation_names")),
+        action_names=_feature_names(header.action_space, "action", header.metadata.get("action_names")),
         artifact_sha256=artifact_sha256,
         input_sha256=file_sha256(log.path),
     )
