@@ -206,19 +206,27 @@ def cmd_workers(args) -> None:
 
 # -------------------------------------------------------------------------------- (c) memory
 _CHILD = r"""
-import json, os, resource, sys, time
+import json, os, resource, sys, threading, time
 import torch
 torch.set_num_threads(int(sys.argv[5]))
+peak = {"RssAnon": 0, "RssFile": 0}
+def status():
+    with open("/proc/self/status") as f:
+        return {l.split(":")[0]: int(l.split()[1]) for l in f if l.startswith(("RssAnon", "RssFile", "VmRSS"))}
+def sample():  # anonymous memory (the scan's own) apart from file-backed pages (the mmap'd log)
+    while True:
+        s = status()
+        for k in peak:
+            peak[k] = max(peak[k], s[k])
+        time.sleep(0.05)
+threading.Thread(target=sample, daemon=True).start()
 from oodd_logs.artifact import Artifact
 from oodd_logs.annotations import SidecarWriter
 from oodd_logs.scan import ScanConfig, scan_file
 from oodd_logs.viewer import RerunSink, finish_recording, open_recording
 model, log, out, rrd = sys.argv[1:5]
 art = Artifact.load(model)
-def rss_kb():
-    with open("/proc/self/status") as f:
-        return next(int(l.split()[1]) for l in f if l.startswith("VmRSS:"))
-base = rss_kb()
+base = status()
 sinks = [SidecarWriter(out)]
 rec = None
 if rrd != "none":
@@ -228,16 +236,21 @@ t = time.perf_counter()
 o = scan_file(log, art, ScanConfig(stride=1, device="cpu"), sinks=sinks, artifact_sha256="bench")
 if rec is not None:
     finish_recording(rec, "save:" + rrd)
+time.sleep(0.2)
 print(json.dumps({"steps": o.steps, "snippets": o.snippets, "seconds": time.perf_counter() - t,
-                  "rss_before_kb": base, "peak_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+                  "rss_before_kb": base["VmRSS"], "anon_before_kb": base["RssAnon"], "peak_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                  "peak_anon_kb": peak["RssAnon"], "peak_file_kb": peak["RssFile"]}))
 """
 
 
 def cmd_memory(args) -> None:
     root = tempfile.mkdtemp(prefix="scan_memory_")
     print(f"<!-- memory: model {args.model}, start {_load()} -->")
-    print("| log | steps | file MB | outputs | scan s | RSS before scan MB | peak RSS MB | growth MB |")
-    print("|---|---:|---:|---|---:|---:|---:|---:|")
+    print(
+        "| log | episodes x steps | file MB | outputs | scan s | RSS before scan MB | peak RSS MB | growth MB "
+        "| anonymous: before / peak / growth MB | file-backed peak MB |"
+    )
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")
     for n_ep in args.episodes:
         log = os.path.join(root, f"log{n_ep}.mcap")
         steps = synth_log(log, args.like, n_ep, args.steps, seed=n_ep)
@@ -250,9 +263,12 @@ def cmd_memory(args) -> None:
             )
             r = json.loads(p.stdout.strip().splitlines()[-1])
             outs = "sidecar + .rrd" if with_rrd else "sidecar"
+            mb = {k: v / 1024 for k, v in r.items() if k.endswith("_kb")}
             print(
-                f"| {n_ep} x {args.steps} | {steps} | {os.path.getsize(log) / 2**20:.0f} | {outs} | {r['seconds']:.0f} "
-                f"| {r['rss_before_kb'] / 1024:.0f} | {r['peak_kb'] / 1024:.0f} | {(r['peak_kb'] - r['rss_before_kb']) / 1024:.0f} |"
+                f"| {steps} steps | {n_ep} x {args.steps} | {os.path.getsize(log) / 2**20:.0f} | {outs} | {r['seconds']:.0f} "
+                f"| {mb['rss_before_kb']:.0f} | {mb['peak_kb']:.0f} | {mb['peak_kb'] - mb['rss_before_kb']:.0f} "
+                f"| {mb['anon_before_kb']:.0f} / {mb['peak_anon_kb']:.0f} / {mb['peak_anon_kb'] - mb['anon_before_kb']:.0f} "
+                f"| {mb['peak_file_kb']:.0f} |"
             )
             for f in (side, rrd):
                 if os.path.exists(f):

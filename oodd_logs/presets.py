@@ -70,7 +70,7 @@ PRESETS: dict[str, Preset] = {
             "thesis sizes for classic control (C=5, R=27, 24 blocks, ratio 0.9); slow on CPU",
             TrainConfig(
                 context_len=5, recon_len=27, n_blocks=24, d_model=64, d_ffn=256, mask_ratios=(0.9,),
-                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=False,
+                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=False, autocast=True,
             ),
             _CLASSIC_FIT,
         ),
@@ -79,7 +79,7 @@ PRESETS: dict[str, Preset] = {
             "thesis sizes for grid world (C=5, R=8, 48 blocks, ratio 0.8, actions as inputs); slow on CPU",
             TrainConfig(
                 context_len=5, recon_len=8, n_blocks=48, d_model=64, d_ffn=256, mask_ratios=(0.8,),
-                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=True,
+                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=True, autocast=True,
             ),
             _GRID_FIT,
         ),
@@ -97,8 +97,8 @@ PRESETS: dict[str, Preset] = {
             "cpu-grid",
             "grid world sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
             TrainConfig(
-                context_len=5, recon_len=8, n_blocks=12, d_model=64, d_ffn=256, mask_ratios=(0.8,),
-                lr=2e-3, batch_size=128, epochs=30, early_stop_patience=8, stride=1, use_actions=True,
+                context_len=5, recon_len=8, n_blocks=24, d_model=64, d_ffn=256, mask_ratios=(0.8,),
+                lr=1e-3, batch_size=128, epochs=30, early_stop_patience=8, stride=1, use_actions=True,
             ),
             _GRID_FIT,
         ),

@@ -36,10 +36,10 @@ class TrainConfig:
     context_len: int = 5
     #: R: steps after the context in which positions are masked and reconstructed.
     recon_len: int = 27
-    #: L: gMLP blocks. The thesis used 24 (classic control) / 48 (grid world); depth is what lets
-    #: the static spatial projections compose into input-dependent mixing.
+    #: L: gMLP blocks. The thesis used 24 (classic control) / 48 (grid world); on a CPU budget fewer
+    #: blocks trained for more steps reached lower validation loss (docs/model.md).
     n_blocks: int = 24
-    #: model width; the thesis does not give it. Small states (2-4 features, 104 one-hot) need little.
+    #: model width; the thesis does not give it. 2-4 feature states did as well at 32 as at 64 (docs/model.md).
     d_model: int = 64
     #: FFN width (even; half of it is gated). 4x d_model as in the gMLP paper.
     d_ffn: int = 256
@@ -71,10 +71,11 @@ class TrainConfig:
     #: "auto" (cuda when available), "cpu" or "cuda".
     device: str = "auto"
     #: torch intra-op threads for this run (restored afterwards); None = leave torch's setting.
-    #: 1 by default: these small matmuls gain little from a second thread, and on a 2-core machine
-    #: with other work running, 2 threads ran 4-10x SLOWER than 1 (benchmarks/results/model_speed.md).
+    #: 1 by default: on the 2-core machine, 2 threads ran ~1.5x faster while the other core was
+    #: free but collapsed (often 10x slower) whenever other work ran (benchmarks/results/model_speed.md).
     num_threads: int | None = 1
-    #: bf16 autocast for the forward pass; faster on CPUs with AMX (see benchmarks/results/model_speed.md).
+    #: bf16 autocast (AMX on this CPU): +40 % training at the thesis sizes, -15 % at d_model 32,
+    #: same loss within 3 % (benchmarks/results/model_speed.md).
     autocast: bool = False
     #: clip the gradient norm (deep residual stacks occasionally spike early); None = no clipping.
     grad_clip: float | None = 1.0
