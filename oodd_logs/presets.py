@@ -70,7 +70,8 @@ PRESETS: dict[str, Preset] = {
             "thesis sizes for classic control (C=5, R=27, 24 blocks, ratio 0.9); slow on CPU",
             TrainConfig(
                 context_len=5, recon_len=27, n_blocks=24, d_model=64, d_ffn=256, mask_ratios=(0.9,),
-                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=False, autocast=True,
+                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=False,
+                autocast=True,  # +40 % training speed at this size on the AMX CPU; loss within 3 % in an A/B
             ),
             _CLASSIC_FIT,
         ),
@@ -79,10 +80,14 @@ PRESETS: dict[str, Preset] = {
             "thesis sizes for grid world (C=5, R=8, 48 blocks, ratio 0.8, actions as inputs); slow on CPU",
             TrainConfig(
                 context_len=5, recon_len=8, n_blocks=48, d_model=64, d_ffn=256, mask_ratios=(0.8,),
-                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=True, autocast=True,
+                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=True,
             ),
             _GRID_FIT,
         ),
+        # Measured (docs/model.md): within a few CPU minutes a narrow 8-block model reached about half
+        # the MountainCar validation loss of 16-24-block ones, and width 64 did not help CartPole.
+        # 12k fresh snippets per epoch make CartPole (94k snippets) and MountainCar (18k) cost the
+        # same: ~3 min each on 1 thread of the loaded 2-core machine.
         Preset(
             "cpu-classic",
             "classic control sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
@@ -93,11 +98,14 @@ PRESETS: dict[str, Preset] = {
             ),
             _CLASSIC_FIT,
         ),
+        # Measured: lr 1e-3 separated rotated dynamics far better than 2e-3 (AUROC 0.985 vs 0.949)
+        # at the same validation loss; 12 blocks did as well as 24/48 in half / a fifth of the time.
+        # The grid model overfits 200 short episodes after 10-20 epochs, hence early stopping.
         Preset(
             "cpu-grid",
             "grid world sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
             TrainConfig(
-                context_len=5, recon_len=8, n_blocks=24, d_model=64, d_ffn=256, mask_ratios=(0.8,),
+                context_len=5, recon_len=8, n_blocks=12, d_model=64, d_ffn=256, mask_ratios=(0.8,),
                 lr=1e-3, batch_size=128, epochs=30, early_stop_patience=8, stride=1, use_actions=True,
             ),
             _GRID_FIT,

@@ -74,6 +74,15 @@ def test_training_is_seeded():
     assert [h["val_loss"] for h in a.history] == [h["val_loss"] for h in b.history]
 
 
+def test_bf16_autocast_trains_to_a_similar_loss():
+    tr, va = oscillator_episodes(16, 40, 0), oscillator_episodes(4, 40, 1)
+    fp32 = train_model(tr, va, OSC_HEADER, _tiny(epochs=6))
+    bf16 = train_model(tr, va, OSC_HEADER, _tiny(epochs=6, autocast=True))
+    a, b = fp32.summary["best_val_loss"], bf16.summary["best_val_loss"]
+    assert np.isfinite(b) and b < 0.2 * bf16.history[0]["val_loss"] and 0.5 < b / a < 2.0, (a, b)
+    assert all(p.dtype == torch.float32 for p in bf16.model.parameters())  # master weights stay fp32
+
+
 def test_max_epoch_snippets_caps_each_epoch():
     tr, va = oscillator_episodes(6, 20, 0), oscillator_episodes(2, 20, 1)
     seen = []
