@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from oodd_logs.cli.output import console, err_console, print_json
+from oodd_logs.cli.output import console, each_file, print_json, print_lines
 
 
 @click.command()
@@ -13,25 +13,14 @@ from oodd_logs.cli.output import console, err_console, print_json
 def annotations(files: tuple[str, ...], as_json: bool) -> None:
     """List the flagged spans of scan sidecars (RUN.oodd.mcap): where the dynamics went OOD."""
     from oodd_logs.annotations import summarize_sidecar
-    from oodd_logs.errors import OoddError
-
-    results, failed = [], []
-    for f in files:
-        try:
-            results.append(summarize_sidecar(f))
-        except OoddError as exc:
-            if len(files) == 1:
-                raise
-            failed.append({"file": f, "error": str(exc)})
-            err_console().print(f"error: {exc}", markup=False, highlight=False)
+    results, failed = each_file(files, summarize_sidecar)
     if as_json:
         print_json({"files": results, "failed": failed})
     else:
         for r in results:
             _table(r)
     for r in results:
-        for w in r["warnings"]:
-            err_console().print(f"warning: {w}", markup=False, highlight=False)
+        print_lines("warning", r["warnings"])
     if failed:
         raise SystemExit(1)
 

@@ -7,7 +7,7 @@ import json
 import click
 
 from oodd_logs.cli.logspec import logspec_options
-from oodd_logs.cli.output import console, err_console, print_json
+from oodd_logs.cli.output import console, each_file, print_json, print_lines
 
 
 @click.command()
@@ -19,25 +19,15 @@ def info(files: tuple[str, ...], as_json: bool, log_spec: dict | None = None) ->
 
     Logs another tool recorded are described as the log spec reads them (--state ... or --spec FILE).
     """
-    from oodd_logs.errors import OoddError
     from oodd_logs.loginfo import describe_log
 
-    results, failed = [], []
-    for f in files:
-        try:
-            results.append(describe_log(f, log_spec))
-        except OoddError as exc:
-            if len(files) == 1:
-                raise
-            failed.append({"file": f, "error": str(exc)})
-            err_console().print(f"error: {exc}", markup=False, highlight=False)
+    results, failed = each_file(files, lambda f: describe_log(f, log_spec))
     if as_json:
         print_json({"files": results, "failed": failed})
     else:
         for r in results:
             _table(r)
-            for w in r["warnings"]:
-                err_console().print(f"warning: {w}", markup=False, highlight=False)
+            print_lines("warning", r["warnings"])
     if failed:
         raise SystemExit(1)
 

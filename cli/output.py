@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-__all__ = ["console", "err_console", "print_json", "progress"]
+__all__ = ["console", "err_console", "print_json", "progress", "each_file", "print_lines"]
 
 
 def console():
@@ -53,3 +53,27 @@ def progress():
         transient=True,
         disable=not sys.stderr.isatty(),
     )
+
+
+def each_file(files, describe) -> tuple[list[Any], list[dict[str, str]]]:
+    """``describe(file)`` for each file: with one file an error propagates (one line, exit 1);
+    with several, a failing file is printed on stderr and collected, and the others go on."""
+    from oodd_logs.errors import OoddError
+
+    results, failed = [], []
+    for f in files:
+        try:
+            results.append(describe(f))
+        except OoddError as exc:
+            if len(files) == 1:
+                raise
+            failed.append({"file": f, "error": str(exc)})
+            err_console().print(f"error: {exc}", markup=False, highlight=False)
+    return results, failed
+
+
+def print_lines(prefix: str, lines) -> None:
+    """Warnings and notes on stderr, one per line, never interpreted as rich markup."""
+    err = err_console()
+    for line in lines:
+        err.print(f"{prefix}: {line}", markup=False, highlight=False)

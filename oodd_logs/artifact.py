@@ -208,14 +208,7 @@ class Artifact:
             config = TrainConfig.from_dict(doc["config"])
             encoder = FeatureEncoder.from_dict(doc["encoder"])
             header = LogHeader.from_metadata(doc["header"], source=path)
-            model = MaskedDynamics(
-                encoder,
-                context_len=config.context_len,
-                recon_len=config.recon_len,
-                n_blocks=config.n_blocks,
-                d_model=config.d_model,
-                d_ffn=config.d_ffn,
-            )
+            model = MaskedDynamics.from_config(encoder, config)
             model.load_state_dict(doc["state_dict"], strict=True)
         except (KeyError, TypeError, ValueError, RuntimeError, ConfigError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

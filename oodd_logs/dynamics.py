@@ -98,6 +98,19 @@ class MaskedDynamics(nn.Module):
         generator: seeds the initial weights.
     """
 
+    @classmethod
+    def from_config(cls, encoder: Any, config: Any, generator: torch.Generator | None = None) -> MaskedDynamics:
+        """The network a :class:`~oodd_logs.train.TrainConfig` describes, for ``encoder``'s features."""
+        return cls(
+            encoder,
+            context_len=config.context_len,
+            recon_len=config.recon_len,
+            n_blocks=config.n_blocks,
+            d_model=config.d_model,
+            d_ffn=config.d_ffn,
+            generator=generator,
+        )
+
     def __init__(
         self,
         encoder: FeatureEncoder,

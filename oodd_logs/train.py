@@ -241,15 +241,7 @@ def _train(
     mask_rng = np.random.default_rng(seeds[2])
     val_rng = np.random.default_rng(seeds[3])
 
-    model = MaskedDynamics(
-        encoder,
-        context_len=config.context_len,
-        recon_len=config.recon_len,
-        n_blocks=config.n_blocks,
-        d_model=config.d_model,
-        d_ffn=config.d_ffn,
-        generator=weight_gen,
-    ).to(dev)
+    model = MaskedDynamics.from_config(encoder, config, generator=weight_gen).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
 
     x_train = torch.from_numpy(train_set.snippets).to(dev)  # (S, Δ, F)
