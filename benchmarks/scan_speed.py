@@ -10,6 +10,8 @@ Usage (artifacts from ``oodd-logs train`` + ``fit``; logs from ``oodd-logs recor
     python benchmarks/scan_speed.py workers --model cc.fitted.pt --like big.mcap --files 6 --episodes 2 --steps 500
     # (c) peak RSS of a scan in a fresh subprocess, for a 100k- and a 1M-step synthetic log
     python benchmarks/scan_speed.py memory --model tiny.fitted.pt --like big.mcap --episodes 200,2000 --steps 500
+    # (c') the Rerun sink alone: memory per episode, with / without flush and RRD footer
+    python benchmarks/scan_speed.py rerun-memory --episodes 1000 --steps 50,2000
     # (d) eager vs torch.compile, fp32 vs bf16, on the model call alone (an experiment, not in the scan)
     python benchmarks/scan_speed.py compile --model cc.fitted.pt --threads 1
 
@@ -98,31 +100,32 @@ def cmd_single(args) -> None:
 
     art = Artifact.load(args.model)
     out = tempfile.mkdtemp(prefix="scan_speed_")
-    combos = [(b, p) for b in args.batch_sizes for p in args.precisions]
-    print(f"<!-- single: {args.label}, {args.log}, threads {args.threads}, start {_load()} -->")
-    runs: dict[tuple[int, str], list] = {c: [] for c in combos}
+    combos = [(t, b, p) for t in args.threads for b in args.batch_sizes for p in args.precisions]
+    print(f"<!-- single: {args.label}, {args.log}, start {_load()} -->")
+    runs: dict[tuple[int, int, str], list] = {c: [] for c in combos}
     if args.warmup:
-        _scan_once(art, args.log, combos[0][0], combos[0][1], out, args.threads)  # caches, allocator
+        _scan_once(art, args.log, combos[0][1], combos[0][2], out, combos[0][0])  # caches, allocator
     for _ in range(args.repeats):
         for c in combos:  # interleaved: a change of load hits every setting alike
             # arrays kept: the bf16 / fp32 comparison below reuses the last repeat's errors
-            runs[c].append(_scan_once(art, args.log, c[0], c[1], out, args.threads, keep=True))
+            runs[c].append(_scan_once(art, args.log, c[1], c[2], out, c[0], keep=True))
     print(
         "| preset | log steps | threads | batch | precision | steps/s wall (median) | steps per CPU-s | read | inference "
         "| writing | 180k steps: wall at this rate |"
     )
     print("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
-    for (b, p), os_ in runs.items():
+    for (t, b, p), os_ in runs.items():
         steps = os_[0].steps
         tot = statistics.median(o.timings.total for o in os_)
         cpu = statistics.median(o.cpu_s for o in os_)
         share = {k: statistics.median(getattr(o.timings, k) / o.timings.total for o in os_) for k in ("read", "inference", "write")}
         print(
-            f"| {args.label} | {steps} | {args.threads} | {b} | {p} | {steps / tot:.0f} | {steps / cpu:.0f} | {share['read']:.1%} "
+            f"| {args.label} | {steps} | {t} | {b} | {p} | {steps / tot:.0f} | {steps / cpu:.0f} | {share['read']:.1%} "
             f"| {share['inference']:.1%} | {share['write']:.1%} | {180_000 / (steps / tot):.0f} s |"
         )
     if "bf16" in args.precisions and "fp32" in args.precisions:
-        a, b = runs[(args.batch_sizes[0], "fp32")][-1], runs[(args.batch_sizes[0], "bf16")][-1]
+        first = (args.threads[0], args.batch_sizes[0])
+        a, b = runs[(*first, "fp32")][-1], runs[(*first, "bf16")][-1]
         ea = np.concatenate([e.errors for e in a.scan.episodes])
         eb = np.concatenate([e.errors for e in b.scan.episodes])
         fa = np.concatenate([e.flagged for e in a.scan.episodes])
@@ -278,6 +281,75 @@ def cmd_memory(args) -> None:
     shutil.rmtree(root, ignore_errors=True)
 
 
+def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool) -> dict:
+    import rerun as rr
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+    from _synthetic_scan import make_episode, make_scan
+
+    from oodd_logs.viewer import RerunSink
+
+    def anon_mb() -> float:
+        with open("/proc/self/status") as f:
+            return next(int(ln.split()[1]) for ln in f if ln.startswith("RssAnon")) / 1024
+
+    rng = np.random.default_rng(0)
+    thr = (1.0, 2.0, 1.5)
+    scan = make_scan("bench.mcap")
+    scan.snippet_len = 8
+    scan.detector_names = [f"mask{j}" for j in range(len(thr))]
+    scan.masks = rng.random((len(thr), 8)) < 0.5
+    scan.intervals = [[(t, float("inf"))] for t in thr]
+    scan.thresholds = list(thr)
+    path = os.path.join(tempfile.mkdtemp(prefix="rerun_memory_"), "m.rrd")
+    rec = rr.RecordingStream("oodd-logs")
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    rec.save(path, write_footer=footer)
+    sink = RerunSink(rec)
+    ep = make_episode(rng, 0, steps + 1, snippet_len=8, thresholds=thr)
+    a0 = anon_mb()
+    peak = a0
+    t0 = time.perf_counter()
+    for i in range(episodes):
+        ep.episode_id = i
+        sink.add_episode(scan, ep)
+        if flush:
+            rec.flush()
+        if i % 25 == 0:
+            peak = max(peak, anon_mb())
+    rec.flush()
+    peak = max(peak, anon_mb())
+    seconds = time.perf_counter() - t0
+    rec.disconnect()
+    size = os.path.getsize(path) / 2**20
+    shutil.rmtree(os.path.dirname(path), ignore_errors=True)
+    return {"growth": peak - a0, "seconds": seconds, "rrd_mb": size}
+
+
+def cmd_rerun_memory(args) -> None:
+    """Anonymous-memory growth of the Rerun sink alone, fed synthetic scanned episodes (no model),
+    each setting in a fresh process: per episode length, with and without a flush after every
+    episode, with and without the RRD footer."""
+    if args.child:
+        steps, flush, footer = args.child.split(",")
+        print(json.dumps(_rerun_memory_child(args.episodes, int(steps), flush == "1", footer == "1")))
+        return
+    print(f"<!-- rerun-memory: {args.episodes} episodes, 3 detectors, start {_load()} -->")
+    print("| steps per episode | flush after each episode | RRD footer | anonymous growth MB (peak) | s | .rrd MB |")
+    print("|---:|---|---|---:|---:|---:|")
+    for steps in args.steps:
+        for flush, footer in ((0, 1), (1, 1), (0, 0)):
+            p = subprocess.run(
+                [sys.executable, os.path.abspath(__file__), "rerun-memory", "--episodes", str(args.episodes),
+                 "--child", f"{steps},{flush},{footer}"],
+                check=True, capture_output=True, text=True,
+            )
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            print(f"| {steps} | {bool(flush)} | {bool(footer)} | {r['growth']:.0f} | {r['seconds']:.1f} | {r['rrd_mb']:.0f} |")
+    print(f"<!-- end {_load()} -->")
+
+
 # ------------------------------------------------------------------- (d) what compile would buy
 def cmd_compile(args) -> None:
     """Eager vs ``torch.compile`` (inductor), fp32 vs bf16, on the model's masked-error call with
@@ -340,7 +412,7 @@ def main() -> None:
     s.add_argument("--label", default="")
     s.add_argument("--batch-sizes", type=ints, default=[512])
     s.add_argument("--precisions", type=lambda t: t.split(","), default=["fp32", "bf16"])
-    s.add_argument("--threads", type=int, default=2)
+    s.add_argument("--threads", type=ints, default=[2], help="torch threads, e.g. 1,2")
     s.add_argument("--repeats", type=int, default=3)
     s.add_argument("--warmup", action="store_true", help="one untimed scan first")
     w = sub.add_parser("workers")
@@ -360,13 +432,19 @@ def main() -> None:
     m.add_argument("--threads", type=int, default=2)
     m.add_argument("--rrd", type=lambda t: [x == "1" for x in t.split(",")], default=[False, True],
                    help="0,1: without and with the .rrd output")
+    r = sub.add_parser("rerun-memory")
+    r.add_argument("--episodes", type=int, default=1000)
+    r.add_argument("--steps", type=ints, default=[50, 2000])
+    r.add_argument("--child", default=None, help=argparse.SUPPRESS)
     c = sub.add_parser("compile")
     c.add_argument("--model", required=True)
     c.add_argument("--threads", type=int, default=1)
     c.add_argument("--chunks", type=int, default=5, help="full chunks per timed call")
     c.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    {"single": cmd_single, "workers": cmd_workers, "memory": cmd_memory, "compile": cmd_compile}[args.cmd](args)
+    cmds = {"single": cmd_single, "workers": cmd_workers, "memory": cmd_memory, "rerun-memory": cmd_rerun_memory}
+    cmds["compile"] = cmd_compile
+    cmds[args.cmd](args)
 
 
 if __name__ == "__main__":
