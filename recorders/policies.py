@@ -76,7 +76,37 @@ def dlqr(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, iters: int 
     return np.linalg.solve(r + bp @ b, bp @ a)
 
 
-class CartPoleLQRPolicy:
+class _EpsilonGreedy:
+    """A controller that takes a uniformly random action with probability ``epsilon``.
+
+    Every step draws two numbers, so the random stream (and thus the episode) depends only on the
+    seed and the step: ``explore`` decides, ``pick`` chooses the random action or breaks ties in
+    :meth:`act`.
+    """
+
+    n_actions = 2
+
+    def __init__(self, epsilon: float) -> None:
+        self.epsilon = float(epsilon)
+        self._rng = _rng(None)
+
+    def reset(self, seed: int | None = None) -> None:
+        self._rng = _rng(seed)
+
+    def __call__(self, observation: Any) -> int:
+        explore, pick = self._rng.random(2)
+        if explore < self.epsilon:
+            return self.random_action(pick)
+        return self.act(observation, pick)
+
+    def random_action(self, pick: float) -> int:
+        return int(pick * self.n_actions)
+
+    def act(self, observation: Any, pick: float) -> int:
+        raise NotImplementedError
+
+
+class CartPoleLQRPolicy(_EpsilonGreedy):
     """Bang-bang LQR for CartPole-v1 on ``[x, x_dot, theta, theta_dot]``.
 
     The gain is computed for the nominal physics (g 9.8 m/s^2, cart 1 kg, pole 0.1 kg, half
@@ -101,7 +131,7 @@ class CartPoleLQRPolicy:
         length: float = 0.5,
         tau: float = 0.02,
     ) -> None:
-        self.epsilon = float(epsilon)
+        super().__init__(epsilon)
         self.name = f"cartpole-lqr(epsilon={self.epsilon:g})"
         mt = masscart + masspole
         # Linearised about the upright pole: theta_acc = (g theta - F/mt) / (l (4/3 - mp/mt)),
@@ -118,44 +148,34 @@ class CartPoleLQRPolicy:
         a = np.eye(4) + tau * ac  # CartPole integrates with explicit Euler
         b = tau * bc
         self.gain = dlqr(a, b, np.diag(q), np.array([[r]]))[0]  # (4,)
-        self._rng = _rng(None)
 
-    def reset(self, seed: int | None = None) -> None:
-        self._rng = _rng(seed)
+    def random_action(self, pick: float) -> int:
+        return int(pick < 0.5)  # the draw recorded samples were made with
 
-    def __call__(self, observation: Any) -> int:
-        # Draw every step, so the stream (and thus the episode) depends only on the seed and the step.
-        explore, pick = self._rng.random(2)
-        if explore < self.epsilon:
-            return int(pick < 0.5)
+    def act(self, observation: Any, pick: float) -> int:
         u = -float(self.gain @ np.asarray(observation, dtype=np.float64))
         return 1 if u > 0 else 0  # action 1 pushes right (+force_mag)
 
 
-class MountainCarEnergyPolicy:
+class MountainCarEnergyPolicy(_EpsilonGreedy):
     """Push in the direction of the velocity (MountainCar-v0: 0 left, 1 none, 2 right).
 
     Args:
         epsilon: probability of a uniformly random action per step.
     """
 
+    n_actions = 3
+
     def __init__(self, epsilon: float = 0.05) -> None:
-        self.epsilon = float(epsilon)
+        super().__init__(epsilon)
         self.name = f"mountaincar-energy(epsilon={self.epsilon:g})"
-        self._rng = _rng(None)
 
-    def reset(self, seed: int | None = None) -> None:
-        self._rng = _rng(seed)
-
-    def __call__(self, observation: Any) -> int:
-        explore, pick = self._rng.random(2)
-        if explore < self.epsilon:
-            return int(pick * 3)
+    def act(self, observation: Any, pick: float) -> int:
         velocity = float(np.asarray(observation).reshape(-1)[1])
         return 2 if velocity >= 0 else 0
 
 
-class GridWorldShortestPathPolicy:
+class GridWorldShortestPathPolicy(_EpsilonGreedy):
     """A random shortest-path move from the observed cell towards the bottom-right goal.
 
     Args:
@@ -163,22 +183,17 @@ class GridWorldShortestPathPolicy:
         epsilon: probability of a uniformly random action per step.
     """
 
+    n_actions = 4
+
     def __init__(self, size: int = 10, epsilon: float = 0.1) -> None:
         from .gridworld import DOWN, RIGHT
 
+        super().__init__(epsilon)
         self.size = int(size)
-        self.epsilon = float(epsilon)
         self.name = f"gridworld-shortest-path(epsilon={self.epsilon:g})"
         self._right, self._down = RIGHT, DOWN
-        self._rng = _rng(None)
 
-    def reset(self, seed: int | None = None) -> None:
-        self._rng = _rng(seed)
-
-    def __call__(self, observation: Any) -> int:
-        explore, pick = self._rng.random(2)
-        if explore < self.epsilon:
-            return int(pick * 4)
+    def act(self, observation: Any, pick: float) -> int:
         r, c = divmod(int(observation), self.size)
         moves = ([self._right] if c < self.size - 1 else []) + ([self._down] if r < self.size - 1 else [])
         if not moves:  # observed the goal (noise): any useful move
