@@ -28,13 +28,14 @@ CASES = {
 }
 
 
-def _run(scenario: str, opts: dict, episodes: int, record_to: str | None) -> tuple[int, float]:
+def _run(scenario: str, opts: dict, episodes: int, record_to: str | None) -> tuple[int, float, float]:
+    """(steps, wall-clock s, CPU s of this process) of one run."""
     env, md = make_scenario_env(scenario, **opts)
     policy = load_policy(None, env, default=SCENARIOS[scenario].default_policy)
     if record_to is not None:
         env = McapRecorder(env, EpisodeWriter(record_to, make_header(env, md), atomic=True))
     steps = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(episodes):
         s = episode_seed(0, i)
         obs, _ = env.reset(seed=s)
@@ -45,20 +46,25 @@ def _run(scenario: str, opts: dict, episodes: int, record_to: str | None) -> tup
             steps += 1
             done = te or tr
     env.close()  # finishes the file: part of the recording cost
-    return steps, time.perf_counter() - t0
+    return steps, time.perf_counter() - t0, time.process_time() - c0
 
 
-def _per_message_costs(n: int = 50_000) -> dict[str, float]:
-    """Microseconds per CartPole step message: generic json.dumps vs. encode_step, and mcap's add_message."""
+def _per_message_costs(n: int = 20_000) -> dict[str, float]:
+    """Microseconds per CartPole step message: generic json.dumps vs. encode_step, EpisodeWriter.add_step
+    (encoding, appending the record to the open chunk, and its share of closing 1 MiB chunks), and,
+    for comparison, mcap's own ``Writer.add_message`` on already-encoded bytes."""
     import io
     import json
     import timeit
 
+    import numpy as np
     from mcap.writer import Writer
 
-    from oodd_logs.logformat import encode_step
+    from oodd_logs.logformat import LogHeader, encode_step
+    from oodd_logs.spaces import SpaceSpec
 
     obs = [0.012340000085532665, -0.23450000584125519, 0.034499999135732651, 0.45600000023841858]
+    obs32 = np.asarray(obs, dtype=np.float32)
     msg = {"episode_id": 3, "step": 120, "observation": obs, "action": 1, "reward": 1.0}
     msg.update(terminated=False, truncated=False, perturbed=True)
     w = Writer(io.BytesIO())
@@ -66,14 +72,25 @@ def _per_message_costs(n: int = 50_000) -> dict[str, float]:
     cid = w.register_channel(topic="/e", message_encoding="json", schema_id=0)
     data = encode_step(3, 120, obs, 1, 1.0, False, False, True)
     assert data == json.dumps(msg, separators=(",", ":")).encode()
+    header = LogHeader("CartPole-v1", SpaceSpec.box([-np.inf] * 4, [np.inf] * 4), SpaceSpec.discrete(2), 20_000_000, {})
+    with tempfile.TemporaryDirectory() as tmp:
+        ew = EpisodeWriter(os.path.join(tmp, "m.mcap"), header)
+        ew.begin_episode()
+        # one long episode: its share of closing the 1 MiB chunks is included
+        add_step = min(timeit.repeat(lambda: ew.add_step(obs32, 1, 1.0, False, False, True), number=n, repeat=5)) / n * 1e6
+        ew.end_episode(obs32)
+        ew.finish()
+    def best(fn, number: int = 20_000) -> float:
+        # min of 5: the least disturbed estimate on a shared machine
+        return min(timeit.repeat(fn, number=number, repeat=5)) / number * 1e6
+
     return {
-        "json.dumps": timeit.timeit(lambda: json.dumps(msg, separators=(",", ":")).encode(), number=n) / n * 1e6,
-        "encode_step": timeit.timeit(lambda: encode_step(3, 120, obs, 1, 1.0, False, False, True), number=n) / n * 1e6,
-        "mcap Writer.add_message": timeit.timeit(
-            lambda: w.add_message(channel_id=cid, log_time=1, data=data, publish_time=1, sequence=1), number=n
-        )
-        / n
-        * 1e6,
+        "json.dumps": best(lambda: json.dumps(msg, separators=(",", ":")).encode()),
+        "encode_step": best(lambda: encode_step(3, 120, obs, 1, 1.0, False, False, True)),
+        "EpisodeWriter.add_step (encoding included)": add_step,
+        "mcap Writer.add_message (encoding excluded)": best(
+            lambda: w.add_message(channel_id=cid, log_time=1, data=data, publish_time=1, sequence=1)
+        ),
     }
 
 
@@ -85,41 +102,61 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name, (opts, episodes) in CASES.items():
-            bare, rec = [], []
+            bare, rec, bare_cpu, rec_cpu = [], [], [], []
             size = 0
             for r in range(args.repeats):
-                n, dt = _run(name, opts, episodes, None)
+                n, dt, ct = _run(name, opts, episodes, None)
                 bare.append(n / dt)
+                bare_cpu.append(ct)
                 path = os.path.join(tmp, f"{name}-{r}.mcap")
-                n2, dt2 = _run(name, opts, episodes, path)
+                n2, dt2, ct2 = _run(name, opts, episodes, path)
                 assert n2 == n, "recording changed the episodes"
                 rec.append(n / dt2)
+                rec_cpu.append(ct2)
                 size = os.path.getsize(path)
             b, w = statistics.median(bare), statistics.median(rec)
-            rows.append((name, n, b, w, b / w, size / n))
+            cpu_ratio = statistics.median(rec_cpu) / statistics.median(bare_cpu)
+            rows.append((name, n, b, w, b / w, cpu_ratio, size / n))
             print(f"{name}: {n} steps, bare {b:,.0f} steps/s, recorded {w:,.0f} steps/s, x{b / w:.2f}", file=sys.stderr)
     lines = [
         "# Recording speed",
         "",
         "Steps per second of each scenario with its default policy (perturbation on, observation noise on),",
-        f"bare vs. recorded with `McapRecorder` to an MCAP file; median of {args.repeats} interleaved runs.",
+        f"bare vs. recorded with `McapRecorder` to an MCAP file; median of {args.repeats} interleaved runs",
+        "(wall clock; the CPU-time slowdown, this process's user + system time, is less disturbed by other",
+        "work on a shared machine).",
         "",
-        "| scenario | steps per run | bare steps/s | recorded steps/s | slowdown | bytes/step |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| scenario | steps per run | bare steps/s | recorded steps/s | slowdown | slowdown (CPU time) | recording µs/step | bytes/step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for name, n, b, w, ratio, bps in rows:
-        lines.append(f"| {name} | {n} | {b:,.0f} | {w:,.0f} | {ratio:.2f}x | {bps:.1f} |")
+    for name, n, b, w, ratio, cpu_ratio, bps in rows:
+        lines.append(
+            f"| {name} | {n} | {b:,.0f} | {w:,.0f} | {ratio:.2f}x | {cpu_ratio:.2f}x | {1e6 / w - 1e6 / b:.1f} | {bps:.1f} |"
+        )
     costs = _per_message_costs()
     lines += [
         "",
-        "Per step message (CartPole), microseconds: "
+        "Per step message (CartPole), microseconds, min of 5 timings: "
         + ", ".join(f"{k} {v:.1f}" for k, v in costs.items())
-        + ". `EpisodeWriter` encodes with `encode_step` (same bytes as `json.dumps`, checked by a test);",
-        "what remains is mostly the pure-Python MCAP writer and the wrapper itself, so the slowdown is",
-        "largest for the grid world, whose own step is the cheapest.",
+        + ".",
+        "",
+        "`EpisodeWriter` writes the MCAP records itself instead of calling `Writer.add_message` per step:",
+        "a step formats its JSON (the same bytes as `json.dumps`; `encode_step` is that code on its own)",
+        "and appends one Message record to the open chunk; the chunk (zstd), its message index and the",
+        "chunk index are built in bulk when the chunk closes, at episode end (the flush that keeps a",
+        "crash from losing more than the current episode) or past `chunk_size`. The file is byte for",
+        "byte what mcap's `Writer` makes for the same calls (`tests/recorders/test_episode_writer.py`),",
+        "and the golden hashes of `tests/recorders/test_golden.py` were recorded before the change.",
+        "What remains per step is mostly the JSON text itself (a float32 value's exact `repr` costs about",
+        "0.5 µs); the wrapper's own bookkeeping (observation copy, ground-truth lookup) measured 0.4-0.7 µs",
+        "per step with a writer that does nothing (CPU time, min of 7, not part of this script).",
+        "The run committed before this change (one add_message per step) measured 1.93x (cartpole),",
+        "1.60x (mountaincar) and 2.27x (grid world).",
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}.",
-        "Command: `python benchmarks/record_speed.py --out benchmarks/results/record_speed.md`",
+        "Command: `python benchmarks/record_speed.py"
+        + ("" if args.repeats == 5 else f" --repeats {args.repeats}")
+        + " --out benchmarks/results/record_speed.md`",
         "",
     ]
     text = "\n".join(lines)

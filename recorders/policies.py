@@ -39,6 +39,7 @@ __all__ = [
     "RandomPolicy",
     "CallablePolicy",
     "SB3Policy",
+    "SB3_ALGORITHMS",
     "BUILTIN_POLICIES",
     "load_policy",
 ]
@@ -231,35 +232,46 @@ class CallablePolicy:
         return self.fn(observation)
 
 
-#: SB3 module name (from the saved policy class) -> algorithm class name.
-_SB3_ALGOS = {"a2c": "A2C", "dqn": "DQN", "ppo": "PPO", "sac": "SAC", "td3": "TD3", "ddpg": "DDPG"}
+#: The Stable-Baselines3 algorithms a model file can name (``sb3:ALGO:PATH``).
+SB3_ALGORITHMS = ("A2C", "DDPG", "DQN", "PPO", "SAC", "TD3")
 
 
 class SB3Policy:
     """A saved Stable-Baselines3 model, acting deterministically (``predict(deterministic=True)``).
 
     Args:
-        path: the model's ``.zip``.
-        algo: algorithm class name (``PPO``, ``DQN``, ...); None reads it from the saved policy class.
+        path: the ``.zip`` that ``model.save()`` wrote.
+        algo: algorithm class name (one of :data:`SB3_ALGORITHMS`); None reads it from the file.
+        env: when given, the model's observation and action spaces must match the env's.
+
+    Raises:
+        ConfigError: stable-baselines3 missing, no such file, not an SB3 model file, an unknown
+            algorithm, a file the algorithm cannot load, or spaces that do not match the env.
     """
 
-    def __init__(self, path: str, algo: str | None = None) -> None:
+    def __init__(self, path: str, algo: str | None = None, env: Any = None) -> None:
+        where = f"--policy sb3:{path}"
         try:
             sb3 = importlib.import_module("stable_baselines3")
         except ImportError:
-            raise ConfigError(
-                f"--policy sb3:{path}: stable-baselines3 is not installed (pip install stable-baselines3)"
-            ) from None
+            raise ConfigError(f"{where}: stable-baselines3 is not installed (pip install stable-baselines3)") from None
+        if algo is not None and algo.upper() not in SB3_ALGORITHMS:
+            raise ConfigError(f"{where}: unknown algorithm {algo!r}; expected one of {', '.join(SB3_ALGORITHMS)}")
         if not os.path.isfile(path):
-            raise ConfigError(f"--policy sb3:{path}: no such file")
-        algo = algo or _sb3_algo(path)
-        cls = getattr(sb3, algo.upper(), None) or getattr(sb3, algo, None)
-        if cls is None:
-            raise ConfigError(f"--policy sb3:{path}: stable-baselines3 has no algorithm {algo!r}")
+            raise ConfigError(f"{where}: no such file")
+        algo = algo.upper() if algo is not None else _sb3_algo(path)
         try:
-            self.model = cls.load(path, device="cpu")
+            self.model = getattr(sb3, algo).load(path, device="cpu")
         except Exception as exc:  # SB3 raises many types for a bad file; the user needs one line
-            raise ConfigError(f"--policy sb3:{path}: cannot load as {algo}: {exc}") from None
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise ConfigError(f"{where}: cannot load as {algo}: {first}") from None
+        if env is not None:
+            for what, mine, theirs in (
+                ("observation", self.model.observation_space, env.observation_space),
+                ("action", self.model.action_space, env.action_space),
+            ):
+                if not _same_layout(mine, theirs):
+                    raise ConfigError(f"{where}: the model's {what} space {mine} does not fit the env's {theirs}")
         self.name = f"sb3:{algo}:{os.path.basename(path)}"
 
     def reset(self, seed: int | None = None) -> None:
@@ -267,24 +279,51 @@ class SB3Policy:
 
     def __call__(self, observation: Any) -> Any:
         action, _ = self.model.predict(observation, deterministic=True)
-        return action
+        return action.item() if np.ndim(action) == 0 else action  # Discrete: a plain int
+
+
+def _same_layout(a: Any, b: Any) -> bool:
+    """Same space type and element layout (bounds may differ)."""
+    if type(a) is not type(b) or getattr(a, "shape", None) != getattr(b, "shape", None):
+        return False
+    return bool(np.all(getattr(a, "n", 0) == getattr(b, "n", 0)) and np.all(getattr(a, "nvec", 0) == getattr(b, "nvec", 0)))
 
 
 def _sb3_algo(path: str) -> str:
-    # SB3 zips hold a JSON "data" entry whose policy_class names its module, e.g.
-    # stable_baselines3.dqn.policies: the algorithm is the package segment.
+    """The algorithm that saved ``path``, from the JSON ``data`` entry SB3 zips hold.
+
+    Its ``policy_class.__module__`` names the algorithm's package (``stable_baselines3.dqn.policies``)
+    except for the on-policy algorithms, which share ``stable_baselines3.common.policies``: PPO
+    saves a ``clip_range``, A2C does not. DDPG saves TD3's policy with TD3's hyperparameters fixed
+    to ``policy_delay=1, target_noise_clip=0``.
+    """
+    where = f"--policy sb3:{path}"
     try:
         with zipfile.ZipFile(path) as z:
-            data = json.loads(z.read("data"))
+            raw = z.read("data")
+    except (zipfile.BadZipFile, OSError):
+        raise ConfigError(f"{where}: not a Stable-Baselines3 model (not a zip file; expected what model.save() writes)") from None
+    except KeyError:
+        raise ConfigError(f"{where}: not a Stable-Baselines3 model (the zip has no 'data' entry)") from None
+    try:
+        data = json.loads(raw)
         module = str(data["policy_class"]["__module__"])
-    except (zipfile.BadZipFile, KeyError, ValueError, TypeError):
+    except (ValueError, KeyError, TypeError):
         raise ConfigError(
-            f"--policy sb3:{path}: cannot tell the algorithm from the file; use sb3:ALGO:PATH (e.g. sb3:PPO:{path})"
+            f"{where}: cannot tell the algorithm from the file; use sb3:ALGO:PATH with ALGO one of {', '.join(SB3_ALGORITHMS)}"
         ) from None
-    for part in module.split("."):
-        if part in _SB3_ALGOS:
-            return _SB3_ALGOS[part]
-    raise ConfigError(f"--policy sb3:{path}: unknown algorithm module {module!r}; use sb3:ALGO:PATH")
+    parts = module.split(".")
+    package = parts[1] if len(parts) > 2 and parts[0] == "stable_baselines3" else ""
+    if package in ("dqn", "sac"):
+        return package.upper()
+    if package == "td3":
+        return "DDPG" if data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0.0 else "TD3"
+    if package == "common":
+        return "PPO" if "clip_range" in data else "A2C"
+    raise ConfigError(
+        f"{where}: unknown algorithm (policy from {module!r}); stable-baselines3 has {', '.join(SB3_ALGORITHMS)}: "
+        "use sb3:ALGO:PATH"
+    )
 
 
 #: ``--policy`` names of the built-in policies.
@@ -302,7 +341,7 @@ def load_policy(spec: str | None, env: Any, *, default: str, epsilon: float | No
         epsilon: exploration rate of a built-in policy (None: its default).
 
     Raises:
-        ConfigError: unknown name, module or attribute; stable-baselines3 missing.
+        ConfigError: unknown name, module or attribute; for ``sb3:``, see :class:`SB3Policy`.
     """
     spec = spec or default
     kw = {} if epsilon is None else {"epsilon": float(epsilon)}
@@ -318,9 +357,9 @@ def load_policy(spec: str | None, env: Any, *, default: str, epsilon: float | No
     if spec.startswith("sb3:"):
         rest = spec[4:]
         algo, sep, path = rest.partition(":")
-        if sep and algo.upper() in _SB3_ALGOS.values() and not os.path.exists(rest):
-            return SB3Policy(path, algo.upper())
-        return SB3Policy(rest)
+        if sep and algo.isidentifier() and not os.path.exists(rest):  # sb3:ALGO:PATH
+            return SB3Policy(path, algo, env=env)
+        return SB3Policy(rest, env=env)
     module, sep, attr = spec.partition(":")
     if not sep or not module or not attr:
         raise ConfigError(

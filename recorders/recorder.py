@@ -166,7 +166,7 @@ class McapRecorder(gym.Wrapper):
         md.update({str(k): str(v) for k, v in info.get(EPISODE_INFO_KEY, {}).items()})
         self.episode_id = self.writer.begin_episode(md)
         st.open = True
-        st.last_obs = np.array(obs, copy=True)  # the env may reuse its buffer
+        st.last_obs = _snapshot(obs)
         st.last_perturbed = False
         return obs, info
 
@@ -179,8 +179,8 @@ class McapRecorder(gym.Wrapper):
         if perturbed is None:
             perturbed = _wrapper_attr(self.env, "perturbed", False)
         perturbed = bool(perturbed)
-        self.writer.add_step(st.last_obs, action, float(reward), terminated, truncated, perturbed)
-        st.last_obs = np.array(obs, copy=True)
+        self.writer.add_step(st.last_obs, action, reward, terminated, truncated, perturbed)
+        st.last_obs = _snapshot(obs)
         st.last_perturbed = perturbed
         if terminated or truncated:
             self.writer.end_episode(st.last_obs, perturbed)  # flushes: the episode is safe on disk
@@ -199,6 +199,16 @@ class McapRecorder(gym.Wrapper):
         self._finalizer.detach()
         self._state.closed = True
         self.writer.abort()
+
+
+def _snapshot(obs: Any) -> Any:
+    """``obs`` as it is now: the env may reuse its array for the next step; scalars cannot change."""
+    t = type(obs)
+    if t is np.ndarray:
+        return obs.copy()
+    if t is int or t is float or isinstance(obs, np.generic):
+        return obs
+    return np.array(obs, copy=True)
 
 
 def _wrapper_attr(env: gym.Env, name: str, default: Any) -> Any:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
+import sys
 
 import numpy as np
 import pytest
@@ -101,8 +101,8 @@ def test_load_policy_errors():
     assert load_policy("math:floor", env, default="lqr").name == "math:floor"
 
 
-@pytest.mark.skipif(importlib.util.find_spec("stable_baselines3") is not None, reason="stable-baselines3 installed")
-def test_sb3_missing_is_a_clear_error(tmp_path):
+def test_sb3_missing_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)  # as if not installed: import fails
     env, _ = make_scenario_env("cartpole")
     with pytest.raises(ConfigError, match="stable-baselines3 is not installed"):
         load_policy(f"sb3:{tmp_path / 'model.zip'}", env, default="lqr")
