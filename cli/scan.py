@@ -28,7 +28,8 @@ EXIT_OOD = 3
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CUDA, float32 on CPU.")
 @click.option("--workers", "-j", default=1, show_default=True, type=click.IntRange(min=1),
-              help="Files scanned at once by a pool of processes on this machine (the model loaded once per worker).")
+              help="Processes on this machine: several files are scanned that many at once; one file has its "
+                   "snippets split over them (this process reads and writes). Use the number of cores.")
 @click.option("--threads", default=None, type=click.IntRange(min=1),
               help="torch threads per scanning process. Default: 1 with --workers > 1 or --scheduler, else torch's default.")
 @click.option("--scheduler", default=None, metavar="ADDRESS",

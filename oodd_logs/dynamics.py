@@ -30,11 +30,20 @@ from oodd_logs.errors import ConfigError
 from oodd_logs.model import GMLP
 from oodd_logs.snippets import FeatureEncoder
 
-#: (snippet, mask) rows per forward pass in :meth:`MaskedDynamics.masked_errors` by default.
-CPU_CHUNK_ROWS = 1024
+#: Bytes of one chunk's widest activation (the ``U`` output, rows x Δ x d_ffn float32) that a CPU
+#: forward pass in :meth:`MaskedDynamics.masked_errors` aims for: about the 4 MiB L2 of one core
+#: here. Measured per CPU-second at 1 thread (benchmarks/results/chunk_size.md): chunks of 1-4 MiB
+#: run cpu-classic (Δ 32, d_ffn 128: 16 KiB a row) and cpu-grid (Δ 13, d_ffn 256: 13 KiB a row)
+#: 1.2-1.4x faster than the 1024 rows used before; larger chunks leave the cache.
+CPU_CHUNK_BYTES = 4 << 20
 GPU_CHUNK_ROWS = 16384
 
-__all__ = ["MaskedDynamics", "snippet_errors", "training_masks", "num_masked", "check_masks", "autocast_context"]
+__all__ = ["MaskedDynamics", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
+
+
+def cpu_chunk_rows(snippet_len: int, d_ffn: int) -> int:
+    """(snippet, mask) rows per CPU forward pass: :data:`CPU_CHUNK_BYTES` of ``U`` output, 32 to 4096."""
+    return int(min(4096, max(32, CPU_CHUNK_BYTES // (4 * snippet_len * d_ffn))))
 
 
 def num_masked(ratio: float, recon_len: int) -> int:
@@ -189,9 +198,9 @@ class MaskedDynamics(nn.Module):
 
         The same loss as training, averaged over the masked positions of each mask. All ``B·M``
         (snippet, mask) pairs go through the network as one batch of ``(B·M, Δ, F)``, cut into
-        chunks of at most ``chunk_rows`` rows. Default: :data:`CPU_CHUNK_ROWS` on CPU, where
-        activations beyond the caches run about 2x slower per row (benchmarks/results/model_speed.md),
-        :data:`GPU_CHUNK_ROWS` on a GPU. Grad mode is the caller's.
+        chunks of at most ``chunk_rows`` rows. Default on CPU: :func:`cpu_chunk_rows` (chunks whose
+        activations stay in a core's cache: larger ones run 1.2-1.4x slower per row), on a GPU
+        :data:`GPU_CHUNK_ROWS`. Grad mode is the caller's.
 
         Args:
             tokens: ``(B, Δ, F)``.
@@ -202,7 +211,8 @@ class MaskedDynamics(nn.Module):
         B, D, Fw = tokens.shape
         M = masks.shape[0]
         if chunk_rows is None:
-            chunk_rows = CPU_CHUNK_ROWS if tokens.device.type == "cpu" else GPU_CHUNK_ROWS
+            cpu = tokens.device.type == "cpu"
+            chunk_rows = cpu_chunk_rows(D, self.arch["d_ffn"]) if cpu else GPU_CHUNK_ROWS
         per = max(1, chunk_rows // M)  # snippets per chunk
         counts = masks.sum(dim=1).to(torch.float32)  # (M,)
         out = []

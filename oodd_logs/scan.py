@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -251,21 +252,33 @@ class _Scanner:
         artifact.model.to(self.device)
         artifact.model.eval()
 
-    def judge(self, ep: Episode) -> EpisodeScan:
-        from oodd_logs.dynamics import snippet_errors
-        from oodd_logs.snippets import make_snippets, snippet_starts
+    def snippets(self, ep: Episode) -> np.ndarray:
+        """The episode's snippets at the scan's stride: ``(S, Δ, F)`` float32 tokens."""
+        from oodd_logs.snippets import make_snippets
 
-        tokens = self.artifact.encoder.encode(ep)  # (n+1, F)
-        snippets = make_snippets(tokens, self.snippet_len, self.config.stride)  # (S, Δ, F)
-        starts = snippet_starts(len(tokens), self.snippet_len, self.config.stride) + ep.first_step
-        errors = snippet_errors(
+        return make_snippets(self.artifact.encoder.encode(ep), self.snippet_len, self.config.stride)
+
+    def errors(self, snippets: np.ndarray) -> np.ndarray:
+        """``(S, M)`` errors of the snippets under every mask, in this process."""
+        from oodd_logs.dynamics import snippet_errors
+
+        return snippet_errors(
             self.artifact.model,
             snippets,
             self.masks,
             batch_size=self.config.batch_size,
             device=self.device,
             autocast=self.autocast,
-        )  # (S, M)
+        )
+
+    def judge(self, ep: Episode, errors: np.ndarray | None = None) -> EpisodeScan:
+        """Score and judge one episode; ``errors`` (``(S, M)``, from :meth:`errors` of
+        :meth:`snippets`) if they were computed elsewhere (an :class:`~oodd_logs.errorpool.ErrorPool`)."""
+        from oodd_logs.snippets import snippet_starts
+
+        starts = snippet_starts(ep.num_observations, self.snippet_len, self.config.stride) + ep.first_step
+        if errors is None:
+            errors = self.errors(self.snippets(ep))  # (S, M)
         verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
         scores = np.stack([d.decision_function(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
         flagged = verdicts.any(axis=1)
@@ -333,8 +346,15 @@ def scan_file(
     sinks: Iterable[ScanSink] = (),
     on_episode: Callable[[EpisodeSummary], None] | None = None,
     artifact_sha256: str = "",
+    error_workers: int = 1,
+    error_threads: int = 1,
 ) -> ScanOutcome:
     """Scan one log with a fitted artifact, streaming each episode to the sinks.
+
+    ``error_workers > 1`` computes the model's errors on that many processes (``error_threads``
+    torch threads each, :class:`~oodd_logs.errorpool.ErrorPool`) while this process reads, judges and writes:
+    how one large log uses several cores. The result is the same as with one (CPU only; on
+    CUDA the model runs here).
 
     Raises:
         LogFormatError: the file cannot be read at all.
@@ -364,6 +384,41 @@ def scan_file(
     )
     sinks = list(sinks)
     outcome = ScanOutcome(scan, timings=timings)
+    pool = None
+    if error_workers > 1 and scanner.device == "cpu":
+        from oodd_logs.errorpool import ErrorPool
+
+        pool = ErrorPool(
+            artifact.model, scanner.masks, workers=error_workers, threads=error_threads,
+            batch_size=config.batch_size, autocast=scanner.autocast,
+        )
+    # episodes whose errors the pool is computing, oldest first: (episode, pending errors)
+    waiting: deque[tuple[Episode, Any]] = deque()
+
+    def finish(ep: Episode, errors: np.ndarray | None) -> None:
+        t0 = time.perf_counter()
+        es = scanner.judge(ep, errors)
+        timings.inference += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for s in sinks:
+            s.add_episode(scan, es)
+        timings.write += time.perf_counter() - t0
+        summary = _summarise(es, ep)
+        outcome.summaries.append(summary)
+        if on_episode is not None:
+            on_episode(summary)
+        if config.keep_arrays:
+            scan.episodes.append(es)
+        else:  # keep the spans, drop the arrays: memory stays bounded by one episode
+            scan.episodes.append(_light(es))
+
+    def finish_oldest() -> None:
+        ep, pending = waiting.popleft()
+        t0 = time.perf_counter()
+        errors = pending.get()
+        timings.inference += time.perf_counter() - t0
+        finish(ep, errors)
+
     try:
         for s in sinks:
             s.begin_file(scan)
@@ -377,21 +432,20 @@ def scan_file(
             if ep.num_observations < scanner.snippet_len:
                 scan.unscanned.append((ep.episode_id, ep.num_observations))
                 continue
+            if pool is None:
+                finish(ep, None)
+                continue
             t0 = time.perf_counter()
-            es = scanner.judge(ep)
+            waiting.append((ep, pool.submit(scanner.snippets(ep))))
             timings.inference += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            for s in sinks:
-                s.add_episode(scan, es)
-            timings.write += time.perf_counter() - t0
-            summary = _summarise(es, ep)
-            outcome.summaries.append(summary)
-            if on_episode is not None:
-                on_episode(summary)
-            if config.keep_arrays:
-                scan.episodes.append(es)
-            else:  # keep the spans, drop the arrays: memory stays bounded by one episode
-                scan.episodes.append(_light(es))
+            # a few episodes ahead keep every worker busy; more would only hold memory
+            while len(waiting) > 2 * error_workers:
+                finish_oldest()
+        while waiting:
+            finish_oldest()
+        if pool is not None:
+            pool.close()
+            pool = None
         scan.warnings = list(compat_warnings) + list(log.report.warnings)
         scan.damaged = log.report.damaged
         t0 = time.perf_counter()
@@ -399,6 +453,8 @@ def scan_file(
             s.finish_file(scan)
         timings.write += time.perf_counter() - t0
     except BaseException:
+        if pool is not None:
+            pool.terminate()
         for s in sinks:
             s.abort()
         raise

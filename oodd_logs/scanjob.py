@@ -60,8 +60,10 @@ class ScanJob:
             ``save`` (next to the sidecar), ``save:PATH.rrd`` (one input file only), ``spawn``,
             ``connect[:URL]`` (one process only), ``none``.
         sidecar_steps: also write the per-step ``/oodd/steps`` topic.
-        workers: processes scanning files at once on this machine (a spawn-context pool, each
-            with the model loaded once); 1 = in this process.
+        workers: processes scanning at once on this machine: with several files, files at once
+            (a spawn-context pool, each with the model loaded once); with one file, that file's
+            snippets (:class:`~oodd_logs.errorpool.ErrorPool`, this process reads and writes);
+            1 = all in this process.
         threads: torch threads per scanning process; None = 1 per worker when ``workers > 1``
             or on a cluster (processes, not threads, fill the cores), torch's default otherwise.
         scheduler: address of a Dask scheduler (``tcp://host:8786``); the files are scanned by
@@ -321,6 +323,8 @@ def scan_one(
     *,
     on_episode: Callable[[str, EpisodeSummary], None] | None = None,
     raise_errors: bool = False,
+    error_workers: int = 1,
+    error_threads: int = 1,
 ) -> FileResult:
     """Scan one log: skip it if its sidecar is up to date, else write the sidecar and the Rerun output.
 
@@ -330,6 +334,8 @@ def scan_one(
         artifact: the loaded :class:`~oodd_logs.artifact.Artifact`.
         artifact_sha256: its file's hash (stored in the sidecar; decides "up to date").
         on_episode: called with ``(path, summary)`` after each scanned episode.
+        error_workers, error_threads: processes (and torch threads each) computing the model's
+            errors for this one file (:class:`~oodd_logs.errorpool.ErrorPool`); 1 = here.
         raise_errors: let an :class:`OoddError` propagate (one-file scans) instead of returning
             a failed result. Errors that are not :class:`OoddError` are returned as failed
             results too unless ``raise_errors``: one bad file must not stop a fleet scan.
@@ -364,7 +370,8 @@ def scan_one(
                 on_episode(path, s)
 
         outcome = scan_file(
-            path, artifact, job.config, sinks=sinks, on_episode=episode_cb, artifact_sha256=artifact_sha256
+            path, artifact, job.config, sinks=sinks, on_episode=episode_cb, artifact_sha256=artifact_sha256,
+            error_workers=error_workers, error_threads=error_threads,
         )
         if rec is not None:
             finish_recording(rec, target)
@@ -411,15 +418,17 @@ def _check_job(files: Sequence[str], job: ScanJob) -> None:
         raise ConfigError(f"--threads must be >= 1, got {job.threads}")
     if job.out is not None and len(files) != 1:
         raise ConfigError("-o/--out names one sidecar; with several input files use --out-dir")
-    if job.out_dir is not None and not os.path.isdir(job.out_dir):
-        raise ConfigError(f"{job.out_dir}: output folder does not exist")
+    if job.out_dir is not None and os.path.exists(job.out_dir) and not os.path.isdir(job.out_dir):
+        raise ConfigError(f"{job.out_dir}: --out-dir is a file, not a folder")
     kind = job.rerun.split(":", 1)[0].lower()
     if job.rerun.startswith("save:") and len(files) != 1:
         raise ConfigError(
             f"--rerun {job.rerun} names one .rrd file; with several input files use --rerun save "
             "(or auto): each file's .rrd goes beside its sidecar"
         )
-    if job.distributed and kind in ("connect", "spawn"):
+    # one file with --workers > 1 splits its snippets over processes but writes from this one
+    several_writers = job.scheduler is not None or (job.workers > 1 and len(files) > 1)
+    if several_writers and kind in ("connect", "spawn"):
         raise ConfigError(
             f"--rerun {job.rerun} streams from one process; with --workers > 1 or --scheduler each "
             "worker saves its file's .rrd beside its sidecar (--rerun auto or save): open them with "
@@ -462,6 +471,8 @@ def run_scan(
 
     files = parallel.expand_inputs(inputs)
     _check_job(files, job)
+    if job.out_dir is not None:
+        os.makedirs(job.out_dir, exist_ok=True)
     single = len(inputs) == 1 and len(files) == 1 and not job.distributed and not parallel.is_pattern(inputs[0])
     # Load here whatever the backend: a missing or unfitted model is one clear error up front,
     # not one per file from every worker.
@@ -494,16 +505,26 @@ def run_scan(
                 [files[i] for i in todo], fresh_job, artifact_hash, workers=workers, on_file=on_file
             )
             backend = "pool"
-        else:  # one file left: a pool would only add its start-up to it
-            with parallel.torch_threads(job.threads):
-                fresh = [scan_one(files[i], fresh_job, artifact, artifact_hash, on_episode=on_episode) for i in todo]
+        else:  # one file left: its snippets, not files, go to the workers
+            fresh = [
+                scan_one(files[i], replace(fresh_job, workers=1), artifact, artifact_hash, on_episode=on_episode,
+                         error_workers=job.workers, error_threads=job.threads or 1)
+                for i in todo
+            ]
             for r in fresh:
                 if on_file is not None:
                     on_file(r)
-            backend = "serial"
+            backend = "snippet-pool" if todo else "serial"
         for i, r in zip(todo, fresh, strict=True):
             slots[i] = r
         results = [r for r in slots if r is not None]
+    elif job.workers > 1:  # one file: its snippets go to a pool of processes, this one writes
+        results, backend, workers = [], "snippet-pool", job.workers
+        r = scan_one(files[0], replace(job, workers=1), artifact, artifact_hash, on_episode=on_episode,
+                     raise_errors=single, error_workers=job.workers, error_threads=job.threads or 1)
+        results.append(r)
+        if on_file is not None:
+            on_file(r)
     else:
         results, backend, workers = [], "serial", 1
         with parallel.torch_threads(job.threads):

@@ -115,7 +115,8 @@ def test_a_pool_of_two_writes_the_same_sidecars_as_one_process(setup, tmp_path):
     seen = []
     again = run_scan([str(logs)], job, on_file=seen.append)
     assert [r.status for r in again.files] == [SKIPPED, SKIPPED, SKIPPED, FAILED]
-    assert len(seen) == 4 and again.backend == "serial"  # one file left to try: no pool for it
+    # one file left to try: its snippets, not files, would go to the workers
+    assert len(seen) == 4 and again.backend == "snippet-pool"
 
 
 def test_a_dask_cluster_runs_the_same_function(setup, tmp_path):
@@ -146,3 +147,22 @@ def test_an_unreachable_scheduler_is_a_clear_error(setup):
     job = ScanJob(model=model, config=ScanConfig(device="cpu"), rerun="none", scheduler="tcp://127.0.0.1:9")
     with pytest.raises(ConfigError, match="cannot reach the Dask scheduler"):
         parallel.run_dask([str(logs / "a.mcap")], job, "0" * 64, connect_timeout_s=1.0)
+
+
+def test_one_file_with_workers_splits_its_snippets_and_writes_the_same_sidecar(setup, tmp_path):
+    model, logs, ref, serial = setup
+    r = CliRunner().invoke(
+        main,
+        ["scan", str(logs / "b.mcap"), "--model", model, "--out-dir", str(tmp_path / "new"), "--workers", "2",
+         "--rerun", "save", "--device", "cpu", "--json"],
+    )
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["summary"]["backend"] == "snippet-pool" and doc["summary"]["workers"] == 2
+    f = doc["files"][0]
+    # this process wrote: the workers only computed errors
+    assert f["worker"].rsplit(":", 1)[1] == str(os.getpid())
+    assert f["status"] == SCANNED and {k: f[k] for k in serial.files[1].counts} == serial.files[1].counts
+    _same_sidecars(f["sidecar"], serial.files[1].sidecar)
+    # --out-dir did not exist: the scan made it; the .rrd was saved beside the sidecar
+    assert sorted(os.listdir(tmp_path / "new")) == ["b.oodd.mcap", "b.oodd.rrd"]

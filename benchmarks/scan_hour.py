@@ -1,0 +1,116 @@
+"""How fast does `oodd-logs scan` go through ONE log, as a user runs it?
+
+Runs the real command (a subprocess, so start-up, reading, the model and writing all count) on one
+log for each setting, interleaved over ``--repeats`` (repeat 1 of every setting, then repeat 2,
+...), and reports the median wall time, steps/s, the CPU time of the command and its children
+(all threads and worker processes), and the load average around each run. Settings are
+``NAME=ARGS`` with the scan options that distinguish them, e.g.::
+
+    python benchmarks/scan_hour.py --log hour.mcap --model samples/cartpole.oodd.pt --repeats 1 \\
+        "1 thread=--threads 1" "2 threads=--threads 2" "2 workers=--workers 2" \\
+        --out benchmarks/results/scan_hour.md
+
+Every run scans with ``--force`` into a fresh temporary folder; the default outputs (sidecar with
+``/oodd/steps`` and a ``.rrd``) are written unless a setting says otherwise (``--rerun none``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shlex
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def run_once(log: str, model: str, extra: list[str]) -> dict[str, float]:
+    out = tempfile.mkdtemp(prefix="oodd-scan-hour-")
+    try:
+        cmd = [sys.executable, "-m", "oodd_logs.cli.main", "scan", log, "--model", model, "--force",
+               "--out-dir", out, "--json", *extra]
+        load0 = os.getloadavg()[0]
+        cpu0 = _children_cpu()
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        cpu = _children_cpu() - cpu0
+        if proc.returncode not in (0, 3):
+            raise SystemExit(f"scan failed ({proc.returncode}): {' '.join(cmd)}\n{proc.stderr[-2000:]}")
+        doc = json.loads(proc.stdout)
+        f = doc["files"][0]
+        return {
+            "wall": wall,
+            "cpu": cpu,
+            "steps": float(f["steps"]),
+            "snippets": float(f["snippets"]),
+            "flagged": float(f["flagged"]),
+            "scan_s": float(f["timings_s"]["total"]),
+            "read": float(f["timings_s"]["read"]),
+            "inference": float(f["timings_s"]["inference"]),
+            "write": float(f["timings_s"]["write"]),
+            "load0": load0,
+            "load1": os.getloadavg()[0],
+        }
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--log", required=True)
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--out", help="append the markdown table to this file")
+    ap.add_argument("settings", nargs="+", help='"NAME=SCAN OPTIONS"')
+    args = ap.parse_args()
+    settings = [(s.split("=", 1)[0], shlex.split(s.split("=", 1)[1]) if "=" in s else []) for s in args.settings]
+    runs: dict[str, list[dict[str, float]]] = {name: [] for name, _ in settings}
+    for rep in range(args.repeats):
+        for name, extra in settings:
+            r = run_once(args.log, args.model, extra)
+            runs[name].append(r)
+            print(f"[repeat {rep + 1}] {name}: {r['wall']:.1f} s wall, {r['steps'] / r['wall']:.0f} steps/s, "
+                  f"CPU {r['cpu']:.1f} s, load {r['load0']:.1f} -> {r['load1']:.1f}", file=sys.stderr, flush=True)
+    base = None
+    lines = [
+        f"Log `{os.path.basename(args.log)}`, model `{os.path.basename(args.model)}`; median of {args.repeats} "
+        f"interleaved run(s); {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}.",
+        "",
+        "| setting | scan options | steps | snippets | wall s (whole command) | steps/s | vs first | CPU s (all processes) | read / inference / write s | load avg at start → end |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|---|",
+    ]
+    for name, extra in settings:
+        rs = runs[name]
+        wall = statistics.median(r["wall"] for r in rs)
+        base = base or wall
+        r0 = rs[0]
+        loads = ", ".join(f"{r['load0']:.1f} → {r['load1']:.1f}" for r in rs)
+        parts = " / ".join(f"{statistics.median(r[k] for r in rs):.1f}" for k in ("read", "inference", "write"))
+        lines.append(
+            f"| {name} | `{' '.join(extra)}` | {r0['steps']:.0f} | {r0['snippets']:.0f} | {wall:.1f} | "
+            f"{r0['steps'] / wall:,.0f} | {base / wall:.2f}x | {statistics.median(r['cpu'] for r in rs):.1f} | "
+            f"{parts} | {loads} |"
+        )
+    cmd = "python benchmarks/scan_hour.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    lines += ["", f"Command: `{cmd}`", ""]
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        with open(args.out, "a") as f:
+            f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

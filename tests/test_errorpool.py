@@ -1,0 +1,49 @@
+"""The snippet-error pool returns, in order, exactly what the model computes in this process."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _dynamics_data import oscillator_episodes
+
+from oodd_logs.dynamics import MaskedDynamics, snippet_errors, training_masks
+from oodd_logs.errorpool import ErrorPool
+from oodd_logs.snippets import FeatureEncoder, build_snippets
+from oodd_logs.spaces import SpaceSpec
+
+
+@pytest.fixture(scope="module")
+def model_and_masks():
+    eps = oscillator_episodes(3, 30, seed=0)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    model = MaskedDynamics(enc, context_len=3, recon_len=6, n_blocks=2, d_model=16, d_ffn=32,
+                           generator=torch.Generator().manual_seed(0)).eval()
+    snippets = build_snippets(eps, enc, 9).snippets[:30]
+    masks = training_masks(4, model.context_len, model.recon_len, [0.8], np.random.default_rng(3))
+    return model, snippets, masks
+
+
+def test_pool_errors_equal_in_process_errors_in_submission_order(model_and_masks):
+    model, snippets, masks = model_and_masks
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the workers run one thread each: compare like with like
+    try:
+        ref = snippet_errors(model, snippets, masks)
+    finally:
+        torch.set_num_threads(threads)
+    # small blocks and a window of 2: many tasks, finishing in any order, waited for on the way
+    with ErrorPool(model, masks, workers=2, block=3, max_pending=2) as pool:
+        cuts = [0, 5, 6, 17, len(snippets)]
+        pending = [pool.submit(snippets[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+        empty = pool.submit(snippets[:0])
+        got = np.concatenate([p.get() for p in pending])
+        assert empty.get().shape == (0, len(masks))
+    assert got.shape == (len(snippets), len(masks))
+    np.testing.assert_array_equal(got, ref)
+
+
+def test_a_failing_task_raises_in_the_caller(model_and_masks):
+    model, snippets, masks = model_and_masks
+    with pytest.raises(Exception, match="snippets must have shape"), ErrorPool(model, masks, workers=1) as pool:
+        pool.submit(snippets[:4, :-1]).get()  # one step short: the worker refuses it
