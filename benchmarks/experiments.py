@@ -215,33 +215,29 @@ def _nan_none(x: float) -> float | None:
     return None if isinstance(x, float) and math.isnan(x) else x
 
 
-#: per-detector rates the validation calibration chooses from
-CAL_RATES = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
 CALIBRATED = "intervals_cal"
 
 
 def calibrated_detectors(art: Any) -> tuple[list[Any], dict[str, Any]]:
-    """Interval detectors whose COMBINED validation false-alarm rate matches the fit's rate.
+    """Interval detectors whose COMBINED validation false-alarm rate matches the fit's rate:
+    what ``oodd-logs fit --false-alarm-rate r`` fits, with r = the preset's per-detector rate.
 
     The fit's ``detection_err_rate`` r is a per-detector share, but a snippet is OOD if any of
     the M detectors flags it, so the scan flags more than r of ID snippets. This rule, fixed
     before any test result was seen and using validation data only, picks the largest rate in
-    :data:`CAL_RATES` whose held-out combined flag share (first half of the validation snippets
-    fits, second half is judged; :func:`experiments_analysis.rate_sweep`) is at most r, then
-    refits every mask's detector at that rate on all validation errors.
+    ``fitting.CALIBRATION_RATES`` whose held-out combined flag share (first half of the
+    validation snippets fits, second half is judged; :func:`oodd_logs.fitting.rate_sweep`) is at
+    most r, then refits every mask's detector at that rate on all validation errors.
     """
-    from experiments_analysis import rate_sweep
-
     from oodd_logs.detectors import IntervalDetector
+    from oodd_logs.fitting import calibrate_rate
 
     inf = art.inference
     errs = inf["val_errors"].double().numpy()  # (S, M)
     fc = inf["fit_config"]
     target = float(fc["detection_err_rate"])
     kw = {"min_dist": fc["min_error_dist"], "min_dist_mode": fc["min_error_dist_mode"]}
-    sweep = rate_sweep(errs, CAL_RATES, **kw)
-    ok = [s["rate"] for s in sweep if s["combined"] <= target]
-    rate = max(ok) if ok else min(CAL_RATES)
+    rate, sweep = calibrate_rate(errs, target, **kw)
     dets = [IntervalDetector(rate=rate, **kw).fit(errs[:, m]) for m in range(errs.shape[1])]
     return dets, {"rate": rate, "target": target, "sweep": sweep}
 

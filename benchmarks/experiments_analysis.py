@@ -17,49 +17,17 @@ import glob
 import os
 import sys
 from collections.abc import Sequence
-from typing import Any
-
-import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-__all__ = ["rate_sweep", "main"]
+__all__ = ["main"]
 
 RATES = (0.002, 0.005, 0.01, 0.02, 0.05)
 
 
-def rate_sweep(val_errors: np.ndarray, rates: Sequence[float], *, min_dist: float, min_dist_mode: str,
-               method: str = "intervals") -> list[dict[str, Any]]:
-    """Held-out false-alarm rates of interval detectors fitted at each rate.
-
-    Args:
-        val_errors: ``(S, M)`` validation errors of the M inference masks (``artifact.inference``),
-            snippets in episode order; the first half fits, the second half is held out.
-        rates: per-detector ``detection_err_rate`` values to try.
-        min_dist, min_dist_mode: as in the fit.
-
-    Returns:
-        one dict per rate: ``rate``, ``per_detector`` (mean held-out share flagged by one detector),
-        ``combined`` (held-out share flagged by any), ``independent`` (``1 - prod(1 - p_m)`` of the
-        per-detector shares: what the combined rate would be if the masks were independent).
-    """
-    from oodd_logs.detectors import IntervalDetector
-
-    e = np.asarray(val_errors, dtype=np.float64)
-    half = len(e) // 2
-    fit, held = e[:half], e[half:]
-    out = []
-    for r in rates:
-        v = np.stack([IntervalDetector(rate=r, min_dist=min_dist, min_dist_mode=min_dist_mode).fit(fit[:, m])
-                      .predict(held[:, m]) for m in range(e.shape[1])], axis=1)  # (S/2, M)
-        p = v.mean(axis=0)
-        out.append({"rate": r, "per_detector": float(p.mean()), "combined": float(v.any(axis=1).mean()),
-                    "independent": float(1 - np.prod(1 - p))})
-    return out
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     from oodd_logs.artifact import Artifact
+    from oodd_logs.fitting import rate_sweep
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", default="/tmp/oodd-exp")

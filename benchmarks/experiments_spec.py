@@ -96,9 +96,11 @@ ENVS: dict[str, EnvSpec] = {
         n_test_id=50,
         pool_id_in_snippet_metrics=True,
         preset="cpu-grid",
-        # ~40k snippet passes: 15 of cpu-grid's 30 epochs at p = 0.1 (2.6k snippets), 5 at p = 0.4
-        # (episodes are 3x longer); measured ~150 snippets/s for training here with the machine shared.
-        train_budget=40_000,
+        # 250k snippet passes: all of cpu-grid's 30 epochs (early stopping after 8 without a better
+        # validation loss) at every p (p = 0.4 has ~3x longer episodes, ~8k snippets an epoch).
+        # Session 1's 40k budget (14 / 9 / 5 / 3 epochs for p = 0.1 / 0.2 / 0.3 / 0.4) stopped the
+        # p >= 0.2 models while their validation loss still fell (docs/experiments.md).
+        train_budget=250_000,
         scan_stride=1,
         # 20 epochs (PEDM's default 50 with patience 8): the shared 2-core machine; benchmarks/results/pedm.md
         # shows 50 epochs take ~100 s here for one grid world.
@@ -121,10 +123,12 @@ ENVS: dict[str, EnvSpec] = {
         n_test_id=50,
         pool_id_in_snippet_metrics=True,
         preset="cpu-classic",
-        # ~100k snippet passes: 8 of cpu-classic's 20 epochs of 12k snippets (the thesis trained
-        # 100 epochs over all ~18k); the smaller d_model=32 model makes a pass about 3x cheaper
-        # than the grid world's d_model=64 one.
-        train_budget=100_000,
+        # 480k snippet passes: 40 epochs of 12k snippets each (a fresh random subset per epoch;
+        # the thesis trained 100 epochs over all ~18k). Session 1 used 100k (8 epochs) on a
+        # machine loaded to 6x; idle, cpu-classic trains 1,519 snippets/s on 1 thread, so 480k
+        # take ~5 min, and the 8-epoch models' validation loss was still falling.
+        train_overrides={"epochs": 40},
+        train_budget=480_000,
         # stride 2: halves the test scan (~10k snippets x 10 masks per cell at stride 1 took too
         # long on the shared machine); delay resolution 2 steps.
         scan_stride=2,
@@ -148,12 +152,12 @@ ENVS: dict[str, EnvSpec] = {
         n_test_id=20,
         pool_id_in_snippet_metrics=False,
         preset="cpu-classic",
-        # training stride 12 instead of cpu-classic's 4: a 500-step episode has 469 windows, and
-        # 200 episodes at stride 4 give 23k snippets per epoch; at stride 12 (~7.8k) each step is
-        # still inside ~2.7 training windows per epoch.
-        train_overrides={"stride": 12},
-        # ~100k snippet passes: 12 epochs of ~7.8k snippets (the thesis: 30 epochs at stride 1).
-        train_budget=100_000,
+        # 600k snippet passes: 50 epochs of 12k snippets, each epoch a fresh random subset of the
+        # ~100k stride-1 windows (the thesis: 30 epochs of all of them, 3M passes). Session 1's
+        # 100k (12 epochs at stride 12) left the model undertrained: validation loss still falling
+        # at the last epoch and length x1.4 at F1 0.79 (docs/experiments.md). ~7 min idle.
+        train_overrides={"stride": 1, "epochs": 50},
+        train_budget=600_000,
         # stride 4: a quarter of the test scan; the labels, F1 and AUROC are per snippet and need
         # no stride 1, the delay resolution becomes 4 steps.
         scan_stride=4,

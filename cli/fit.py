@@ -23,6 +23,9 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--pwr", type=click.FloatRange(min=0), help="β in eps_adj = N^β · eps (0 = no adjustment).")
 @click.option("--detection-err-rate", type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
               help="Share of validation errors taken as low-density, per detector.")
+@click.option("--false-alarm-rate", type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
+              help="Calibrate the per-detector rate so that all detectors together flag at most this share of "
+                   "held-out validation snippets (overrides --detection-err-rate).")
 @click.option("--min-error-dist", type=click.FloatRange(min=0), help="Narrowest finite OOD interval kept.")
 @click.option("--min-error-dist-mode", type=click.Choice(["relative", "absolute"]),
               help="relative: fraction of the errors' central 90% range; absolute: error units.  [default: relative]")
@@ -98,6 +101,14 @@ def _print_tables(doc: dict) -> None:
     shares = doc["val_flag_share"]
     text = ", ".join(f"{meth} {shares[meth]:.1%}" + (" (default)" if meth == method else "") for meth in _METHODS)
     out.print(f"validation snippets flagged by any detector: {text}", markup=False, highlight=False)
+    cal = doc.get("calibration")
+    if cal:
+        row = next(r for r in cal["sweep"] if r["rate"] == cal["rate"])
+        out.print(
+            f"calibrated for a false-alarm rate of {cal['target']:.1%}: per-detector rate {cal['rate']:g}, "
+            f"which flagged {row['combined']:.1%} of held-out validation snippets (first half fits, second judged)",
+            markup=False, highlight=False,
+        )
     if method == "intervals":
         out.print(
             f"(each interval detector flags at most {cfg['detection_err_rate']:.1%} of validation snippets; "

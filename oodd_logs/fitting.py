@@ -41,7 +41,17 @@ if TYPE_CHECKING:
     from oodd_logs.artifact import Artifact
     from oodd_logs.reader import Episode
 
-__all__ = ["FitConfig", "FitResult", "fit_inference", "fit_from_files", "load_detectors", "default_output_path"]
+__all__ = [
+    "FitConfig",
+    "FitResult",
+    "fit_inference",
+    "fit_from_files",
+    "load_detectors",
+    "default_output_path",
+    "rate_sweep",
+    "calibrate_rate",
+    "CALIBRATION_RATES",
+]
 
 #: Version of the ``artifact.inference`` layout written here.
 INFERENCE_VERSION = 1
@@ -66,6 +76,12 @@ class FitConfig:
     pwr: float = 0.27
     #: share of validation errors taken as lying in low-density regions, per detector.
     detection_err_rate: float = 0.05
+    #: when set, ``detection_err_rate`` is not taken as given but calibrated: the largest rate of
+    #: :data:`CALIBRATION_RATES` whose M interval detectors TOGETHER flag at most this share of
+    #: held-out validation snippets (:func:`calibrate_rate`). A scan flags a snippet if any
+    #: detector does, so the per-detector rate alone understates the false alarms 2-5x
+    #: (docs/results/false_alarms.md).
+    false_alarm_rate: float | None = None
     #: minimum width of a finite OOD interval; see ``min_error_dist_mode``. Thesis: 0.05 (absolute).
     min_error_dist: float = 0.05
     #: "relative": ``min_error_dist`` is a fraction of the validation errors' central 90% range
@@ -96,6 +112,7 @@ class FitConfig:
             (self.num_per_unmasked >= 1, "num_per_unmasked must be >= 1"),
             (self.pwr >= 0, "pwr must be >= 0"),
             (0 < self.detection_err_rate < 1, "detection_err_rate must be in (0, 1)"),
+            (self.false_alarm_rate is None or 0 < self.false_alarm_rate < 1, "false_alarm_rate must be in (0, 1)"),
             (self.min_error_dist >= 0, "min_error_dist must be >= 0"),
             (self.min_error_dist_mode in ("relative", "absolute"), "min_error_dist_mode must be relative or absolute"),
             (math.isfinite(self.mean_std_k), "mean_std_k must be finite"),
@@ -181,6 +198,7 @@ class FitResult:
             ],
             "default_method": self.config.threshold,
             "val_flag_share": {meth: self.val_flag_share[meth]["combined"] for meth in METHODS},
+            "calibration": self.inference.get("calibration"),
             "seconds": self.seconds,
             "error_seconds": self.error_seconds,
             "warnings": list(self.warnings),
@@ -191,6 +209,57 @@ def _json_intervals(intervals: list[tuple[float, float]]) -> list[list[float | s
     """JSON has no infinity: write it as the strings "inf" / "-inf"."""
     return [[lo if math.isfinite(lo) else ("-inf" if lo < 0 else "inf"), hi if math.isfinite(hi) else "inf"]
             for lo, hi in intervals]
+
+
+#: per-detector rates :func:`calibrate_rate` chooses from.
+CALIBRATION_RATES = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
+
+
+def rate_sweep(
+    val_errors: np.ndarray, rates: Sequence[float], *, min_dist: float, min_dist_mode: str
+) -> list[dict[str, Any]]:
+    """Held-out false-alarm shares of interval detectors fitted at each rate.
+
+    Args:
+        val_errors: ``(S, M)`` validation errors of the M inference masks, snippets in episode
+            order; the first half fits, the second half is judged (so the share is measured on
+            snippets the detectors did not see, mostly of other episodes).
+        rates: per-detector ``detection_err_rate`` values to try.
+        min_dist, min_dist_mode: as in the fit.
+
+    Returns:
+        one dict per rate: ``rate``, ``per_detector`` (mean held-out share flagged by one detector),
+        ``combined`` (held-out share flagged by any), ``independent`` (``1 - prod(1 - p_m)`` of the
+        per-detector shares: what the combined share would be if the masks were independent).
+    """
+    e = np.asarray(val_errors, dtype=np.float64)
+    half = len(e) // 2
+    if half < 1:
+        raise ConfigError(f"a rate sweep needs at least 2 validation snippets, got {len(e)}")
+    fit, held = e[:half], e[half:]
+    out = []
+    for r in rates:
+        v = np.stack([IntervalDetector(rate=r, min_dist=min_dist, min_dist_mode=min_dist_mode).fit(fit[:, m])
+                      .predict(held[:, m]) for m in range(e.shape[1])], axis=1)  # (S - S/2, M)
+        p = v.mean(axis=0)
+        out.append({"rate": float(r), "per_detector": float(p.mean()), "combined": float(combine(v).mean()),
+                    "independent": float(1 - np.prod(1 - p))})
+    return out
+
+
+def calibrate_rate(
+    val_errors: np.ndarray, target: float, *, min_dist: float, min_dist_mode: str,
+    rates: Sequence[float] = CALIBRATION_RATES,
+) -> tuple[float, list[dict[str, Any]]]:
+    """The largest per-detector rate whose detectors together flag at most ``target`` of
+    held-out validation snippets (:func:`rate_sweep`); the smallest rate if none does.
+
+    Returns ``(rate, sweep)``. The rule uses validation data only; the detectors are then refit
+    at that rate on all validation errors.
+    """
+    sweep = rate_sweep(val_errors, sorted(rates), min_dist=min_dist, min_dist_mode=min_dist_mode)
+    ok = [row["rate"] for row in sweep if row["combined"] <= target]
+    return (max(ok) if ok else float(min(rates))), sweep
 
 
 def _make_detectors(config: FitConfig) -> dict[str, Callable[[], Any]]:
@@ -274,10 +343,17 @@ def fit_inference(
         torch.set_num_threads(old_threads)
     artifact.model.to("cpu")  # the artifact is saved from CPU tensors; leave it where load puts it
 
+    errors = selection.errors  # (S, M)
+    calibration = None
+    if config.false_alarm_rate is not None:
+        rate, sweep = calibrate_rate(
+            errors, config.false_alarm_rate, min_dist=config.min_error_dist, min_dist_mode=config.min_error_dist_mode
+        )
+        calibration = {"target": config.false_alarm_rate, "rate": rate, "sweep": sweep}
+        config = FitConfig(**{**asdict(config), "detection_err_rate": rate})
     factories = _make_detectors(config)
     detectors: dict[str, list[Any]] = {}
     shares: dict[str, dict[str, Any]] = {}
-    errors = selection.errors  # (S, M)
     for method in METHODS:
         dets = [factories[method]().fit(errors[:, m]) for m in range(errors.shape[1])]
         verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(dets)], axis=1)  # (S, M)
@@ -302,6 +378,7 @@ def fit_inference(
         "val_flag_share": shares,
         "num_val_snippets": S,
         "val_errors": torch.from_numpy(errors.astype(np.float32)),  # (S, M), for refits and plots
+        "calibration": calibration,
     }
     artifact.inference = inference
     return FitResult(

@@ -154,3 +154,47 @@ def test_cli_fit_tables_and_errors(trained, tmp_path):
     assert not (tmp_path / "x.pt").exists()  # nothing half-written
     r = CliRunner().invoke(main, ["fit", str(trained["model"]), str(trained["val"]), "--threshold", "median"])
     assert r.exit_code == 2
+
+
+def test_rate_sweep_and_calibration_on_hand_made_errors():
+    from oodd_logs.fitting import calibrate_rate, rate_sweep
+
+    rng = np.random.default_rng(0)
+    # 4 detectors on independent half-normal errors: held-out shares follow the rate, and the
+    # combined share (any of 4) sits between the per-detector share and 4x it
+    errs = np.abs(rng.normal(size=(8000, 4)))
+    sweep = rate_sweep(errs, [0.01, 0.05], min_dist=0.0, min_dist_mode="relative")
+    for row in sweep:
+        assert 0.5 * row["rate"] < row["per_detector"] < 2 * row["rate"]
+        assert row["per_detector"] < row["combined"] <= 4 * row["per_detector"]
+        assert row["combined"] == pytest.approx(row["independent"], abs=0.02)  # independent masks
+    # perfectly dependent detectors (one error repeated): combined == per-detector
+    same = rate_sweep(np.repeat(errs[:, :1], 4, axis=1), [0.05], min_dist=0.0, min_dist_mode="relative")[0]
+    assert same["combined"] == pytest.approx(same["per_detector"])
+    # calibration: the largest grid rate whose combined held-out share is at most the target
+    rate, sw = calibrate_rate(errs, 0.05, min_dist=0.0, min_dist_mode="relative")
+    by_rate = {r["rate"]: r["combined"] for r in sw}
+    assert by_rate[rate] <= 0.05
+    assert all(c > 0.05 for r, c in by_rate.items() if r > rate)
+    assert rate < 0.05  # 4 independent detectors need a smaller per-detector rate
+    # a target nothing meets falls back to the smallest rate
+    assert calibrate_rate(errs, 1e-6, min_dist=0.0, min_dist_mode="relative")[0] == 0.001
+
+
+def test_fit_with_a_false_alarm_rate_calibrates_the_interval_detectors(trained):
+    art = Artifact.load(trained["model"])
+    res = fit_inference(art, trained["val_episodes"], small_config(false_alarm_rate=0.05))
+    cal = art.inference["calibration"]
+    assert cal["target"] == 0.05 and cal["rate"] == res.config.detection_err_rate
+    assert art.inference["fit_config"]["detection_err_rate"] == cal["rate"]
+    # the stored detectors were fitted at the chosen rate
+    assert {d["params"]["rate"] for d in art.inference["detectors"]["intervals"]} == {cal["rate"]}
+    plain = Artifact.load(trained["model"])
+    fit_inference(plain, trained["val_episodes"], small_config())
+    assert plain.inference["calibration"] is None
+    with pytest.raises(ConfigError, match="false_alarm_rate"):
+        small_config(false_alarm_rate=1.5).validate()
+    r = CliRunner().invoke(main, ["fit", str(trained["model"]), str(trained["val"]), "-o",
+                                  str(trained["dir"] / "cal.pt"), "--num-threads", "1", "--false-alarm-rate", "0.05"])
+    assert r.exit_code == 0, r.output
+    assert "calibrated for a false-alarm rate of 5.0%" in r.stdout
