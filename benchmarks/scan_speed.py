@@ -29,6 +29,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -281,8 +282,9 @@ def cmd_memory(args) -> None:
     shutil.rmtree(root, ignore_errors=True)
 
 
-def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool) -> dict:
+def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool, detectors: int = 3) -> dict:
     import rerun as rr
+    from rerun.chunk import RrdReader
 
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
     from _synthetic_scan import make_episode, make_scan
@@ -294,7 +296,7 @@ def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool) ->
             return next(int(ln.split()[1]) for ln in f if ln.startswith("RssAnon")) / 1024
 
     rng = np.random.default_rng(0)
-    thr = (1.0, 2.0, 1.5)
+    thr = tuple((1.0, 2.0, 1.5)[j % 3] for j in range(detectors))
     scan = make_scan("bench.mcap")
     scan.snippet_len = 8
     scan.detector_names = [f"mask{j}" for j in range(len(thr))]
@@ -309,44 +311,72 @@ def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool) ->
     sink = RerunSink(rec)
     ep = make_episode(rng, 0, steps + 1, snippet_len=8, thresholds=thr)
     a0 = anon_mb()
-    peak = a0
+    peak = [a0]
+
+    def sample() -> None:  # a thread: the close happens inside one call
+        while True:
+            peak[0] = max(peak[0], anon_mb())
+            time.sleep(0.02)
+
+    threading.Thread(target=sample, daemon=True).start()
     t0 = time.perf_counter()
     for i in range(episodes):
         ep.episode_id = i
         sink.add_episode(scan, ep)
         if flush:
             rec.flush()
-        if i % 25 == 0:
-            peak = max(peak, anon_mb())
     rec.flush()
-    peak = max(peak, anon_mb())
     seconds = time.perf_counter() - t0
+    time.sleep(0.1)
+    sending = peak[0]
+    # closing writes the RRD footer (its chunk manifest): a transient peak of its own
+    t1 = time.perf_counter()
     rec.disconnect()
+    close_s = time.perf_counter() - t1
+    time.sleep(0.1)
     size = os.path.getsize(path) / 2**20
+    # what the RRD footer's manifest holds a row for: the chunks, counted by reading them back
+    try:
+        chunks: float | None = sum(1 for _ in RrdReader(path).stream().filter(content="/oodd/**")) / episodes
+    except RuntimeError:  # a footer too big for its reader ("TooManyTables"): the file is unreadable
+        chunks = None
     shutil.rmtree(os.path.dirname(path), ignore_errors=True)
-    return {"growth": peak - a0, "seconds": seconds, "rrd_mb": size}
+    return {
+        "growth": sending - a0, "growth_close": peak[0] - a0, "seconds": seconds, "close_s": close_s,
+        "rrd_mb": size, "chunks_per_episode": chunks,
+    }
 
 
 def cmd_rerun_memory(args) -> None:
     """Anonymous-memory growth of the Rerun sink alone, fed synthetic scanned episodes (no model),
     each setting in a fresh process: per episode length, with and without a flush after every
-    episode, with and without the RRD footer."""
+    episode, with and without the RRD footer. "send s" and "ms / episode" time the sink's calls
+    and the final flush; "close s" the closing of the file, which writes the footer. The memory
+    is sampled by a thread every 20 ms: while sending, and again through the close."""
     if args.child:
         steps, flush, footer = args.child.split(",")
-        print(json.dumps(_rerun_memory_child(args.episodes, int(steps), flush == "1", footer == "1")))
+        r = _rerun_memory_child(args.episodes, int(steps), flush == "1", footer == "1", args.detectors)
+        print(json.dumps(r))
         return
-    print(f"<!-- rerun-memory: {args.episodes} episodes, 3 detectors, start {_load()} -->")
-    print("| steps per episode | flush after each episode | RRD footer | anonymous growth MB (peak) | s | .rrd MB |")
-    print("|---:|---|---|---:|---:|---:|")
+    print(f"<!-- rerun-memory: {args.episodes} episodes, {args.detectors} detectors, start {_load()} -->")
+    print(
+        "| steps per episode | flush after each episode | RRD footer | anonymous growth MB: sending / with the close "
+        "| send s | ms / episode | close s | .rrd MB | chunks / episode |"
+    )
+    print("|---:|---|---|---:|---:|---:|---:|---:|---:|")
     for steps in args.steps:
         for flush, footer in ((0, 1), (1, 1), (0, 0)):
             p = subprocess.run(
                 [sys.executable, os.path.abspath(__file__), "rerun-memory", "--episodes", str(args.episodes),
-                 "--child", f"{steps},{flush},{footer}"],
+                 "--detectors", str(args.detectors), "--child", f"{steps},{flush},{footer}"],
                 check=True, capture_output=True, text=True,
             )
             r = json.loads(p.stdout.strip().splitlines()[-1])
-            print(f"| {steps} | {bool(flush)} | {bool(footer)} | {r['growth']:.0f} | {r['seconds']:.1f} | {r['rrd_mb']:.0f} |")
+            print(
+                f"| {steps} | {bool(flush)} | {bool(footer)} | {r['growth']:.0f} / {r['growth_close']:.0f} "
+                f"| {r['seconds']:.1f} | {1000 * r['seconds'] / args.episodes:.1f} | {r['close_s']:.2f} | {r['rrd_mb']:.0f} "
+                f"| {'unreadable' if r['chunks_per_episode'] is None else format(r['chunks_per_episode'], '.1f')} |"
+            )
     print(f"<!-- end {_load()} -->")
 
 
@@ -435,6 +465,7 @@ def main() -> None:
     r = sub.add_parser("rerun-memory")
     r.add_argument("--episodes", type=int, default=1000)
     r.add_argument("--steps", type=ints, default=[50, 2000])
+    r.add_argument("--detectors", type=int, default=3, help="M, the number of detectors of the synthetic scan")
     r.add_argument("--child", default=None, help=argparse.SUPPRESS)
     c = sub.add_parser("compile")
     c.add_argument("--model", required=True)

@@ -15,19 +15,26 @@ columns and static data, so it never adds wall-clock times either.
 first moment an online detector could have known them. Spans and their text entries sit at the
 span's first step, the start of the steps the flagged windows cover.
 
-Entity layout (``<log>`` is the log's file name without ``.mcap``, made path-safe)::
+Entity layout (``<log>`` is the log's file name without ``.mcap``, made path-safe; M detectors)::
 
-    /oodd/<log>/summary                          scan parameters (markdown, static)
-    /oodd/<log>/episode_<id>/observations        one series per observation feature
-    /oodd/<log>/episode_<id>/actions             one series per action component
-    /oodd/<log>/episode_<id>/score               combined score (max over detectors)
-    /oodd/<log>/episode_<id>/flagged             combined verdict, 0/1, step-after
-    /oodd/<log>/episode_<id>/errors/<det>/error  detector error
-    /oodd/<log>/episode_<id>/errors/<det>/bounds its OOD intervals' finite ends, constant lines
-    /oodd/<log>/episode_<id>/verdict/combined    StateChange lanes: ID / OOD
-    /oodd/<log>/episode_<id>/verdict/<det>       one lane per detector
-    /oodd/<log>/episode_<id>/verdict/ground_truth normal / perturbed, when the log has labels
-    /oodd/<log>/episode_<id>/detections          TextLog at each span start
+    /oodd/<log>/summary                       scan parameters (markdown, static)
+    /oodd/<log>/episode_<id>/observations     (n + 1, F): one series per observation feature
+    /oodd/<log>/episode_<id>/actions          (n, A): one series per action component, step-after
+    /oodd/<log>/episode_<id>/score            combined score (max over detectors)
+    /oodd/<log>/episode_<id>/flagged          combined verdict, 0/1, step-after
+    /oodd/<log>/episode_<id>/errors           (S, M): one series per detector, "<det> error"
+    /oodd/<log>/episode_<id>/bounds           (2, K): every detector's finite OOD interval ends,
+                                              constant lines, "<det> OOD interval <i> start|end"
+    /oodd/<log>/episode_<id>/verdict/ood      StateChange, M + 1 lanes: "combined", then each
+                                              detector; states "<lane>: ID" / "<lane>: OOD"
+    /oodd/<log>/episode_<id>/verdict/ground_truth  normal / perturbed, when the log has labels
+    /oodd/<log>/episode_<id>/detections       TextLog at each span start
+
+**An episode costs the same few chunks whatever M is** (at most 17: a static style chunk and
+one data chunk per entity, none of a detector's own): the ``.rrd`` footer keeps a manifest row
+per chunk until the file closes, so per-detector entities made the memory and the write time of
+a many-episode scan grow with M (benchmarks/results/scan_speed.md, section (c)). The default
+blueprint picks one detector out of the shared entities with ``visible_series`` overrides.
 """
 
 from __future__ import annotations
@@ -60,6 +67,8 @@ __all__ = [
     "recording_id_for",
     "file_entity",
     "episode_entity",
+    "COMBINED_LANE",
+    "verdict_lane_names",
     "log_scan",
     "RerunSink",
     "scan_blueprint",
@@ -73,6 +82,9 @@ LOG_TIME_TIMELINE = "log_time"
 #: are in the recording and one click away in the streams panel. A tab per episode of a
 #: thousand-episode file would make the viewer crawl.
 MAX_EPISODE_TABS = 12
+
+#: The first lane of ``<episode>/verdict/ood``: the combined verdict (any detector).
+COMBINED_LANE = "combined"
 
 _ID, _OOD = "ID", "OOD"
 _NORMAL, _PERTURBED = "normal", "perturbed"
@@ -227,7 +239,7 @@ def _changes(values: np.ndarray) -> np.ndarray:
 
 
 def _lane(rec: rr.RecordingStream, path: str, ep: EpisodeScan, steps: np.ndarray, on: np.ndarray, labels) -> None:
-    """A StateChange lane with a state entry only where the state changes."""
+    """A one-lane StateChange entity with a state entry only where the state changes."""
     import rerun as rr
 
     off_label, on_label = labels
@@ -257,23 +269,95 @@ def _bounds(intervals: Sequence[tuple[float, float]], name: str) -> tuple[list[f
     return values, labels
 
 
-def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan) -> None:
+def _bound_lines(scan: FileScan) -> tuple[list[float], list[str], list[int]]:
+    """Every detector's finite interval ends in detector order: values, legend names, and the
+    detector (index) each belongs to."""
+    values: list[float] = []
+    labels: list[str] = []
+    owner: list[int] = []
+    for j, name in enumerate(scan.detector_names):
+        v, lab = _bounds(scan.intervals[j] if j < len(scan.intervals) else [], name)
+        values += v
+        labels += lab
+        owner += [j] * len(v)
+    return values, labels, owner
+
+
+def verdict_lane_names(scan: FileScan) -> list[str]:
+    """Lane names of ``<episode>/verdict/ood``, in lane order: ``combined``, then each detector."""
+    return [COMBINED_LANE, *scan.detector_names]
+
+
+class _FileStyle:
+    """What every episode of one file shares: series names, bound values, state labels.
+
+    Built once per file, so an episode costs only its own arrays. The archetypes are built once
+    too (rerun converts them to Arrow when they are made) and re-logged as each episode's
+    static data: static data belongs to an entity, and each episode is its own entities.
+    """
+
+    def __init__(self, scan: FileScan) -> None:
+        import rerun as rr
+
+        names = scan.detector_names
+        m = len(names)
+        self.num_detectors = m
+        self.errors_style = rr.SeriesLines(names=[f"{n} error" for n in names])
+        values, labels, _owner = _bound_lines(scan)
+        self.bound_values = np.asarray(values, dtype=np.float64)
+        self.bounds_style = (
+            rr.SeriesLines(names=labels, colors=_colors(*[_BOUND_COLOR] * len(values)), widths=[1.0] * len(values))
+            if values
+            else None
+        )
+        # Each lane's states carry its name: the state timeline labels a lane's bars with their
+        # state, and all lanes of one entity share one StateConfiguration.
+        lanes = verdict_lane_names(scan)
+        self.lane_states = np.asarray([[f"{n}: {_ID}", f"{n}: {_OOD}"] for n in lanes])  # (1 + M, 2)
+        self.lanes_style = rr.StateConfiguration(
+            values=self.lane_states.ravel().tolist(), colors=_colors(*[_GREEN, _RED] * len(lanes))
+        )
+        self.flagged_style = rr.SeriesLines(
+            names=["OOD verdict (any detector), 0/1"], colors=_colors(_GREY), interpolation_mode="StepAfter"
+        )
+        self._obs_names = list(scan.observation_names)
+        self._act_names = list(scan.action_names)
+        self._features: dict[tuple[str, int], rr.SeriesLines] = {}
+
+    def features(self, kind: str, width: int) -> rr.SeriesLines:
+        """The style of ``observations`` or ``actions`` with ``width`` series."""
+        import rerun as rr
+
+        key = (kind, width)
+        if key not in self._features:
+            if kind == "obs":
+                self._features[key] = rr.SeriesLines(names=_feature_names(self._obs_names, width, "obs"))
+            else:
+                # a discrete action holds until the next step: draw it as steps, not ramps
+                names = _feature_names(self._act_names, width, "action")
+                self._features[key] = rr.SeriesLines(names=names, interpolation_mode="StepAfter")
+        return self._features[key]
+
+
+def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan, style: _FileStyle | None = None) -> None:
+    """Send one episode in a fixed number of chunks, whatever the number of detectors M.
+
+    At most 17 chunks (9 entities, each a static style chunk and one ``send_columns`` chunk; no
+    style for the detections): every detector shares the ``errors``, ``bounds`` and
+    ``verdict/ood`` entities as series / lanes of one column, since the ``.rrd`` footer keeps a
+    row per chunk until the file closes (benchmarks/results/scan_speed.md (c)).
+    """
     import rerun as rr
 
+    style = style or _FileStyle(scan)
     e = episode_entity(scan, ep.episode_id)
     steps = ep.steps
     obs = np.asarray(ep.observations, dtype=np.float64).reshape(len(steps), -1)
-    rec.log(
-        f"{e}/observations",
-        rr.SeriesLines(names=_feature_names(scan.observation_names, obs.shape[1], "obs")),
-        static=True,
-    )
+    rec.log(f"{e}/observations", style.features("obs", obs.shape[1]), static=True)
     rec.send_columns(f"{e}/observations", indexes=_indexes(ep, steps), columns=rr.Scalars.columns(scalars=obs))
     if ep.actions is not None and len(ep.actions):
         act = np.asarray(ep.actions, dtype=np.float64).reshape(len(ep.actions), -1)
-        names = _feature_names(scan.action_names, act.shape[1], "action")
-        # a discrete action holds until the next step: draw it as steps, not ramps
-        rec.log(f"{e}/actions", rr.SeriesLines(names=names, interpolation_mode="StepAfter"), static=True)
+        rec.log(f"{e}/actions", style.features("action", act.shape[1]), static=True)
         rec.send_columns(
             f"{e}/actions", indexes=_indexes(ep, steps[: len(act)]), columns=rr.Scalars.columns(scalars=act)
         )
@@ -285,43 +369,38 @@ def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan) -> No
         return
     last = np.asarray(ep.snippet_start, dtype=np.int64) + scan.snippet_len - 1
     ix = _indexes(ep, last)
-    rec.log(
-        f"{e}/score",
-        rr.SeriesLines(names=[f"episode {ep.episode_id} combined score"]),
-        static=True,
-    )
+    # named for its episode: the overview tab overlays every episode's score
+    rec.log(f"{e}/score", rr.SeriesLines(names=[f"episode {ep.episode_id} combined score"]), static=True)
     rec.send_columns(
         f"{e}/score", indexes=ix, columns=rr.Scalars.columns(scalars=np.asarray(ep.score, dtype=np.float64))
     )
-    rec.log(
-        f"{e}/flagged",
-        rr.SeriesLines(
-            names=["OOD verdict (any detector), 0/1"], colors=_colors(_GREY), interpolation_mode="StepAfter"
-        ),
-        static=True,
-    )
     flagged = np.asarray(ep.flagged, dtype=bool)
+    rec.log(f"{e}/flagged", style.flagged_style, static=True)
     rec.send_columns(f"{e}/flagged", indexes=ix, columns=rr.Scalars.columns(scalars=flagged.astype(np.float64)))
-    _lane(rec, f"{e}/verdict/combined", ep, last, flagged, (_ID, _OOD))
 
-    errors = np.asarray(ep.errors, dtype=np.float64).reshape(ep.num_snippets, -1)
-    verdicts = np.asarray(ep.verdicts, dtype=bool).reshape(ep.num_snippets, -1)
-    for j, name in enumerate(scan.detector_names):
-        d = f"{e}/errors/{_safe(name)}"
-        rec.log(f"{d}/error", rr.SeriesLines(names=[f"{name} error"]), static=True)
-        rec.send_columns(f"{d}/error", indexes=ix, columns=rr.Scalars.columns(scalars=errors[:, j]))
-        values, labels = _bounds(scan.intervals[j] if j < len(scan.intervals) else [], name)
-        if values:
-            rec.log(
-                f"{d}/bounds",
-                rr.SeriesLines(names=labels, colors=_colors(*[_BOUND_COLOR] * len(values)), widths=[1.0] * len(values)),
-                static=True,
-            )
-            # A constant line needs only its two ends: the first and the last snippet.
-            ends = np.unique(last[[0, -1]])
-            grid = np.tile(np.asarray(values), (len(ends), 1))
-            rec.send_columns(f"{d}/bounds", indexes=_indexes(ep, ends), columns=rr.Scalars.columns(scalars=grid))
-        _lane(rec, f"{e}/verdict/{_safe(name)}", ep, last, verdicts[:, j], (_ID, _OOD))
+    m = style.num_detectors
+    errors = np.asarray(ep.errors, dtype=np.float64).reshape(ep.num_snippets, m)
+    rec.log(f"{e}/errors", style.errors_style, static=True)
+    # (S, M): one row per snippet, one series per detector
+    rec.send_columns(f"{e}/errors", indexes=ix, columns=rr.Scalars.columns(scalars=errors))
+    if style.bounds_style is not None:
+        rec.log(f"{e}/bounds", style.bounds_style, static=True)
+        # A constant line needs only its two ends: the first and the last snippet.
+        ends = np.unique(last[[0, -1]])
+        grid = np.tile(style.bound_values, (len(ends), 1))  # (1 or 2, K)
+        rec.send_columns(f"{e}/bounds", indexes=_indexes(ep, ends), columns=rr.Scalars.columns(scalars=grid))
+
+    # Lanes: combined verdict, then each detector's; a row wherever any lane changes, each row
+    # holding every lane's state (a StateChange's instances are its lanes).
+    lanes = np.column_stack([flagged, np.asarray(ep.verdicts, dtype=bool).reshape(ep.num_snippets, m)])
+    at = np.flatnonzero(np.r_[True, (lanes[1:] != lanes[:-1]).any(axis=1)])
+    states = style.lane_states[np.arange(m + 1), lanes[at].astype(np.int64)]  # (changes, 1 + M)
+    rec.log(f"{e}/verdict/ood", style.lanes_style, static=True)
+    rec.send_columns(
+        f"{e}/verdict/ood",
+        indexes=_indexes(ep, last[at]),
+        columns=rr.StateChange.columns(state=states.ravel().tolist()).partition([m + 1] * len(at)),
+    )
 
     if ep.spans:
         texts = [
@@ -390,12 +469,18 @@ class RerunSink:
         self.blueprint = blueprint
         self.max_episode_tabs = max_episode_tabs
         self._scans: list[FileScan] = []
+        self._style: tuple[FileScan, _FileStyle] | None = None
+
+    def _style_for(self, scan: FileScan) -> _FileStyle:
+        if self._style is None or self._style[0] is not scan:
+            self._style = (scan, _FileStyle(scan))
+        return self._style[1]
 
     def begin_file(self, scan: FileScan) -> None:
-        pass  # nothing is known yet that the episodes do not carry
+        self._style_for(scan)  # names and bounds are the file's: built once, reused per episode
 
     def add_episode(self, scan: FileScan, episode: EpisodeScan) -> None:
-        _log_episode(self.rec, scan, episode)
+        _log_episode(self.rec, scan, episode, self._style_for(scan))
 
     def finish_file(self, scan: FileScan) -> None:
         import rerun as rr
@@ -403,6 +488,7 @@ class RerunSink:
         doc = rr.TextDocument(_summary(scan), media_type="text/markdown")
         self.rec.log(f"{file_entity(scan)}/summary", doc, static=True)
         self._scans.append(scan)
+        self._style = None
         if self.blueprint:
             self.rec.send_blueprint(scan_blueprint(self._scans, max_episode_tabs=self.max_episode_tabs))
 
@@ -429,21 +515,27 @@ def log_scan(rec: rr.RecordingStream, scan: FileScan, *, blueprint: bool = True)
 
 # ------------------------------------------------------------------------------------- blueprint
 def _episode_layout(scan: FileScan, ep: EpisodeScan) -> rrb.Container:
+    import rerun as rr
     import rerun.blueprint as rrb
 
     e = episode_entity(scan, ep.episode_id)
     names = scan.detector_names
-    error_views = [
-        rrb.TimeSeriesView(
-            origin=f"{e}/errors",
-            contents=[f"$origin/{_safe(n)}/error" for n in names],
-            name="errors of all detectors",
+    _values, _labels, owner = _bound_lines(scan)
+    error_views = [rrb.TimeSeriesView(origin=f"{e}/errors", name="errors of all detectors")]
+    for j, n in enumerate(names):
+        # One detector out of the shared entities: the other series hidden by a view override
+        # (they stay in the legend, greyed), so the data keeps to two entities whatever M is.
+        overrides = {f"{e}/errors": rr.SeriesLines(visible_series=[k == j for k in range(len(names))])}
+        if owner:
+            overrides[f"{e}/bounds"] = rr.SeriesLines(visible_series=[k == j for k in owner])
+        error_views.append(
+            rrb.TimeSeriesView(
+                origin=e,
+                contents=["$origin/errors", "$origin/bounds"],
+                name=f"{n}: error vs its OOD interval bounds",
+                overrides=overrides,
+            )
         )
-    ]
-    error_views += [
-        rrb.TimeSeriesView(origin=f"{e}/errors/{_safe(n)}", name=f"{n}: error vs its OOD interval bounds")
-        for n in names
-    ]
     rows: list[rrb.Container | rrb.View] = [
         rrb.TimeSeriesView(
             origin=e,
@@ -454,7 +546,8 @@ def _episode_layout(scan: FileScan, ep: EpisodeScan) -> rrb.Container:
         rrb.StateTimelineView(origin=f"{e}/verdict", name="OOD verdicts: combined, per detector, ground truth"),
         rrb.TimeSeriesView(origin=f"{e}/observations", name="observations"),
     ]
-    shares = [2.0, 2.0, 1.5, 2.0]
+    # the state view needs the height of its lanes: ground truth, combined, one per detector
+    shares = [2.0, 2.0, 1.0 + 0.3 * (len(names) + 2), 2.0]
     # action_names too: a streamed scan keeps only spans of its episodes, not their arrays
     if ep.actions is not None or scan.action_names:
         rows.append(rrb.TimeSeriesView(origin=f"{e}/actions", name="actions"))

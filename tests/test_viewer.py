@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import os
 import shutil
 import subprocess
@@ -9,7 +10,7 @@ import sys
 
 import numpy as np
 import pytest
-from _synthetic_scan import make_scan
+from _synthetic_scan import START_NS, make_episode, make_scan
 
 from oodd_logs import viewer
 from oodd_logs.errors import ConfigError
@@ -64,6 +65,23 @@ def _blueprint(path: str) -> tuple[set[str], set[tuple[str, str]]]:
     return containers, views
 
 
+def _visible_series(path: str) -> dict[tuple[str, str], list[bool]]:
+    """(view name, entity) -> the view's ``visible_series`` override for that entity."""
+    from rerun.chunk import RrdReader
+
+    r = RrdReader(path)
+    (store,) = r.blueprints()
+    names, hidden = {}, {}
+    for c in r.stream(store=store).to_chunks():
+        b = c.to_record_batch()
+        if "ViewBlueprint:display_name" in b.schema.names:
+            names[c.entity_path] = b.column("ViewBlueprint:display_name").to_pylist()[0][0]
+        if "SeriesLines:visible_series" in b.schema.names:
+            view, _, rest = c.entity_path.partition("/ViewContents/overrides")
+            hidden[(view, rest.rpartition("/visualizers/")[0])] = b.column("SeriesLines:visible_series").to_pylist()[0]
+    return {(names[v], e): vis for (v, e), vis in hidden.items()}
+
+
 @pytest.fixture(scope="module")
 def chunks(rrd):
     return _read(rrd)
@@ -86,10 +104,11 @@ def test_entity_paths_are_readable_and_complete(chunks, scan):
     base = viewer.file_entity(scan)
     assert base == "/oodd/run_1"  # the space is made path-safe
     e0 = f"{base}/episode_0"
-    want = {f"{base}/summary", f"{e0}/observations", f"{e0}/actions", f"{e0}/score", f"{e0}/flagged"}
-    want |= {f"{e0}/errors/{d}/{k}" for d in scan.detector_names for k in ("error", "bounds")}
-    want |= {f"{e0}/verdict/{d}" for d in ["combined", *scan.detector_names]}
+    want = {f"{base}/summary"}
+    want |= {f"{e0}/{k}" for k in ("observations", "actions", "score", "flagged", "errors", "bounds", "verdict/ood")}
     assert want <= set(chunks)
+    # every detector lives in the shared entities: none of its own
+    assert not [p for p in chunks if any(d in p for d in scan.detector_names)]
     e2 = f"{base}/episode_2"
     # ground truth only where the log has labels; detections only where something was flagged
     assert f"{e2}/verdict/ground_truth" in chunks and f"{e0}/verdict/ground_truth" not in chunks
@@ -101,11 +120,15 @@ def test_snippet_values_sit_at_the_last_step_on_both_timelines(chunks, scan):
     e = viewer.episode_entity(scan, ep.episode_id)
     last = ep.snippet_start + scan.snippet_len - 1
     times = ep.log_times_ns[last - ep.first_step]
-    for j, name in enumerate(scan.detector_names):
-        d = _temporal(chunks, f"{e}/errors/{name}/error")
-        np.testing.assert_array_equal(d["step"], last)
-        np.testing.assert_array_equal(d["log_time"], times)  # ns survive exactly
-        np.testing.assert_array_equal(np.concatenate(d["Scalars:scalars"]), ep.errors[:, j])
+    d = _temporal(chunks, f"{e}/errors")
+    np.testing.assert_array_equal(d["step"], last)
+    np.testing.assert_array_equal(d["log_time"], times)  # ns survive exactly
+    errors = np.array(d["Scalars:scalars"])
+    assert errors.shape == (ep.num_snippets, len(scan.detector_names))
+    for j in range(len(scan.detector_names)):
+        np.testing.assert_array_equal(errors[:, j], ep.errors[:, j])  # series j is detector j
+    names = _static(chunks, f"{e}/errors")["SeriesLines:names"]
+    assert names == [[f"{n} error" for n in scan.detector_names]]
     d = _temporal(chunks, f"{e}/score")
     np.testing.assert_array_equal(np.concatenate(d["Scalars:scalars"]), ep.score)
     d = _temporal(chunks, f"{e}/flagged")
@@ -126,28 +149,39 @@ def test_observations_actions_and_interval_bounds(chunks, scan):
     d = _temporal(chunks, f"{e}/actions")
     np.testing.assert_array_equal(d["step"], ep.steps[:-1])
     np.testing.assert_array_equal(np.array(d["Scalars:scalars"]), ep.actions)
-    # mask0 intervals [0.5, 0.6] and [1.0, inf): three finite ends drawn as constant lines
-    d = _temporal(chunks, f"{e}/errors/mask0/bounds")
+    # mask0 intervals [0.5, 0.6] and [1.0, inf): three finite ends; mask1 (-inf, 0.01] and
+    # [2, inf): two, the -inf end is not drawn; all five as constant lines of one entity
+    d = _temporal(chunks, f"{e}/bounds")
     last = ep.snippet_start + scan.snippet_len - 1
     assert d["step"] == [last[0], last[-1]]  # a constant line spanning the error series
-    np.testing.assert_array_equal(np.array(d["Scalars:scalars"]), np.tile([0.5, 0.6, 1.0], (2, 1)))
-    names = _static(chunks, f"{e}/errors/mask0/bounds")["SeriesLines:names"][0]
-    assert len(names) == 3 and "start" in names[0] and "end" in names[1]
-    # mask1 (-inf, 0.01] and [2, inf): the -inf end is not drawn
-    d = _temporal(chunks, f"{e}/errors/mask1/bounds")
-    np.testing.assert_array_equal(np.array(d["Scalars:scalars"])[0], [0.01, 2.0])
+    np.testing.assert_array_equal(np.array(d["Scalars:scalars"]), np.tile([0.5, 0.6, 1.0, 0.01, 2.0], (2, 1)))
+    names = _static(chunks, f"{e}/bounds")["SeriesLines:names"][0]
+    assert len(names) == 5 and names[0].startswith("mask0") and names[3].startswith("mask1")
+    assert "start" in names[0] and "end" in names[1] and "end" in names[3] and "start" in names[4]
 
 
-def test_state_lanes_change_exactly_where_the_verdict_does(chunks, scan):
+def _replay(d: dict, at_steps: np.ndarray, lane: int, on: str) -> np.ndarray:
+    """A lane's state at each of ``at_steps``: the latest change at or before it."""
+    states = [row[lane] for row in d["StateChange:state"]]
+    return np.array([states[np.searchsorted(d["step"], s, side="right") - 1] == on for s in at_steps])
+
+
+def test_state_lanes_change_exactly_where_the_verdicts_do(chunks, scan):
     ep = scan.episodes[1]
     e = viewer.episode_entity(scan, ep.episode_id)
     last = ep.snippet_start + scan.snippet_len - 1
-    d = _temporal(chunks, f"{e}/verdict/combined")
-    states = [s[0] for s in d["StateChange:state"]]
-    # replaying the lane gives the verdict at every snippet
-    replay = np.array([states[np.searchsorted(d["step"], s, side="right") - 1] == "OOD" for s in last])
-    np.testing.assert_array_equal(replay, ep.flagged)
-    assert all(a != b for a, b in zip(states[:-1], states[1:], strict=True))  # only changes are sent
+    d = _temporal(chunks, f"{e}/verdict/ood")
+    m = len(scan.detector_names)
+    assert viewer.verdict_lane_names(scan) == ["combined", *scan.detector_names]
+    assert all(len(row) == m + 1 for row in d["StateChange:state"])  # one lane per instance
+    # replaying lane 0 gives the combined verdict at every snippet, lane 1 + j detector j's
+    np.testing.assert_array_equal(_replay(d, last, 0, "combined: OOD"), ep.flagged)
+    for j, name in enumerate(scan.detector_names):
+        np.testing.assert_array_equal(_replay(d, last, 1 + j, f"{name}: OOD"), ep.verdicts[:, j])
+    rows = [tuple(r) for r in d["StateChange:state"]]
+    assert all(a != b for a, b in zip(rows[:-1], rows[1:], strict=True))  # only changes are sent
+    config = _static(chunks, f"{e}/verdict/ood")["StateConfiguration:values"][0]
+    assert set(config) == {f"{n}: {s}" for n in viewer.verdict_lane_names(scan) for s in ("ID", "OOD")}
     truth = _temporal(chunks, f"{e}/verdict/ground_truth")
     assert [s[0] for s in truth["StateChange:state"]] == ["normal", "perturbed"]
     assert truth["step"][1] == 30  # the fixture's onset
@@ -159,6 +193,47 @@ def test_text_log_at_each_span_start(chunks, scan):
     assert d["step"] == [s.first_step for s in ep.spans]
     assert all(lvl == ["WARN"] for lvl in d["TextLog:level"])
     assert f"steps {ep.spans[0].first_step}-{ep.spans[0].last_step}" in d["TextLog:text"][0][0]
+
+
+def _scan_with(num_detectors: int, path: str, episodes: int = 3):
+    """The fixture's scan with ``num_detectors`` detectors (each one OOD interval) and
+    ``episodes`` episodes, every other one perturbed."""
+    rng = np.random.default_rng(num_detectors)
+    thr = tuple(float(t) for t in rng.uniform(0.5, 2.0, num_detectors))
+    scan = make_scan(path)
+    scan.detector_names = [f"mask{j}" for j in range(num_detectors)]
+    scan.masks = rng.random((num_detectors, scan.snippet_len)) < 0.5
+    scan.intervals = [[(-float("inf"), 0.01), (t, float("inf"))] for t in thr]
+    scan.thresholds = list(thr)
+    scan.episodes = [
+        make_episode(rng, i, 30, thresholds=thr, onset=15 if i % 2 else None, t0_ns=START_NS + i * 10**9)
+        for i in range(episodes)
+    ]
+    return scan
+
+
+def test_chunks_per_episode_do_not_grow_with_the_number_of_detectors(tmp_path):
+    """The .rrd footer keeps a row per chunk until the file closes: an episode must cost the
+    same few chunks whether the artifact has 2 detectors or 6."""
+    from rerun.chunk import RrdReader
+
+    per_episode = {}
+    for m in (2, 6):
+        scan = _scan_with(m, str(tmp_path / f"m{m}.mcap"))
+        path = str(tmp_path / f"m{m}.rrd")
+        with viewer.recording(f"save:{path}") as rec:
+            viewer.log_scan(rec, scan, blueprint=False)
+        counts = collections.Counter()
+        for c in RrdReader(path).stream().filter(content="/oodd/**").to_chunks():
+            if "/episode_" in c.entity_path:
+                counts[c.entity_path.split("/")[3]] += 1
+        assert sorted(counts) == [f"episode_{i}" for i in range(3)]
+        per_episode[m] = [counts[f"episode_{i}"] for i in range(3)]
+        d = _temporal(_read(path), f"{viewer.episode_entity(scan, 1)}/errors")
+        np.testing.assert_array_equal(np.array(d["Scalars:scalars"]), scan.episodes[1].errors)  # (S, M)
+    assert per_episode[2] == per_episode[6]
+    # 7 entities x (style + data), plus ground truth (2) and the detections (1) when perturbed
+    assert per_episode[2] == [14, 17, 14]
 
 
 def test_blueprint_and_recording_id(rrd, scan):
@@ -180,7 +255,13 @@ def test_default_blueprint_lays_out_each_episode(rrd, scan):
     assert {"run 1: overview", "episode 0", "episode 2 (1 OOD span)", "detector errors"} <= containers
     e = viewer.episode_entity(scan, 2)
     assert ("OOD verdicts: combined, per detector, ground truth", f"{e}/verdict") in views
-    assert ("mask1: error vs its OOD interval bounds", f"{e}/errors/mask1") in views
+    assert ("errors of all detectors", f"{e}/errors") in views
+    assert ("mask1: error vs its OOD interval bounds", e) in views
+    # that view shows mask1's error and its two bounds (of five) out of the shared entities
+    vis = _visible_series(rrd)
+    assert vis[("mask1: error vs its OOD interval bounds", f"{e}/errors")] == [False, True]
+    assert vis[("mask1: error vs its OOD interval bounds", f"{e}/bounds")] == [False, False, False, True, True]
+    assert vis[("mask0: error vs its OOD interval bounds", f"{e}/bounds")] == [True, True, True, False, False]
     assert ("actions", f"{e}/actions") in views and ("observations", f"{e}/observations") in views
     assert ("run 1: combined OOD score of every episode", viewer.file_entity(scan)) in views
 
@@ -202,7 +283,7 @@ def test_streaming_sink_sends_the_same_data(scan, chunks, tmp_path):
     got = _read(path)
     assert set(got) == set(chunks)
     e = viewer.episode_entity(scan, 2)
-    for path_ in (f"{e}/errors/mask0/error", f"{e}/verdict/combined", f"{e}/observations"):
+    for path_ in (f"{e}/errors", f"{e}/verdict/ood", f"{e}/observations"):
         a, b = _temporal(got, path_), _temporal(chunks, path_)
         assert {k: v for k, v in a.items() if k != "rerun.controls.RowId"} == {
             k: v for k, v in b.items() if k != "rerun.controls.RowId"
