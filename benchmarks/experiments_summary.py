@@ -1,0 +1,98 @@
+"""One table of every experiment cell that has run: thesis beside ours, from docs/results/*.json.
+
+    python benchmarks/experiments_summary.py --out docs/results/summary.md
+
+The per-experiment tables (written by ``benchmarks/experiments.py``) have every metric; this one
+is the overview ``docs/experiments.md`` discusses. Nothing here is typed by hand: each number is
+read from the JSON the experiment runs wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from experiments_spec import ENVS, level_label  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "results")
+METHODS = ("intervals", "intervals_cal", "mean_std", "max")
+TITLES = {"gridworld": "GridWorld", "mountaincar": "MountainCar", "cartpole": "CartPole"}
+
+
+def _f(x: float | None, nd: int = 2) -> str:
+    return "n/a" if x is None else f"{x:.{nd}f}"
+
+
+def rows(results_dir: str) -> list[str]:
+    out = []
+    for env in ("gridworld", "mountaincar", "cartpole"):
+        path = os.path.join(results_dir, f"{env}.json")
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            doc = json.load(f)
+        spec = ENVS[env]
+        cells = sorted(doc["cells"].values(), key=lambda c: (c["level"], spec.perturbations.index(c["perturbation"])))
+        for c in cells:
+            ours = c["ours"]
+            f1 = " / ".join(_f(ours[m]["ood"]["f1"]) if m in ours else "n/a" for m in METHODS)
+            best = max((ours[m]["ood"]["f1"] or 0.0, m) for m in METHODS if m in ours)
+            thesis = c.get("thesis", {}).get("ood_f1", {}).get("text", "-")
+            pedm = c.get("pedm") or {}
+            rules = pedm.get("rules", {})
+            pf1 = " / ".join(_f(rules[k]["metrics"]["ood"]["f1"]) for k in ("mean/quantile", "median/quantile") if k in rules)
+            ts = c["model"].get("train_summary", {})
+            cal = (c["model"].get("calibration") or {}).get("rate")
+            # CartPole keeps its unperturbed episodes out of the snippet metrics: their false
+            # alarms are stored beside them
+            fa = ours["intervals"].get("snippet_false_alarm_rate")
+            if fa is None:
+                fa = (c.get("false_alarms") or {}).get("intervals", {}).get("snippet_rate")
+            out.append(
+                f"| {TITLES[env]} | {level_label(env, c['level'])} | {c['perturbation']} | {thesis} | {f1} | "
+                f"{best[1]} | {_f(ours['intervals']['step_auroc'])} / {_f(pedm.get('native_step_auroc'))} | "
+                f"{pf1 or 'n/a'} | {_f(fa)} | "
+                f"{ts.get('best_epoch', '?')}/{ts.get('epochs_run', '?')} | {cal if cal is not None else 'n/a'} |"
+            )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", default=RESULTS)
+    ap.add_argument("--out", help="write here (default: stdout)")
+    args = ap.parse_args()
+    lines = [
+        "# Every experiment cell: the thesis beside ours",
+        "",
+        "Written by `python benchmarks/experiments_summary.py --out docs/results/summary.md` from the",
+        "JSON files in this folder; the set-up and the discussion are in",
+        "[docs/experiments.md](../experiments.md), every metric per cell in the per-experiment tables.",
+        "",
+        "OOD F1 of the four threshold methods: `intervals` (the thesis's low-density intervals at the",
+        "preset's per-detector rate), `intervals_cal` (the same, rate calibrated on validation data so",
+        "all M detectors together flag the preset's rate: `fit --false-alarm-rate`), `μ+3σ`, `max`.",
+        "PEDM: snippet score = mean / median of the window's per-step scores. Per-step AUROC: ours",
+        "(max score of the snippets ending at a step) / PEDM's own. ID FA: share of the unperturbed",
+        "test episodes' snippets flagged by `intervals`. Epochs: best / run. Cal. rate: the",
+        "per-detector rate `intervals_cal` chose.",
+        "",
+        "| experiment | level | perturbation | OOD F1 thesis | OOD F1 ours: intervals / cal. / μ+3σ / max | best of ours "
+        "| per-step AUROC ours / PEDM | PEDM OOD F1 mean / median | ID FA (intervals) | epochs | cal. rate |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+        *rows(args.results),
+        "",
+    ]
+    text = "\n".join(lines)
+    if args.out:
+        with open(args.out + ".tmp", "w") as f:
+            f.write(text)
+        os.replace(args.out + ".tmp", args.out)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
