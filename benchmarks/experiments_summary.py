@@ -39,7 +39,6 @@ def rows(results_dir: str) -> list[str]:
         for c in cells:
             ours = c["ours"]
             f1 = " / ".join(_f(ours[m]["ood"]["f1"]) if m in ours else "n/a" for m in METHODS)
-            best = max((ours[m]["ood"]["f1"] or 0.0, m) for m in METHODS if m in ours)
             thesis = c.get("thesis", {}).get("ood_f1", {}).get("text", "-")
             pedm = c.get("pedm") or {}
             rules = pedm.get("rules", {})
@@ -53,7 +52,7 @@ def rows(results_dir: str) -> list[str]:
                 fa = (c.get("false_alarms") or {}).get("intervals", {}).get("snippet_rate")
             out.append(
                 f"| {TITLES[env]} | {level_label(env, c['level'])} | {c['perturbation']} | {thesis} | {f1} | "
-                f"{best[1]} | {_f(ours['intervals']['step_auroc'])} / {_f(pedm.get('native_step_auroc'))} | "
+                f"{_f(ours['intervals']['step_auroc'])} / {_f(pedm.get('native_step_auroc'))} | "
                 f"{pf1 or 'n/a'} | {_f(fa)} | "
                 f"{ts.get('best_epoch', '?')}/{ts.get('epochs_run', '?')} | {cal if cal is not None else 'n/a'} |"
             )
@@ -80,9 +79,9 @@ def main() -> None:
         "test episodes' snippets flagged by `intervals`. Epochs: best / run. Cal. rate: the",
         "per-detector rate `intervals_cal` chose.",
         "",
-        "| experiment | level | perturbation | OOD F1 thesis | OOD F1 ours: intervals / cal. / μ+3σ / max | best of ours "
+        "| experiment | level | perturbation | OOD F1 thesis | OOD F1 ours: intervals / cal. / μ+3σ / max "
         "| per-step AUROC ours / PEDM | PEDM OOD F1 mean / median | ID FA (intervals) | epochs | cal. rate |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows(args.results),
         "",
     ]
