@@ -362,8 +362,9 @@ def scan_one(
         rec = open_recording(target, recording_id=rid)
         metadata = {"model": os.path.basename(job.model), "scan_options": _options_json(options)}
         sinks: list[Any] = [SidecarWriter(sidecar, metadata=metadata, steps=job.sidecar_steps)]
-        if rec is not None:
-            sinks.append(RerunSink(rec))
+        rerun_sink = RerunSink(rec, sidecar=sidecar) if rec is not None else None
+        if rerun_sink is not None:
+            sinks.append(rerun_sink)
 
         def episode_cb(s: EpisodeSummary) -> None:
             if on_episode is not None:
@@ -376,6 +377,8 @@ def scan_one(
         if rec is not None:
             finish_recording(rec, target)
             rec = None
+        if rerun_sink is not None:  # episodes the recording's budget left out (the sidecar has them all)
+            outcome.scan.warnings.extend(rerun_sink.warnings)
         result.outcome = outcome
         result.counts = {
             "episodes": len(outcome.summaries),

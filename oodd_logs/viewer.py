@@ -17,7 +17,10 @@ span's first step, the start of the steps the flagged windows cover.
 
 Entity layout (``<log>`` is the log's file name without ``.mcap``, made path-safe; M detectors)::
 
-    /oodd/<log>/summary                       scan parameters (markdown, static)
+    /oodd/<log>/summary                       scan parameters (markdown, static), and what the
+                                              episode budget left out
+    /oodd/<log>/recording_budget              TextLog where the episode budget starts to leave
+                                              episodes out (very long logs only)
     /oodd/<log>/episode_<id>/observations     (n + 1, F): one series per observation feature
     /oodd/<log>/episode_<id>/actions          (n, A): one series per action component, step-after
     /oodd/<log>/episode_<id>/score            combined score (max over detectors)
@@ -35,6 +38,12 @@ one data chunk per entity, none of a detector's own): the ``.rrd`` footer keeps 
 per chunk until the file closes, so per-detector entities made the memory and the write time of
 a many-episode scan grow with M (benchmarks/results/scan_speed.md, section (c)). The default
 blueprint picks one detector out of the shared entities with ``visible_series`` overrides.
+
+**A file logs at most** :data:`MAX_DETAILED_EPISODES` **episodes**: past about 70,000 chunks
+the footer cannot be read back. :class:`RerunSink` logs a file's first episodes (two thirds of
+that budget) whatever they hold, then only episodes with a flagged snippet, then nothing; the file's summary says what was
+left out and :attr:`RerunSink.warnings` carries it to the scan's result. The sidecar has every
+episode.
 """
 
 from __future__ import annotations
@@ -45,6 +54,7 @@ import re
 import uuid
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -71,6 +81,7 @@ __all__ = [
     "verdict_lane_names",
     "log_scan",
     "RerunSink",
+    "MAX_DETAILED_EPISODES",
     "scan_blueprint",
 ]
 
@@ -82,6 +93,21 @@ LOG_TIME_TIMELINE = "log_time"
 #: are in the recording and one click away in the streams panel. A tab per episode of a
 #: thousand-episode file would make the viewer crawl.
 MAX_EPISODE_TABS = 12
+
+#: Episodes one file may log in detail (:class:`RerunSink`); the rest are counted in the
+#: summary. An ``.rrd`` whose footer lists too many chunks cannot be read back (RrdReader and
+#: ``rerun rrd verify``: "TooManyTables"). Measured with rerun-sdk 0.41 on the worst case, every
+#: episode with ground truth and detections (17 chunks): 4,000 episodes (68,002 chunks) read
+#: back, 4,200 (71,400) did not; 3,000 (51,003 chunks with the summary) read back, also at 500
+#: steps an episode (``python benchmarks/rerun_budget.py``, benchmarks/results/scan_speed.md (c)).
+#: The budget is per scanned file (``oodd-logs scan`` writes one recording per file); a sink
+#: that streams several files into one recording allows this many for each of them.
+MAX_DETAILED_EPISODES = 3000
+#: Share of the budget logged unconditionally; the rest is kept for flagged episodes, so a
+#: perturbation late in a long log still reaches the viewer.
+_FULL_SHARE = 2 / 3
+#: Left-out flagged episodes named one by one in the summary; the others are counted.
+_LIST_LEFT_OUT = 20
 
 #: The first lane of ``<episode>/verdict/ood``: the combined verdict (any detector).
 COMBINED_LANE = "combined"
@@ -422,8 +448,8 @@ def _fmt_interval(lo: float, hi: float) -> str:
     return f"{a}, {b}"
 
 
-def _summary(scan: FileScan) -> str:
-    """The scan's parameters as markdown for a TextDocument."""
+def _summary(scan: FileScan, budget: _Budget | None = None, sidecar: str | None = None) -> str:
+    """The scan's parameters as markdown for a TextDocument, then what ``budget`` left out."""
     lines = [
         f"# Scan of `{os.path.basename(scan.path)}`",
         "",
@@ -448,7 +474,142 @@ def _summary(scan: FileScan) -> str:
         lines += ["", f"Not scanned (shorter than a snippet): {short}"]
     if scan.warnings:
         lines += ["", "Warnings:", *[f"- {w}" for w in scan.warnings]]
+    if budget is not None and budget.left_out:
+        lines += ["", *budget.report(sidecar)]
     return "\n".join(lines)
+
+
+def _ids(first: int | None, last: int | None) -> str:
+    return f"episode {first}" if first == last else f"episodes {first}-{last}"
+
+
+@dataclass
+class _Stretch:
+    """One stretch of a file's episode stream under one rule of the budget."""
+
+    first_id: int | None = None
+    last_id: int | None = None
+    seen: int = 0
+    logged: int = 0
+    left_unflagged: int = 0
+    left_flagged: int = 0
+
+    def add(self, episode_id: int, logged: bool, flagged: bool) -> None:
+        if self.first_id is None:
+            self.first_id = episode_id
+        self.last_id = episode_id
+        self.seen += 1
+        if logged:
+            self.logged += 1
+        elif flagged:
+            self.left_flagged += 1
+        else:
+            self.left_unflagged += 1
+
+    @property
+    def left_out(self) -> int:
+        return self.left_unflagged + self.left_flagged
+
+
+class _Budget:
+    """Which of one file's episodes go to the recording, decided in stream order (no look-ahead).
+
+    The first ``cap - cap // 3`` episodes are logged whatever they hold; then only episodes with
+    a flagged snippet, until ``cap`` are logged; then none. ``cap`` None logs every episode.
+    """
+
+    def __init__(self, cap: int | None) -> None:
+        self.cap = cap
+        self.full = None if cap is None else cap - cap // 3
+        self.logged_ids: set[int] = set()
+        self.stretches = [_Stretch(), _Stretch(), _Stretch()]  # all logged, flagged only, none
+        self.left_flagged_ids: list[int] = []
+
+    @property
+    def logged(self) -> int:
+        return sum(s.logged for s in self.stretches)
+
+    @property
+    def seen(self) -> int:
+        return sum(s.seen for s in self.stretches)
+
+    @property
+    def left_out(self) -> int:
+        return sum(s.left_out for s in self.stretches)
+
+    def admit(self, ep: EpisodeScan) -> tuple[bool, str | None]:
+        """Whether to log ``ep``, and a warning when it is the first episode its rule leaves out."""
+        flagged = bool(ep.spans) or bool(np.any(ep.flagged))
+        n = self.logged
+        if self.cap is None or n < self.full:
+            rule, keep = 0, True
+        elif n < self.cap:
+            rule, keep = 1, flagged
+        else:
+            rule, keep = 2, False
+        st = self.stretches[rule]
+        first_left = not keep and st.left_out == 0
+        st.add(ep.episode_id, keep, flagged)
+        if keep:
+            self.logged_ids.add(ep.episode_id)
+        elif flagged:
+            self.left_flagged_ids.append(ep.episode_id)
+        if not first_left:
+            return keep, None
+        if rule == 1:
+            msg = (
+                f"episode {ep.episode_id}: {n:,} episodes logged in full; from here on only episodes with a "
+                f"flagged snippet are logged, {self.cap - n:,} more at most (max_detailed_episodes = {self.cap:,}), "
+                "to keep the recording readable; every episode is in the sidecar"
+            )
+        else:
+            msg = (
+                f"episode {ep.episode_id}: the recording holds max_detailed_episodes = {self.cap:,} episodes; "
+                "no later episode is logged, to keep it readable; every episode is in the sidecar"
+            )
+        return keep, msg
+
+    def report(self, sidecar: str | None = None) -> list[str]:
+        """Markdown lines: what each stretch of the stream logged and what it left out."""
+        where = f"the sidecar `{sidecar}`" if sidecar else "the sidecar (`.oodd.mcap`)"
+        full, flagged_only, none = self.stretches
+        lines = [
+            "## Not every episode is in this recording",
+            "",
+            f"{self.logged:,} of {self.seen:,} scanned episodes are logged here (max_detailed_episodes = "
+            f"{self.cap:,}): an `.rrd` of many more cannot be read back. Every episode is in {where}.",
+            "",
+        ]
+        if full.seen:
+            lines.append(f"- {_ids(full.first_id, full.last_id)}: all {full.logged:,} logged in full")
+        if flagged_only.seen:
+            lines.append(
+                f"- {_ids(flagged_only.first_id, flagged_only.last_id)}: only flagged episodes logged: "
+                f"{flagged_only.logged:,} flagged episodes logged, {flagged_only.left_unflagged:,} unflagged "
+                "episodes not logged to keep the recording readable"
+            )
+        if none.seen:
+            lines.append(
+                f"- {_ids(none.first_id, none.last_id)}: the budget was full: {none.left_out:,} episodes not "
+                f"logged ({none.left_flagged:,} flagged, {none.left_unflagged:,} unflagged)"
+            )
+        if self.left_flagged_ids:
+            shown = ", ".join(str(i) for i in self.left_flagged_ids[:_LIST_LEFT_OUT])
+            more = len(self.left_flagged_ids) - _LIST_LEFT_OUT
+            lines.append(f"- flagged episodes not logged: {shown}" + (f" and {more:,} more" if more > 0 else ""))
+        return lines
+
+    def warning(self, path: str, sidecar: str | None = None) -> str:
+        """One line for the scan's result, naming the file."""
+        where = f"the sidecar {sidecar}" if sidecar else "the sidecar"
+        unflagged = sum(s.left_unflagged for s in self.stretches)
+        flagged = sum(s.left_flagged for s in self.stretches)
+        left = " and ".join(f"{n:,} {what}" for n, what in ((unflagged, "unflagged"), (flagged, "flagged")) if n)
+        return (
+            f"{path}: the Rerun recording holds {self.logged:,} of {self.seen:,} scanned episodes "
+            f"(max_detailed_episodes = {self.cap:,}, to keep the .rrd readable): {left} episodes not logged; "
+            f"every episode is in {where}"
+        )
 
 
 class RerunSink:
@@ -458,37 +619,83 @@ class RerunSink:
     covering every file this sink has seen, so several files can share one recording. The
     stream itself belongs to the caller (see :func:`recording`), so ``abort`` leaves it open.
 
+    **Episode budget.** Each episode costs up to 17 chunks and an ``.rrd`` of too many chunks
+    cannot be read back, so a file logs at most ``max_detailed_episodes`` episodes, decided in
+    stream order: the first two thirds of them whatever they hold, then only episodes with a
+    flagged snippet (what a forensic user opens) until the budget is full, then none. The first
+    episode each rule leaves out gets a ``TextLog`` warning at ``<log>/recording_budget``; the
+    summary counts what was left out; :attr:`warnings` gets one line per such file.
+
     Args:
         rec: where to send (see :func:`open_recording`).
-        blueprint: send :func:`scan_blueprint` at the end of each file.
+        blueprint: send :func:`scan_blueprint` at the end of each file (of the logged episodes).
         max_episode_tabs: passed to :func:`scan_blueprint`.
+        max_detailed_episodes: episodes one file may log; None = no limit (the file may then be
+            unreadable past some 4,000 episodes).
+        sidecar: the sidecar's path, named in the summary as where the left-out episodes are.
+
+    Attributes:
+        warnings: one line per file whose episodes did not all fit, naming the file.
     """
 
-    def __init__(self, rec: rr.RecordingStream, *, blueprint: bool = True, max_episode_tabs: int = MAX_EPISODE_TABS):
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        *,
+        blueprint: bool = True,
+        max_episode_tabs: int = MAX_EPISODE_TABS,
+        max_detailed_episodes: int | None = MAX_DETAILED_EPISODES,
+        sidecar: str | None = None,
+    ):
+        if max_detailed_episodes is not None and max_detailed_episodes < 0:
+            raise ConfigError(f"max_detailed_episodes must be >= 0 or None, got {max_detailed_episodes}")
         self.rec = rec
         self.blueprint = blueprint
         self.max_episode_tabs = max_episode_tabs
+        self.max_detailed_episodes = max_detailed_episodes
+        self.sidecar = sidecar
+        self.warnings: list[str] = []
         self._scans: list[FileScan] = []
-        self._style: tuple[FileScan, _FileStyle] | None = None
+        self._file: tuple[FileScan, _FileStyle, _Budget] | None = None
 
-    def _style_for(self, scan: FileScan) -> _FileStyle:
-        if self._style is None or self._style[0] is not scan:
-            self._style = (scan, _FileStyle(scan))
-        return self._style[1]
+    def _file_for(self, scan: FileScan) -> tuple[FileScan, _FileStyle, _Budget]:
+        if self._file is None or self._file[0] is not scan:
+            self._file = (scan, _FileStyle(scan), _Budget(self.max_detailed_episodes))
+        return self._file
 
     def begin_file(self, scan: FileScan) -> None:
-        self._style_for(scan)  # names and bounds are the file's: built once, reused per episode
+        self._file_for(scan)  # names and bounds are the file's: built once, reused per episode
 
     def add_episode(self, scan: FileScan, episode: EpisodeScan) -> None:
-        _log_episode(self.rec, scan, episode, self._style_for(scan))
+        _, style, budget = self._file_for(scan)
+        keep, warning = budget.admit(episode)
+        if warning is not None:
+            import rerun as rr
+
+            self.rec.send_columns(
+                f"{file_entity(scan)}/recording_budget",
+                indexes=_indexes(episode, np.asarray([episode.first_step], dtype=np.int64)),
+                columns=rr.TextLog.columns(text=[warning], level=["WARN"]),
+            )
+        if keep:
+            _log_episode(self.rec, scan, episode, style)
 
     def finish_file(self, scan: FileScan) -> None:
         import rerun as rr
 
-        doc = rr.TextDocument(_summary(scan), media_type="text/markdown")
+        _, _, budget = self._file_for(scan)
+        if budget.left_out:
+            self.warnings.append(budget.warning(scan.path, self.sidecar))
+        doc = rr.TextDocument(_summary(scan, budget, self.sidecar), media_type="text/markdown")
         self.rec.log(f"{file_entity(scan)}/summary", doc, static=True)
-        self._scans.append(scan)
-        self._style = None
+        # the layout names only entities that exist: an episode left out has no tab, no plot
+        shown = (
+            scan
+            if not budget.left_out
+            else replace(scan, episodes=[e for e in scan.episodes if e.episode_id in budget.logged_ids])
+        )
+        self._scans.append(shown)
+        self._file = None
         if self.blueprint:
             self.rec.send_blueprint(scan_blueprint(self._scans, max_episode_tabs=self.max_episode_tabs))
 
@@ -496,7 +703,13 @@ class RerunSink:
         pass
 
 
-def log_scan(rec: rr.RecordingStream, scan: FileScan, *, blueprint: bool = True) -> None:
+def log_scan(
+    rec: rr.RecordingStream,
+    scan: FileScan,
+    *,
+    blueprint: bool = True,
+    max_detailed_episodes: int | None = MAX_DETAILED_EPISODES,
+) -> list[str]:
     """Send one whole file's scan to ``rec``: per episode its observations, actions, errors with
     interval bounds, scores, verdict series and lanes, and detection texts; plus a summary.
 
@@ -505,12 +718,17 @@ def log_scan(rec: rr.RecordingStream, scan: FileScan, *, blueprint: bool = True)
         scan: the scan result, with its episodes' arrays.
         blueprint: also send :func:`scan_blueprint` of this scan as the default layout (turn off
             when logging several files into one recording, then send one blueprint for all).
+        max_detailed_episodes: the episode budget of :class:`RerunSink`.
+
+    Returns:
+        The sink's warnings: one line if the budget left episodes out, else none.
     """
-    sink = RerunSink(rec, blueprint=blueprint)
+    sink = RerunSink(rec, blueprint=blueprint, max_detailed_episodes=max_detailed_episodes)
     sink.begin_file(scan)
     for ep in scan.episodes:
         sink.add_episode(scan, ep)
     sink.finish_file(scan)
+    return sink.warnings
 
 
 # ------------------------------------------------------------------------------------- blueprint

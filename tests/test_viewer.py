@@ -318,3 +318,111 @@ def test_failed_logging_leaves_no_partial_rrd(scan, tmp_path):
             viewer.log_scan(rec, scan, blueprint=False)
             raise RuntimeError("boom")
     assert os.listdir(tmp_path) == []
+
+
+# ------------------------------------------------------------------- episode budget (issue 6)
+# 12 episodes, cap 6: 4 logged whatever they hold, then 2 more only if flagged, then none.
+_FLAGGED = {1, 5, 7, 9, 10}
+_LOGGED = {0, 1, 2, 3, 5, 7}
+
+
+def _budget_scan(path: str):
+    scan = _scan_with(2, path, episodes=0)
+    rng = np.random.default_rng(3)
+    thr = tuple(scan.thresholds)
+    eps = [
+        make_episode(rng, i, 30, thresholds=thr, onset=15 if i in _FLAGGED else None, t0_ns=START_NS + i * 10**9)
+        for i in range(12)
+    ]
+    # the fixture flags exactly the perturbed episodes (normal scores stay below 0.8 x threshold)
+    assert {e.episode_id for e in eps if e.flagged.any()} == _FLAGGED
+    return scan, eps
+
+
+@pytest.fixture(scope="module")
+def budget_rrd(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("budget")
+    scan, eps = _budget_scan(str(folder / "long.mcap"))
+    path = str(folder / "long.rrd")
+    with viewer.recording(f"save:{path}") as rec:
+        sink = viewer.RerunSink(rec, max_detailed_episodes=6, sidecar="long.oodd.mcap")
+        sink.begin_file(scan)
+        for ep in eps:  # as the scan streams: the sink sees one episode at a time
+            sink.add_episode(scan, ep)
+            scan.episodes.append(ep)
+        sink.finish_file(scan)
+    return scan, path, sink.warnings
+
+
+def test_budget_logs_early_episodes_then_only_flagged_then_none(budget_rrd):
+    scan, path, _ = budget_rrd
+    got = _read(path)
+    logged = {int(p.split("/")[3][len("episode_") :]) for p in got if "/episode_" in p}
+    assert logged == _LOGGED
+    # a logged episode is logged whole, detections included
+    assert f"{viewer.episode_entity(scan, 7)}/detections" in got
+    # the default layout has tabs only for what is in the file
+    containers, _ = _blueprint(path)
+    tabs = {int(c.split()[1]) for c in containers if c.startswith("episode ")}
+    assert tabs == _LOGGED
+
+
+def test_budget_summary_and_warnings_say_what_was_left_out(budget_rrd):
+    scan, path, warnings = budget_rrd
+    got = _read(path)
+    text = _static(got, f"{viewer.file_entity(scan)}/summary")["TextDocument:text"][0][0]
+    assert "6 of 12 scanned episodes are logged here" in text
+    assert "episodes 0-3: all 4 logged in full" in text
+    assert (
+        "episodes 4-7: only flagged episodes logged: 2 flagged episodes logged, 2 unflagged episodes not logged" in text
+    )
+    assert "episodes 8-11: the budget was full: 4 episodes not logged (2 flagged, 2 unflagged)" in text
+    assert "flagged episodes not logged: 9, 10" in text
+    assert "`long.oodd.mcap`" in text
+    # one TextLog where each rule first leaves an episode out: episode 4 (unflagged), episode 8 (full)
+    rows = [d for static, d in got[f"{viewer.file_entity(scan)}/recording_budget"] if not static]
+    assert sorted(r["step"][0] for r in rows) == [0, 0]
+    by_time = sorted((r["log_time"][0], r["TextLog:text"][0][0], r["TextLog:level"][0][0]) for r in rows)
+    assert [t for t, _, _ in by_time] == [scan.episodes[4].log_times_ns[0], scan.episodes[8].log_times_ns[0]]
+    assert by_time[0][1].startswith("episode 4: 4 episodes logged in full; from here on only")
+    assert by_time[1][1].startswith("episode 8: the recording holds max_detailed_episodes = 6")
+    assert {lvl for _, _, lvl in by_time} == {"WARN"}
+    (line,) = warnings
+    assert line.startswith(f"{scan.path}: the Rerun recording holds 6 of 12 scanned episodes")
+    assert "4 unflagged and 2 flagged episodes not logged" in line and "long.oodd.mcap" in line
+
+
+def test_no_budget_note_when_everything_fits(chunks, scan, tmp_path):
+    text = _static(chunks, f"{viewer.file_entity(scan)}/summary")["TextDocument:text"][0][0]
+    assert "Not every episode" not in text
+    assert not [p for p in chunks if p.endswith("/recording_budget")]
+    long, eps = _budget_scan(str(tmp_path / "long.mcap"))
+    long.episodes = eps
+    with viewer.recording(f"save:{tmp_path / 'all.rrd'}") as rec:
+        assert viewer.log_scan(rec, long, blueprint=False, max_detailed_episodes=None) == []
+        assert viewer.log_scan(rec, long, blueprint=False, max_detailed_episodes=18) == []
+    with pytest.raises(ConfigError, match="max_detailed_episodes"):
+        viewer.RerunSink(None, max_detailed_episodes=-1)
+
+
+def test_budget_warning_reaches_the_scan_result(tmp_path, monkeypatch):
+    """End to end: a scan whose .rrd cannot hold every episode says so in its result (and --json)."""
+    from _scanjob_data import fitted_artifact, write_wild_log
+
+    from oodd_logs.scan import ScanConfig
+    from oodd_logs.scanjob import ScanJob, run_scan
+
+    model = fitted_artifact(str(tmp_path))
+    log = str(tmp_path / "wild.mcap")
+    write_wild_log(log, episodes=5, steps=20)  # every episode flagged
+    # the scan job builds its own sink: give it a cap of 3 (2 in full, 1 more if flagged)
+    monkeypatch.setitem(viewer.RerunSink.__init__.__kwdefaults__, "max_detailed_episodes", 3)
+    job = ScanJob(model=model, config=ScanConfig(device="cpu"), rerun="save", out_dir=str(tmp_path / "out"))
+    (r,) = run_scan([log], job).files
+    assert r.counts["episodes"] == 5 and r.counts["flagged"] > 0
+    want = f"{log}: the Rerun recording holds 3 of 5 scanned episodes"
+    assert [w for w in r.outcome.scan.warnings if w.startswith(want)]
+    assert any(w.startswith(want) for w in r.to_dict()["warnings"])
+    assert r.sidecar in r.outcome.scan.warnings[-1]
+    got = _read(r.rerun[len("save:") :])
+    assert {p.split("/")[3] for p in got if "/episode_" in p} == {"episode_0", "episode_1", "episode_2"}
