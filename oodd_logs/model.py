@@ -63,6 +63,9 @@ class GMLPBlock(nn.Module):
         self.proj_out = nn.Linear(d_ffn // 2, d_model)  # V
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # autocast keeps the eager form: there the residual stream must stay float32
+        if not torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type):
+            return self._forward_inference(x)
         h = self.norm(x)  # (Δ, B, d)
         half = self.proj_in.out_features // 2
         w, b = self.proj_in.weight, self.proj_in.bias
@@ -71,6 +74,29 @@ class GMLPBlock(nn.Module):
         z1 = F.gelu(F.linear(h, w[:half], b[:half]))  # (Δ, B, f/2)
         z2 = F.gelu(F.linear(h, w[half:], b[half:]))  # (Δ, B, f/2)
         return x + self.proj_out(self.sgu(z1, z2))  # (Δ, B, d)
+
+    def _forward_inference(self, x: torch.Tensor) -> torch.Tensor:
+        """The same map without autograd (``torch.inference_mode`` / ``no_grad``), with fewer
+        passes over memory: the SGU's bias and the block's residual are folded into their matmuls
+        (``addmm``) and SELU and the gating product run in place. At these widths the elementwise
+        passes cost about as much as the matmuls. A whole scan runs 1.12x more steps per
+        CPU-second with it (benchmarks/results/inference_path.md; 1.09x and 1.16x in two earlier
+        runs of the same comparison); errors agree with the grad-mode
+        formula to float32 rounding (largest relative difference 1.8e-5 there, no verdict changed;
+        tests/test_model.py)."""
+        D, B, d = x.shape
+        sgu = self.sgu
+        half = self.proj_in.out_features // 2
+        h = self.norm(x)  # (Δ, B, d)
+        w, b = self.proj_in.weight, self.proj_in.bias
+        z1 = F.gelu(F.linear(h, w[:half], b[:half]))  # (Δ, B, f/2)
+        z2 = sgu.norm(F.gelu(F.linear(h, w[half:], b[half:])))  # (Δ, B, f/2)
+        g = torch.addmm(sgu.bias[:, None], sgu.weight, z2.reshape(D, B * half)).view(D, B, half)  # W·z2 + b
+        F.selu(g, inplace=True)
+        g.mul_(z1)  # Z1 ⊙ SELU(W·Z2 + b)
+        out = torch.addmm(x.reshape(D * B, d), g.view(D * B, half), self.proj_out.weight.t())  # x + V·g
+        out.add_(self.proj_out.bias)
+        return out.view(D, B, d)
 
 
 class GMLP(nn.Module):

@@ -65,3 +65,22 @@ def test_flop_count_matches_layer_sizes():
     net = _net(d_in=5, d_out=3, seq_len=7, n_blocks=1, d_model=16, d_ffn=32)
     expected = 2 * (7 * 5 * 16 + 7 * 16 * 3 + 7 * 16 * 32 + 7 * 16 * 16 + 7 * 7 * 16)
     assert net.flops_per_sequence() == expected
+
+
+def test_the_inference_path_computes_the_training_path_s_map():
+    net = GMLP(d_in=5, d_out=4, seq_len=9, n_blocks=3, d_model=16, d_ffn=32, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():  # give W and b real values: the initial W is ~0 and would hide a mistake there
+        for blk in net.blocks:
+            blk.sgu.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(2))
+            blk.sgu.bias.normal_(0, 1, generator=torch.Generator().manual_seed(3))
+    x = torch.randn(7, 9, 5, generator=torch.Generator().manual_seed(4))
+    with torch.enable_grad():
+        ref = net(x)  # autograd path
+    assert ref.requires_grad
+    with torch.inference_mode():
+        fast = net(x)  # fused, in-place path
+    assert not fast.requires_grad
+    torch.testing.assert_close(fast, ref.detach(), rtol=1e-5, atol=1e-5)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        low = net(x)  # under autocast the eager form runs (float32 residual stream)
+    torch.testing.assert_close(low.float(), ref.detach(), rtol=0.1, atol=0.1)
