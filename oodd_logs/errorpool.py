@@ -23,11 +23,28 @@ import multiprocessing
 import pickle
 from collections import deque
 from collections.abc import Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ErrorPool", "PendingErrors"]
+from oodd_logs.errors import OoddError
+
+__all__ = ["ErrorPool", "PendingErrors", "WorkerDied"]
+
+
+class WorkerDied(OoddError):
+    """A process computing snippet errors died (killed for memory, say); the scan of the file stops."""
+
+
+def _result(part: Future) -> np.ndarray:
+    try:
+        return part.result()
+    except BrokenProcessPool:
+        raise WorkerDied(
+            "a worker process computing snippet errors died (killed for memory?); scan with fewer --workers"
+        ) from None
 
 # Per-worker state, set once by _init: (model, masks, batch_size, autocast)
 _state: tuple[Any, np.ndarray, int, bool] | None = None
@@ -54,14 +71,14 @@ def _errors(snippets: np.ndarray) -> np.ndarray:
 class PendingErrors:
     """The errors of one submitted snippet array, on their way: ``(S, M)`` once gathered."""
 
-    def __init__(self, parts: Sequence[Any], num_masks: int) -> None:
+    def __init__(self, parts: Sequence[Future], num_masks: int) -> None:
         self._parts = list(parts)
         self._num_masks = num_masks
 
     def get(self) -> np.ndarray:
         if not self._parts:
             return np.zeros((0, self._num_masks), dtype=np.float64)
-        return np.concatenate([p.get() for p in self._parts])
+        return np.concatenate([_result(p) for p in self._parts])
 
 
 class ErrorPool:
@@ -98,12 +115,14 @@ class ErrorPool:
         self.block = block
         self.num_masks = int(np.asarray(masks).shape[0])
         self.max_pending = max_pending or 4 * workers
-        self._inflight: deque[Any] = deque()
-        ctx = multiprocessing.get_context("spawn")
-        # pickled here, once: every worker unpickles its own copy of the (small) network
+        self._inflight: deque[Future] = deque()
+        # pickled here, once: every worker unpickles its own copy of the (small) network. An
+        # executor, not multiprocessing.Pool: a dead worker breaks its futures (an error) where
+        # Pool would wait for its task forever.
         blob = pickle.dumps(model.cpu())
-        self._pool = ctx.Pool(
-            workers, initializer=_init, initargs=(blob, np.asarray(masks, dtype=bool), threads, batch_size, autocast)
+        self._pool = ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init,
+            initargs=(blob, np.asarray(masks, dtype=bool), threads, batch_size, autocast),
         )
 
     def submit(self, snippets: np.ndarray) -> PendingErrors:
@@ -112,20 +131,25 @@ class ErrorPool:
         parts = []
         for i in range(0, len(snippets), self.block):
             while len(self._inflight) >= self.max_pending:
-                self._inflight.popleft().wait()
-            part = self._pool.apply_async(_errors, (snippets[i : i + self.block],))
+                _result(self._inflight.popleft())
+            part = self._pool.submit(_errors, snippets[i : i + self.block])
             self._inflight.append(part)
             parts.append(part)
         return PendingErrors(parts, self.num_masks)
 
     def close(self) -> None:
         """Let the workers finish and exit."""
-        self._pool.close()
-        self._pool.join()
+        self._pool.shutdown(wait=True)
 
     def terminate(self) -> None:
-        self._pool.terminate()
-        self._pool.join()
+        """Stop now (an error or Ctrl-C in the caller): drop queued blocks, end the workers."""
+        procs = list(getattr(self._pool, "_processes", {}).values())  # the executor has no public kill
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
 
     def __enter__(self) -> ErrorPool:
         return self

@@ -47,3 +47,21 @@ def test_a_failing_task_raises_in_the_caller(model_and_masks):
     model, snippets, masks = model_and_masks
     with pytest.raises(Exception, match="snippets must have shape"), ErrorPool(model, masks, workers=1) as pool:
         pool.submit(snippets[:4, :-1]).get()  # one step short: the worker refuses it
+
+
+def test_a_worker_that_dies_is_a_clear_error_not_a_hang(model_and_masks):
+    import os
+    import signal
+
+    from oodd_logs.errorpool import WorkerDied
+
+    model, snippets, masks = model_and_masks
+    pool = ErrorPool(model, masks, workers=1, block=4)
+    try:
+        pool.submit(snippets[:4]).get()  # the worker is up
+        (pid,) = list(pool._pool._processes)
+        os.kill(pid, signal.SIGKILL)  # what the kernel's OOM killer does
+        with pytest.raises(WorkerDied, match="died"):
+            pool.submit(snippets).get()
+    finally:
+        pool.terminate()
