@@ -115,6 +115,9 @@ def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[s
     info_path = os.path.join(gdir, "model.json")
     overrides = dict(spec.train_overrides)
     overrides["num_threads"] = args.threads
+    for item in args.train_override or ():
+        k, _, v = item.partition("=")
+        overrides[k] = json.loads(v)
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
     elif spec.train_budget is not None:
@@ -428,6 +431,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--work", default=DEFAULT_WORK, help="cache of logs and models (default %(default)s)")
     p.add_argument("--results", default=DEFAULT_RESULTS, help="where tables and figures go (default docs/results)")
     p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
+    p.add_argument("--train-override", action="append", metavar="KEY=JSON",
+                   help="a TrainConfig field over the preset and the experiment's overrides, e.g. n_blocks=6 (repeatable)")
     p.add_argument("--pedm-epochs", type=int, help="PEDM epochs (default: experiments_spec)")
     p.add_argument("--no-pedm", action="store_true", help="skip the PEDM baseline")
     p.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from oodd_logs.allocator import tune_allocator
 from oodd_logs.errors import ConfigError
 from oodd_logs.model import GMLP
 from oodd_logs.snippets import FeatureEncoder
@@ -210,18 +211,25 @@ class MaskedDynamics(nn.Module):
         masks = masks.to(device=tokens.device, dtype=torch.bool)
         B, D, Fw = tokens.shape
         M = masks.shape[0]
+        cpu = tokens.device.type == "cpu"
+        if cpu:
+            tune_allocator()
         if chunk_rows is None:
-            cpu = tokens.device.type == "cpu"
             chunk_rows = cpu_chunk_rows(D, self.arch["d_ffn"]) if cpu else GPU_CHUNK_ROWS
         per = max(1, chunk_rows // M)  # snippets per chunk
         counts = masks.sum(dim=1).to(torch.float32)  # (M,)
+        fast = not torch.is_grad_enabled() and not torch.is_autocast_enabled(tokens.device.type)
         out = []
         for i in range(0, B, per):
             t = tokens[i : i + per]  # (b, Δ, F)
             b = t.shape[0]
             x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F)
             m = masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D)  # (b·M, Δ)
-            pos = self.position_losses(self(x, m), x).view(b, M, D)  # (b, M, Δ)
+            if fast:  # the encoder and block 1's per-token half once per snippet, not per mask
+                pred = self.net.forward_masked(t, masks).float()  # (b·M, Δ, O)
+            else:
+                pred = self(x, m)
+            pos = self.position_losses(pred, x).view(b, M, D)  # (b, M, Δ)
             out.append((pos * masks).sum(dim=-1) / counts)  # (b, M)
         if not out:
             return torch.zeros(0, M, device=tokens.device)

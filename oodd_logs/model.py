@@ -84,13 +84,25 @@ class GMLPBlock(nn.Module):
         runs of the same comparison); errors agree with the grad-mode
         formula to float32 rounding (largest relative difference 1.8e-5 there, no verdict changed;
         tests/test_model.py)."""
+        z1, z2 = self._tokenwise(x)
+        return self._mix(x, z1, z2)
+
+    def _tokenwise(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The per-token half of the block (no mixing across positions): ``x (..., d)`` ->
+        ``Z1 = GELU(U₁ LN(x))`` and the SGU-normed ``LN(Z2)``, each ``(..., f/2)``."""
+        half = self.proj_in.out_features // 2
+        h = self.norm(x)
+        w, b = self.proj_in.weight, self.proj_in.bias
+        z1 = F.gelu(F.linear(h, w[:half], b[:half]))
+        z2 = self.sgu.norm(F.gelu(F.linear(h, w[half:], b[half:])))
+        return z1, z2
+
+    def _mix(self, x: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
+        """The rest, from :meth:`_tokenwise`'s output: ``x + V(Z1 ⊙ SELU(W·LN(Z2) + b))``, all
+        ``(Δ, B, ·)``."""
         D, B, d = x.shape
         sgu = self.sgu
-        half = self.proj_in.out_features // 2
-        h = self.norm(x)  # (Δ, B, d)
-        w, b = self.proj_in.weight, self.proj_in.bias
-        z1 = F.gelu(F.linear(h, w[:half], b[:half]))  # (Δ, B, f/2)
-        z2 = sgu.norm(F.gelu(F.linear(h, w[half:], b[half:])))  # (Δ, B, f/2)
+        half = z2.shape[-1]
         g = torch.addmm(sgu.bias[:, None], sgu.weight, z2.reshape(D, B * half)).view(D, B, half)  # W·z2 + b
         F.selu(g, inplace=True)
         g.mul_(z1)  # Z1 ⊙ SELU(W·Z2 + b)
@@ -161,6 +173,43 @@ class GMLP(nn.Module):
         for block in self.blocks:
             h = block(h)  # (Δ, B, d)
         return self.decoder(self.norm(h)).transpose(0, 1)  # (B, Δ, d_out)
+
+    def forward_masked(self, tokens: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+        """Predictions for every (snippet, mask) pair, inference only: ``tokens (b, Δ, F)`` and
+        ``masks (M, Δ)`` bool -> ``(b·M, Δ, d_out)``, row ``i·M + j`` for snippet ``i`` under mask
+        ``j``; the same map as :meth:`forward` on the masked inputs ``[token·(1-m), m]``.
+
+        The encoder and the first block's per-token half see each snippet's tokens once instead
+        of once per mask: a visible token's input does not depend on the mask, and every masked
+        token's input is the same ``[0, ..., 0, 1]``. Only after the first spatial mixing do the
+        M passes differ. That saves about (M-1)/M of the first block's elementwise work, ~6% of
+        cpu-classic's inference (benchmarks/results/inference_path.md); results agree with
+        :meth:`forward` to float32 rounding (tests/test_model.py).
+        """
+        b, D, Fw = tokens.shape
+        M = masks.shape[0]
+        if D != self.seq_len or masks.shape[1] != D or self.encoder.in_features != Fw + 1:
+            raise ValueError(f"expected tokens (b, {self.seq_len}, {self.encoder.in_features - 1}) and masks (M, {self.seq_len}), "
+                             f"got {tuple(tokens.shape)} and {tuple(masks.shape)}")
+        enc = self.encoder
+        d = enc.out_features
+        rows = torch.empty(D * b + 1, d, dtype=tokens.dtype, device=tokens.device)  # every visible token, then the masked one
+        torch.addmm(enc.bias, tokens.transpose(0, 1).reshape(D * b, Fw), enc.weight[:, :Fw].t(), out=rows[:-1])
+        torch.add(enc.bias, enc.weight[:, Fw], out=rows[-1])  # encoder([0, ..., 0, 1])
+        first = self.blocks[0]
+        z1, z2 = first._tokenwise(rows)  # (D·b + 1, f/2) each
+        # Row of ``rows`` that position p of snippet i under mask j reads, in (Δ, b, M) order:
+        # its visible token p·b + i, or the masked token D·b (a gather is ~6x faster than where).
+        visible = torch.arange(D * b, device=tokens.device).view(D, b, 1)
+        index = torch.where(masks.t().reshape(D, 1, M), D * b, visible).reshape(-1)  # (Δ·b·M,)
+
+        def spread(u: torch.Tensor) -> torch.Tensor:  # (D·b + 1, c) -> (Δ, b·M, c)
+            return u.index_select(0, index).view(D, b * M, u.shape[-1])
+
+        h = first._mix(spread(rows), spread(z1), spread(z2))  # (Δ, b·M, d)
+        for block in self.blocks[1:]:
+            h = block(h)
+        return self.decoder(self.norm(h)).transpose(0, 1)  # (b·M, Δ, d_out)
 
     def flops_per_sequence(self) -> int:
         """Multiply-adds x 2 of one forward pass over one sequence (matmuls only), for GFLOP/s."""

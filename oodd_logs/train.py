@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from oodd_logs.allocator import tune_allocator
 from oodd_logs.artifact import Artifact
 from oodd_logs.dynamics import MaskedDynamics, autocast_context, training_masks
 from oodd_logs.errors import ConfigError
@@ -202,6 +203,8 @@ def train_model(
     if not val_episodes:
         raise ConfigError("no validation episodes (validation picks the checkpoint to keep)")
     dev = resolve_device(config.device)
+    if dev.type == "cpu":
+        tune_allocator()
     old_threads = torch.get_num_threads()
     if config.num_threads is not None:
         torch.set_num_threads(config.num_threads)

@@ -84,3 +84,33 @@ def test_the_inference_path_computes_the_training_path_s_map():
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         low = net(x)  # under autocast the eager form runs (float32 residual stream)
     torch.testing.assert_close(low.float(), ref.detach(), rtol=0.1, atol=0.1)
+
+
+def test_forward_masked_is_forward_on_every_masked_input():
+    """The shared-token path gives, row i·M + j, what forward gives on snippet i under mask j."""
+    net = GMLP(d_in=5, d_out=4, seq_len=9, n_blocks=3, d_model=16, d_ffn=32, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        for blk in net.blocks:
+            blk.sgu.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(2))
+    tokens = torch.randn(6, 9, 4, generator=torch.Generator().manual_seed(5))  # b = 6 snippets, F = 4
+    masks = torch.zeros(3, 9, dtype=torch.bool)
+    masks[0, 3:] = True
+    masks[1, [2, 5, 8]] = True
+    masks[2, 4] = True
+    b, M = tokens.shape[0], masks.shape[0]
+    x = tokens.unsqueeze(1).expand(b, M, 9, 4).reshape(b * M, 9, 4)
+    m = masks.unsqueeze(0).expand(b, M, 9).reshape(b * M, 9, 1).float()
+    with torch.enable_grad():
+        ref = net(torch.cat([x * (1 - m), m], dim=-1)).detach()
+    with torch.inference_mode():
+        fast = net.forward_masked(tokens, masks)
+    assert fast.shape == (b * M, 9, 4)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+    # a changed token changes only its own snippet's rows
+    t2 = tokens.clone()
+    t2[4, 1] += 1.0
+    with torch.inference_mode():
+        moved = (net.forward_masked(t2, masks) - fast).abs().amax(dim=(1, 2)).view(b, M)
+    assert (moved[4] > 1e-4).all() and (moved[[0, 1, 2, 3, 5]] == 0).all()
+    with pytest.raises(ValueError, match="expected tokens"):
+        net.forward_masked(tokens[:, :8], masks[:, :8])
