@@ -176,6 +176,26 @@ def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
 
+_JSON_BOOL = ("false", "true")
+_SNIPPET_JSON = (
+    '{"episode_id":%d,"first_step":%d,"last_step":%d,"first_log_time_ns":%d,"last_log_time_ns":%d,'
+    '"errors":[%s],"verdicts":[%s],"scores":[%s],"flagged":%s,"score":%s}'
+)
+_STEP_JSON = '{"episode_id":%d,"step":%d,"score":%s,"flagged":%s,"in_span":%s}'
+
+
+def _json_numbers(a: Any) -> list[str]:
+    """Every value of ``a`` (flattened) as JSON text, exactly as ``_dumps`` writes ``_num(v)``:
+    ``float.__repr__`` for finite values, ``null`` for NaN and infinities."""
+    a = np.asarray(a, dtype=np.float64).ravel()
+    out = list(map(float.__repr__, a.tolist()))
+    bad = ~np.isfinite(a)
+    if bad.any():
+        for i in np.flatnonzero(bad).tolist():
+            out[i] = "null"
+    return out
+
+
 def _check_episode(scan: FileScan, ep: EpisodeScan) -> None:
     """Shapes the writer relies on; a mismatch is a bug in whoever built the scan."""
     s, m = ep.num_snippets, len(scan.detector_names)
@@ -201,22 +221,24 @@ def _episode_records(scan: FileScan, ep: EpisodeScan, with_steps: bool) -> list[
     names = scan.detector_names
     starts = np.asarray(ep.snippet_start, dtype=np.int64)
     lasts = starts + delta - 1
-    for k in range(ep.num_snippets):
-        a, b = int(starts[k]), int(lasts[k])
-        t0, t1 = int(times[a - ep.first_step]), int(times[b - ep.first_step])
-        msg = {
-            "episode_id": int(ep.episode_id),
-            "first_step": a,
-            "last_step": b,
-            "first_log_time_ns": t0,
-            "last_log_time_ns": t1,
-            "errors": [_num(v) for v in ep.errors[k]],
-            "verdicts": [bool(v) for v in ep.verdicts[k]],
-            "scores": [_num(v) for v in ep.scores[k]],
-            "flagged": bool(ep.flagged[k]),
-            "score": _num(ep.score[k]),
-        }
-        out.append((t0, SNIPPET_TOPIC, _dumps(msg)))
+    # The messages are what _dumps gives for the documented dicts (tests/test_annotations.py checks
+    # it byte for byte), built from templates: json.dumps per message was most of a scan's writing.
+    m = len(names)
+    errs = _json_numbers(ep.errors)
+    scores = _json_numbers(ep.scores)
+    score = _json_numbers(ep.score)
+    verdict_text = [_JSON_BOOL[v] for v in np.asarray(ep.verdicts, dtype=bool).ravel().tolist()]
+    flag_text = [_JSON_BOOL[v] for v in np.asarray(ep.flagged, dtype=bool).tolist()]
+    t_first = times[starts - ep.first_step].tolist()
+    t_last = times[lasts - ep.first_step].tolist()
+    eid = int(ep.episode_id)
+    for k, (a, b) in enumerate(zip(starts.tolist(), lasts.tolist(), strict=True)):
+        j = k * m
+        data = _SNIPPET_JSON % (
+            eid, a, b, t_first[k], t_last[k], ",".join(errs[j : j + m]), ",".join(verdict_text[j : j + m]),
+            ",".join(scores[j : j + m]), flag_text[k], score[k],
+        )
+        out.append((t_first[k], SNIPPET_TOPIC, data.encode()))
     flagged = np.asarray(ep.flagged, dtype=bool)
     verdicts = np.asarray(ep.verdicts, dtype=bool).reshape(ep.num_snippets, len(names))
     for sp in ep.spans:
@@ -262,15 +284,14 @@ def _episode_records(scan: FileScan, ep: EpisodeScan, with_steps: bool) -> list[
         in_span = np.zeros(n_obs, dtype=bool)
         for sp in ep.spans:
             in_span[sp.first_step - ep.first_step : sp.last_step - ep.first_step + 1] = True
-        for i in range(n_obs):
-            step_msg = {
-                "episode_id": int(ep.episode_id),
-                "step": int(ep.first_step + i),
-                "score": _num(step_score[i]) if has[i] else None,
-                "flagged": bool(step_flag[i]) if has[i] else None,
-                "in_span": bool(in_span[i]),
-            }
-            out.append((int(times[i]), STEP_TOPIC, _dumps(step_msg)))
+        score_text = _json_numbers(step_score)
+        flag_step = step_flag.tolist()
+        span_text = [_JSON_BOOL[v] for v in in_span.tolist()]
+        first = int(ep.first_step)
+        for i, (t, h) in enumerate(zip(times.tolist(), has.tolist(), strict=True)):
+            data = _STEP_JSON % (eid, first + i, score_text[i] if h else "null",
+                                 _JSON_BOOL[flag_step[i]] if h else "null", span_text[i])
+            out.append((t, STEP_TOPIC, data.encode()))
     return out
 
 
@@ -349,9 +370,8 @@ class SidecarWriter:
         self._counts = {"num_episodes": 0, "num_snippets": 0, "num_flagged": 0, "num_spans": 0}
 
     def begin_file(self, scan: FileScan) -> None:
-        from mcap.writer import Writer  # only the format edges import mcap
-
         from oodd_logs import __version__
+        from oodd_logs.mcapwrite import ChunkedWriter  # mcap's Writer's bytes, built faster
 
         if self._writer is not None:
             raise RuntimeError("begin_file() twice; a SidecarWriter writes one file")
@@ -363,8 +383,7 @@ class SidecarWriter:
             raise ConfigError(f"{out}: folder {folder} does not exist")
         fd, self._tmp = temp_beside(out, hidden=True)
         self._stream = os.fdopen(fd, "wb")
-        w = self._writer = Writer(self._stream, chunk_size=self.chunk_size)
-        w.start(profile="", library=f"oodd-logs {__version__}")
+        w = self._writer = ChunkedWriter(self._stream, chunk_size=self.chunk_size, library=f"oodd-logs {__version__}")
         # Written before any message, outside chunks: a cut sidecar still says what it is.
         w.add_metadata(SIDECAR_METADATA, _metadata(scan, self.metadata, None))
         topics = [(SNIPPET_TOPIC, SNIPPET_SCHEMA), (SPAN_TOPIC, SPAN_SCHEMA), (EVENT_TOPIC, LOG_SCHEMA)]

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import struct
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import IO, Any
@@ -221,18 +219,6 @@ class LogHeader:
 
 
 # MCAP records the writer builds itself (https://mcap.dev/spec); little-endian throughout.
-_MAGIC = b"\x89MCAP0\r\n"
-_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
-#: opcode, record length, channel id, sequence, log time, publish time: a Message record's head.
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
-_MESSAGE_HEAD_SIZE = _MESSAGE_HEAD.size  # 31 bytes; the record length excludes opcode and length (9)
-#: opcode, record length, message start and end time, uncompressed size and CRC-32, compression
-#: (length-prefixed "zstd"), compressed size: a Chunk record up to its compressed records.
-_CHUNK_HEAD = struct.Struct("<BQQQQII4sQ")
-_CHANNEL_ID = 1
-_SCHEMA_ID = 1
-
-
 class EpisodeWriter:
     """Writes episodes into one MCAP file in the documented format.
 
@@ -243,10 +229,9 @@ class EpisodeWriter:
     ``atomic=False`` (a recorder that must leave a salvageable file if the process dies).
 
     The file is exactly what ``mcap.writer.Writer`` (zstd chunks, all indexes, statistics, summary
-    offsets, CRCs on) writes for the same calls, byte for byte (a test checks it), but it is built
-    here: ``Writer.add_message`` costs more per step than encoding the step does. A step only
-    appends its Message record to the open chunk; the chunk, its message index and the chunk
-    index are built in bulk when the chunk closes (past ``chunk_size`` bytes, or at episode end).
+    offsets, CRCs on) writes for the same calls, byte for byte (a test checks it); the records
+    are built by :class:`oodd_logs.mcapwrite.ChunkedWriter`, since ``Writer.add_message`` costs
+    more per step than encoding the step does.
 
     Args:
         path: output file.
@@ -265,38 +250,20 @@ class EpisodeWriter:
         chunk_size: int = 1 << 20,
         atomic: bool = True,
     ) -> None:
-        from mcap.records import Channel, Header, Schema  # only the format edge imports mcap
+        from oodd_logs.mcapwrite import ChunkedWriter
 
         self.path = os.fspath(path)
         self.header = header
         self._atomic = atomic
         self._tmp = self.path + ".tmp" if atomic else self.path
-        self._chunk_size = int(chunk_size)
-        self._compressor: Any = None
         self._obs_text = value_text(header.observation_space)
         self._act_text = value_text(header.action_space)
         self._stream: IO[bytes] = open(self._tmp, "wb")
-        self._schema = Schema(
-            id=_SCHEMA_ID, name=STEP_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(STEP_SCHEMA).encode()
-        )
-        self._channel = Channel(
-            id=_CHANNEL_ID, topic=EPISODE_TOPIC, message_encoding="json", schema_id=_SCHEMA_ID, metadata={}
-        )
         library = f"oodd-logs {header.metadata.get('software_version', '')}".strip()
-        self._pos = 0  # bytes written: offsets for the indexes without a tell() (a syscall) each
-        self._out(_MAGIC)
-        self._put(Header(profile="", library=library))
-        # The open chunk: its records as byte strings, its length, and per message (log time,
-        # offset in the chunk) flattened. As mcap's Writer does, the first chunk also carries the
-        # schema and channel records.
-        self._parts: list[bytes] = [_record_bytes(self._schema), _record_bytes(self._channel)]
-        self._chunk_len = len(self._parts[0]) + len(self._parts[1])
-        self._index: list[int] = []
-        self._chunk_indexes: list[Any] = []
-        self._metadata_indexes: list[Any] = []
-        self._message_count = 0
-        self._first_time = self._last_time = 0
-        self._add_metadata(LOG_METADATA, header.to_metadata())
+        w = self._w = ChunkedWriter(self._stream, chunk_size=chunk_size, library=library)
+        sid = w.register_schema(STEP_SCHEMA_NAME, "jsonschema", json.dumps(STEP_SCHEMA).encode())
+        self._channel = w.register_channel(EPISODE_TOPIC, "json", sid)
+        w.add_metadata(LOG_METADATA, header.to_metadata())
         self._clock_ns = int(start_ns)
         self._episode: int | None = None
         self._step = 0
@@ -314,24 +281,6 @@ class EpisodeWriter:
         """``finish()`` or ``abort()`` has run; the file is closed."""
         return self._finished
 
-    def _out(self, data: bytes) -> None:
-        self._stream.write(data)
-        self._pos += len(data)
-
-    def _put(self, record: Any) -> int:
-        """Write one mcap record outside any chunk; returns its length in bytes."""
-        data = _record_bytes(record)
-        self._out(data)
-        return len(data)
-
-    def _add_metadata(self, name: str, metadata: dict[str, str]) -> None:
-        """Write a Metadata record (string values) and index it; as in mcap, it goes between chunks."""
-        from mcap.records import Metadata, MetadataIndex
-
-        offset = self._pos
-        length = self._put(Metadata(name=name, metadata=metadata))
-        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
-
     def begin_episode(self, metadata: dict[str, str] | None = None, episode_id: int | None = None) -> int:
         """Open an episode and write its ``oodd.episode`` metadata record; returns its id."""
         if self._episode is not None:
@@ -341,13 +290,13 @@ class EpisodeWriter:
         md = {str(k): str(v) for k, v in (metadata or {}).items()}
         md["episode_id"] = str(eid)
         md["start_time_ns"] = str(self._clock_ns)
-        self._add_metadata(EPISODE_METADATA, md)
+        self._w.add_metadata(EPISODE_METADATA, md)
         self._episode = eid
         self._step = 0
         return eid
 
     def _write(self, obs: str, action: str, reward: str, terminated: bool, truncated: bool, perturbed: bool) -> None:
-        """Append one step's Message record (fields already JSON text) to the open chunk."""
+        """Append one step's Message (fields already JSON text) to the open chunk."""
         data = (
             _STEP_JSON
             % (
@@ -362,15 +311,10 @@ class EpisodeWriter:
             )
         ).encode()
         t = self._clock_ns
-        n = len(data)
-        self._parts += (_MESSAGE_HEAD.pack(_OP_MESSAGE, n + 22, _CHANNEL_ID, self._step, t, t), data)
-        self._index += (t, self._chunk_len)
-        self._chunk_len += _MESSAGE_HEAD_SIZE + n
+        self._w.add_message(self._channel, t, data, t, self._step)
         self._clock_ns = t + self.header.dt_ns
         self._step += 1
         self.steps_written += 1
-        if self._chunk_len > self._chunk_size:  # mcap's rule: close a chunk once it is past the size
-            self._close_chunk()
 
     def add_step(
         self, observation: Any, action: Any, reward: float, terminated: bool, truncated: bool, perturbed: bool
@@ -392,111 +336,16 @@ class EpisodeWriter:
         self.episodes_written += 1
         self.flush()
 
-    def _close_chunk(self) -> None:
-        """Write the open chunk (zstd), its message index, and remember its chunk index."""
-        from mcap.records import ChunkIndex
-
-        index = self._index
-        if not index:
-            return
-        raw = b"".join(self._parts)
-        if self._compressor is None:
-            import zstandard
-
-            # mcap's Writer calls zstandard.compress(raw), which builds this same level-3 compressor
-            # per call (about 0.1 ms, more than compressing a short episode); one per file gives
-            # the same bytes.
-            self._compressor = zstandard.ZstdCompressor(level=3)
-        packed = self._compressor.compress(raw)
-        # The clock only moves forward, so a chunk's first and last messages bound its times.
-        start, end = index[0], index[-2]
-        offset = self._pos
-        head = _CHUNK_HEAD.pack(
-            _OP_CHUNK, _CHUNK_HEAD.size - 9 + len(packed), start, end, len(raw), zlib.crc32(raw), 4, b"zstd", len(packed)
-        )
-        self._out(head)
-        self._out(packed)
-        length = len(head) + len(packed)
-        k = len(index) // 2
-        message_index = struct.pack(f"<BQHI{2 * k}Q", _OP_MESSAGE_INDEX, 6 + 16 * k, _CHANNEL_ID, 16 * k, *index)
-        self._out(message_index)
-        self._chunk_indexes.append(
-            ChunkIndex(
-                message_start_time=start,
-                message_end_time=end,
-                chunk_start_offset=offset,
-                chunk_length=length,
-                message_index_offsets={_CHANNEL_ID: offset + length},
-                message_index_length=len(message_index),
-                compression="zstd",
-                compressed_size=len(packed),
-                uncompressed_size=len(raw),
-            )
-        )
-        if self._message_count == 0:
-            self._first_time = start
-        self._last_time = end
-        self._message_count += k
-        self._parts = []
-        self._index = []
-        self._chunk_len = 0
-
     def flush(self) -> None:
         """Close the open chunk and push it to the OS, so a crash cannot lose it."""
-        self._close_chunk()
-        self._stream.flush()
-
-    def _write_summary(self) -> None:
-        """Data end, then the summary section (as mcap's Writer lays it out), footer and magic."""
-        from mcap.data_stream import RecordBuilder
-        from mcap.opcode import Opcode
-        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
-
-        self._close_chunk()
-        self._put(DataEnd(data_section_crc=0))
-        summary_start = self._pos
-        b = RecordBuilder()
-        offsets = []
-
-        def group(opcode: int, records: list[Any]) -> None:
-            first = b.count
-            for r in records:
-                r.write(b)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + first, group_length=b.count - first))
-
-        stats = Statistics(
-            attachment_count=0,
-            channel_count=1,
-            channel_message_counts={_CHANNEL_ID: self._message_count} if self._message_count else {},
-            chunk_count=len(self._chunk_indexes),
-            message_count=self._message_count,
-            message_start_time=self._first_time,
-            message_end_time=self._last_time,
-            metadata_count=len(self._metadata_indexes),
-            schema_count=1,
-        )
-        group(Opcode.SCHEMA, [self._schema])
-        group(Opcode.CHANNEL, [self._channel])
-        group(Opcode.STATISTICS, [stats])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
-        group(Opcode.ATTACHMENT_INDEX, [])
-        group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        offset_start = summary_start + b.count
-        for o in offsets:
-            o.write(b)
-        summary = b.end()
-        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start)
-        crc = zlib.crc32(footer_head, zlib.crc32(summary))
-        self._out(summary)
-        self._put(Footer(summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc))
-        self._out(_MAGIC)
+        self._w.flush()
 
     def finish(self) -> None:
         """Write the summary and footer, close the file and rename it into place."""
         if self._finished:
             return
         self._finished = True
-        self._write_summary()
+        self._w.finish()
         self._stream.close()
         if self._atomic:
             os.replace(self._tmp, self.path)
@@ -518,12 +367,3 @@ class EpisodeWriter:
             self.finish()
         else:
             self.abort()
-
-
-def _record_bytes(record: Any) -> bytes:
-    """One mcap record (``mcap.records``) as bytes."""
-    from mcap.data_stream import RecordBuilder
-
-    b = RecordBuilder()
-    record.write(b)
-    return b.end()

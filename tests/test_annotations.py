@@ -265,3 +265,31 @@ def test_cli_lists_spans_as_table_and_json(sidecar, scan, tmp_path):
     assert res.stderr.strip().count("\n") == 0 and "not an MCAP file" in res.stderr
     res = runner.invoke(main, ["annotations", sidecar, str(bad), "--json"])
     assert res.exit_code == 1 and json.loads(res.stdout)["failed"][0]["file"] == str(bad)
+
+
+def test_payloads_are_canonical_json_with_the_documented_key_order(scan, tmp_path):
+    """The template-built payloads equal json.dumps of their own content (compact separators,
+    float repr, null for non-finite values), keys in the documented order."""
+    from mcap.reader import make_reader
+
+    scan.episodes[0].errors[1, 0] = -math.inf
+    scan.episodes[0].scores[4, 1] = -0.0
+    scan.episodes[1].score[0] = 1e-300
+    p = ann.write_sidecar(scan, str(tmp_path / "c.oodd.mcap"))
+    keys = {
+        ann.SNIPPET_TOPIC: ["episode_id", "first_step", "last_step", "first_log_time_ns", "last_log_time_ns",
+                            "errors", "verdicts", "scores", "flagged", "score"],
+        ann.STEP_TOPIC: ["episode_id", "step", "score", "flagged", "in_span"],
+    }
+    seen = dict.fromkeys(keys, 0)
+    with open(p, "rb") as f:
+        for _s, ch, msg in make_reader(f).iter_messages(log_time_order=False):
+            doc = json.loads(msg.data)
+            assert msg.data == json.dumps(doc, separators=(",", ":"), allow_nan=False).encode()
+            if ch.topic in keys:
+                assert list(doc) == keys[ch.topic]
+                seen[ch.topic] += 1
+    assert seen[ann.SNIPPET_TOPIC] == sum(e.num_snippets for e in scan.episodes)
+    assert seen[ann.STEP_TOPIC] == sum(len(e.log_times_ns) for e in scan.episodes)
+    first = [m for _, _, m in _messages(p)[ann.SNIPPET_TOPIC] if m["episode_id"] == scan.episodes[0].episode_id]
+    assert first[1]["errors"][0] is None and math.copysign(1, first[4]["scores"][1]) == -1
