@@ -12,6 +12,21 @@ from oodd_logs.cli.output import console, err_console, print_json, progress
 EXIT_OOD = 3
 
 
+def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int) -> int | None:
+    """``auto`` -> None (the library picks, see oodd_logs.scanjob.auto_workers), else an int >= 1."""
+    if isinstance(value, int):
+        return value
+    if str(value).lower() == "auto":
+        return None
+    try:
+        n = int(value)
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is neither auto nor a number") from None
+    if n < 1:
+        raise click.BadParameter(f"{n} is not >= 1")
+    return n
+
+
 @click.command()
 @click.argument("files", nargs=-1, required=True, metavar="LOG_DIR_OR_GLOB...", type=click.Path())
 @click.option("--model", "-m", "model", required=True, type=click.Path(dir_okay=False), help="Fitted artifact (from `oodd-logs fit`).")
@@ -27,9 +42,10 @@ EXIT_OOD = 3
 @click.option("--no-steps", is_flag=True, help="Leave the per-step /oodd/steps topic out of the sidecar.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CUDA, float32 on CPU.")
-@click.option("--workers", "-j", default=1, show_default=True, type=click.IntRange(min=1),
+@click.option("--workers", "-j", default="auto", show_default=True, callback=_workers_option, metavar="auto|N",
               help="Processes on this machine: several files are scanned that many at once; one file has its "
-                   "snippets split over them (this process reads and writes). Use the number of cores.")
+                   "snippets split over them (this process reads and writes). auto: one per core for several "
+                   "files or a file over 1 MiB, else 1 (also on a GPU).")
 @click.option("--threads", default=None, type=click.IntRange(min=1),
               help="torch threads per scanning process. Default: 1 with --workers > 1 or --scheduler, else torch's default.")
 @click.option("--scheduler", default=None, metavar="ADDRESS",

@@ -63,7 +63,7 @@ class ScanJob:
         workers: processes scanning at once on this machine: with several files, files at once
             (a spawn-context pool, each with the model loaded once); with one file, that file's
             snippets (:class:`~oodd_logs.errorpool.ErrorPool`, this process reads and writes);
-            1 = all in this process.
+            1 = all in this process; None = :func:`auto_workers` (the CLI's default).
         threads: torch threads per scanning process; None = 1 per worker when ``workers > 1``
             or on a cluster (processes, not threads, fill the cores), torch's default otherwise.
         scheduler: address of a Dask scheduler (``tcp://host:8786``); the files are scanned by
@@ -77,7 +77,7 @@ class ScanJob:
     out_dir: str | None = None
     rerun: str = "auto"
     sidecar_steps: bool = True
-    workers: int = 1
+    workers: int | None = 1
     threads: int | None = None
     scheduler: str | None = None
     force: bool = False
@@ -85,7 +85,41 @@ class ScanJob:
     @property
     def distributed(self) -> bool:
         """Files are scanned in other processes (a pool or a cluster)."""
-        return self.workers > 1 or self.scheduler is not None
+        return (self.workers or 1) > 1 or self.scheduler is not None
+
+
+#: ``--workers auto`` splits one file over the cores from this size on. Measured on CartPole logs
+#: (benchmarks/results/scan_speed.md): at 10,000 steps (0.7 MB) 2 worker processes and 2 threads
+#: in one process take the same time (10.0 vs 10.4 s); at 180,000 steps processes are 1.26x
+#: faster; below, the workers' start-up (torch import, model) is not won back.
+AUTO_SPLIT_BYTES = 1 << 20
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def auto_workers(files: Sequence[str], job: ScanJob) -> int:
+    """``--workers auto``: one process per usable core for several files or one file of at least
+    :data:`AUTO_SPLIT_BYTES`; one process for a small file, on a GPU (one process feeds it), on a
+    Dask cluster (its workers scan), and for several files streamed to one viewer (``connect`` /
+    ``spawn`` need a single writer)."""
+    if job.scheduler is not None or not files:
+        return 1
+    cores = usable_cores()
+    if cores < 2 or _on_cuda(job.config):
+        return 1
+    if len(files) > 1:
+        return 1 if job.rerun.split(":", 1)[0].lower() in ("connect", "spawn") else cores
+    try:
+        size = os.path.getsize(files[0])
+    except OSError:  # the scan reports a missing file itself
+        return 1
+    return cores if size >= AUTO_SPLIT_BYTES else 1
 
 
 @dataclass
@@ -304,6 +338,15 @@ def _worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
+def _on_cuda(config: ScanConfig) -> bool:
+    """Whether the scan's model runs on a GPU (``--device cuda``, or ``auto`` with one present)."""
+    if config.device == "cpu":
+        return False
+    import torch
+
+    return config.device == "cuda" or torch.cuda.is_available()
+
+
 def _autocast_for(config: ScanConfig) -> bool:
     """Whether the scan will run under bf16 autocast (mirrors :class:`oodd_logs.scan.ScanConfig`)."""
     if config.precision == "bf16":
@@ -473,10 +516,14 @@ def run_scan(
     from oodd_logs.artifact import Artifact
 
     files = parallel.expand_inputs(inputs)
+    if job.workers is None:
+        job = replace(job, workers=auto_workers(files, job))
     _check_job(files, job)
     if job.out_dir is not None:
         os.makedirs(job.out_dir, exist_ok=True)
-    single = len(inputs) == 1 and len(files) == 1 and not job.distributed and not parallel.is_pattern(inputs[0])
+    # one file named as such: its error is the command's (one line), whether or not its snippets
+    # go to worker processes (this process still reads and writes it)
+    single = len(inputs) == 1 and len(files) == 1 and job.scheduler is None and not parallel.is_pattern(inputs[0])
     # Load here whatever the backend: a missing or unfitted model is one clear error up front,
     # not one per file from every worker.
     artifact = Artifact.load(job.model)

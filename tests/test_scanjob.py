@@ -205,3 +205,39 @@ def test_a_cut_or_foreign_sidecar_is_not_up_to_date(tmp_path, model):
     with pytest.raises(LogFormatError, match="not an oodd-logs sidecar"):
         read_sidecar_metadata(side)
     assert run_scan([str(log)], _job(model)).files[0].status == SCANNED
+
+
+# ------------------------------------------------------------------------------ --workers auto
+def test_auto_workers_splits_big_files_and_several_files_over_the_cores(tmp_path, monkeypatch):
+    import oodd_logs.scanjob as sj
+
+    monkeypatch.setattr(sj, "usable_cores", lambda: 4)
+    small, big = tmp_path / "small.mcap", tmp_path / "big.mcap"
+    small.write_bytes(b"x" * 1000)
+    with open(big, "wb") as f:  # sparse: the size is what counts
+        f.truncate(sj.AUTO_SPLIT_BYTES)
+    job = ScanJob(model="m", config=ScanConfig(device="cpu"), workers=None)
+    assert sj.auto_workers([str(small)], job) == 1  # start-up would not be won back
+    assert sj.auto_workers([str(big)], job) == 4  # one file's snippets over the cores
+    assert sj.auto_workers([str(small), str(small)], job) == 4  # files at once
+    assert sj.auto_workers([str(small), str(small)], ScanJob(model="m", config=ScanConfig(device="cpu"), rerun="spawn")) == 1
+    assert sj.auto_workers([str(big)], ScanJob(model="m", config=ScanConfig(device="cpu"), rerun="connect")) == 4
+    assert sj.auto_workers([str(big)], ScanJob(model="m", config=ScanConfig(device="cpu"), scheduler="tcp://x:1")) == 1
+    assert sj.auto_workers([str(tmp_path / "missing.mcap")], job) == 1
+    monkeypatch.setattr(sj, "_on_cuda", lambda config: True)
+    assert sj.auto_workers([str(big)], job) == 1  # one process feeds a GPU
+    monkeypatch.setattr(sj, "usable_cores", lambda: 1)
+    monkeypatch.setattr(sj, "_on_cuda", lambda config: False)
+    assert sj.auto_workers([str(big), str(small)], job) == 1
+
+
+def test_workers_option_takes_auto_or_a_count(model, tmp_path):
+    log = str(tmp_path / "run.mcap")
+    write_toy_log(log, episodes=2, steps=30)
+    r = CliRunner().invoke(main, ["scan", log, "--model", model, "--rerun", "none", "--json"])
+    assert r.exit_code in (0, 3), r.output
+    doc = json.loads(r.output)
+    assert doc["summary"]["workers"] == 1 and doc["summary"]["backend"] == "serial"  # a small file: auto is one process
+    for bad in ("0", "many"):
+        r = CliRunner().invoke(main, ["scan", log, "--model", model, "--workers", bad])
+        assert r.exit_code == 2 and "--workers" in r.output
