@@ -3,10 +3,11 @@
 A CPU forward pass of a chunk allocates a few dozen activation tensors of 1-4 MiB and frees them
 again. glibc's ``malloc`` serves allocations above its *mmap threshold* (128 KiB at start, raised
 dynamically only up to the largest block freed so far) with a fresh ``mmap`` and returns them with
-``munmap`` on free, so every chunk touches new pages: half a million minor page faults and ~12% of
-a scan's CPU time in the kernel, measured with ``getrusage`` on 2,820 snippets of cpu-classic
-(``benchmarks/results/allocator.md``). Raising the mmap threshold and the trim threshold above
-the working set makes freed blocks go back to the heap and be reused.
+``munmap`` on free, so every chunk touches new pages: over half a million minor page faults and
+~15% of the model's CPU time in the kernel on 2,820 snippets of cpu-classic, measured with
+``getrusage`` (``benchmarks/results/inference_levers.md``: 1.15x from this alone). Raising the mmap
+threshold and the trim threshold above the working set makes freed blocks go back to the heap
+and be reused.
 
 :func:`tune_allocator` is called once per process by the code that runs the model on a CPU
 (:meth:`oodd_logs.dynamics.MaskedDynamics.masked_errors`, training); it is a no-op where the C

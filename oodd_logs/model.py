@@ -182,9 +182,9 @@ class GMLP(nn.Module):
         The encoder and the first block's per-token half see each snippet's tokens once instead
         of once per mask: a visible token's input does not depend on the mask, and every masked
         token's input is the same ``[0, ..., 0, 1]``. Only after the first spatial mixing do the
-        M passes differ. That saves about (M-1)/M of the first block's elementwise work, ~6% of
-        cpu-classic's inference (benchmarks/results/inference_path.md); results agree with
-        :meth:`forward` to float32 rounding (tests/test_model.py).
+        M passes differ. That saves about (M-1)/M of the first block's work and as many
+        allocations: 1.03-1.05x on cpu-classic's inference (benchmarks/results/inference_levers.md);
+        results agree with :meth:`forward` to float32 rounding (tests/test_model.py).
         """
         b, D, Fw = tokens.shape
         M = masks.shape[0]
