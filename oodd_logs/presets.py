@@ -86,13 +86,16 @@ PRESETS: dict[str, Preset] = {
         ),
         # Measured (docs/model.md): within a few CPU minutes a narrow 8-block model reached about half
         # the MountainCar validation loss of 16-24-block ones, and width 64 did not help CartPole.
-        # 12k fresh snippets per epoch make CartPole (94k snippets) and MountainCar (18k) cost the
-        # same: ~3 min each on 1 thread of the loaded 2-core machine.
+        # 6 blocks, not 8: an hour at 50 Hz scans in 96 s instead of 121 s on 2 cores (issue 6's
+        # target is < 120 s), MountainCar detects as well (F1 equal or higher on all nine cells),
+        # CartPole length x1.4 about 0.01 F1 lower over two seeds
+        # (benchmarks/results/preset_blocks.md). 12k fresh snippets per epoch make CartPole (94k
+        # snippets) and MountainCar (18k) cost the same per epoch.
         Preset(
             "cpu-classic",
             "classic control sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
             TrainConfig(
-                context_len=5, recon_len=27, n_blocks=8, d_model=32, d_ffn=128, mask_ratios=(0.9,),
+                context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.9,),
                 lr=4e-3, batch_size=128, epochs=20, stride=1, val_stride=4, max_epoch_snippets=12_000,
                 use_actions=False,
             ),
