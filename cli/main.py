@@ -47,11 +47,17 @@ class _Group(click.Group):
             raise
 
     def invoke(self, ctx: click.Context):  # type: ignore[override]
+        from oodd_logs.termination import Terminated, terminate_as_interrupt
+
+        terminate_as_interrupt()  # kill (SIGTERM, SIGHUP) cleans up as Ctrl-C does
         try:
             return super().invoke(ctx)
         except OoddError as exc:
             click.echo(f"error: {exc}", err=True)
             ctx.exit(1)
+        except Terminated as exc:
+            click.echo(f"terminated ({exc})", err=True)
+            ctx.exit(128 + exc.signum)
         except KeyboardInterrupt:
             click.echo("interrupted", err=True)
             ctx.exit(130)

@@ -52,6 +52,9 @@ _state: tuple[Any, np.ndarray, int, bool] | None = None
 
 def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int, autocast: bool) -> None:
     global _state
+    from oodd_logs.termination import die_with_parent
+
+    die_with_parent()  # first: an orphan would block on its task queue forever
     import torch
 
     torch.set_num_threads(threads)

@@ -143,6 +143,9 @@ def init_worker(model: str, artifact_sha256: str, threads: int) -> None:
     breaking the pool (which would hide the reason).
     """
     global _init_error
+    from oodd_logs.termination import die_with_parent
+
+    die_with_parent()  # first: an orphan would block on its task queue forever
     import torch
 
     torch.set_num_threads(threads)
