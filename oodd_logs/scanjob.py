@@ -93,6 +93,23 @@ class ScanJob:
 #: in one process take the same time (10.0 vs 10.4 s); at 180,000 steps processes are 1.26x
 #: faster; below, the workers' start-up (torch import, model) is not won back.
 AUTO_SPLIT_BYTES = 1 << 20
+#: ``--workers auto`` starts at most this many processes, and no more than fit in the available
+#: memory at :data:`WORKER_MEMORY_BYTES` each (a CPU worker with torch and a preset model held
+#: ~270 MB resident on the hour's scan, ps RSS)
+AUTO_MAX_WORKERS = 16
+WORKER_MEMORY_BYTES = 400 << 20
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available now (Linux: MemAvailable), None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 def usable_cores() -> int:
@@ -104,13 +121,17 @@ def usable_cores() -> int:
 
 
 def auto_workers(files: Sequence[str], job: ScanJob) -> int:
-    """``--workers auto``: one process per usable core for several files or one file of at least
+    """``--workers auto``: one process per usable core (at most :data:`AUTO_MAX_WORKERS`, and as
+    many as the available memory holds) for several files or one file of at least
     :data:`AUTO_SPLIT_BYTES`; one process for a small file, on a GPU (one process feeds it), on a
     Dask cluster (its workers scan), and for several files streamed to one viewer (``connect`` /
     ``spawn`` need a single writer)."""
     if job.scheduler is not None or not files:
         return 1
-    cores = usable_cores()
+    cores = min(usable_cores(), AUTO_MAX_WORKERS)
+    mem = _available_memory()
+    if mem is not None:
+        cores = min(cores, max(1, mem // WORKER_MEMORY_BYTES))
     if cores < 2 or _on_cuda(job.config):
         return 1
     if len(files) > 1:

@@ -212,6 +212,7 @@ def test_auto_workers_splits_big_files_and_several_files_over_the_cores(tmp_path
     import oodd_logs.scanjob as sj
 
     monkeypatch.setattr(sj, "usable_cores", lambda: 4)
+    monkeypatch.setattr(sj, "_available_memory", lambda: None)  # whatever this machine has free
     small, big = tmp_path / "small.mcap", tmp_path / "big.mcap"
     small.write_bytes(b"x" * 1000)
     with open(big, "wb") as f:  # sparse: the size is what counts
@@ -224,6 +225,14 @@ def test_auto_workers_splits_big_files_and_several_files_over_the_cores(tmp_path
     assert sj.auto_workers([str(big)], ScanJob(model="m", config=ScanConfig(device="cpu"), rerun="connect")) == 4
     assert sj.auto_workers([str(big)], ScanJob(model="m", config=ScanConfig(device="cpu"), scheduler="tcp://x:1")) == 1
     assert sj.auto_workers([str(tmp_path / "missing.mcap")], job) == 1
+    monkeypatch.setattr(sj, "usable_cores", lambda: 64)
+    assert sj.auto_workers([str(big)], job) == sj.AUTO_MAX_WORKERS
+    monkeypatch.setattr(sj, "_available_memory", lambda: 3 * sj.WORKER_MEMORY_BYTES + 1)
+    assert sj.auto_workers([str(big)], job) == 3  # as many as the memory holds
+    monkeypatch.setattr(sj, "_available_memory", lambda: 10)
+    assert sj.auto_workers([str(big)], job) == 1
+    monkeypatch.setattr(sj, "_available_memory", lambda: None)
+    monkeypatch.setattr(sj, "usable_cores", lambda: 4)
     monkeypatch.setattr(sj, "_on_cuda", lambda config: True)
     assert sj.auto_workers([str(big)], job) == 1  # one process feeds a GPU
     monkeypatch.setattr(sj, "usable_cores", lambda: 1)
