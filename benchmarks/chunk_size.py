@@ -25,7 +25,9 @@ from oodd_logs.dynamics import MaskedDynamics, cpu_chunk_rows, training_masks
 from oodd_logs.presets import get_preset
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
 from model_speed import _encoder, _tokens  # noqa: E402  (a sibling script, not a package)
+from report import emit  # noqa: E402
 
 
 def _model(preset: str) -> MaskedDynamics:
@@ -108,11 +110,7 @@ def main() -> None:
         "",
     ]
     text = "\n".join(lines)
-    if args.out:
-        with open(args.out + ".tmp", "w") as f:
-            f.write(text)
-        os.replace(args.out + ".tmp", args.out)
-    print(text)
+    emit(text, args.out, append=False)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,9 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
 from experiments_spec import ENVS, level_label  # noqa: E402
+from report import emit  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "results")
 METHODS = ("intervals", "intervals_cal", "mean_std", "max")
@@ -86,11 +88,7 @@ def main() -> None:
         "",
     ]
     text = "\n".join(lines)
-    if args.out:
-        with open(args.out + ".tmp", "w") as f:
-            f.write(text)
-        os.replace(args.out + ".tmp", args.out)
-    print(text)
+    emit(text, args.out, append=False)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,10 @@ import sys
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from report import emit  # noqa: E402
+
 
 def worker(log: str, model: str, episodes: int, shared: bool, threads: int) -> dict[str, float]:
     import resource
@@ -121,10 +125,7 @@ def main() -> None:
         )
     lines += ["", "Command: `python benchmarks/inference_levers.py " + " ".join(sys.argv[1:]) + "`", ""]
     text = "\n".join(lines)
-    print(text)
-    if args.out:
-        with open(args.out, "a") as f:
-            f.write(text + "\n")
+    emit(text, args.out)
 
 
 if __name__ == "__main__":

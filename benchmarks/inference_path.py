@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import time
 
 import numpy as np
@@ -24,6 +25,10 @@ import torch.nn.functional as F
 from oodd_logs import model as M
 from oodd_logs.artifact import Artifact
 from oodd_logs.scan import ScanConfig, scan_file
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from report import emit  # noqa: E402
 
 
 def _autograd_formula(self, x: torch.Tensor) -> torch.Tensor:
@@ -83,10 +88,7 @@ def main() -> None:
         "",
     ]
     text = "\n".join(lines)
-    print(text)
-    if args.out:
-        with open(args.out, "a") as f:
-            f.write(text + "\n")
+    emit(text, args.out)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,10 @@ import json
 import os
 import sys
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from report import emit  # noqa: E402
+
 
 def _f(x: object, nd: int = 2) -> str:
     return "-" if x is None else f"{float(x):.{nd}f}"
@@ -60,12 +64,9 @@ def main() -> None:
                 _f(c["model"]["train_summary"]["best_val_loss"], 4),
             ]
         lines.append("| " + " | ".join(row) + " |")
-    cmd = "python benchmarks/preset_compare.py " + " ".join(f'"{a}"' for a in sys.argv[1:] if not a.startswith("--out"))
+    cmd = "python benchmarks/preset_compare.py " + " ".join(f'"{a}"' for a in args.variants)
     text = "\n".join(lines + ["", f"Command: `{cmd}`", ""])
-    print(text)
-    if args.out:
-        with open(args.out, "a") as f:
-            f.write(text + "\n")
+    emit(text, args.out)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,10 @@ import sys
 import tempfile
 import time
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from report import emit  # noqa: E402
+
 
 def _children_cpu() -> float:
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -106,10 +110,7 @@ def main() -> None:
     cmd = "python benchmarks/scan_hour.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     lines += ["", f"Command: `{cmd}`", ""]
     text = "\n".join(lines)
-    print(text)
-    if args.out:
-        with open(args.out, "a") as f:
-            f.write(text + "\n")
+    emit(text, args.out)
 
 
 if __name__ == "__main__":
