@@ -374,9 +374,7 @@ def _autocast_for(config: ScanConfig) -> bool:
         return True
     if config.precision == "fp32":
         return False
-    import torch
-
-    return config.device == "cuda" or (config.device == "auto" and torch.cuda.is_available())
+    return _on_cuda(config)  # auto: bf16 on a GPU
 
 
 def scan_one(
