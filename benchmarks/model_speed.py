@@ -134,6 +134,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repetitions of every variant (median shown)")
     args = ap.parse_args()
+    from oodd_logs.allocator import tune_allocator
+
+    tune_allocator()  # as train_model and masked_errors do in the product, from the first measurement on
 
     print(f"torch {torch.__version__}, {platform.machine()}, {os.cpu_count()} CPUs, load average at the start "
           f"{os.getloadavg()[0]:.1f}; M = {args.masks} inference masks, "
