@@ -125,7 +125,7 @@ ENVS: dict[str, EnvSpec] = {
         preset="cpu-classic",
         # 480k snippet passes: 40 epochs of 12k snippets each (a fresh random subset per epoch;
         # the thesis trained 100 epochs over all ~18k). Session 1 used 100k (8 epochs) on a
-        # machine loaded to 6x; idle, cpu-classic trains 1,519 snippets/s on 1 thread, so 480k
+        # machine loaded to 6x; idle, cpu-classic (8 blocks then) trained 1,519 snippets/s on 1 thread, so 480k
         # take ~5 min, and the 8-epoch models' validation loss was still falling.
         train_overrides={"epochs": 40},
         train_budget=480_000,
