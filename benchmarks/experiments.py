@@ -115,7 +115,7 @@ def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[s
     info_path = os.path.join(gdir, "model.json")
     overrides = dict(spec.train_overrides)
     overrides["num_threads"] = args.threads
-    for item in args.train_override or ():
+    for item in getattr(args, "train_override", None) or ():  # callers with their own Namespace have none
         k, _, v = item.partition("=")
         overrides[k] = json.loads(v)
     if args.epochs is not None:

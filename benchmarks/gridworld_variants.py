@@ -34,6 +34,8 @@ VARIANTS = {
     "wd0.5": {"weight_decay": 0.5},
     "d32": {"d_model": 32, "d_ffn": 128},
     "b6": {"n_blocks": 6},
+    "b3": {"n_blocks": 3},
+    "b24": {"n_blocks": 24},
     "s1": {"seed": 1},
     "s2": {"seed": 2},
     "wd0.05s1": {"weight_decay": 0.05, "seed": 1},
