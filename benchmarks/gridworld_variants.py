@@ -35,6 +35,7 @@ VARIANTS = {
     "d32": {"d_model": 32, "d_ffn": 128},
     "b6": {"n_blocks": 6},
     "b3": {"n_blocks": 3},
+    "b3s1": {"n_blocks": 3, "seed": 1},
     "b24": {"n_blocks": 24},
     "s1": {"seed": 1},
     "s2": {"seed": 2},
