@@ -36,6 +36,7 @@ VARIANTS = {
     "b6": {"n_blocks": 6},
     "b3": {"n_blocks": 3},
     "b3s1": {"n_blocks": 3, "seed": 1},
+    "b3s2": {"n_blocks": 3, "seed": 2},
     "b24": {"n_blocks": 24},
     "s1": {"seed": 1},
     "s2": {"seed": 2},
