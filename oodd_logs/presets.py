@@ -102,13 +102,15 @@ PRESETS: dict[str, Preset] = {
             _CLASSIC_FIT,
         ),
         # Measured: lr 1e-3 separated rotated dynamics far better than 2e-3 (AUROC 0.985 vs 0.949)
-        # at the same validation loss; 12 blocks did as well as 24/48 in half / a fifth of the time.
-        # The grid model overfits 200 short episodes after 10-20 epochs, hence early stopping.
+        # at the same validation loss. The grid model overfits 200 short episodes, hence early
+        # stopping, and 3 blocks rather than the 12 chosen first: over three training seeds on the
+        # experiment's cells 3 blocks overfit least and raised slip p = 0.3 from OOD F1 0.32 to
+        # 0.50 on average, within the seed spread elsewhere (benchmarks/results/gridworld_variants.md).
         Preset(
             "cpu-grid",
             "grid world sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
             TrainConfig(
-                context_len=5, recon_len=8, n_blocks=12, d_model=64, d_ffn=256, mask_ratios=(0.8,),
+                context_len=5, recon_len=8, n_blocks=3, d_model=64, d_ffn=256, mask_ratios=(0.8,),
                 lr=1e-3, batch_size=128, epochs=30, early_stop_patience=8, stride=1, use_actions=True,
             ),
             _GRID_FIT,
