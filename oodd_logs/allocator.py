@@ -19,9 +19,9 @@ freed heap are kept for reuse instead of being returned to the system at once.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
-import sys
+
+from oodd_logs._libc import linux_libc_function
 
 __all__ = ["tune_allocator", "MMAP_THRESHOLD", "TRIM_THRESHOLD"]
 
@@ -43,12 +43,10 @@ def tune_allocator() -> bool:
     if _state is not None:
         return _state
     _state = False
-    if not sys.platform.startswith("linux") or os.environ.get("OODD_MALLOC_TUNING", "1") == "0":
+    if os.environ.get("OODD_MALLOC_TUNING", "1") == "0":
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # musl and others have no mallopt
+    mallopt = linux_libc_function("mallopt")
+    if mallopt is None:  # not Linux, or not glibc
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int

@@ -223,12 +223,11 @@ class MaskedDynamics(nn.Module):
         for i in range(0, B, per):
             t = tokens[i : i + per]  # (b, Δ, F)
             b = t.shape[0]
-            x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F)
-            m = masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D)  # (b·M, Δ)
+            x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F): the targets
             if fast:  # the encoder and block 1's per-token half once per snippet, not per mask
                 pred = self.net.forward_masked(t, masks).float()  # (b·M, Δ, O)
             else:
-                pred = self(x, m)
+                pred = self(x, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
             pos = self.position_losses(pred, x).view(b, M, D)  # (b, M, Δ)
             out.append((pos * masks).sum(dim=-1) / counts)  # (b, M)
         if not out:

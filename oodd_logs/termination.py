@@ -12,13 +12,12 @@ left running.
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import os
 import signal
-import sys
 import threading
 from typing import Any
+
+from oodd_logs._libc import linux_libc_function
 
 __all__ = ["Terminated", "terminate_as_interrupt", "die_with_parent"]
 
@@ -52,13 +51,10 @@ def die_with_parent() -> bool:
     set. For worker processes, whose parent owns the outputs. Call it first thing in the worker:
     if the parent (known to ``multiprocessing``) is already gone, this process exits at once,
     since the kernel's signal only covers a parent that dies after the call."""
-    if not sys.platform.startswith("linux"):
+    prctl = linux_libc_function("prctl")
+    if prctl is None:
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        ok = libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
+    ok = prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) == 0
     import multiprocessing
 
     parent = multiprocessing.parent_process()
