@@ -19,17 +19,24 @@ The file is ``torch.save`` of a plain dict (strings, numbers, lists, dicts, tens
 =================== ==========================================================================
 
 :meth:`Artifact.load` uses ``torch.load(weights_only=True)``, whose unpickler accepts only those
-types: a crafted pickle cannot run code, it fails to load with :class:`ArtifactError`.
+types: a crafted pickle cannot run code, it fails to load with :class:`ArtifactError`. It then checks
+every field before it becomes an object, since an edit within those types (a zero std, NaN interval
+bounds) would otherwise load as a model that flags nothing: any problem is an :class:`ArtifactError`
+``MODEL_PATH: <problem>; refit or retrain it``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from oodd_logs.errors import ArtifactError, ConfigError
+import numpy as np
+
+from oodd_logs.errors import ArtifactError, ConfigError, OoddError
 from oodd_logs.fileio import sha256_file, temp_beside
 from oodd_logs.logformat import LogHeader
 from oodd_logs.snippets import FeatureEncoder
@@ -39,7 +46,7 @@ if TYPE_CHECKING:
     from oodd_logs.dynamics import MaskedDynamics
     from oodd_logs.train import TrainConfig
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "Artifact", "spaces_compatible"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "Artifact", "spaces_compatible", "check_fields"]
 
 FORMAT = "oodd-logs/artifact"
 FORMAT_VERSION = 1
@@ -89,6 +96,138 @@ def _check_payload(value: Any, where: str) -> None:
     )
 
 
+class _Invalid(Exception):
+    """A stored field that fails its check; :meth:`Artifact.load` turns it into an ArtifactError."""
+
+
+def _type_ok(value: Any, annotation: str) -> bool:
+    for alt in (a.strip() for a in annotation.split("|")):
+        if alt == "None" and value is None:
+            return True
+        if alt == "int" and type(value) is int:
+            return True
+        if alt == "float" and type(value) in (int, float) and math.isfinite(value):
+            return True
+        if alt in ("bool", "str") and type(value).__name__ == alt:
+            return True
+        if alt.startswith("tuple") and isinstance(value, (list, tuple)) and all(
+            type(x) in (int, float) and math.isfinite(x) for x in value
+        ):
+            return True
+        if alt not in ("None", "int", "float", "bool", "str") and not alt.startswith("tuple"):
+            return True  # a type this check does not know: the class's own validation judges it
+    return False
+
+
+def check_fields(cls: type, d: Any, where: str) -> None:
+    """Raise ValueError unless ``d`` is a dict whose keys that are fields of the dataclass ``cls``
+    hold values of the field's type (ints as ints, floats finite, bools as bools). Unknown keys
+    pass: a newer build may store more."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where} is a {type(d).__name__}, not a dict")
+    for f in dataclasses.fields(cls):
+        if f.name in d and not _type_ok(d[f.name], str(f.type)):
+            raise ValueError(f"{where} {f.name} is {d[f.name]!r:.60}, not of type {f.type}")
+
+
+def _numbers(value: Any, n: int, where: str) -> np.ndarray:
+    if not isinstance(value, (list, tuple)) or not all(type(x) in (int, float) for x in value):
+        raise _Invalid(f"{where} must be a list of numbers")
+    if len(value) != n:
+        raise _Invalid(f"{where} has {len(value)} value(s); the space needs {n}")
+    arr = np.asarray(value, dtype=np.float64)
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        raise _Invalid(f"{where}[{int(bad[0])}] is {arr[bad[0]]}, not a finite number")
+    return arr
+
+
+def _check_space(d: Any, where: str) -> SpaceSpec:
+    """A stored space description, checked field by field (no silent int() of a float size)."""
+    from oodd_logs.errors import LogFormatError
+
+    if not isinstance(d, dict):
+        raise _Invalid(f"{where} is a {type(d).__name__}, not a space description")
+    kind = d.get("type")
+    ints = {"shape": d.get("shape"), "nvec": d.get("nvec")} if kind != "discrete" else {}
+    for key, value in ints.items():
+        if value is not None and (not isinstance(value, list) or not all(type(x) is int and x >= 1 for x in value)):
+            raise _Invalid(f"{where} {key} must be a list of positive integers, got {value!r:.60}")
+    if kind == "discrete" and (type(d.get("n")) is not int or d["n"] < 1 or type(d.get("start", 0)) is not int):
+        raise _Invalid(f"{where} must have an integer size n >= 1 and an integer start")
+    try:
+        spec = SpaceSpec.from_dict(d)
+    except LogFormatError as exc:
+        raise _Invalid(f"{where}: {exc}") from None
+    if spec.kind == "box":
+        if len(spec.low) != spec.flat_size or len(spec.high) != spec.flat_size:
+            raise _Invalid(f"{where} has {len(spec.low)}/{len(spec.high)} bounds for {spec.flat_size} values")
+        try:
+            ok = np.dtype(spec.dtype).kind in "biuf"
+        except TypeError:
+            ok = False
+        if not ok:
+            raise _Invalid(f"{where} dtype {spec.dtype!r:.40} is not a numeric dtype")
+    elif spec.kind == "multi_discrete" and (not spec.nvec or spec.shape != (len(spec.nvec),)):
+        raise _Invalid(f"{where} needs a non-empty nvec matching its shape")
+    return spec
+
+
+def _check_encoder(d: Any) -> FeatureEncoder:
+    """The stored feature encoder: spaces, and standardisation statistics that fit them, finite,
+    with every standard deviation > 0 (a 0 or NaN std turns every feature into NaN)."""
+    if not isinstance(d, dict):
+        raise _Invalid(f"encoder is a {type(d).__name__}, not a dict")
+    for key in ("observation_space", "use_actions", "obs_mean", "obs_std", "act_mean", "act_std"):
+        if key not in d:
+            raise _Invalid(f"encoder lacks {key!r}")
+    if type(d["use_actions"]) is not bool:
+        raise _Invalid(f"encoder use_actions is {d['use_actions']!r:.40}, not true or false")
+    obs = _check_space(d["observation_space"], "encoder observation_space")
+    act = None if d.get("action_space") is None else _check_space(d["action_space"], "encoder action_space")
+    if d["use_actions"] and act is None:
+        raise _Invalid("encoder uses actions but has no action space")
+    enc = FeatureEncoder(obs, act, use_actions=d["use_actions"])
+    n_obs = obs.flat_size if obs.kind == "box" else 0
+    n_act = act.flat_size if d["use_actions"] and act is not None and act.kind == "box" else 0
+    for prefix, n in (("obs", n_obs), ("act", n_act)):
+        mean = _numbers(d[f"{prefix}_mean"], n, f"encoder {prefix}_mean")
+        std = _numbers(d[f"{prefix}_std"], n, f"encoder {prefix}_std")
+        bad = np.flatnonzero(std <= 0)
+        if bad.size:
+            raise _Invalid(f"encoder {prefix}_std[{int(bad[0])}] is {std[bad[0]]}; a standard deviation must be > 0")
+        setattr(enc, f"{prefix}_mean_", mean)
+        setattr(enc, f"{prefix}_std_", std)
+    return enc
+
+
+#: TrainConfig fields that decide the network's shape: a model file must state them.
+_ARCH_FIELDS = ("context_len", "recon_len", "n_blocks", "d_model", "d_ffn", "use_actions")
+
+
+def _check_weights(state: Any, model: Any) -> None:
+    """Keys and shapes of the stored weights against the network the config describes (built on the
+    meta device, so a config that asks for a huge network allocates nothing), and every weight finite."""
+    import torch
+
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise _Invalid("state_dict must be a dict of tensors")
+    want = model.state_dict()
+    missing, unknown = sorted(set(want) - set(state)), sorted(set(state) - set(want), key=str)
+    if missing or unknown:
+        raise _Invalid(
+            f"weights do not fit the stored config (missing {', '.join(missing[:3]) or 'none'}; "
+            f"unexpected {', '.join(map(str, unknown[:3])) or 'none'})"
+        )
+    for name, t in state.items():
+        if tuple(t.shape) != tuple(want[name].shape):
+            raise _Invalid(f"weight {name} has shape {tuple(t.shape)}, the stored config needs {tuple(want[name].shape)}")
+        if not t.is_floating_point():
+            raise _Invalid(f"weight {name} is a {t.dtype} tensor, not floating point")
+        if not bool(torch.isfinite(t).all()):
+            raise _Invalid(f"weight {name} has {int((~torch.isfinite(t)).sum())} non-finite value(s)")
+
+
 @dataclass
 class Artifact:
     """A trained dynamics model with everything needed to use it.
@@ -100,7 +239,8 @@ class Artifact:
         model: the dynamics model (eval mode).
         history: per-epoch statistics (:class:`~oodd_logs.train.EpochStats` dicts).
         software_version: oodd-logs version that trained it.
-        inference: filled by ``fit`` (masks, detectors); opaque here, round-tripped as is.
+        inference: filled by ``fit`` (masks, detectors), plain types and tensors; checked on load
+            (:func:`oodd_logs.fitting.check_inference`).
         preset: preset the config came from, "" if none.
         summary: training summary (epochs run, best epoch, best validation loss, sizes, time).
         path: file it was loaded from or last saved to.
@@ -172,16 +312,18 @@ class Artifact:
     def load(cls, path: str | os.PathLike[str], device: str = "cpu") -> Artifact:
         """Read an artifact; never executes code from the file.
 
+        Every stored field is checked before it becomes an object: config values in range,
+        standardisation finite with std > 0, spaces consistent with the weights, weights finite,
+        and the fitted masks and detectors (:func:`oodd_logs.fitting.check_inference`).
+
         Raises:
-            ArtifactError: missing file, not an artifact (including crafted pickles), an
-                incompatible format version, or weights that do not fit the stored config.
+            ArtifactError: starting with the file's path: missing file, not an artifact
+                (including crafted pickles), an incompatible format version, or any stored field
+                that is missing, of the wrong type, out of range or inconsistent.
         """
         import pickle
 
         import torch
-
-        from oodd_logs.dynamics import MaskedDynamics
-        from oodd_logs.train import TrainConfig
 
         path = os.fspath(path)
         if not os.path.exists(path):
@@ -205,14 +347,90 @@ class Artifact:
                 f"{doc.get('software_version', '?')}); this build reads version {FORMAT_VERSION}. Retrain the model"
             )
         try:
-            config = TrainConfig.from_dict(doc["config"])
-            encoder = FeatureEncoder.from_dict(doc["encoder"])
-            header = LogHeader.from_metadata(doc["header"], source=path)
-            model = MaskedDynamics.from_config(encoder, config)
-            model.load_state_dict(doc["state_dict"], strict=True)
-        except (KeyError, TypeError, ValueError, RuntimeError, ConfigError) as exc:
+            return cls._from_doc(doc, path, device)
+        except _Invalid as exc:
+            raise ArtifactError(f"{path}: {exc}; refit or retrain it") from None
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RuntimeError,
+                OoddError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ArtifactError(f"{path}: damaged model artifact ({type(exc).__name__}: {first[:200]})") from None
+            raise ArtifactError(
+                f"{path}: damaged model artifact ({type(exc).__name__}: {first[:200]}); refit or retrain it"
+            ) from None
+
+    @classmethod
+    def _from_doc(cls, doc: dict[str, Any], path: str, device: str) -> Artifact:
+        """Check every stored field and build the artifact; :class:`_Invalid` names the first bad one.
+
+        A model file is data a user may have been handed: an edit that keeps to the types the safe
+        loader accepts (a zero std, NaN interval bounds) must not load as a model that flags nothing.
+        """
+        import torch
+
+        from oodd_logs.dynamics import MaskedDynamics
+        from oodd_logs.fitting import check_inference
+        from oodd_logs.train import TrainConfig
+
+        kinds = {"config": dict, "encoder": dict, "header": dict, "state_dict": dict}
+        optional = {"software_version": str, "preset": str, "history": list, "summary": dict,
+                    "inference": (dict, type(None)), "log_spec": (dict, type(None))}
+        for key in kinds:
+            if key not in doc:
+                raise _Invalid(f"lacks {key!r}")
+        for key, want in {**kinds, **optional}.items():
+            if key in doc and not isinstance(doc[key], want):
+                raise _Invalid(f"{key!r} is a {type(doc[key]).__name__}, not the expected "
+                               f"{getattr(want, '__name__', 'dict or None')}")
+        if not all(isinstance(h, dict) for h in doc.get("history", [])):
+            raise _Invalid("'history' must be a list of dicts")
+
+        raw = doc["config"]
+        missing = [k for k in _ARCH_FIELDS if k not in raw]
+        if missing:
+            raise _Invalid(f"config lacks {', '.join(missing)}")
+        try:
+            check_fields(TrainConfig, raw, "config")
+            config = TrainConfig.from_dict(raw).validate()
+        except (ValueError, ConfigError) as exc:
+            raise _Invalid(str(exc)) from None
+        encoder = _check_encoder(doc["encoder"])
+        if encoder.use_actions != config.use_actions:
+            raise _Invalid(f"encoder use_actions {encoder.use_actions} differs from the config's {config.use_actions}")
+        header_md = doc["header"]
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in header_md.items()):
+            raise _Invalid("header must map strings to strings")
+        try:
+            header = LogHeader.from_metadata(header_md, source="header")
+        except OoddError as exc:
+            raise _Invalid(str(exc)) from None
+        if header.dt_ns <= 0:
+            raise _Invalid(f"header dt_ns is {header.dt_ns}, not > 0")
+        if not spaces_compatible(header.observation_space, encoder.observation_space) or (
+            encoder.use_actions and not spaces_compatible(header.action_space, encoder.action_space)
+        ):
+            raise _Invalid("the header's spaces differ from the ones the encoder encodes")
+        if doc.get("log_spec") is not None:
+            from oodd_logs.sources import LogSpec
+
+            try:
+                LogSpec.from_dict(doc["log_spec"], source="log_spec")
+            except (OoddError, TypeError, ValueError) as exc:
+                raise _Invalid(str(exc)) from None
+
+        state = doc["state_dict"]
+        if config.n_blocks > len(state):  # each block has several tensors
+            raise _Invalid(f"config n_blocks {config.n_blocks} does not fit the {len(state)} stored weights")
+        with torch.device("meta"):
+            model = MaskedDynamics.from_config(encoder, config)
+        _check_weights(state, model)
+        model.to_empty(device="cpu")
+        model.load_state_dict(state, strict=True)
+
+        inference = doc.get("inference")
+        if inference is not None:
+            try:
+                check_inference(inference, config.context_len, config.snippet_len)
+            except ValueError as exc:
+                raise _Invalid(str(exc)) from None
         model.to(device).eval()
         return cls(
             config=config,
@@ -221,7 +439,7 @@ class Artifact:
             model=model,
             history=list(doc.get("history", [])),
             software_version=str(doc.get("software_version", "")),
-            inference=doc.get("inference"),
+            inference=inference,
             preset=str(doc.get("preset", "")),
             summary=dict(doc.get("summary", {})),
             path=path,
@@ -231,29 +449,31 @@ class Artifact:
     def sha256(self) -> str:
         """Hex SHA-256 of the artifact file (saved or loaded)."""
         if self.path is None:
-            raise ArtifactError("artifact has not been saved; no file to hash")
+            raise ArtifactError("the model artifact has not been saved; no file to hash")
         return sha256_file(self.path)
 
     # ----------------------------------------------------------------- compatibility
     def check_compatible(self, header: LogHeader, source: str = "log") -> list[str]:
         """Raise :class:`ArtifactError` if a log's spaces cannot be encoded for this model.
 
-        The observation spaces must match; the action spaces too when the model uses actions.
+        The observation spaces must match; the action spaces too when the model uses actions. The
+        message starts with the model file and names the log (``source``).
 
         Returns:
             warnings for differences that do not stop a scan (another env id).
         """
         where = f"{source}: " if source else ""
-        model_src = self.path or "the model"
+        trained = f"{self.path}: trained on" if self.path else "the model was trained on"
+        log = source or "the log"
         if not spaces_compatible(header.observation_space, self.header.observation_space):
             raise ArtifactError(
-                f"{where}observation space {_describe(header.observation_space)} does not match the one "
-                f"{model_src} was trained on ({_describe(self.header.observation_space)})"
+                f"{trained} observation space {_describe(self.header.observation_space)}, "
+                f"but {log} has {_describe(header.observation_space)}"
             )
         if self.encoder.use_actions and not spaces_compatible(header.action_space, self.header.action_space):
             raise ArtifactError(
-                f"{where}action space {_describe(header.action_space)} does not match the one "
-                f"{model_src} was trained on ({_describe(self.header.action_space)})"
+                f"{trained} action space {_describe(self.header.action_space)}, "
+                f"but {log} has {_describe(header.action_space)}"
             )
         warnings = []
         if header.env_id != self.header.env_id:

@@ -11,6 +11,9 @@ per error (higher = more OOD) and :meth:`predict` one bool verdict (True = OOD).
 * :class:`MeanStdDetector` (``mu + k * sigma``) and :class:`MaxDetector` (``c * max``) are the
   baselines the thesis argues against, with the same interface so ``scan --threshold`` can switch.
 
+An error that is not finite (the model could not compute it) is OOD for every detector and scores
+``+inf``, so no input or damaged model can pass as normal by producing NaN.
+
 Intervals are half-open, ``lo <= error < hi``: an interval built from a run of sorted validation
 errors ``e_a .. e_b`` is ``[e_a, e_{b+1})``, so on the fitting errors exactly the run is flagged and
 the flagged share equals ``rate`` (less the runs that formed no interval).
@@ -36,6 +39,7 @@ __all__ = [
     "METHODS",
     "density_scores",
     "find_intervals",
+    "check_intervals",
     "make_detector",
     "detector_from_dict",
     "combine",
@@ -187,13 +191,52 @@ def find_intervals(sorted_errors: np.ndarray, ood_index: np.ndarray, min_dist: f
 
 
 def _in_intervals(errors: np.ndarray, intervals: list[tuple[float, float]]) -> np.ndarray:
+    """True where an error lies in an interval, and where it is not finite: an error the model
+    cannot even compute (NaN, overflow) is as far from normal operation as an error can be."""
     los = np.array([lo for lo, _ in intervals], dtype=np.float64)
     his = np.array([hi for _, hi in intervals], dtype=np.float64)
     # Intervals are sorted and disjoint: the candidate is the last one starting at or below x.
     j = np.searchsorted(los, errors, side="right") - 1
     valid = j >= 0
     jj = np.clip(j, 0, len(los) - 1)
-    return valid & (errors < his[jj])
+    return (valid & (errors < his[jj])) | ~np.isfinite(errors)
+
+
+def _real(value: Any) -> bool:
+    """A plain int or float (not a bool, which is an int to Python but no bound or threshold)."""
+    return type(value) in (int, float)
+
+
+def check_intervals(intervals: Any) -> list[tuple[float, float]]:
+    """Saved intervals as ``(lo, hi)`` float pairs, or ValueError saying what is wrong.
+
+    The invariant :func:`find_intervals` guarantees and :meth:`_Detector.predict` relies on: at
+    least one interval; every bound a number, not NaN; ``lo <= hi``; sorted and disjoint
+    (``hi <= next lo``); only the first may start at ``-inf``; only the last, and the last always,
+    reaches ``+inf`` from a finite start (that start is the detector's threshold).
+    """
+    if not isinstance(intervals, (list, tuple)) or not intervals:
+        raise ValueError("intervals must be a non-empty list of [low, high] pairs")
+    out: list[tuple[float, float]] = []
+    last = len(intervals) - 1
+    for i, pair in enumerate(intervals):
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2 or not all(_real(x) for x in pair):
+            raise ValueError(f"interval {i} is {pair!r:.60}, not a [low, high] pair of numbers")
+        lo, hi = float(pair[0]), float(pair[1])
+        if math.isnan(lo) or math.isnan(hi):
+            raise ValueError(f"interval {i} has a NaN bound ({lo}, {hi})")
+        if lo > hi:
+            raise ValueError(f"interval {i} is reversed (low {lo} > high {hi})")
+        if lo == math.inf or (lo == -math.inf and i > 0) or (lo == -math.inf and i == last):
+            raise ValueError(f"interval {i} starts at {lo}; only the first of several may start at -inf")
+        if hi == -math.inf:
+            raise ValueError(f"interval {i} ends at -inf")
+        if (hi == math.inf) != (i == last):
+            raise ValueError(f"interval {i} ends at {hi}; the last interval, and only it, must reach +inf")
+        if out and lo < out[-1][1]:
+            raise ValueError(f"interval {i} ({lo}, {hi}) is not sorted after or overlaps interval {i - 1} {out[-1]}")
+        out.append((lo, hi))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -217,7 +260,8 @@ class _Detector:
 
     def decision_function(self, errors: Any) -> np.ndarray:
         """Score per error, higher = more OOD: ``errors / threshold_`` (>= 1 at or above the start
-        of the final ``+inf`` interval). Monotone and continuous, so it ranks snippets for AUROC.
+        of the final ``+inf`` interval; ``+inf`` for a non-finite error). Monotone and continuous,
+        so it ranks snippets for AUROC.
 
         Args:
             errors: ``(n,)`` errors of this detector's mask (masked positions only).
@@ -226,10 +270,12 @@ class _Detector:
             ``(n,)`` float64.
         """
         self._check_fitted()
-        return _score(_as_errors(errors), self.threshold_)
+        e = _as_errors(errors)
+        # non-finite errors are OOD (see predict): they score above everything, never NaN
+        return np.where(np.isfinite(e), _score(e, self.threshold_), math.inf)
 
     def predict(self, errors: Any) -> np.ndarray:
-        """``(n,)`` bool: True where the error lies in one of ``intervals_`` (OOD)."""
+        """``(n,)`` bool: True where the error lies in one of ``intervals_`` or is not finite (OOD)."""
         self._check_fitted()
         return _in_intervals(_as_errors(errors), self.intervals_)
 
@@ -253,14 +299,51 @@ class _Detector:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]):
+        """Rebuild a fitted detector, checking everything a file could have changed: ValueError
+        names the first parameter or state field that is missing, unknown, of the wrong type or
+        out of range, so a damaged detector is refused instead of silently flagging nothing."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a detector must be a dict, got {type(d).__name__}")
         if d.get("kind") != cls.kind:
             raise ValueError(f"not a {cls.kind!r} detector: kind={d.get('kind')!r}")
-        det = cls(**d["params"])
-        for name, value in d["state"].items():
+        params, state = d.get("params"), d.get("state")
+        if not isinstance(params, dict) or not isinstance(state, dict):
+            raise ValueError("a detector needs 'params' and 'state' dicts")
+        for what, got, want in (("parameter", params, cls._params), ("state field", state, cls._state)):
+            if set(got) != set(want):
+                missing, unknown = sorted(set(want) - set(got)), sorted(set(got) - set(want), key=str)
+                raise ValueError(f"{cls.kind} detector {what}s: missing {missing}, unknown {unknown}")
+        cls._check_params(params)
+        det = cls(**params)
+        intervals = check_intervals(state["intervals_"])
+        for name, value in state.items():
             if name == "intervals_":
-                value = [(float(lo), float(hi)) for lo, hi in value]
+                value = intervals
+            elif name in cls._int_state:
+                if type(value) is not int or value < cls._int_state[name]:
+                    raise ValueError(f"{cls.kind} detector {name} is {value!r:.40}, not an integer >= {cls._int_state[name]}")
+            elif not _real(value) or not math.isfinite(value):
+                raise ValueError(f"{cls.kind} detector {name} is {value!r:.40}, not a finite number")
+            else:
+                value = float(value)
             setattr(det, name, value)
+        det._check_state()
         return det
+
+    #: integer state fields and their smallest valid value
+    _int_state: dict[str, int] = {}
+
+    @classmethod
+    def _check_params(cls, params: dict[str, Any]) -> None:
+        """ValueError unless the hyperparameters are in range (subclasses)."""
+
+    def _check_state(self) -> None:
+        """ValueError unless the restored state is consistent: threshold where the last interval starts."""
+        if self.threshold_ != self.intervals_[-1][0]:
+            raise ValueError(
+                f"{self.kind} detector threshold {self.threshold_} is not the start of its last interval "
+                f"({self.intervals_[-1][0]})"
+            )
 
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
@@ -300,6 +383,23 @@ class IntervalDetector(_Detector):
         self.rate = rate
         self.min_dist = min_dist
         self.min_dist_mode = min_dist_mode
+
+    _int_state = {"max_win_": 1, "n_samples_": 2}
+
+    @classmethod
+    def _check_params(cls, params: dict[str, Any]) -> None:
+        rate, dist, mode = params["rate"], params["min_dist"], params["min_dist_mode"]
+        if not _real(rate) or not 0.0 < rate < 1.0:
+            raise ValueError(f"intervals detector rate is {rate!r:.40}, not a number in (0, 1)")
+        if not _real(dist) or not 0.0 <= dist < math.inf:
+            raise ValueError(f"intervals detector min_dist is {dist!r:.40}, not a finite number >= 0")
+        if mode not in ("relative", "absolute"):
+            raise ValueError(f"intervals detector min_dist_mode is {mode!r:.40}, not 'relative' or 'absolute'")
+
+    def _check_state(self) -> None:
+        super()._check_state()
+        if self.min_dist_ < 0:
+            raise ValueError(f"intervals detector min_dist_ is {self.min_dist_}, below 0")
 
     def fit(self, errors: Any) -> IntervalDetector:
         """Fit on ``(n,)`` validation errors of one mask; returns ``self``."""
@@ -349,6 +449,16 @@ class MeanStdDetector(_Detector):
     def __init__(self, k: float = 3.0) -> None:
         self.k = k
 
+    @classmethod
+    def _check_params(cls, params: dict[str, Any]) -> None:
+        if not _real(params["k"]) or not math.isfinite(params["k"]):
+            raise ValueError(f"mean_std detector k is {params['k']!r:.40}, not a finite number")
+
+    def _check_state(self) -> None:
+        super()._check_state()
+        if len(self.intervals_) != 1 or self.std_ < 0:
+            raise ValueError("a mean_std detector has one interval [threshold, inf) and std >= 0")
+
     def fit(self, errors: Any) -> MeanStdDetector:
         e = _check_fit_errors(errors)
         self.mean_ = float(e.mean())
@@ -378,6 +488,16 @@ class MaxDetector(_Detector):
     def __init__(self, c: float = 1.0) -> None:
         self.c = c
 
+    @classmethod
+    def _check_params(cls, params: dict[str, Any]) -> None:
+        if not _real(params["c"]) or not 0.0 < params["c"] < math.inf:
+            raise ValueError(f"max detector c is {params['c']!r:.40}, not a finite number > 0")
+
+    def _check_state(self) -> None:
+        super()._check_state()
+        if len(self.intervals_) != 1:
+            raise ValueError("a max detector has one interval [threshold, inf)")
+
     def fit(self, errors: Any) -> MaxDetector:
         if not float(self.c) > 0.0:
             raise ConfigError(f"max multiple c must be > 0, got {self.c}")
@@ -404,7 +524,7 @@ def make_detector(method: str, **params: Any) -> _Detector:
 
 
 def detector_from_dict(d: dict[str, Any]) -> _Detector:
-    """Rebuild a fitted detector from :meth:`to_dict` output."""
+    """Rebuild a fitted detector from :meth:`to_dict` output; ValueError if it is damaged."""
     try:
         cls = _KINDS[d["kind"]]
     except (KeyError, TypeError):

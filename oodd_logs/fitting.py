@@ -12,7 +12,8 @@
    so ``scan --threshold`` can switch without refitting;
 5. store all of it as plain types and tensors in ``artifact.inference``.
 
-:func:`load_detectors` is the inverse that ``scan`` uses.
+:func:`load_detectors` is the inverse that ``scan`` uses; :func:`check_inference` is what
+:meth:`oodd_logs.artifact.Artifact.load` checks a stored section with.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ __all__ = [
     "fit_inference",
     "fit_from_files",
     "load_detectors",
+    "check_inference",
     "default_output_path",
     "rate_sweep",
     "calibrate_rate",
@@ -395,32 +397,139 @@ def fit_inference(
     )
 
 
-def load_detectors(inference: dict[str, Any] | None, method: str | None = None) -> tuple[np.ndarray, list[Any]]:
+def _finite_list(value: Any, n: int, what: str, low: float = -math.inf, high: float = math.inf) -> None:
+    if (not isinstance(value, (list, tuple)) or len(value) != n
+            or not all(type(x) in (int, float) and math.isfinite(x) and low <= x <= high for x in value)):
+        raise ValueError(f"{what} must be {n} finite number(s) in [{low}, {high}]")
+
+
+def check_inference(inference: Any, context_len: int, snippet_len: int) -> None:
+    """Raise ValueError naming the first field of a stored ``artifact.inference`` that is missing,
+    of the wrong type or inconsistent with the model (``context_len`` C, ``snippet_len`` Δ).
+
+    Everything :func:`fit_inference` writes is checked, so a damaged or edited file is refused
+    when it is loaded, never turned into masks or detectors that quietly flag nothing.
+    """
+    from oodd_logs.artifact import check_fields
+    from oodd_logs.masks import check_saved_masks
+
+    if not isinstance(inference, dict):
+        raise ValueError(f"inference is a {type(inference).__name__}, not a dict")
+    for key in ("version", "context_len", "snippet_len", "masks", "detectors", "default_method"):
+        if key not in inference:
+            raise ValueError(f"inference lacks {key!r}")
+    if inference["version"] != INFERENCE_VERSION or type(inference["version"]) is not int:
+        raise ValueError(f"inference version {inference['version']!r:.40}; this build reads {INFERENCE_VERSION}")
+    for key, want in (("context_len", context_len), ("snippet_len", snippet_len)):
+        if type(inference[key]) is not int or inference[key] != want:
+            raise ValueError(f"inference {key} is {inference[key]!r:.40}, the model's is {want}")
+    try:
+        masks = check_saved_masks(inference["masks"], context_len, snippet_len)
+    except ValueError as exc:
+        raise ValueError(f"inference {exc}") from None
+    M = len(masks)
+    if "mask_strings" in inference and inference["mask_strings"] != [mask_to_string(m, context_len) for m in masks]:
+        raise ValueError("inference mask_strings do not describe its masks")
+    if "visible_counts" in inference:
+        visible = [int(n) for n in (~masks[:, context_len:]).sum(axis=1)]
+        if inference["visible_counts"] != visible or not all(type(n) is int for n in inference["visible_counts"]):
+            raise ValueError("inference visible_counts do not match its masks")
+    for key in ("eps", "eps_adj"):
+        if key in inference:
+            _finite_list(inference[key], M, f"inference {key}", low=0.0)
+
+    saved = inference["detectors"]
+    if not isinstance(saved, dict) or not saved:
+        raise ValueError("inference detectors must be a non-empty dict of threshold method -> detectors")
+    for method, dets in saved.items():
+        if method not in METHODS:
+            raise ValueError(f"inference detectors hold unknown threshold method {method!r:.40}")
+        if not isinstance(dets, (list, tuple)) or len(dets) != M:
+            n = len(dets) if isinstance(dets, (list, tuple)) else type(dets).__name__
+            raise ValueError(f"inference has {n} {method} detector(s) for {M} mask(s); it needs one per mask")
+        for i, d in enumerate(dets):
+            try:
+                det = detector_from_dict(d)
+            except ValueError as exc:
+                raise ValueError(f"inference {method} detector {i}: {exc}") from None
+            if det.kind != method:
+                raise ValueError(f"inference {method} detector {i} is a {det.kind} detector")
+    default = inference["default_method"]
+    if not isinstance(default, str) or default not in saved:
+        raise ValueError(f"inference default_method {default!r:.40} is not one of its methods ({', '.join(saved)})")
+
+    if "fit_config" in inference:
+        cfg = inference["fit_config"]
+        check_fields(FitConfig, cfg, "inference fit_config")
+        names = {f.name for f in fields(FitConfig)}
+        try:
+            FitConfig(**{k: v for k, v in cfg.items() if k in names}).validate()
+        except ConfigError as exc:
+            raise ValueError(f"inference fit_config: {exc}") from None
+    if "val_flag_share" in inference:
+        shares = inference["val_flag_share"]
+        if not isinstance(shares, dict) or set(shares) != set(saved):
+            raise ValueError("inference val_flag_share must have one entry per threshold method")
+        for method, share in shares.items():
+            if not isinstance(share, dict) or set(share) != {"per_detector", "combined"}:
+                raise ValueError(f"inference val_flag_share[{method!r}] must hold per_detector and combined")
+            _finite_list(share["per_detector"], M, f"inference val_flag_share[{method!r}] per_detector", 0.0, 1.0)
+            _finite_list([share["combined"]], 1, f"inference val_flag_share[{method!r}] combined", 0.0, 1.0)
+    num = inference.get("num_val_snippets")
+    if "num_val_snippets" in inference and (type(num) is not int or num < 2):
+        raise ValueError(f"inference num_val_snippets is {num!r:.40}, not an integer >= 2")
+    errors = inference.get("val_errors")
+    if errors is not None:
+        import torch
+
+        if not isinstance(errors, torch.Tensor) or not errors.is_floating_point() or errors.ndim != 2:
+            raise ValueError("inference val_errors must be a 2-d float tensor (snippets, masks)")
+        if errors.shape[1] != M or (num is not None and errors.shape[0] != num):
+            raise ValueError(f"inference val_errors have shape {tuple(errors.shape)}, expected ({num}, {M})")
+        if not bool(torch.isfinite(errors).all()):
+            raise ValueError("inference val_errors hold non-finite values")
+    cal = inference.get("calibration")
+    if cal is not None:
+        if not isinstance(cal, dict) or not {"target", "rate", "sweep"} <= set(cal) or not isinstance(cal["sweep"], list):
+            raise ValueError("inference calibration must hold target, rate and sweep")
+        _finite_list([cal["target"], cal["rate"]], 2, "inference calibration target and rate", 0.0, 1.0)
+
+
+def load_detectors(
+    inference: dict[str, Any] | None, method: str | None = None, *, source: str | None = None
+) -> tuple[np.ndarray, list[Any]]:
     """The masks and fitted detectors saved by :func:`fit_inference`, for ``scan``.
 
     Args:
         inference: ``artifact.inference``.
         method: ``intervals``, ``mean_std`` or ``max``; None = the fit's default method.
+        source: the model file, which every error message starts with.
 
     Returns:
         ``(masks (M, Δ) bool, [M detectors])``, detector ``m`` judging mask ``m``'s errors.
     """
+    where = source or "the model"
     if not inference:
-        raise ConfigError("the model has no inference masks or detectors yet; run `oodd-logs fit MODEL VAL.mcap` first")
+        raise ConfigError(f"{where}: the model has no inference masks or detectors yet; "
+                          "run `oodd-logs fit MODEL VAL.mcap` first")
     try:
         method = method or inference["default_method"]
         saved = inference["detectors"]
         if method not in saved:
             raise ConfigError(
-                f"threshold method {method!r} is not in the model; it has {', '.join(saved)} (refit to add others)"
+                f"{where}: threshold method {method!r} is not in the model; it has {', '.join(saved)} "
+                "(refit to add others)"
             )
         masks = np.asarray(inference["masks"], dtype=bool)
         dets = [detector_from_dict(d) for d in saved[method]]
     except (KeyError, TypeError, ValueError) as exc:
-        raise ArtifactError(f"damaged inference section in the model artifact ({type(exc).__name__}: {exc})") from None
+        raise ArtifactError(
+            f"{where}: damaged inference section ({type(exc).__name__}: {exc}); refit or retrain it"
+        ) from None
     if masks.ndim != 2 or len(dets) != len(masks):
         raise ArtifactError(
-            f"damaged inference section in the model artifact: {len(dets)} detectors for masks of shape {masks.shape}"
+            f"{where}: damaged inference section: {len(dets)} detectors for masks of shape {masks.shape}; "
+            "refit or retrain it"
         )
     return masks, dets
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from oodd_logs.errors import ConfigError
 
-__all__ = ["MaskSelection", "candidate_masks", "select_masks", "mask_to_string", "mask_from_string"]
+__all__ = ["MaskSelection", "candidate_masks", "select_masks", "mask_to_string", "mask_from_string", "check_saved_masks"]
 
 #: Enumerate all ``comb(R, N)`` placements (then sample without replacement) when there are at
 #: most this many; above it, rejection-sample, where collisions are rare.
@@ -207,3 +207,40 @@ def mask_from_string(text: str) -> tuple[np.ndarray, int]:
         raise ValueError(f"not a mask string: {text!r}")
     mask = np.array([False] * context_len + [ch == "#" for ch in body], dtype=bool)
     return mask, context_len
+
+
+def check_saved_masks(value: object, context_len: int, snippet_len: int) -> np.ndarray:
+    """Inference masks read back from a file as ``(M, Δ)`` bool, or ValueError saying what is wrong.
+
+    ``value`` is what the artifact stores: a list of rows of bools (or a bool tensor). Every row
+    must have exactly ``snippet_len`` bools (a longer row would mask a step outside the snippet),
+    leave the ``context_len`` context steps visible and mask at least one step, since a detector
+    judges the error on masked steps only.
+    """
+    import torch
+
+    if isinstance(value, torch.Tensor):
+        if value.dtype != torch.bool:
+            raise ValueError(f"masks are a {value.dtype} tensor, not bool")
+        rows = value.cpu().numpy()
+    else:
+        if not isinstance(value, (list, tuple)) or not value:
+            raise ValueError("masks must be a non-empty list of rows of bools")
+        for i, row in enumerate(value):
+            if not isinstance(row, (list, tuple)) or not all(type(b) is bool for b in row):
+                raise ValueError(f"mask {i} is not a list of bools")
+            if len(row) != snippet_len:
+                raise ValueError(
+                    f"mask {i} has {len(row)} steps; the model's snippets have {snippet_len} "
+                    f"(context {context_len} + reconstruction {snippet_len - context_len})"
+                )
+        rows = np.array(value, dtype=bool)
+    if rows.ndim != 2 or rows.shape[0] == 0 or rows.shape[1] != snippet_len:
+        raise ValueError(f"masks have shape {rows.shape}, expected (M >= 1, {snippet_len})")
+    bad = np.flatnonzero(rows[:, :context_len].any(axis=1))
+    if bad.size:
+        raise ValueError(f"mask {int(bad[0])} masks a context step (the first {context_len} steps are always visible)")
+    empty = np.flatnonzero(~rows.any(axis=1))
+    if empty.size:
+        raise ValueError(f"mask {int(empty[0])} masks no step; a detector judges the error on masked steps")
+    return rows

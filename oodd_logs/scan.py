@@ -235,15 +235,16 @@ class _Scanner:
     def __init__(self, artifact: Any, config: ScanConfig) -> None:
         from oodd_logs.fitting import load_detectors
 
+        where = getattr(artifact, "path", None) or "the model"
         if getattr(artifact, "inference", None) is None:
             raise ConfigError(
-                "the model has no inference masks or detectors yet; run `oodd-logs fit MODEL VAL.mcap` first"
+                f"{where}: the model has no inference masks or detectors yet; run `oodd-logs fit MODEL VAL.mcap` first"
             )
         self.artifact = artifact
         self.config = config
         self.context_len = int(artifact.config.context_len)
         self.snippet_len = int(artifact.config.context_len + artifact.config.recon_len)
-        self.masks, self.detectors = load_detectors(artifact.inference, config.threshold)
+        self.masks, self.detectors = load_detectors(artifact.inference, config.threshold, source=where)
         self.method = config.threshold or artifact.inference.get("default_method", "intervals")
         self.device = _device(config.device)
         # bf16 by default only on CUDA, where it is the usual inference mode; on CPU only when asked

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import pickle
@@ -14,6 +15,7 @@ from _dynamics_data import GRID_HEADER, OSC_HEADER, grid_episodes, oscillator_ep
 from oodd_logs.artifact import FORMAT_VERSION, Artifact
 from oodd_logs.dynamics import snippet_errors, training_masks
 from oodd_logs.errors import ArtifactError, ConfigError
+from oodd_logs.fitting import FitConfig, fit_inference
 from oodd_logs.logformat import LogHeader
 from oodd_logs.presets import get_preset
 from oodd_logs.snippets import build_snippets
@@ -31,11 +33,8 @@ def grid_artifact():
 
 def test_round_trip_is_exact(tmp_path, grid_artifact):
     art = grid_artifact
-    art.inference = {
-        "masks": torch.tensor([[0, 0, 0, 1, 1, 0, 1, 1]], dtype=torch.bool),
-        "detectors": [{"intervals": [(0.5, float("inf"))], "threshold": 0.5}],
-        "default_method": "intervals",
-    }
+    fit_inference(art, grid_episodes(2, 15, 2), FitConfig.from_preset("tiny", num_threads=1, device="cpu"))
+    art.inference["masks"] = torch.tensor(art.inference["masks"], dtype=torch.bool)  # a tensor reads back too
     path = art.save(tmp_path / "m.pt")
     assert os.listdir(tmp_path) == ["m.pt"]  # no temporary file left behind
     back = Artifact.load(path)
@@ -51,6 +50,7 @@ def test_round_trip_is_exact(tmp_path, grid_artifact):
     masks = training_masks(4, 3, 5, (0.8,), np.random.default_rng(0))
     np.testing.assert_array_equal(snippet_errors(back.model, snip, masks), snippet_errors(art.model, snip, masks))
     assert back.sha256() == hashlib.sha256(open(path, "rb").read()).hexdigest()
+    art.inference = None
 
 
 def test_refuses_a_crafted_pickle_without_running_it(tmp_path):
@@ -94,7 +94,7 @@ def test_refuses_other_files_and_versions(tmp_path, grid_artifact):
     doc["state_dict"].pop("net.decoder.weight")
     broken = tmp_path / "broken.pt"
     torch.save(doc, broken)
-    with pytest.raises(ArtifactError, match="broken.pt: damaged model artifact"):
+    with pytest.raises(ArtifactError, match=r"broken.pt: weights do not fit .*net.decoder.weight.*; refit or retrain it$"):
         Artifact.load(broken)
     cut = tmp_path / "cut.pt"
     grid_artifact.save(cut)
@@ -121,7 +121,11 @@ def test_check_compatible_names_both_spaces():
     same = LogHeader("Oscillator-v0", SpaceSpec.box([-1, -1], [1, 1]), SpaceSpec.discrete(2), 5, {})
     assert art.check_compatible(same, source="run.mcap") == []  # bounds differ, actions unused: fine
     other = LogHeader("Other-v0", SpaceSpec.box([-1] * 4, [1] * 4), None, 5, {})
-    with pytest.raises(ArtifactError, match=r"run.mcap: observation space Box\(4,\) float32 .*Box\(2,\) float32"):
+    with pytest.raises(ArtifactError, match=r"^the model was trained on observation space Box\(2,\) float32, "
+                                            r"but run.mcap has Box\(4,\) float32$"):
+        art.check_compatible(other, source="run.mcap")
+    art.path = "/models/osc.pt"
+    with pytest.raises(ArtifactError, match=r"^/models/osc.pt: trained on observation space .* run.mcap has"):
         art.check_compatible(other, source="run.mcap")
     renamed = LogHeader("Renamed-v0", OSC_HEADER.observation_space, None, 5, {})
     assert "Renamed-v0" in art.check_compatible(renamed)[0]
@@ -129,5 +133,7 @@ def test_check_compatible_names_both_spaces():
 
 def test_check_compatible_checks_actions_when_used(grid_artifact):
     wrong = LogHeader("Grid-v0", GRID_HEADER.observation_space, SpaceSpec.discrete(5), 5, {})
-    with pytest.raises(ArtifactError, match=r"action space Discrete\(5\) .*Discrete\(4\)"):
-        grid_artifact.check_compatible(wrong, source="g.mcap")
+    art = dataclasses.replace(grid_artifact, path="/models/grid.pt")
+    with pytest.raises(ArtifactError, match=r"^/models/grid.pt: trained on action space Discrete\(4\), "
+                                            r"but g.mcap has Discrete\(5\)"):
+        art.check_compatible(wrong, source="g.mcap")
