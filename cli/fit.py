@@ -38,16 +38,22 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default).  [default: 2]")
 @logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
-def fit(model, val_files, output, as_json, log_spec=None, **options) -> None:
+@click.option("--force", is_flag=True,
+              help="Write the output over an existing file that is not a model artifact (never over a validation log).")
+def fit(model, val_files, output, as_json, force, log_spec=None, **options) -> None:
     """Fit inference masks and detectors of MODEL on VAL_FILES (logs of normal episodes).
 
     Unset options come from the preset MODEL was trained with. Writes a new artifact; MODEL is
     left untouched unless `-o MODEL` is given. Logs another tool recorded are read with the log
     spec stored in MODEL; the spec options override its keys for this run.
     """
-    from oodd_logs.fitting import fit_from_files
+    from oodd_logs.fileio import MODEL, check_output
+    from oodd_logs.fitting import default_output_path, fit_from_files
 
     err = err_console()
+    out_path = output if output is not None else default_output_path(model)
+    # -o MODEL rewrites the model in place (documented); a validation log is never written over
+    check_output(out_path, MODEL, inputs=[model, *val_files], replaces=[model] if output else (), force=force)
     overrides = {k: v for k, v in options.items() if v is not None}
     if overrides.get("num_threads") == 0:
         overrides["num_threads"] = None  # CLI 0 = leave torch's default (None in FitConfig)
@@ -55,7 +61,7 @@ def fit(model, val_files, output, as_json, log_spec=None, **options) -> None:
     def warn(text: str) -> None:
         err.print(f"warning: {text}", markup=False, highlight=False)
 
-    result = fit_from_files(model, val_files, output, overrides=overrides, warn=warn, spec=log_spec)
+    result = fit_from_files(model, val_files, out_path, overrides=overrides, warn=warn, spec=log_spec)
     doc = result.to_dict()
     if as_json:
         print_json(doc)

@@ -50,7 +50,10 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
               help="torch threads per scanning process. Default: 1 with --workers > 1 or --scheduler, else torch's default.")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Scan on a Dask cluster (tcp://HOST:8786); its workers must see the files at the same paths. Needs oodd-logs[dask].")
-@click.option("--force", is_flag=True, help="Rescan files whose sidecar is already up to date (same input, model and options).")
+@click.option("--force", is_flag=True,
+              help="Rescan files whose sidecar is already up to date (same input, model and options), and write "
+                   "over an existing file of another kind (a log, a model, another log's sidecar) at an output "
+                   "path; never over an input of the run.")
 @click.option("--fail-on-ood", is_flag=True, help=f"Exit {EXIT_OOD} when anything was flagged and no file failed (to gate a pipeline).")
 @logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
@@ -83,6 +86,7 @@ def scan(files, model, out, out_dir, rerun, stride, threshold, batch_size, devic
         threads=threads,
         scheduler=scheduler,
         force=force,
+        overwrite=force,
     )
     err = err_console()
     with progress() as bar:

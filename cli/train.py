@@ -55,15 +55,20 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of a summary.")
 @click.option("-q", "--quiet", is_flag=True, help="No per-epoch progress on stderr.")
-def train(train_files, val_files, output, preset, as_json, quiet, log_spec=None, **options) -> None:
+@click.option("--force", is_flag=True,
+              help="Write OUTPUT over an existing file that is not a model artifact (never over an input log).")
+def train(train_files, val_files, output, preset, as_json, quiet, force, log_spec=None, **options) -> None:
     """Train a dynamics model on TRAIN_FILES (logs of normal episodes).
 
     Logs another tool recorded are read through a log spec (--state/--action/--rate/... or
     --spec FILE); the spec is stored in the model, so fit and scan read logs the same way.
     """
+    from oodd_logs.fileio import MODEL, check_output
     from oodd_logs.train import train_from_files
 
     err = err_console()
+    inputs = [*train_files, *val_files]
+    check_output(output, MODEL, inputs=inputs, force=force)  # before the training, not after it
     # On the command line 0 means "off" for the optional fields (None in TrainConfig).
     overrides = {}
     for key, value in options.items():
@@ -87,6 +92,7 @@ def train(train_files, val_files, output, preset, as_json, quiet, log_spec=None,
     artifact = train_from_files(
         train_files, val_files, preset=preset, overrides=overrides, progress=show, warn=warn, spec=log_spec
     )
+    check_output(output, MODEL, inputs=inputs, force=force, writing=False)  # what appeared meanwhile
     artifact.save(output)
     s = artifact.summary
     if as_json:

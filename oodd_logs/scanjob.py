@@ -69,6 +69,9 @@ class ScanJob:
         scheduler: address of a Dask scheduler (``tcp://host:8786``); the files are scanned by
             its workers, which must see the model, the logs and the output folder at the same paths.
         force: rescan files whose sidecar is already up to date.
+        overwrite: write over an existing file of another kind than the output (a log, a model,
+            another log's sidecar); an input of the run is never written over
+            (:func:`oodd_logs.fileio.check_output`). The CLI's ``--force`` sets both.
     """
 
     model: str
@@ -81,6 +84,7 @@ class ScanJob:
     threads: int | None = None
     scheduler: str | None = None
     force: bool = False
+    overwrite: bool = False
 
     @property
     def distributed(self) -> bool:
@@ -403,22 +407,24 @@ def scan_one(
             results too unless ``raise_errors``: one bad file must not stop a fleet scan.
     """
     from oodd_logs.annotations import SidecarWriter
-    from oodd_logs.viewer import RerunSink, finish_recording, open_recording
+    from oodd_logs.viewer import RerunSink, discard_recording, finish_recording, open_recording
 
     t_start = time.perf_counter()
     sidecar, rrd = output_paths(path, job.out, job.out_dir)
     result = FileResult(path, sidecar=sidecar, worker=_worker_name())
     rec = target = None
     try:
-        if os.path.exists(path) and os.path.abspath(sidecar) == os.path.abspath(path):
-            raise ConfigError(f"{path}: the sidecar would overwrite the input log; choose another -o")
         target = resolve_rerun_target(job.rerun, rrd, several_processes=job.distributed)
         result.rerun = target if target != "none" else None
+        saved = target[len("save:") :] if target.startswith("save:") else None
+        _check_outputs(path, job, sidecar, saved, writing=False)
         options = output_options(job, _autocast_for(job.config))
         if not job.force:
             done = already_done(path, job, artifact_sha256)
             if done is not None:
                 return done
+        notes: list[str] = []
+        _check_outputs(path, job, sidecar, saved, writing=True, warn=notes.append)
         # one stable id per (log, model): re-scanning replaces, not piles up, in the viewer
         rid = str(uuid.uuid5(uuid.NAMESPACE_URL, f"oodd-logs:{os.path.abspath(path)}:{artifact_sha256}"))
         rec = open_recording(target, recording_id=rid)
@@ -441,6 +447,7 @@ def scan_one(
             rec = None
         if rerun_sink is not None:  # episodes the recording's budget left out (the sidecar has them all)
             outcome.scan.warnings.extend(rerun_sink.warnings)
+        outcome.scan.warnings.extend(notes)
         result.outcome = outcome
         result.counts = {
             "episodes": len(outcome.summaries),
@@ -459,20 +466,32 @@ def scan_one(
         result.status = FAILED
         result.error = f"{path}: unexpected {type(exc).__name__}: {exc}"
     finally:
-        if rec is not None and target is not None:  # failed mid-file: close the stream, drop a partial .rrd
-            _discard_recording(rec, target)
+        if rec is not None:  # failed mid-file: close the stream, drop a partial .rrd
+            discard_recording(rec)
     if result.status == FAILED:
         result.sidecar = result.rerun = None
     result.seconds = time.perf_counter() - t_start
     return result
 
 
-def _discard_recording(rec: Any, target: str) -> None:
-    rec.disconnect()
-    if target.startswith("save:"):
-        tmp = target[len("save:") :] + ".tmp"
-        if os.path.exists(tmp):
-            os.remove(tmp)
+def _check_outputs(
+    path: str,
+    job: ScanJob,
+    sidecar: str,
+    rrd: str | None,
+    *,
+    writing: bool,
+    warn: Callable[[str], None] | None = None,
+) -> None:
+    """The output policy (:func:`oodd_logs.fileio.check_output`) for one log's sidecar and,
+    when the job saves one, its ``.rrd``: neither over the log, the model or each other."""
+    from oodd_logs.fileio import RRD, SIDECAR, check_output
+
+    inputs = [path, job.model]
+    check_output(sidecar, SIDECAR, inputs=inputs, outputs=[rrd], source=path, force=job.overwrite,
+                 writing=writing, warn=warn)
+    if rrd is not None:
+        check_output(rrd, RRD, inputs=inputs, outputs=[sidecar], force=job.overwrite, writing=writing, warn=warn)
 
 
 def _check_job(files: Sequence[str], job: ScanJob) -> None:
@@ -506,6 +525,27 @@ def _check_job(files: Sequence[str], job: ScanJob) -> None:
         if side in owner:
             raise ConfigError(f"{owner[side]} and {f} would both write {side}; give them separate output folders")
         owner[side] = f
+    # no output over an input of the run or over a file of another kind: refused before any work
+    names: dict[str, str] = {}
+    for f in files:  # every input by resolved path and by device/inode (symlinks, hardlinks)
+        names[os.path.realpath(f)] = f
+        if os.path.exists(f):
+            st = os.stat(f)
+            names[f"{st.st_dev}:{st.st_ino}"] = f
+    for f in files:
+        sidecar, rrd = output_paths(f, job.out, job.out_dir)
+        saved = job.rerun[len("save:") :] if job.rerun.startswith("save:") else rrd if kind == "save" else None
+        _check_outputs(f, job, sidecar, saved, writing=False)
+        for out in (sidecar, saved):
+            if out is None:
+                continue
+            keys = [os.path.realpath(out)]
+            if os.path.exists(out):
+                st = os.stat(out)
+                keys.append(f"{st.st_dev}:{st.st_ino}")
+            hit = next((names[k] for k in keys if k in names), None)
+            if hit is not None:
+                raise ConfigError(f"{out}: is the log {hit} this run reads; refusing to write over it")
 
 
 def run_scan(
@@ -539,7 +579,10 @@ def run_scan(
         job = replace(job, workers=auto_workers(files, job))
     _check_job(files, job)
     if job.out_dir is not None:
-        os.makedirs(job.out_dir, exist_ok=True)
+        try:
+            os.makedirs(job.out_dir, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"{job.out_dir}: cannot write: {exc.strerror or exc}") from None
     # one file named as such: its error is the command's (one line), whether or not its snippets
     # go to worker processes (this process still reads and writes it)
     single = len(inputs) == 1 and len(files) == 1 and job.scheduler is None and not parallel.is_pattern(inputs[0])

@@ -73,6 +73,7 @@ __all__ = [
     "LOG_TIME_TIMELINE",
     "open_recording",
     "finish_recording",
+    "discard_recording",
     "recording",
     "recording_id_for",
     "file_entity",
@@ -141,8 +142,25 @@ def _parse_target(target: str) -> tuple[str, str]:
     raise ConfigError(f"viewer target {target!r}: expected {_TARGETS}")
 
 
-def _tmp_path(path: str) -> str:
-    return path + ".tmp"
+#: Temporary files of ``save:`` recordings being written, by stream: ``(locked fd, path)``.
+_PENDING: dict[int, tuple[int, str]] = {}
+
+
+def _discard_temp(rec: rr.RecordingStream) -> None:
+    """Close and remove the temporary ``.rrd`` of ``rec``, if it has one."""
+    fd, tmp = _PENDING.pop(id(rec), (None, None))
+    if tmp is not None and os.path.exists(tmp):
+        os.remove(tmp)
+    if fd is not None:
+        os.close(fd)
+
+
+def discard_recording(rec: rr.RecordingStream | None) -> None:
+    """Close ``rec`` without finishing it; a ``save:`` target's partial file is removed."""
+    if rec is None:
+        return
+    rec.disconnect()
+    _discard_temp(rec)
 
 
 def open_recording(
@@ -151,8 +169,8 @@ def open_recording(
     """A recording stream sending where ``target`` says, or None for ``none``.
 
     Args:
-        target: ``save:PATH.rrd`` (a file, written under ``PATH.rrd.tmp`` until
-            :func:`finish_recording` renames it), ``spawn`` (start a native viewer; needs a
+        target: ``save:PATH.rrd`` (a file, written under a temporary name beside it, see
+            :func:`oodd_logs.fileio.temp_beside`, until :func:`finish_recording` renames it), ``spawn`` (start a native viewer; needs a
             display), ``connect`` / ``connect:URL`` (a running viewer, default
             ``rerun+http://127.0.0.1:9876/proxy``), or ``none``.
         application_id: Rerun application id.
@@ -160,30 +178,38 @@ def open_recording(
             one recording in the viewer, so re-running a scan does not pile up new recordings.
 
     Raises:
-        ConfigError: the target is malformed, its folder does not exist, or the viewer cannot
-            be reached.
+        ConfigError: the target is malformed, its file cannot be written (``PATH: cannot
+            write: REASON``), or the viewer cannot be reached.
     """
+    from oodd_logs.fileio import temp_beside
+
     kind, arg = _parse_target(target)
     if kind == "none":
         return None
+    fd = tmp = None
     if kind == "save":
-        folder = os.path.dirname(os.path.abspath(arg))
-        if not os.path.isdir(folder):
-            raise ConfigError(f"{arg}: folder {folder} does not exist")
+        if os.path.isdir(arg):
+            raise ConfigError(f"{arg}: cannot write: is a folder")
+        fd, tmp = temp_beside(arg, hidden=True)  # locked while open: not a stale file to sweep
     import rerun as rr
 
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     # The log's own clock is our log_time timeline; rerun's wall-clock one would clash by name.
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
+    if tmp is not None:
+        _PENDING[id(rec)] = (fd, tmp)
     try:
         if kind == "save":
-            rec.save(_tmp_path(arg))
+            rec.save(tmp)
         elif kind == "spawn":
             rec.spawn()
         else:
             rec.connect_grpc(arg or None)
     except (RuntimeError, OSError, ValueError) as exc:
+        _discard_temp(rec)
+        if kind == "save":
+            raise ConfigError(f"{arg}: cannot write: {exc}") from None
         raise ConfigError(f"viewer target {target!r}: {exc}") from None
     return rec
 
@@ -192,11 +218,20 @@ def finish_recording(rec: rr.RecordingStream | None, target: str) -> None:
     """Flush and close ``rec``; for ``save:PATH`` rename the finished file into place."""
     if rec is None:
         return
-    rec.flush()
-    rec.disconnect()
-    kind, arg = _parse_target(target)
-    if kind == "save":
-        os.replace(_tmp_path(arg), arg)
+    try:
+        rec.flush()
+        rec.disconnect()
+        kind, arg = _parse_target(target)
+        if kind == "save":
+            fd, tmp = _PENDING.pop(id(rec))
+            try:
+                os.replace(tmp, arg)
+            except OSError as exc:
+                _PENDING[id(rec)] = (fd, tmp)
+                raise ConfigError(f"{arg}: cannot write: {exc.strerror or exc}") from None
+            os.close(fd)
+    finally:
+        _discard_temp(rec)  # nothing left behind when the rename did not happen
 
 
 @contextmanager
@@ -209,11 +244,7 @@ def recording(
     try:
         yield rec
     except BaseException:
-        if rec is not None:
-            rec.disconnect()
-            kind, arg = _parse_target(target)
-            if kind == "save" and os.path.exists(_tmp_path(arg)):
-                os.remove(_tmp_path(arg))
+        discard_recording(rec)
         raise
     finish_recording(rec, target)
 

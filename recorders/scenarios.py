@@ -31,6 +31,7 @@ import gymnasium as gym
 import numpy as np
 
 from oodd_logs.errors import ConfigError
+from oodd_logs.fileio import LOG, check_output, temp_beside
 from oodd_logs.logformat import EpisodeWriter
 
 from .gridworld import GRIDWORLD_ID, register_gridworld
@@ -241,6 +242,14 @@ class RecordSummary:
         )
 
 
+def _policy_files(policy: Any) -> list[str]:
+    """Files a ``--policy`` string reads (``sb3:PATH``, ``sb3:ALGO:PATH``): inputs of the run."""
+    if not isinstance(policy, str) or not policy.startswith("sb3:"):
+        return []
+    rest = policy[4:]
+    return [p for p in (rest, rest.partition(":")[2]) if p and os.path.exists(p)]
+
+
 def record_scenario(
     scenario: str,
     out: str | os.PathLike[str],
@@ -275,13 +284,8 @@ def record_scenario(
     out = os.fspath(out)
     if episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {episodes}")
-    if os.path.isdir(out):
-        raise ConfigError(f"{out}: is a directory")
-    if os.path.exists(out) and not force:
-        raise ConfigError(f"{out}: already exists; pass --force to overwrite")
-    folder = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(folder):
-        raise ConfigError(f"{out}: folder {folder} does not exist")
+    # an existing OUT is kept unless force; an input of the run (an sb3 policy file) always is
+    check_output(out, LOG, inputs=_policy_files(policy), force=force, keep_existing=True)
     sc = _scenario(scenario)
     env, md = make_scenario_env(
         scenario, noise=noise, stochasticity=stochasticity, perturb=perturb, onset=onset, max_steps=max_steps
@@ -299,7 +303,16 @@ def record_scenario(
         env.close()
         raise
     md.update(seed=str(int(seed)), policy=pol.name, episodes=str(int(episodes)), created_by="oodd-logs record")
-    writer = EpisodeWriter(out, make_header(env, md), atomic=True)
+    # written under a locked temporary name (a later run can tell a killed run's leftover from
+    # a live one's), renamed onto OUT when complete
+    fd, tmp = temp_beside(out, hidden=True)
+    try:
+        writer = EpisodeWriter(tmp, make_header(env, md), atomic=False)
+    except BaseException:
+        os.close(fd)
+        os.remove(tmp)
+        env.close()
+        raise
     rec = McapRecorder(env, writer)
     steps = perturbed_steps = perturbed_eps = 0
     returns: list[float] = []
@@ -327,8 +340,19 @@ def record_scenario(
     except BaseException:  # KeyboardInterrupt included: leave no half-written file behind
         rec.abort()
         env.close()
+        os.close(fd)
+        if os.path.exists(tmp):
+            os.remove(tmp)
         raise
-    rec.close()
+    try:
+        rec.close()
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    finally:
+        os.close(fd)
     return RecordSummary(
         path=out,
         scenario=sc.name,

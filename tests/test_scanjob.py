@@ -204,7 +204,9 @@ def test_a_cut_or_foreign_sidecar_is_not_up_to_date(tmp_path, model):
     write_toy_log(side, episodes=1, steps=5)  # an episode log where the sidecar should be
     with pytest.raises(LogFormatError, match="not an oodd-logs sidecar"):
         read_sidecar_metadata(side)
-    assert run_scan([str(log)], _job(model)).files[0].status == SCANNED
+    with pytest.raises(ConfigError, match="is an MCAP log, not a sidecar"):  # data: kept unless overwrite
+        run_scan([str(log)], _job(model))
+    assert run_scan([str(log)], _job(model, overwrite=True)).files[0].status == SCANNED
 
 
 # ------------------------------------------------------------------------------ --workers auto
