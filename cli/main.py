@@ -8,6 +8,7 @@ on stderr and exit code 1; usage errors exit 2 (click's convention).
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 import click
@@ -49,11 +50,24 @@ class _Group(click.Group):
     def invoke(self, ctx: click.Context):  # type: ignore[override]
         from oodd_logs.termination import Terminated, terminate_as_interrupt
 
+        from oodd_logs.cli.output import numeric_warnings
+
         terminate_as_interrupt()  # kill (SIGTERM, SIGHUP) cleans up as Ctrl-C does
         try:
-            return super().invoke(ctx)
+            with numeric_warnings(_inputs(ctx)):
+                return super().invoke(ctx)
         except OoddError as exc:
             click.echo(f"error: {exc}", err=True)
+            ctx.exit(1)
+        except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort, SystemExit):
+            raise
+        except (RecursionError, MemoryError, OverflowError, ValueError, TypeError, KeyError, IndexError,
+                AttributeError, UnicodeError, struct_error()) as exc:
+            # Last resort: every input problem should have become an OoddError where the file is
+            # parsed; reaching here is a bug, said in one line rather than a traceback.
+            name = ctx.invoked_subcommand or "oodd-logs"
+            click.echo(f"error: {name}: unexpected {type(exc).__name__}: {str(exc)[:200]} "
+                       f"(this is a bug in oodd-logs; please report it with the input)", err=True)
             ctx.exit(1)
         except Terminated as exc:
             click.echo(f"terminated ({exc})", err=True)
@@ -61,6 +75,23 @@ class _Group(click.Group):
         except KeyboardInterrupt:
             click.echo("interrupted", err=True)
             ctx.exit(130)
+
+
+def struct_error() -> type[Exception]:
+    import struct
+
+    return struct.error
+
+
+def _inputs(ctx: click.Context) -> str:
+    """The input files the command line names (for warnings about them), as one short text."""
+    protected = getattr(ctx, "_protected_args", None)  # click >= 8.2 (protected_args is deprecated there)
+    if protected is None:
+        protected = ctx.protected_args
+    args = list(dict.fromkeys(a for a in [*protected, *ctx.args][1:] if a.endswith(".mcap") and os.path.isfile(a)))
+    if not args:
+        return ctx.invoked_subcommand or "oodd-logs"
+    return args[0] if len(args) == 1 else f"{args[0]} (and {len(args) - 1} more)"
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
+from collections.abc import Iterator
 from typing import Any
 
 import click
 
-__all__ = ["console", "err_console", "print_json", "progress", "each_file", "print_lines"]
+__all__ = ["console", "err_console", "print_json", "progress", "each_file", "print_lines", "numeric_warnings"]
 
 
 def console():
@@ -63,7 +65,8 @@ def each_file(files, describe) -> tuple[list[Any], list[dict[str, str]]]:
     results, failed = [], []
     for f in files:
         try:
-            results.append(describe(f))
+            with numeric_warnings(f):
+                results.append(describe(f))
         except OoddError as exc:
             if len(files) == 1:
                 raise
@@ -77,3 +80,30 @@ def print_lines(prefix: str, lines) -> None:
     err = err_console()
     for line in lines:
         err.print(f"{prefix}: {line}", markup=False, highlight=False)
+
+
+@contextlib.contextmanager
+def numeric_warnings(label: str) -> Iterator[None]:
+    """Numeric trouble (overflow, invalid values) in the work on ``label`` (a file) becomes one
+    ``warning: LABEL: ...`` line, instead of a numpy ``RuntimeWarning`` per operation with Python
+    source lines; other warnings pass through as usual."""
+    import warnings
+
+    import numpy as np
+
+    with warnings.catch_warnings(record=True) as caught, np.errstate(over="warn", invalid="warn", divide="warn"):
+        warnings.simplefilter("always", RuntimeWarning)
+        try:
+            yield
+        finally:
+            numeric = [w for w in caught if issubclass(w.category, RuntimeWarning) and " encountered in " in str(w.message)]
+            for w in caught:
+                if w not in numeric:
+                    warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+            if numeric:
+                kinds = sorted({str(w.message).split(" encountered")[0] for w in numeric})
+                err_console().print(
+                    f"warning: {label}: values too large for floating point ({', '.join(kinds)}); "
+                    "they became inf or NaN",
+                    markup=False, highlight=False,
+                )

@@ -26,7 +26,7 @@ import json
 import math
 import os
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -522,30 +522,90 @@ class SidecarData:
         if raw is None:
             return default
         try:
-            return json.loads(raw)
+            return _loads(raw)
         except ValueError:
             raise LogFormatError(f"{self.path}: metadata entry {key!r} is not valid JSON") from None
+
+    def _parsed(self, key: str, parse: Callable[[Any], Any]) -> Any:
+        """``parse`` of metadata entry ``key`` (a JSON list, default empty); LogFormatError naming
+        the file when the entry's values are not what ``parse`` takes."""
+        try:
+            return parse(self._json(key, []))
+        except (KeyError, TypeError, ValueError, OverflowError, AttributeError) as exc:
+            raise LogFormatError(f"{self.path}: metadata entry {key!r} is malformed ({type(exc).__name__}: {exc})") from None
 
     @property
     def intervals(self) -> list[list[tuple[float, float]]]:
         """Per detector, its OOD intervals ``(lo, hi)``; null bounds read back as -inf / +inf."""
-        return [
-            [(-math.inf if lo is None else float(lo), math.inf if hi is None else float(hi)) for lo, hi in ivs]
-            for ivs in self._json("intervals", [])
-        ]
+        return self._parsed("intervals", lambda doc: [
+            [(-math.inf if lo is None else float(lo), math.inf if hi is None else float(hi)) for lo, hi in _list(ivs)]
+            for ivs in _list(doc)
+        ])
 
     @property
     def thresholds(self) -> list[float]:
-        return [math.inf if t is None else float(t) for t in self._json("thresholds", [])]
+        return self._parsed("thresholds", lambda doc: [math.inf if t is None else float(t) for t in _list(doc)])
 
     @property
     def unscanned(self) -> list[tuple[int, int]]:
         """``(episode_id, num_observations)`` of episodes too short to scan."""
-        return [(int(u["episode_id"]), int(u["num_observations"])) for u in self._json("unscanned", [])]
+        return self._parsed("unscanned", lambda doc: [(_int(u["episode_id"]), _int(u["num_observations"])) for u in _list(doc)])
 
 
 def _nan(x: Any) -> float:
-    return math.nan if x is None else float(x)
+    if x is None:
+        return math.nan
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise TypeError(f"{_short(x)} is not a number")
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf if x > 0 else -math.inf
+
+
+def _int(x: Any) -> int:
+    """A JSON integer within int64 (a sidecar's ids, steps and times); TypeError / ValueError else."""
+    if isinstance(x, bool) or not isinstance(x, int):
+        raise TypeError(f"{_short(x)} is not an integer")
+    if not -(1 << 63) <= x < 1 << 63:
+        raise ValueError(f"{_short(x)} is out of range")
+    return x
+
+
+def _list(x: Any) -> list[Any]:
+    if not isinstance(x, list):
+        raise TypeError(f"{_short(x)} is not a list")
+    return x
+
+
+def _short(x: Any) -> str:
+    text = repr(x)
+    return text if len(text) <= 30 else text[:27] + "..."
+
+
+def _loads(data: Any) -> Any:
+    """``json.loads``; too deep a nesting is a ValueError like any other bad JSON."""
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+
+
+_SNIPPET_INTS = ("episode_id", "first_step", "last_step", "first_log_time_ns", "last_log_time_ns")
+
+
+def _snippet_row(s: Any, m_det: int) -> tuple[Any, ...]:
+    """One ``/oodd/snippets`` message as checked values (ints, per-detector lists, flags, score)."""
+    if not isinstance(s, dict):
+        raise TypeError(f"a JSON {type(s).__name__}, not an object")
+    ints = tuple(_int(s.get(k, 0)) for k in _SNIPPET_INTS)
+    errors, verdicts, scores = _list(s["errors"]), _list(s["verdicts"]), _list(s["scores"])
+    if not (len(errors) == len(verdicts) == len(scores) == m_det):
+        raise ValueError(f"per-detector arrays do not have {m_det} entries")
+    if not all(isinstance(v, (bool, int)) for v in verdicts) or not isinstance(s.get("flagged", False), (bool, int)):
+        raise TypeError("a verdict is not true or false")
+    return (*ints, [_nan(v) for v in errors], [bool(v) for v in verdicts], [_nan(v) for v in scores],
+            bool(s.get("flagged", False)), _nan(s.get("score")))
 
 
 def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
@@ -560,17 +620,11 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
     from mcap.records import Channel, Footer, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
+    from oodd_logs.reader import check_mcap_file
+
     p = os.fspath(path)
-    if not os.path.exists(p):
-        raise LogFormatError(f"{p}: no such file")
-    if os.path.isdir(p):
-        raise LogFormatError(f"{p}: is a directory, not a sidecar MCAP file")
+    check_mcap_file(p, "a sidecar MCAP file")
     size = os.path.getsize(p)
-    if size == 0:
-        raise LogFormatError(f"{p}: file is empty")
-    with open(p, "rb") as f:
-        if f.read(8) != b"\x89MCAP0\r\n":
-            raise LogFormatError(f"{p}: not an MCAP file (bad magic bytes)")
 
     warnings: list[str] = []
     md: dict[str, str] | None = None
@@ -583,7 +637,7 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
     saw_footer = False
     damaged = False
     # mcap raises more than McapError on damage (see ECOSYSTEM.md): cut records, bad zstd frames.
-    errors = (McapError, struct.error, ValueError, EOFError, OSError, zstandard.ZstdError)
+    errors = (McapError, struct.error, ValueError, EOFError, OSError, OverflowError, zstandard.ZstdError)
     with open(p, "rb") as f:
         reader = StreamReader(f, validate_crcs=True, record_size_limit=size)
         try:
@@ -608,7 +662,7 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
                     if topic not in (SNIPPET_TOPIC, SPAN_TOPIC, EVENT_TOPIC):
                         continue
                     try:
-                        m = json.loads(rec.data)
+                        m = _loads(rec.data)
                     except ValueError:
                         warnings.append(f"{p}: a {topic} message at log time {rec.log_time} is not JSON; skipped")
                         continue
@@ -641,40 +695,44 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
             f"{p}: sidecar format version {version!r}; this oodd-logs reads {SIDECAR_FORMAT_VERSION!r}"
         )
     try:
-        names = [str(n) for n in json.loads(md.get("detectors", "[]"))]
-    except ValueError:
-        raise LogFormatError(f"{p}: metadata entry 'detectors' is not valid JSON") from None
+        names = _list(_loads(md.get("detectors", "[]")))
+        if not all(isinstance(n, str) for n in names):
+            raise TypeError("a detector name is not a string")
+    except (TypeError, ValueError):
+        raise LogFormatError(f"{p}: metadata entry 'detectors' is not a JSON list of names") from None
     m_det = len(names)
 
-    rows: list[dict[str, Any]] = []
+    rows: list[tuple[Any, ...]] = []
     for s in snippets:
         try:
-            if not (len(s["errors"]) == len(s["verdicts"]) == len(s["scores"]) == m_det):
-                raise ValueError(f"per-detector arrays do not have {m_det} entries")
-            rows.append(s)
+            rows.append(_snippet_row(s, m_det))
         except (KeyError, TypeError, ValueError) as exc:
             warnings.append(f"{p}: a snippet message is malformed ({exc!r}); skipped")
     n = len(rows)
 
-    def col(key: str, dtype: Any) -> np.ndarray:
-        return np.array([r.get(key, 0) for r in rows], dtype=dtype).reshape(n)
+    def col(i: int, dtype: Any) -> np.ndarray:
+        return np.array([r[i] for r in rows], dtype=dtype).reshape(n)
 
     spans: list[Span] = []
     span_dets: list[list[str]] = []
     for m in span_msgs:
         try:
-            spans.append(
-                Span(
-                    episode_id=int(m["episode_id"]),
-                    first_step=int(m["first_step"]),
-                    last_step=int(m["last_step"]),
-                    start_ns=int(m["start_ns"]),
-                    end_ns=int(m["end_ns"]),
-                    num_snippets=int(m["num_snippets"]),
-                    peak_score=_nan(m.get("peak_score")),
-                )
+            if not isinstance(m, dict):
+                raise TypeError(f"a JSON {type(m).__name__}, not an object")
+            span = Span(
+                episode_id=_int(m["episode_id"]),
+                first_step=_int(m["first_step"]),
+                last_step=_int(m["last_step"]),
+                start_ns=_int(m["start_ns"]),
+                end_ns=_int(m["end_ns"]),
+                num_snippets=_int(m["num_snippets"]),
+                peak_score=_nan(m.get("peak_score")),
             )
-            span_dets.append([str(d) for d in m.get("detectors", [])])
+            dets = _list(m.get("detectors", []))
+            if not all(isinstance(d, str) for d in dets):
+                raise TypeError("a detector name is not a string")
+            spans.append(span)
+            span_dets.append(list(dets))
         except (KeyError, TypeError, ValueError) as exc:
             warnings.append(f"{p}: a span message is malformed ({exc!r}); skipped")
     if damaged:
@@ -684,16 +742,16 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
         path=p,
         metadata=md,
         detector_names=names,
-        episode_id=col("episode_id", np.int64),
-        first_step=col("first_step", np.int64),
-        last_step=col("last_step", np.int64),
-        first_log_time_ns=col("first_log_time_ns", np.int64),
-        last_log_time_ns=col("last_log_time_ns", np.int64),
-        errors=np.array([[_nan(v) for v in r["errors"]] for r in rows], dtype=np.float64).reshape(n, m_det),
-        verdicts=np.array([[bool(v) for v in r["verdicts"]] for r in rows], dtype=bool).reshape(n, m_det),
-        scores=np.array([[_nan(v) for v in r["scores"]] for r in rows], dtype=np.float64).reshape(n, m_det),
-        flagged=col("flagged", bool),
-        score=np.array([_nan(r.get("score")) for r in rows], dtype=np.float64).reshape(n),
+        episode_id=col(0, np.int64),
+        first_step=col(1, np.int64),
+        last_step=col(2, np.int64),
+        first_log_time_ns=col(3, np.int64),
+        last_log_time_ns=col(4, np.int64),
+        errors=np.array([r[5] for r in rows], dtype=np.float64).reshape(n, m_det),
+        verdicts=np.array([r[6] for r in rows], dtype=bool).reshape(n, m_det),
+        scores=np.array([r[7] for r in rows], dtype=np.float64).reshape(n, m_det),
+        flagged=col(8, bool),
+        score=col(9, np.float64),
         spans=spans,
         span_detectors=span_dets,
         num_events=num_events,
@@ -720,10 +778,11 @@ def read_sidecar_metadata(path: str | os.PathLike[str]) -> tuple[dict[str, str],
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
+    from oodd_logs.reader import check_mcap_file
+
     p = os.fspath(path)
-    if not os.path.isfile(p):
-        raise LogFormatError(f"{p}: no such file")
-    errors = (McapError, struct.error, ValueError, EOFError, OSError, zstandard.ZstdError)
+    check_mcap_file(p, "a sidecar MCAP file")
+    errors = (McapError, struct.error, ValueError, EOFError, OSError, OverflowError, zstandard.ZstdError)
     md: dict[str, str] | None = None
     counts: dict[str, int] = {}
     try:

@@ -410,6 +410,8 @@ def load_detectors(inference: dict[str, Any] | None, method: str | None = None) 
     try:
         method = method or inference["default_method"]
         saved = inference["detectors"]
+        if not isinstance(saved, dict):
+            raise TypeError(f"detectors is a {type(saved).__name__}, not a table of methods")
         if method not in saved:
             raise ConfigError(
                 f"threshold method {method!r} is not in the model; it has {', '.join(saved)} (refit to add others)"

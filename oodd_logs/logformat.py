@@ -207,14 +207,18 @@ class LogHeader:
 
     @classmethod
     def from_metadata(cls, md: dict[str, str], source: str = "log") -> LogHeader:
+        """The header a file's ``oodd.log`` record describes; LogFormatError naming ``source`` if malformed."""
+        where = f"{source}: metadata record {LOG_METADATA!r}"
         try:
-            obs = SpaceSpec.from_json(md["observation_space"])
-            act = SpaceSpec.from_json(md["action_space"]) if md.get("action_space") else None
+            obs = SpaceSpec.from_json(md["observation_space"], source=f"{where}: observation_space")
+            act = SpaceSpec.from_json(md["action_space"], source=f"{where}: action_space") if md.get("action_space") else None
             dt = int(md["dt_ns"])
         except KeyError as exc:
-            raise LogFormatError(f"{source}: metadata record {LOG_METADATA!r} lacks {exc.args[0]!r}") from None
+            raise LogFormatError(f"{where} lacks {exc.args[0]!r}") from None
         except ValueError as exc:
-            raise LogFormatError(f"{source}: metadata record {LOG_METADATA!r} is malformed: {exc}") from None
+            raise LogFormatError(f"{where} is malformed: {exc}") from None
+        if not 0 < dt < 1 << 62:
+            raise LogFormatError(f"{where} is malformed: dt_ns = {md['dt_ns'][:30]!r} is not a positive time step")
         return cls(md.get("env_id", "unknown"), obs, act, dt, dict(md))
 
 

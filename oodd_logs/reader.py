@@ -99,13 +99,15 @@ class ReadReport:
     warnings: list[str] = field(default_factory=list)
     truncated: bool = False
     corrupt_chunks: int = 0
+    bad_records: int = 0
+    bad_steps: int = 0
     messages_read: int = 0
     cut_episodes: list[int] = field(default_factory=list)
     topics: dict[str, int] = field(default_factory=dict)
 
     @property
     def damaged(self) -> bool:
-        return self.truncated or self.corrupt_chunks > 0
+        return self.truncated or self.corrupt_chunks > 0 or self.bad_records > 0 or self.bad_steps > 0
 
     def warn(self, text: str) -> None:
         self.warnings.append(f"{self.path}: {text}")
@@ -119,6 +121,10 @@ class ReadReport:
             parts.append("truncated")
         if self.corrupt_chunks:
             parts.append(f"{self.corrupt_chunks} corrupt chunk(s) skipped")
+        if self.bad_records:
+            parts.append(f"{self.bad_records} damaged record(s) skipped")
+        if self.bad_steps:
+            parts.append(f"{self.bad_steps} invalid step message(s) skipped")
         cut = f"; episode(s) {', '.join(map(str, self.cut_episodes))} cut" if self.cut_episodes else ""
         return f"{self.path}: damaged ({', '.join(parts)}); recovered {self.messages_read} steps{cut}"
 
@@ -153,62 +159,111 @@ def _records(data: bytes | memoryview, start: int = 0) -> Iterator[tuple[int, in
         pos = body + length
 
 
-def _parse_channel(data: bytes, body: int) -> tuple[int, int, str, str]:
+class _BadRecord(ValueError):
+    """A record whose fields do not parse (cut strings, invalid UTF-8, out-of-range values)."""
+
+
+def _string(data: bytes, p: int, end: int) -> tuple[str, int]:
+    """The length-prefixed UTF-8 string at ``p`` and the position after it, inside ``[p, end)``."""
+    if p + 4 > end:
+        raise _BadRecord("string length past the end of the record")
+    (n,) = struct.unpack_from("<I", data, p)
+    if p + 4 + n > end:
+        raise _BadRecord(f"string of {n} bytes runs past the end of the record")
+    try:
+        return bytes(data[p + 4 : p + 4 + n]).decode(), p + 4 + n
+    except UnicodeDecodeError:
+        raise _BadRecord("a string is not valid UTF-8") from None
+
+
+def _parse_channel(data: bytes, body: int, end: int) -> tuple[int, int, str, str]:
     """(channel_id, schema_id, topic, message_encoding) of a Channel record body."""
+    if body + 4 > end:
+        raise _BadRecord("channel record too short")
     cid, sid = struct.unpack_from("<HH", data, body)
-    p = body + 4
-    (n,) = struct.unpack_from("<I", data, p)
-    topic = bytes(data[p + 4 : p + 4 + n]).decode()
-    p += 4 + n
-    (n,) = struct.unpack_from("<I", data, p)
-    enc = bytes(data[p + 4 : p + 4 + n]).decode()
+    topic, p = _string(data, body + 4, end)
+    enc, _ = _string(data, p, end)
     return cid, sid, topic, enc
 
 
-def _parse_schema_name(data: bytes, body: int) -> tuple[int, str]:
+def _parse_schema_name(data: bytes, body: int, end: int) -> tuple[int, str]:
+    if body + 2 > end:
+        raise _BadRecord("schema record too short")
     (sid,) = struct.unpack_from("<H", data, body)
-    (n,) = struct.unpack_from("<I", data, body + 2)
-    return sid, bytes(data[body + 6 : body + 6 + n]).decode()
+    name, _ = _string(data, body + 2, end)
+    return sid, name
 
 
-def _parse_metadata(data: bytes, body: int) -> tuple[str, dict[str, str]]:
-    (n,) = struct.unpack_from("<I", data, body)
-    name = bytes(data[body + 4 : body + 4 + n]).decode()
-    p = body + 4 + n
+def _parse_metadata(data: bytes, body: int, end: int) -> tuple[str, dict[str, str]]:
+    name, p = _string(data, body, end)
+    if p + 4 > end:
+        raise _BadRecord("metadata record too short")
     (maplen,) = struct.unpack_from("<I", data, p)
     p += 4
-    end = p + maplen
+    stop = p + maplen
+    if stop > end:
+        raise _BadRecord("metadata map runs past the end of the record")
     out: dict[str, str] = {}
-    while p < end:
-        (n,) = struct.unpack_from("<I", data, p)
-        k = bytes(data[p + 4 : p + 4 + n]).decode()
-        p += 4 + n
-        (n,) = struct.unpack_from("<I", data, p)
-        out[k] = bytes(data[p + 4 : p + 4 + n]).decode()
-        p += 4 + n
+    while p < stop:
+        k, p = _string(data, p, stop)
+        out[k], p = _string(data, p, stop)
     return name, out
+
+
+_MAX_TIME = (1 << 63) - 1  # log times are kept as int64 ns
+
+
+def _parse_message(data: bytes, body: int, end: int) -> tuple[int, int, Any]:
+    """(channel_id, log_time, payload) of a Message record body."""
+    if body + _MSG_HEAD.size > end:
+        raise _BadRecord("message record too short")
+    cid, _seq, log_time, _pub = _MSG_HEAD.unpack_from(data, body)
+    if log_time > _MAX_TIME:
+        raise _BadRecord(f"message log time {log_time} is out of range")
+    return cid, log_time, data[body + 22 : end]
+
+
+#: Largest chunk the reader decompresses (its declared size); far above any writer's chunk size.
+_MAX_CHUNK_BYTES = 1 << 34
 
 
 def _decompress_chunk(data: bytes, body: int, end: int) -> bytes:
     """The records inside a Chunk record; raises ValueError on a corrupt chunk."""
+    if body + 32 > end:
+        raise ValueError("chunk record too short")
     _start, _end, usize, crc = struct.unpack_from("<QQQI", data, body)
-    p = body + 28
-    (n,) = struct.unpack_from("<I", data, p)
-    compression = bytes(data[p + 4 : p + 4 + n]).decode()
-    p += 4 + n
+    if usize > _MAX_CHUNK_BYTES:
+        raise ValueError(f"uncompressed size {usize} is impossible")
+    try:
+        compression, p = _string(data, body + 28, end)
+    except _BadRecord as exc:
+        raise ValueError(f"compression name: {exc}") from None
+    if p + 8 > end:
+        raise ValueError("chunk record too short")
     (clen,) = struct.unpack_from("<Q", data, p)
+    if p + 8 + clen > end:
+        raise ValueError(f"compressed size {clen} runs past the end of the chunk")
     payload = data[p + 8 : p + 8 + clen]
     if compression == "zstd":
         import zstandard
 
         try:
-            raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+            declared = zstandard.frame_content_size(payload)
+            if declared >= 0 and declared != usize:
+                raise ValueError(f"zstd frame holds {declared} bytes, header says {usize}")
+            if declared >= 0:
+                raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+            else:  # no size in the frame: stream, so that a wrong header allocates nothing
+                raw = zstandard.ZstdDecompressor().decompressobj().decompress(payload)
         except zstandard.ZstdError as exc:
             raise ValueError(f"zstd: {exc}") from None
     elif compression == "lz4":
         import lz4.frame
 
-        raw = lz4.frame.decompress(payload)
+        try:
+            raw = lz4.frame.decompress(payload)
+        except RuntimeError as exc:
+            raise ValueError(f"lz4: {exc}") from None
     elif compression == "":
         raw = bytes(payload)
     else:
@@ -218,6 +273,108 @@ def _decompress_chunk(data: bytes, body: int, end: int) -> bytes:
     if crc and zlib.crc32(raw) != crc:
         raise ValueError("CRC mismatch")
     return raw
+
+
+def check_mcap_file(path: str, what: str = "an MCAP file") -> None:
+    """Raise :class:`LogFormatError` unless ``path`` is a regular file that starts like an MCAP file.
+
+    The one check every command runs before reading a log or sidecar: a FIFO, a device or a
+    folder named ``*.mcap`` is refused at once (opening or reading one could block or never end).
+    """
+    import stat
+
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise LogFormatError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read it ({exc.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise LogFormatError(f"{path}: is a directory, not {what}")
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else (
+            "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+        raise LogFormatError(f"{path}: is {kind}, not {what}; only regular files are read")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_MAGIC))
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read it ({exc.strerror})") from None
+    if not head:
+        raise LogFormatError(f"{path}: file is empty")
+    if head != _MAGIC:
+        raise LogFormatError(f"{path}: not an MCAP file (bad magic bytes)")
+
+
+_INT64 = 1 << 63
+_NUMBER_TYPES = {float, int}
+
+
+def _json_number(v: Any) -> bool:
+    """A JSON number a float array can hold: float, or int within int64 (bools are not numbers here)."""
+    t = type(v)
+    return t is float or (t is int and -_INT64 <= v < _INT64)
+
+
+def _json_value(v: Any, what: str) -> Any:
+    """A step's observation or action: null, a number, or a flat list of numbers."""
+    if v is None or _json_number(v):
+        return v
+    if type(v) is list:
+        types = set(map(type, v))  # C-speed scan; most arrays are all float
+        if types <= _NUMBER_TYPES and (int not in types or all(-_INT64 <= x < _INT64 for x in v if type(x) is int)):
+            return v
+    raise ValueError(f"{what} is not a number or a flat array of numbers")
+
+
+def _ok_value(v: Any) -> bool:
+    """``v`` is what :func:`_json_value` accepts (the fast check; the slow one says why not)."""
+    t = type(v)
+    if t is list:
+        types = set(map(type, v))  # C-speed scan; most arrays are all float
+        return types <= _NUMBER_TYPES and (int not in types or all(-_INT64 <= x < _INT64 for x in v if type(x) is int))
+    return v is None or t is float or (t is int and -_INT64 <= v < _INT64)
+
+
+def _parse_step(payload: Any) -> tuple[int, int, Any, Any, Any, bool, bool, bool]:
+    """(episode_id, step, observation, action, reward, terminated, truncated, perturbed) of one
+    step message; raises ValueError for anything the step schema does not allow."""
+    try:
+        m = json.loads(payload)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+    if type(m) is not dict:
+        raise ValueError(f"payload is a JSON {type(m).__name__}, not an object")
+    try:
+        eid, step, obs, act, pert = m["episode_id"], m["step"], m["observation"], m["action"], m["perturbed"]
+    except KeyError as exc:
+        raise ValueError(f"no {exc.args[0]!r}") from None
+    get = m.get
+    rew, term, trunc = get("reward"), get("terminated", False), get("truncated", False)
+    if (
+        type(eid) is int and type(step) is int and 0 <= eid < _INT64 and 0 <= step < _INT64
+        and type(term) is bool and type(trunc) is bool and type(pert) is bool
+        and (rew is None or _json_number(rew)) and _ok_value(obs) and _ok_value(act)
+    ):
+        return eid, step, obs, act, rew, term, trunc, pert
+    # the slow path only says what is wrong
+    if type(eid) is not int or not 0 <= eid < _INT64:
+        raise ValueError(f"episode_id {_short(eid)} is not a non-negative integer")
+    if type(step) is not int or not 0 <= step < _INT64:
+        raise ValueError(f"step {_short(step)} is not a non-negative integer")
+    if rew is not None and not _json_number(rew):
+        raise ValueError(f"reward {_short(rew)} is not a number")
+    for key, v in (("terminated", term), ("truncated", trunc), ("perturbed", pert)):
+        if type(v) is not bool:
+            raise ValueError(f"{key} {_short(v)} is not true or false")
+    _json_value(obs, "observation")
+    _json_value(act, "action")
+    raise ValueError("not a valid step")  # unreachable: one check above failed
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 30 else text[:27] + "..."
 
 
 class EpisodeLog:
@@ -238,16 +395,7 @@ class EpisodeLog:
         self.report = ReadReport(self.path)
         self._header: LogHeader | None = None
         self._episode_md: dict[int, dict[str, str]] = {}
-        if not os.path.exists(self.path):
-            raise LogFormatError(f"{self.path}: no such file")
-        if os.path.isdir(self.path):
-            raise LogFormatError(f"{self.path}: is a directory, not an MCAP file")
-        with open(self.path, "rb") as f:
-            head = f.read(len(_MAGIC))
-        if not head:
-            raise LogFormatError(f"{self.path}: file is empty")
-        if head != _MAGIC:
-            raise LogFormatError(f"{self.path}: not an MCAP file (bad magic bytes)")
+        check_mcap_file(self.path)
 
     # ------------------------------------------------------------------ raw walk
     def _walk(self, report: ReadReport) -> Iterator[tuple[str, Any]]:
@@ -273,12 +421,16 @@ class EpisodeLog:
                         report.warn(f"chunk {chunk_no} (byte {body - 9}) is corrupt ({exc}); skipped")
                         continue
                     for iop, ib, ie in inner:
-                        yield from self._event(raw, iop, ib, ie)
+                        ev = self._event(raw, iop, ib, ie, report)
+                        if ev is not None:
+                            yield ev
                 elif op == 0x02:  # Footer
                     saw_footer = True
                     break
                 else:
-                    yield from self._event(data, op, body, end)
+                    ev = self._event(data, op, body, end, report)
+                    if ev is not None:
+                        yield ev
         except (EOFError, struct.error):
             pass
         if not saw_footer:
@@ -286,16 +438,22 @@ class EpisodeLog:
             report.warn(f"file ends at byte {size} without an MCAP footer (cut, or writer never finished); read up to byte {pos}")
 
     @staticmethod
-    def _event(data: bytes, op: int, body: int, end: int) -> Iterator[tuple[str, Any]]:
-        if op == _OP_MESSAGE:
-            cid, seq, log_time, _pub = _MSG_HEAD.unpack_from(data, body)
-            yield "message", (cid, log_time, data[body + 22 : end])
-        elif op == _OP_CHANNEL:
-            yield "channel", _parse_channel(data, body)
-        elif op == _OP_SCHEMA:
-            yield "schema", _parse_schema_name(data, body)
-        elif op == 0x0C:  # Metadata
-            yield "metadata", _parse_metadata(data, body)
+    def _event(data: bytes, op: int, body: int, end: int, report: ReadReport) -> tuple[str, Any] | None:
+        """One record as an event; a damaged record is counted in ``report``, named, and skipped (None)."""
+        try:
+            if op == _OP_MESSAGE:
+                return "message", _parse_message(data, body, end)
+            if op == _OP_CHANNEL:
+                return "channel", _parse_channel(data, body, end)
+            if op == _OP_SCHEMA:
+                return "schema", _parse_schema_name(data, body, end)
+            if op == 0x0C:  # Metadata
+                return "metadata", _parse_metadata(data, body, end)
+        except (_BadRecord, struct.error) as exc:
+            report.bad_records += 1
+            if report.bad_records <= 5:
+                report.warn(f"a damaged record (opcode 0x{op:02x}) was skipped: {exc}")
+        return None
 
     # ------------------------------------------------------------------ header
     @property
@@ -328,7 +486,6 @@ class EpisodeLog:
         channel_topics: dict[int, str] = {}
         open_eps: dict[int, _Accumulator] = {}
         has_actions = header.action_space is not None
-        loads = json.loads
         for kind, ev in self._walk(report):
             if kind == "message":
                 cid, log_time, payload = ev
@@ -338,23 +495,23 @@ class EpisodeLog:
                 if cid not in episode_channels:
                     continue
                 try:
-                    m = loads(payload)
-                    eid = m["episode_id"]
-                    acc = open_eps.get(eid)
-                    if acc is None:
-                        acc = open_eps[eid] = _Accumulator()
-                    acc.steps.append(m["step"])
-                    acc.obs.append(m["observation"])
-                    act = m["action"]
-                    acc.act.append(act)
-                    acc.rew.append(m.get("reward"))
-                    acc.term.append(m.get("terminated", False))
-                    acc.trunc.append(m.get("truncated", False))
-                    acc.pert.append(m["perturbed"])
-                    acc.times.append(log_time)
-                except (ValueError, KeyError, TypeError) as exc:
-                    report.warn(f"message at log time {log_time} is not a valid episode step ({exc!r}); skipped")
+                    eid, step, obs, act, rew, term, trunc, pert = _parse_step(payload)
+                except ValueError as exc:
+                    report.bad_steps += 1
+                    if report.bad_steps <= 5:
+                        report.warn(f"message at log time {log_time} is not a valid episode step ({exc}); skipped")
                     continue
+                acc = open_eps.get(eid)
+                if acc is None:
+                    acc = open_eps[eid] = _Accumulator()
+                acc.steps.append(step)
+                acc.obs.append(obs)
+                acc.act.append(act)
+                acc.rew.append(rew)
+                acc.term.append(term)
+                acc.trunc.append(trunc)
+                acc.pert.append(pert)
+                acc.times.append(log_time)
                 report.messages_read += 1
                 if has_actions and act is None:
                     acc.final = True

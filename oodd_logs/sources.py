@@ -41,8 +41,8 @@ import numpy as np
 
 from oodd_logs.errors import ConfigError, LogFormatError, OoddError
 from oodd_logs.logformat import LogHeader
-from oodd_logs.reader import Episode, EpisodeLog, LogData, ReadReport
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.reader import Episode, EpisodeLog, LogData, ReadReport, check_mcap_file
+from oodd_logs.spaces import MAX_FEATURES, SpaceSpec
 
 __all__ = [
     "JSON",
@@ -77,7 +77,6 @@ PROTOBUF = "protobuf"
 CDR = "cdr"
 SUPPORTED_ENCODINGS = (JSON, PROTOBUF, CDR)
 _ROS2_SCHEMA = "ros2msg"
-_MAGIC = b"\x89MCAP0\r\n"
 #: How many numeric fields an error message lists before it says "and N more".
 _MAX_LISTED = 40
 
@@ -124,7 +123,20 @@ def _parse_rate(value: Any, where: str) -> float:
         raise ConfigError(f"{where}: rate must be a number of Hz, got {value!r}") from None
     if not math.isfinite(hz) or hz <= 0:
         raise ConfigError(f"{where}: rate must be positive, got {value!r}")
+    if hz > MAX_RATE_HZ:
+        raise ConfigError(f"{where}: rate {hz:g} Hz is above {MAX_RATE_HZ:g} Hz, finer than the logs' nanosecond clock")
     return hz
+
+
+#: The fastest step rate (1 GHz: one step per nanosecond of log time).
+MAX_RATE_HZ = 1e9
+#: The longest episode gap, s (about 30 years; leave the gap out to not split at gaps).
+MAX_GAP_S = 1e9
+#: A step grid may hold at most this many steps per message of the state topics (or
+#: :data:`MIN_GRID_STEPS`, whichever is more): a rate far above the topics' own cuts a small
+#: log into more steps than memory holds.
+GRID_STEPS_PER_MESSAGE = 100
+MIN_GRID_STEPS = 100_000
 
 
 # ---------------------------------------------------------------------------------------- fields
@@ -249,6 +261,11 @@ class LogSpec:
             object.__setattr__(self, "rate_hz", _parse_rate(self.rate_hz, "log spec"))
         if self.episode_gap_s is not None:
             object.__setattr__(self, "episode_gap_s", parse_duration(self.episode_gap_s))
+            if self.episode_gap_s > MAX_GAP_S:
+                raise ConfigError(
+                    f"episode gap {self.episode_gap_s:g} s is longer than {MAX_GAP_S:g} s; leave --episode-gap out "
+                    "to not split at gaps"
+                )
         if self.dtype not in ("float64", "float32"):
             raise ConfigError(f"log spec dtype must be float64 or float32, got {self.dtype!r}")
         names = list(self.state) + list(self.action) + ([self.ground_truth] if self.ground_truth else [])
@@ -488,18 +505,13 @@ def _median_rate(times_ns: np.ndarray, topic: str, path: str) -> float:
 
 
 # ---------------------------------------------------------------------------------------- reading MCAP
-def check_mcap_file(path: str) -> None:
-    """Raise :class:`LogFormatError` unless ``path`` is a file that starts like an MCAP file."""
-    if not os.path.exists(path):
-        raise LogFormatError(f"{path}: no such file")
-    if os.path.isdir(path):
-        raise LogFormatError(f"{path}: is a directory, not an MCAP file")
-    with open(path, "rb") as f:
-        head = f.read(len(_MAGIC))
-    if not head:
-        raise LogFormatError(f"{path}: file is empty")
-    if head != _MAGIC:
-        raise LogFormatError(f"{path}: not an MCAP file (bad magic bytes)")
+_TIME_LIMIT = 1 << 63  # message times are kept as int64 ns
+
+
+def _bad_time(report: ReadReport, rec: Any) -> None:
+    report.bad_records += 1
+    if report.bad_records <= 5:
+        report.warn(f"a message with log time {rec.log_time} (out of range) was skipped")
 
 
 def iter_mcap_records(path: str, report: ReadReport) -> Iterator[Any]:
@@ -533,9 +545,15 @@ def iter_mcap_records(path: str, report: ReadReport) -> Iterator[Any]:
                     report.corrupt_chunks += 1
                     report.warn(f"chunk {chunk_no} is corrupt ({type(exc).__name__}: {str(exc)[:120]}); skipped")
                     continue
-                yield from inner
+                for r in inner:
+                    if isinstance(r, Message) and not 0 <= r.log_time < _TIME_LIMIT:
+                        _bad_time(report, r)
+                        continue
+                    yield r
             elif isinstance(rec, Footer):
                 saw_footer = True
+            elif isinstance(rec, Message) and not 0 <= rec.log_time < _TIME_LIMIT:
+                _bad_time(report, rec)
             elif isinstance(rec, wanted):
                 yield rec
     if not saw_footer:
@@ -747,12 +765,20 @@ def _get(value: Any, tokens: tuple[str | int, ...]) -> Any:
     return value
 
 
+def _float(x: Any) -> float:
+    """``float(x)``; an integer beyond the float range is infinite (a non-finite value, split around)."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf if x > 0 else -math.inf
+
+
 def _numbers(value: Any) -> list[float]:
     """A resolved field as floats: one for a number, one per element for an array. JSON null -> NaN."""
     if value is None:
         return [math.nan]
     if _is_number(value):
-        return [float(value)]
+        return [_float(value)]
     if isinstance(value, (bytes, bytearray)):
         return [float(b) for b in value]
     if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
@@ -761,7 +787,7 @@ def _numbers(value: Any) -> list[float]:
         out = []
         for x in value:
             if _is_number(x):
-                out.append(float(x))
+                out.append(_float(x))
             elif x is None:
                 out.append(math.nan)
             else:
@@ -974,6 +1000,7 @@ class ForeignLog:
         if rate is None:
             times, _ = topics[spec.grid_topic].arrays()
             rate = _median_rate(times, spec.grid_topic, path)
+        self._check_grid(topics, spec, rate)
         self._resolved = spec.with_rate(rate)
         # features in the order the spec lists the fields, not grouped by topic
         self.state_names = [n for c in self._columns("state") for n in c.names()]
@@ -983,6 +1010,24 @@ class ForeignLog:
         self._read_topics = dict(report.topics)
         self.report = report
         self._loaded = True
+
+    def _check_grid(self, topics: dict[str, _Topic], spec: LogSpec, rate: float) -> None:
+        """Refuse a rate that would cut the log into far more steps than it has messages, before
+        any step is allocated (the grid spans the grid topic's first to last message)."""
+        times = np.frombuffer(topics[spec.grid_topic].times, dtype=np.int64) if len(topics[spec.grid_topic].times) else None
+        if times is None:
+            return
+        span_s = (int(times.max()) - int(times.min())) / 1e9
+        steps = span_s * rate + 1
+        messages = sum(len(topics[t].times) for t in spec.state_topics)
+        limit = max(MIN_GRID_STEPS, GRID_STEPS_PER_MESSAGE * messages)
+        if steps > limit:
+            given = "--rate" if spec.rate_hz is not None else "the inferred rate (give --rate)"
+            raise ConfigError(
+                f"{self.path}: {given} {rate:g} Hz would cut {span_s:.4g} s of {spec.grid_topic!r} into {steps:,.0f} steps, "
+                f"more than {limit:,} ({GRID_STEPS_PER_MESSAGE} per message of the state topics, which have {messages:,}); "
+                "lower --rate, or check the log's message times"
+            )
 
     def _check_topics_early(self) -> None:
         """A spec topic missing from the file's summary fails before any message is decoded."""
@@ -1030,6 +1075,11 @@ class ForeignLog:
                     raise LogFormatError(f"{self.path}: ground-truth field {col.ref} holds {len(vals)} values; it must be one boolean")
                 if not vals:
                     raise LogFormatError(f"{self.path}: field {col.ref} is an empty array in the first message of {topic.topic!r}")
+                if len(vals) > MAX_FEATURES:
+                    raise LogFormatError(
+                        f"{self.path}: field {col.ref} holds {len(vals):,} values in the first message of {topic.topic!r}; "
+                        f"at most {MAX_FEATURES:,} features are supported (name elements, e.g. {col.ref}[0])"
+                    )
                 col.offset, col.width = len(row), len(vals)
                 col.is_array = not (value is None or _is_number(value))
             elif len(vals) != col.width:

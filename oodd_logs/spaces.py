@@ -17,7 +17,7 @@ import numpy as np
 
 from oodd_logs.errors import LogFormatError
 
-__all__ = ["SpaceSpec", "BOX", "DISCRETE", "MULTI_DISCRETE"]
+__all__ = ["SpaceSpec", "BOX", "DISCRETE", "MULTI_DISCRETE", "MAX_FEATURES"]
 
 BOX = "box"
 DISCRETE = "discrete"
@@ -32,7 +32,42 @@ def _bound_to_json(x: float) -> float | str:
 
 
 def _bound_from_json(x: float | str) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float, str)):
+        raise ValueError(f"bound {_short(x)} is not a number")
     return float(x)  # float("inf") / float("-inf") parse the strings
+
+
+#: Most values (Box) or one-hot features (Discrete, MultiDiscrete) one space may have: far above
+#: any real observation, far below what would exhaust memory when a model is built for it.
+MAX_FEATURES = 1 << 20
+_DTYPES = ("float32", "float64", "float16", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64", "bool")
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _list(v: Any, what: str) -> list[Any]:
+    if not isinstance(v, list):
+        raise ValueError(f"{what} is {_short(v)}, not a list")
+    return v
+
+
+def _integer(v: Any, what: str) -> int:
+    """An integer-valued JSON number (``3`` or ``3.0``); not a bool, string, inf or NaN."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{what} {_short(v)} is not a number")
+    if isinstance(v, float) and not (math.isfinite(v) and v.is_integer()):
+        raise ValueError(f"{what} {_short(v)} is not an integer")
+    return int(v)
+
+
+def _size(v: Any, what: str) -> int:
+    n = _integer(v, what)
+    if not 0 <= n <= MAX_FEATURES:
+        raise ValueError(f"{what} {n} is not a size from 0 to {MAX_FEATURES}")
+    return n
 
 
 @dataclass(frozen=True)
@@ -132,8 +167,17 @@ class SpaceSpec:
 
     def to_array(self, values: list[Any]) -> np.ndarray:
         """Stack decoded JSON values into ``(n, *shape)`` of this space's dtype."""
-        arr = np.asarray(values, dtype=np.dtype(self.dtype))
-        return arr.reshape((len(values), *self.shape))
+        try:
+            with np.errstate(over="ignore"):  # a float beyond float32 becomes inf: a non-finite value, as NaN is
+                arr = np.asarray(values, dtype=np.dtype(self.dtype))
+        except OverflowError:
+            raise ValueError(f"a value is out of range for {self.dtype}") from None
+        arr = arr.reshape((len(values), *self.shape))
+        if self.kind == DISCRETE and arr.size and (arr.min() < self.start or arr.max() >= self.start + self.n):
+            raise ValueError(f"a value is outside {self.start}..{self.start + self.n - 1}")
+        if self.kind == MULTI_DISCRETE and arr.size and (arr.min() < 0 or (arr >= np.asarray(self.nvec)).any()):
+            raise ValueError(f"a value is outside 0..nvec-1 (nvec {list(self.nvec)})")
+        return arr
 
     # ----------------------------------------------------------------- JSON
     def to_dict(self) -> dict[str, Any]:
@@ -149,34 +193,56 @@ class SpaceSpec:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> SpaceSpec:
+    def from_dict(cls, d: dict[str, Any], source: str = "") -> SpaceSpec:
+        """Rebuild a space from :meth:`to_dict`'s form; malformed or absurd values (a size beyond
+        :data:`MAX_FEATURES`, bounds that do not match the shape) raise LogFormatError naming ``source``."""
+        where = f"{source}: " if source else ""
+        if not isinstance(d, dict):
+            raise LogFormatError(f"{where}space description is a JSON {type(d).__name__}, not an object")
         try:
             kind = d["type"]
             if kind == BOX:
-                return cls(
-                    BOX,
-                    tuple(int(s) for s in d["shape"]),
-                    str(d.get("dtype", "float32")),
-                    tuple(_bound_from_json(x) for x in d["low"]),
-                    tuple(_bound_from_json(x) for x in d["high"]),
-                )
+                shape = tuple(_size(s, "shape entry") for s in _list(d["shape"], "shape"))
+                dtype = str(d.get("dtype", "float32"))
+                if dtype not in _DTYPES:
+                    raise ValueError(f"dtype {dtype!r} is not one of {', '.join(_DTYPES)}")
+                low = tuple(_bound_from_json(x) for x in _list(d["low"], "low"))
+                high = tuple(_bound_from_json(x) for x in _list(d["high"], "high"))
+                size = math.prod(shape)
+                if size > MAX_FEATURES:
+                    raise ValueError(f"shape {shape} has {size} values; at most {MAX_FEATURES} are supported")
+                if len(low) != size or len(high) != size:
+                    raise ValueError(f"{len(low)} low and {len(high)} high bounds for shape {shape}")
+                return cls(BOX, shape, dtype, low, high)
             if kind == DISCRETE:
-                return cls.discrete(int(d["n"]), int(d.get("start", 0)))
+                n = _size(d["n"], "n")
+                if not 1 <= n <= MAX_FEATURES:
+                    raise ValueError(f"n = {n}; it must be 1 to {MAX_FEATURES}")
+                return cls.discrete(n, _integer(d.get("start", 0), "start"))
             if kind == MULTI_DISCRETE:
-                return cls.multi_discrete(d["nvec"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise LogFormatError(f"malformed space description {d!r}: {exc}") from None
-        raise LogFormatError(f"unknown space type {d.get('type')!r}")
+                nvec = [_size(v, "nvec entry") for v in _list(d["nvec"], "nvec")]
+                if not nvec or min(nvec) < 1 or sum(nvec) > MAX_FEATURES:
+                    raise ValueError(f"nvec {nvec[:8]} must be sizes >= 1 adding up to at most {MAX_FEATURES}")
+                return cls.multi_discrete(nvec)
+        except KeyError as exc:
+            raise LogFormatError(f"{where}malformed space description: no {exc.args[0]!r}") from None
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise LogFormatError(f"{where}malformed space description: {exc}") from None
+        raise LogFormatError(f"{where}unknown space type {_short(d.get('type'))}; expected one of {', '.join(_KINDS)}")
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), separators=(",", ":"))
 
     @classmethod
-    def from_json(cls, s: str) -> SpaceSpec:
+    def from_json(cls, s: str, source: str = "") -> SpaceSpec:
+        """:meth:`from_dict` of a JSON text; errors name ``source`` (the file it came from)."""
         try:
-            return cls.from_dict(json.loads(s))
-        except json.JSONDecodeError as exc:
-            raise LogFormatError(f"space description is not JSON: {exc}") from None
+            d = json.loads(s)
+        except RecursionError:
+            raise LogFormatError(f"{source + ': ' if source else ''}space description is nested too deeply") from None
+        except ValueError as exc:
+            raise LogFormatError(f"{source + ': ' if source else ''}space description is not JSON: {exc}") from None
+        return cls.from_dict(d, source)
 
     def describe(self) -> str:
         """Short human form, e.g. ``Box(4,) float32`` or ``Discrete(100)``."""

@@ -384,6 +384,10 @@ def read_training_logs(
     return episodes, reference
 
 
+def _files_label(files: Sequence[str]) -> str:
+    return str(files[0]) if len(files) == 1 else f"{files[0]} and {len(files) - 1} more"
+
+
 def train_from_files(
     train_files: Sequence[str],
     val_files: Sequence[str],
@@ -426,6 +430,9 @@ def train_from_files(
     config = get_preset(name).train_config(**overrides)
     if config.use_actions and header.action_space is None:
         raise ConfigError(f"{ref[0]}: the log records no actions but preset {name!r} uses them; pass --no-actions")
-    artifact = train_model(train_eps, val_eps, header, config, progress, preset=name)
+    try:
+        artifact = train_model(train_eps, val_eps, header, config, progress, preset=name)
+    except ConfigError as exc:  # name the logs: "no training snippets", "diverged" are about them
+        raise ConfigError(f"training on {_files_label(train_files)} (validation {_files_label(val_files)}): {exc}") from None
     artifact.log_spec = spec.to_dict() if spec is not None else None
     return artifact

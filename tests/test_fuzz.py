@@ -1,0 +1,138 @@
+"""Seeded mutation fuzzing: damaged and hostile inputs end in one line and exit 0/1, never a
+traceback or a hang, and never change the input or leave a temporary file behind."""
+
+from __future__ import annotations
+
+import collections
+import os
+
+import pytest
+
+from oodd_logs.testing.harness import Campaign, check_run
+from oodd_logs.testing.mutations import CLASSES, McapRecords, mutate, mutants
+
+COUNT = 320
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    return Campaign(str(tmp_path_factory.mktemp("fuzz")), timeout_s=20.0)
+
+
+def test_mutants_are_seeded_and_damage_the_file(campaign):
+    data = open(campaign.log, "rb").read()
+    for kind in CLASSES:
+        a, b = mutate(data, kind, 7), mutate(data, kind, 7)
+        assert a.data == b.data and a.note == b.note, kind
+        assert a.data != data, f"{kind} left the file as it was"
+    # a record-level rebuild of an unmutated file reads back the same
+    from oodd_logs.reader import read_log
+
+    p = os.path.join(campaign.work, "rebuilt.mcap")
+    with open(p, "wb") as f:
+        f.write(McapRecords(data).to_bytes())
+    ref, got = read_log(campaign.log), read_log(p)
+    assert [e.num_steps for e in got.episodes] == [e.num_steps for e in ref.episodes]
+    assert not got.report.corrupt_chunks
+    os.remove(p)
+
+
+def test_every_mutant_ends_cleanly(campaign):
+    results = campaign.run(COUNT, seed=1000)
+    bad = [r for r in results if not r.outcome.clean]
+    assert not bad, "\n".join(r.describe() + "\n" + (r.outcome.traceback or r.outcome.output)[-1500:] for r in bad[:5])
+    by = collections.Counter((r.source, r.outcome.command) for r in results)
+    # every command ran on mutants, and a fair share of mutants was still readable (salvaged)
+    for cmd in ("info", "topics", "scan", "evaluate", "train", "fit", "annotations"):
+        assert any(c == cmd for _, c in by), f"{cmd} never ran"
+    kinds = {r.kind for r in results}
+    assert kinds == set(CLASSES)
+    ok = sum(r.outcome.exit_code == 0 for r in results if r.outcome.command == "info")
+    failed = sum(r.outcome.exit_code == 1 for r in results if r.outcome.command == "info")
+    assert ok > 50 and failed > 10, (ok, failed)
+
+
+def test_the_catch_all_counts_as_a_failure(campaign, monkeypatch):
+    """The CLI's last-resort handler prints one line, but the harness must not take it as clean."""
+    import oodd_logs.loginfo
+
+    def boom(*a, **k):
+        raise TypeError("planted bug")
+
+    monkeypatch.setattr(oodd_logs.loginfo, "describe_log", boom)
+    out = check_run(["info", campaign.log], [campaign.log], campaign.work)
+    assert out.exit_code == 1 and "planted bug" in out.output
+    assert not out.clean and out.traceback is not None
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "folder"])
+@pytest.mark.parametrize("command", ["info", "topics", "scan", "evaluate", "train", "fit", "annotations"])
+def test_non_regular_files_are_refused_at_once(campaign, tmp_path, kind, command):
+    path = str(tmp_path / "x.mcap")
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "device":
+        os.symlink("/dev/zero", path)
+    else:
+        os.mkdir(path)
+    argv = {
+        "info": ["info", path], "topics": ["topics", path], "annotations": ["annotations", path],
+        "scan": ["scan", path, "--model", campaign.fitted, "--rerun", "none", "--workers", "1", "--out-dir", str(tmp_path)],
+        "evaluate": ["evaluate", path, "--model", campaign.fitted, "--device", "cpu"],
+        "train": ["train", path, "--val", path, "-o", str(tmp_path / "m.pt"), "--preset", "tiny", "--epochs", "1"],
+        "fit": ["fit", campaign.model, path, "-o", str(tmp_path / "f.pt")],
+    }[command]
+    out = check_run(argv, [], str(tmp_path), timeout_s=10)
+    assert not out.hang and out.traceback is None
+    if kind == "folder" and command != "scan":  # click refuses a folder for a file argument (usage error)
+        assert out.exit_code == 2 and "is a directory" in out.output
+        return
+    assert out.exit_code == 1, out.output
+    errors = [ln for ln in out.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "x.mcap" in errors[0], out.output
+
+
+@pytest.mark.parametrize("rate", ["1e9", "1e7", "1e5"])
+def test_a_rate_far_above_the_log_is_refused_before_allocating(campaign, rate):
+    out = check_run(["info", campaign.foreign, "--state", "/odom:pose.x", "--rate", rate], [campaign.foreign],
+                    campaign.work, timeout_s=10)
+    assert out.exit_code == 1 and out.seconds < 5
+    assert "--rate" in out.output and "foreign.mcap" in out.output
+
+
+def test_huge_space_sizes_are_errors_naming_the_file(campaign, tmp_path):
+    data = open(campaign.log, "rb").read()
+    seen = set()
+    for m in mutants(data, 60, seed=0, classes=["bogus_metadata"]):
+        p = str(tmp_path / "bogus.mcap")
+        with open(p, "wb") as f:
+            f.write(m.data)
+        out = check_run(["info", p], [p], str(tmp_path))
+        assert out.clean, (m.note, out.output, out.traceback)
+        if out.exit_code == 1:
+            seen.add(out.output.split("bogus.mcap: ", 1)[-1].split(":")[0])
+    assert seen  # some bogus metadata was refused, with the file named
+
+
+def test_overflowing_observations_give_one_warning_line_per_file(tmp_path):
+    import json
+
+    from mcap.writer import Writer
+
+    p = str(tmp_path / "big.mcap")
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start()
+        c = w.register_channel(topic="/s", message_encoding="json", schema_id=0)
+        for k in range(60):
+            v = (1e308, -1e308, 0.5)[k % 3]
+            w.add_message(channel_id=c, log_time=10**18 + k * 10**7, data=json.dumps({"x": v, "y": float(k)}).encode(),
+                          publish_time=0)
+        w.finish()
+    spec = tmp_path / "s.toml"
+    spec.write_text('state = ["/s:x", "/s:y"]\ndtype = "float32"\n')
+    out = check_run(["info", p, "--spec", str(spec)], [p], str(tmp_path))
+    assert out.clean and out.exit_code == 0, out.output
+    warned = [ln for ln in out.output.splitlines() if "too large for floating point" in ln]
+    assert len(warned) == 1 and warned[0].startswith(f"warning: {p}: ")
+    assert "RuntimeWarning" not in out.output
