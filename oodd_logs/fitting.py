@@ -515,6 +515,8 @@ def load_detectors(
     try:
         method = method or inference["default_method"]
         saved = inference["detectors"]
+        if not isinstance(saved, dict):
+            raise TypeError(f"detectors is a {type(saved).__name__}, not a table of methods")
         if method not in saved:
             raise ConfigError(
                 f"{where}: threshold method {method!r} is not in the model; it has {', '.join(saved)} "
