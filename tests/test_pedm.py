@@ -2,21 +2,15 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-from pedm import PEDM, PEDMConfig, evaluate_pedm  # noqa: E402
-
-from oodd_logs.errors import ConfigError  # noqa: E402
-from oodd_logs.metrics import evaluate_arrays  # noqa: E402
-from oodd_logs.reader import Episode  # noqa: E402
-from oodd_logs.spaces import SpaceSpec  # noqa: E402
+from benchmarks.experiments.pedm import PEDM, PEDMConfig, evaluate_pedm
+from oodd_logs.errors import ConfigError
+from oodd_logs.metrics import evaluate_arrays
+from oodd_logs.reader import Episode
+from oodd_logs.spaces import SpaceSpec
 
 BOX2 = SpaceSpec.box([-np.inf, -np.inf], [np.inf, np.inf])
 ACT3 = SpaceSpec.discrete(3)
@@ -177,7 +171,8 @@ def test_benchmark_script_end_to_end(tmp_path, capsys):
     import json
 
     from conftest import write_toy_log
-    from pedm import main
+
+    from benchmarks.experiments.pedm import main
 
     write_toy_log(tmp_path / "train.mcap", episodes=6, steps=30, seed=0)
     write_toy_log(tmp_path / "val.mcap", episodes=2, steps=30, seed=1)

@@ -9,9 +9,12 @@ For each preset (or size given on the command line) it measures
   large ``torch.mm`` measured in the same run (fp32 and bf16), i.e. what the CPU can reach.
 
 Each variant (fp32 / bf16 autocast, threads, batch size, torch.compile) is timed for a few
-seconds after a warm-up. Run::
+seconds after a warm-up; repeats are interleaved and medians shown. Run::
 
-    python benchmarks/model_speed.py --threads 2 --seconds 4 > benchmarks/results/model_speed.md
+    python -m benchmarks.speed.model_speed --presets cpu-classic,cpu-grid,thesis-classic,thesis-grid \\
+        --threads 1,2 --batches 128 --autocast 0,1 --seconds 1.5 --repeats 2 --infer-batch 64 --out "$WORK/model_speed.md"
+
+``--smoke`` times the ``tiny`` preset for a fraction of a second.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import time
 import numpy as np
 import torch
 
+from benchmarks.common import emit
 from oodd_logs.dynamics import MaskedDynamics, autocast_context, training_masks
 from oodd_logs.presets import get_preset
 from oodd_logs.reader import Episode
@@ -133,17 +137,25 @@ def main() -> None:
     ap.add_argument("--infer-batch", type=int, default=256, help="snippets per masked_errors call (x M rows, chunked)")
     ap.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repetitions of every variant (median shown)")
+    ap.add_argument("--ref-size", type=int, default=2048, help="side of the reference torch.mm")
+    ap.add_argument("--out", help="write the markdown table to this file too")
+    ap.add_argument("--smoke", action="store_true", help="the tiny preset, one short timing: checks the script runs")
     args = ap.parse_args()
+    if args.smoke:
+        args.presets, args.threads, args.batches, args.autocast = "tiny", "1", "32", "0"
+        args.masks, args.infer_batch, args.seconds, args.repeats, args.compile = 3, 16, 0.05, 1, False
+        args.ref_size = 256
+    lines: list[str] = []
     from oodd_logs.allocator import tune_allocator
 
     tune_allocator()  # as train_model and masked_errors do in the product, from the first measurement on
 
-    print(f"torch {torch.__version__}, {platform.machine()}, {os.cpu_count()} CPUs, load average at the start "
+    lines.append(f"torch {torch.__version__}, {platform.machine()}, {os.cpu_count()} CPUs, load average at the start "
           f"{os.getloadavg()[0]:.1f}; M = {args.masks} inference masks, "
           f"inference batch {args.infer_batch} snippets\n")
-    print("| threads | preset | L | d_model | d_ffn | Δ | batch | dtype | compile | train snippets/s (range) | train GFLOP/s "
+    lines.append("| threads | preset | L | d_model | d_ffn | Δ | batch | dtype | compile | train snippets/s (range) | train GFLOP/s "
           "| infer snippets/s | infer GFLOP/s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     refs: dict[int, tuple[list[float], list[float]]] = {}
     rows: dict[tuple, list[dict]] = {}
     compiles = (False, True) if args.compile else (False,)
@@ -158,7 +170,8 @@ def main() -> None:
             threads, preset, batch, ac, comp = key
             torch.set_num_threads(threads)
             if threads not in refs or len(refs[threads][0]) < _ + 1:
-                f32, b16 = matmul_gflops(torch.float32, args.seconds), matmul_gflops(torch.bfloat16, args.seconds)
+                f32 = matmul_gflops(torch.float32, args.seconds, args.ref_size)
+                b16 = matmul_gflops(torch.bfloat16, args.seconds, args.ref_size)
                 refs.setdefault(threads, ([], []))[0].append(f32)
                 refs[threads][1].append(b16)
             try:
@@ -171,20 +184,21 @@ def main() -> None:
         threads, preset, batch, ac, comp = key
         runs = [r for r in rows[key] if "error" not in r]
         if not runs:
-            print(f"| {threads} | {preset} | | | | | {batch} | {'bf16' if ac else 'fp32'} | {comp} | failed: "
+            lines.append(f"| {threads} | {preset} | | | | | {batch} | {'bf16' if ac else 'fp32'} | {comp} | failed: "
                   f"{rows[key][0]['error']} | | | |")
             continue
         r = runs[0]
         med = {k: float(np.median([x[k] for x in runs])) for k in ("train_sps", "train_gflops", "infer_sps", "infer_gflops")}
         spread = f" ({min(x['train_sps'] for x in runs):,.0f}-{max(x['train_sps'] for x in runs):,.0f})" if len(runs) > 1 else ""
-        print(f"| {threads} | {preset} | {r['n_blocks']} | {r['d_model']} | {r['d_ffn']} | {r['delta']} | {batch} "
+        lines.append(f"| {threads} | {preset} | {r['n_blocks']} | {r['d_model']} | {r['d_ffn']} | {r['delta']} | {batch} "
               f"| {'bf16' if ac else 'fp32'} | {'yes' if comp else 'no'} | {med['train_sps']:,.0f}{spread} "
-              f"| {med['train_gflops']:.1f} | {med['infer_sps']:,.0f} | {med['infer_gflops']:.1f} |", flush=True)
-    print()
+              f"| {med['train_gflops']:.1f} | {med['infer_sps']:,.0f} | {med['infer_gflops']:.1f} |")
+    lines.append("")
     for threads, (f32, bf16) in refs.items():
-        print(f"Reference, {threads} thread(s): torch.mm 2048x2048 fp32 {np.median(f32):.0f} GFLOP/s, "
+        lines.append(f"Reference, {threads} thread(s): torch.mm {args.ref_size}x{args.ref_size} fp32 {np.median(f32):.0f} GFLOP/s, "
               f"bf16 {np.median(bf16):.0f} GFLOP/s (medians of {len(f32)})")
-    print(f"\nLoad average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} (1, 5, 15 min)")
+    lines.append(f"\nLoad average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} (1, 5, 15 min)")
+    emit("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

@@ -1,13 +1,15 @@
 """Validation-only analysis of the detectors: how many ID snippets M detectors at rate r flag.
 
-A snippet is OOD if ANY of the M detectors says so (SPEC 5), so the combined false-alarm rate of
+A snippet is OOD if ANY of the M detectors says so, so the combined false-alarm rate of
 M detectors that each flag a share r of ID errors lies between r (all masks flag the same
 snippets) and ``1 - (1 - r)^M`` (independent masks): for the classic-control default r = 0.05 and
 M = 10, between 5% and 40%. This script measures where the fitted models sit, on validation data
 only (never the test sets): it refits each mask's interval detector on the first half of the
 validation snippets at several rates and counts what they flag on the held-out second half.
 
-    python benchmarks/experiments_analysis.py --work /tmp/oodd-exp --out docs/results/false_alarms.md
+    python -m benchmarks.experiments.experiments_analysis --work "$WORK" --out docs/results/false_alarms.md
+
+``--work`` is the cache of :mod:`benchmarks.experiments.experiments` (its ``--work``).
 """
 
 from __future__ import annotations
@@ -15,10 +17,10 @@ from __future__ import annotations
 import argparse
 import glob
 import os
-import sys
 from collections.abc import Sequence
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from benchmarks.common import emit
+from benchmarks.experiments.experiments import DEFAULT_WORK
 
 __all__ = ["main"]
 
@@ -30,7 +32,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from oodd_logs.fitting import rate_sweep
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--work", default="/tmp/oodd-exp")
+    ap.add_argument("--work", default=DEFAULT_WORK, help="the experiments' cache of models (default %(default)s)")
     ap.add_argument("--out", default=None, help="markdown file to write (default: stdout)")
     ap.add_argument("--rates", type=float, nargs="+", default=list(RATES))
     args = ap.parse_args(argv)
@@ -42,7 +44,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "second. per-det = mean share one detector flags; any = share flagged by at least one (what a scan",
         "reports as OOD); indep. = `1 - prod(1 - p_m)`, the share if the masks were independent.",
         "",
-        "Command: `python benchmarks/experiments_analysis.py --work /tmp/oodd-exp --out docs/results/false_alarms.md`",
+        "Command: `python -m benchmarks.experiments.experiments_analysis --work WORK --out docs/results/false_alarms.md`,",
+        "`WORK` being the experiments' `--work` cache.",
         "",
         "| model | M | S val | " + " | ".join(f"r={r:g}: per-det / any / indep." for r in args.rates) + " |",
         "|---|---|---|" + "---|" * len(args.rates),
@@ -60,14 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         lines.append(f"| {name} | {errs.shape[1]} | {errs.shape[0]} | "
                      + " | ".join(f"{r['per_detector']:.3f} / {r['combined']:.3f} / {r['independent']:.3f}" for r in rows)
                      + " |")
-    text = "\n".join(lines) + "\n"
-    if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, args.out)
-    else:
-        print(text)
+    emit("\n".join(lines) + "\n", args.out)
     return 0
 
 

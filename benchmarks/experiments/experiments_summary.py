@@ -1,8 +1,8 @@
 """One table of every experiment cell that has run: thesis beside ours, from docs/results/*.json.
 
-    python benchmarks/experiments_summary.py --out docs/results/summary.md
+    python -m benchmarks.experiments.experiments_summary --out docs/results/summary.md
 
-The per-experiment tables (written by ``benchmarks/experiments.py``) have every metric; this one
+The per-experiment tables (written by :mod:`benchmarks.experiments.experiments`) have every metric; this one
 is the overview ``docs/experiments.md`` discusses. Nothing here is typed by hand: each number is
 read from the JSON the experiment runs wrote.
 """
@@ -12,14 +12,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from benchmarks.common import REPO, emit
+from benchmarks.experiments.experiments_spec import ENVS, level_label
 
-from experiments_spec import ENVS, level_label  # noqa: E402
-from report import emit  # noqa: E402
-
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "results")
+RESULTS = os.path.join(REPO, "docs", "results")
 METHODS = ("intervals", "intervals_cal", "mean_std", "max")
 TITLES = {"gridworld": "GridWorld", "mountaincar": "MountainCar", "cartpole": "CartPole"}
 
@@ -69,7 +66,7 @@ def main() -> None:
     lines = [
         "# Every experiment cell: the thesis beside ours",
         "",
-        "Written by `python benchmarks/experiments_summary.py --out docs/results/summary.md` from the",
+        "Written by `python -m benchmarks.experiments.experiments_summary --out docs/results/summary.md` from the",
         "JSON files in this folder; the set-up and the discussion are in",
         "[docs/experiments.md](../experiments.md), every metric per cell in the per-experiment tables.",
         "",

@@ -4,7 +4,9 @@ Runs ``record_scenario`` (the code behind ``oodd-logs record``) per configuratio
 folder and reads the logs back, so the numbers describe exactly the data the recorder produces.
 Success: CartPole balanced all 500 steps; MountainCar and GridWorld reached the goal (terminated).
 
-    python benchmarks/policy_quality.py --out benchmarks/results/policy_quality.md
+    python -m benchmarks.experiments.policy_quality --episodes 100 --seed 0 --out benchmarks/results/policy_quality.md
+
+``--smoke`` records two episodes per configuration.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import tempfile
 
 import numpy as np
 
+from benchmarks.common import command_line, emit
 from oodd_logs.reader import read_log
 from oodd_logs.recorders import record_scenario
 
@@ -42,9 +45,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--out", default=None, help="write the markdown table to this file")
+    ap.add_argument("--smoke", action="store_true", help="two episodes per configuration: checks the script runs")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes = 2
     lines = [
+        "# Policy quality",
+        "",
         "| scenario | options | policy | mean return | mean length | success | perturbed episodes |",
         "|---|---|---|---:|---:|---:|---:|",
     ]
@@ -64,19 +72,14 @@ def main() -> None:
                 f"| {name} | `{o}` | {s.policy} | {np.mean(rets):.1f} ± {np.std(rets):.1f} | "
                 f"{np.mean(lens):.1f} ± {np.std(lens):.1f} | {np.mean(ok):.0%} | {s.perturbed_episodes} |"
             )
-            print(lines[-1], flush=True)
+
     lines += [
         "",
         f"{args.episodes} episodes each, seed {args.seed}; ± is the standard deviation over episodes. Perturbations use",
         "the scenario's default onset range (cartpole 150:250, mountaincar 20:70, gridworld 5:9).",
-        f"Command: `python benchmarks/policy_quality.py --episodes {args.episodes} --seed {args.seed}"
-        " --out benchmarks/results/policy_quality.md`",
-        "",
+        f"Command: `{command_line('benchmarks.experiments.policy_quality')}`",
     ]
-    if args.out:
-        with open(args.out + ".tmp", "w") as f:
-            f.write("# Policy quality\n\n" + "\n".join(lines))
-        os.replace(args.out + ".tmp", args.out)
+    emit("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

@@ -1,24 +1,27 @@
 """The thesis's three experiments at CPU scale: record, train, fit, evaluate (ours and PEDM), tabulate.
 
-One command runs one cell or a whole grid (SPEC section 7, issue 7)::
+One command runs one cell or a whole grid (run from the repository root)::
 
-    python benchmarks/experiments.py --env mountaincar --noise 0.01 --perturb force=0.5
-    python benchmarks/experiments.py --env gridworld --stochasticity 0.2
-    python benchmarks/experiments.py --grid minimal                 # every required cell, budget order
-    python benchmarks/experiments.py --grid minimal --only cartpole
-    python benchmarks/experiments.py --tables-only                  # rebuild tables and figures
+    python -m benchmarks.experiments.experiments --env mountaincar --noise 0.01 --perturb force=0.5
+    python -m benchmarks.experiments.experiments --env gridworld --stochasticity 0.2
+    python -m benchmarks.experiments.experiments --grid minimal        # every required cell, budget order
+    python -m benchmarks.experiments.experiments --grid minimal --only cartpole
+    python -m benchmarks.experiments.experiments --tables-only         # rebuild tables and figures
+    python -m benchmarks.experiments.experiments --smoke --results "$WORK"   # one toy cell, end to end
 
 For each group (env, noise level or slip p) it records seeded logs (train seed 0, val 1, perturbed
-test 2, unperturbed test 3) under ``--work`` (default ``/tmp/oodd-exp``, never the repository),
+test 2, unperturbed test 3) under ``--work`` (default ``oodd-exp`` in the temporary folder, never the repository),
 trains ONE model and fits it once (all three threshold methods), then for each perturbation of the
 group records the perturbed test set, scans it once and judges it with every threshold method
 (:func:`oodd_logs.evaluate.scan_for_evaluation`), and runs the PEDM baseline
-(``benchmarks/pedm.py``) on the same logs. Everything cached is reused: a second run only
+(:mod:`benchmarks.experiments.pedm`) on the same logs. Everything cached is reused: a second run only
 re-evaluates what is missing (``--redo`` re-evaluates, ``--retrain`` retrains).
 
 Results go to ``docs/results/<env>.json`` (one entry per cell, updated atomically after each
 cell) and from there to ``docs/results/<env>.md`` and ``docs/results/<env>.png``
-(:mod:`experiments_report`). Sizes, reductions and thesis values: :mod:`experiments_spec`.
+(:mod:`~benchmarks.experiments.experiments_report`). Sizes, reductions and thesis values:
+:mod:`~benchmarks.experiments.experiments_spec`. ``--smoke`` runs the smallest cell (grid world,
+the ``tiny`` preset, a handful of episodes, PEDM for one epoch) into ``--results``.
 """
 
 from __future__ import annotations
@@ -28,8 +31,8 @@ import json
 import math
 import os
 import platform
-import shlex
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, replace
@@ -37,13 +40,11 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from benchmarks.common import REPO, command_line
+from benchmarks.experiments.experiments_report import load_results, save_results, write_reports
+from benchmarks.experiments.experiments_spec import ENVS, EnvSpec, cells_of_grid, level_label, thesis_value
 
-from experiments_report import load_results, save_results, write_reports  # noqa: E402
-from experiments_spec import ENVS, EnvSpec, cells_of_grid, level_label, thesis_value  # noqa: E402
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-DEFAULT_WORK = "/tmp/oodd-exp"
+DEFAULT_WORK = os.path.join(tempfile.gettempdir(), "oodd-exp")
 DEFAULT_RESULTS = os.path.join(REPO, "docs", "results")
 
 #: seeds of the four logs of a group (docs/scenarios.md: different seeds share no episodes)
@@ -283,8 +284,8 @@ def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], sp
 def fit_pedm(gdir: str, spec: EnvSpec, snippet_len: int, context_len: int, args: argparse.Namespace) -> tuple[Any, Any, dict]:
     """Fit the PEDM baseline on the group's training log (not cached: it has no file format)."""
     import torch
-    from pedm import PEDM, PEDMConfig
 
+    from benchmarks.experiments.pedm import PEDM, PEDMConfig
     from oodd_logs.reader import read_log
 
     torch.set_num_threads(args.threads)
@@ -305,8 +306,7 @@ def fit_pedm(gdir: str, spec: EnvSpec, snippet_len: int, context_len: int, args:
 
 
 def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, spec: EnvSpec, info: dict) -> dict[str, Any]:
-    from pedm import evaluate_pedm
-
+    from benchmarks.experiments.pedm import evaluate_pedm
     from oodd_logs.reader import read_log
 
     ood_eps = read_log(ood_file).episodes
@@ -412,7 +412,7 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
         results["cells"][key(pert)] = cell
         results["machine"] = f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, torch threads {args.threads}"
         results.setdefault("commands", [])
-        cmd = "python benchmarks/experiments.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        cmd = command_line("benchmarks.experiments.experiments")
         if cmd not in results["commands"]:
             results["commands"].append(cmd)
         save_results(args.results, env, results)
@@ -441,10 +441,25 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--redo-pedm", action="store_true", help="also refit and re-evaluate PEDM on them")
     p.add_argument("--retrain", action="store_true", help="retrain and refit the models of the cells run")
     p.add_argument("--tables-only", action="store_true", help="only rebuild tables and figures from the results")
+    p.add_argument("--smoke", action="store_true",
+                   help="one grid-world cell at toy size (tiny preset, a handful of episodes) into --results")
     args = p.parse_args(argv)
+    if args.smoke:
+        if os.path.abspath(args.results) == os.path.abspath(DEFAULT_RESULTS):
+            p.error("--smoke needs --results DIR (it never writes docs/results)")
+        if args.work == DEFAULT_WORK:
+            args.work = os.path.join(args.results, "work")
+        args.env, args.stochasticity, args.threads = "gridworld", [0.1], 1
     if not args.tables_only and not args.grid and not args.env:
-        p.error("give --grid, --env or --tables-only")
+        p.error("give --grid, --env, --tables-only or --smoke")
     return args
+
+
+def smoke_spec(spec: EnvSpec) -> EnvSpec:
+    """``spec`` at toy size: the ``tiny`` preset for one epoch, a few episodes, PEDM for one epoch."""
+    return replace(spec, n_train=6, n_val=4, n_test_ood=3, n_test_id=3, preset="tiny", train_budget=None,
+                   train_overrides={"epochs": 1}, fit_overrides={}, pedm_train_episodes=6,
+                   pedm={"epochs": 1, "ensemble_size": 2, "hidden": 16, "layers": 1, "particles": 4})
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -454,6 +469,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    if args.smoke:
+        ENVS["gridworld"] = smoke_spec(ENVS["gridworld"])
     os.makedirs(args.work, exist_ok=True)
     os.makedirs(args.results, exist_ok=True)
     if args.tables_only:

@@ -6,12 +6,12 @@ log for each setting, interleaved over ``--repeats`` (repeat 1 of every setting,
 (all threads and worker processes), and the load average around each run. Settings are
 ``NAME=ARGS`` with the scan options that distinguish them, e.g.::
 
-    python benchmarks/scan_hour.py --log hour.mcap --model samples/cartpole.oodd.pt --repeats 1 \\
-        "1 thread=--threads 1" "2 threads=--threads 2" "2 workers=--workers 2" \\
-        --out benchmarks/results/scan_hour.md
+    python -m benchmarks.speed.scan_hour --log hour.mcap --model samples/cartpole.oodd.pt --repeats 1 \\
+        "1 thread=--threads 1" "2 threads=--threads 2" "2 workers=--workers 2" --out "$WORK/scan_hour.md"
 
 Every run scans with ``--force`` into a fresh temporary folder; the default outputs (sidecar with
 ``/oodd/steps`` and a ``.rrd``) are written unless a setting says otherwise (``--rerun none``).
+``--smoke`` scans a short log with a tiny model made on the spot.
 """
 
 from __future__ import annotations
@@ -29,9 +29,7 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from report import emit  # noqa: E402
+from benchmarks.common import command_line, emit, smoke_artifacts
 
 
 def _children_cpu() -> float:
@@ -73,12 +71,21 @@ def run_once(log: str, model: str, extra: list[str]) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--log", required=True)
-    ap.add_argument("--model", required=True)
+    ap.add_argument("--log")
+    ap.add_argument("--model")
     ap.add_argument("--repeats", type=int, default=1)
-    ap.add_argument("--out", help="append the markdown table to this file")
-    ap.add_argument("settings", nargs="+", help='"NAME=SCAN OPTIONS"')
+    ap.add_argument("--out", help="write the markdown table to this file too")
+    ap.add_argument("--smoke", action="store_true", help="a short log and a tiny model: checks the script runs")
+    ap.add_argument("settings", nargs="*", help='"NAME=SCAN OPTIONS"')
     args = ap.parse_args()
+    if args.smoke:
+        folder = os.path.join(os.path.dirname(os.path.abspath(args.out)) if args.out else tempfile.mkdtemp(),
+                              "smoke-artifacts")
+        model, log = smoke_artifacts(folder)
+        args.model, args.log = args.model or model, args.log or log
+        args.settings = args.settings or ["1 thread=--threads 1"]
+    if not (args.log and args.model and args.settings):
+        ap.error("give --log, --model and at least one setting (or --smoke)")
     settings = [(s.split("=", 1)[0], shlex.split(s.split("=", 1)[1]) if "=" in s else []) for s in args.settings]
     runs: dict[str, list[dict[str, float]]] = {name: [] for name, _ in settings}
     for rep in range(args.repeats):
@@ -107,8 +114,7 @@ def main() -> None:
             f"{r0['steps'] / wall:,.0f} | {base / wall:.2f}x | {statistics.median(r['cpu'] for r in rs):.1f} | "
             f"{parts} | {loads} |"
         )
-    cmd = "python benchmarks/scan_hour.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    lines += ["", f"Command: `{cmd}`", ""]
+    lines += ["", f"Command: `{command_line('benchmarks.speed.scan_hour')}`", ""]
     text = "\n".join(lines)
     emit(text, args.out)
 

@@ -6,7 +6,9 @@ Writes one synthetic robot log per encoding (``/odom`` at 50 Hz with 6 numeric f
 encoding's decoder (the least any reader must do), against (c) ``ForeignLog`` decoding, extracting
 the fields and cutting aligned episodes. Reports messages/s.
 
-    python benchmarks/sources_speed.py --seconds 600 --repeats 3
+    python -m benchmarks.speed.sources_speed --seconds 600 --repeats 3 --out "$WORK/sources_speed.md"
+
+``--smoke`` reads a log of a few seconds once.
 """
 
 from __future__ import annotations
@@ -14,15 +16,11 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-
-from _foreign_logs import TWIST_MSGDEF, odometry, protobuf_classes, write_json_log  # noqa: E402
-
-from oodd_logs.sources import ForeignLog, LogSpec, make_decoder  # noqa: E402
+from benchmarks.common import TWIST_MSGDEF, command_line, emit, odometry, protobuf_classes, write_json_log
+from oodd_logs.sources import ForeignLog, LogSpec, make_decoder
 
 ODOM_MSGDEF = """geometry_msgs/Point position
 geometry_msgs/Point velocity
@@ -112,18 +110,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=600.0, help="log length, s (50 Hz + 10 Hz topics)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", help="write the markdown table to this file too")
+    ap.add_argument("--smoke", action="store_true", help="a 5-second log, one repeat: checks the script runs")
     args = ap.parse_args()
+    if args.smoke:
+        args.seconds, args.repeats = 5.0, 1
+    lines: list[str] = []
     with tempfile.TemporaryDirectory() as d:
         logs = write_all(d, args.seconds)
-        print("| encoding | messages | file MB | mcap iterate (msg/s) | + decode (msg/s) | ForeignLog episodes (msg/s) | steps |")
-        print("|---|---:|---:|---:|---:|---:|---:|")
+        lines.append("| encoding | messages | file MB | mcap iterate (msg/s) | + decode (msg/s) | ForeignLog episodes (msg/s) | steps |")
+        lines.append("|---|---:|---:|---:|---:|---:|---:|")
         for name, (path, spec, n) in logs.items():
             t_raw = timed(lambda p=path: raw(p, False), args.repeats)
             t_dec = timed(lambda p=path: raw(p, True), args.repeats)
             steps = ours(path, spec)
             t_ours = timed(lambda p=path, s=spec: ours(p, s), args.repeats)
             mb = os.path.getsize(path) / 1e6
-            print(f"| {name} | {n} | {mb:.1f} | {n / t_raw:,.0f} | {n / t_dec:,.0f} | {n / t_ours:,.0f} | {steps} |")
+            lines.append(f"| {name} | {n} | {mb:.1f} | {n / t_raw:,.0f} | {n / t_dec:,.0f} | {n / t_ours:,.0f} | {steps} |")
+    lines += ["", f"Median of {args.repeats} repeats. Command: `{command_line('benchmarks.speed.sources_speed')}`"]
+    emit("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

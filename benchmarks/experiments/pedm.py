@@ -1,6 +1,6 @@
 """PEDM peer baseline: a probabilistic ensemble dynamics model (Haider et al. 2023), and its benchmark.
 
-The peer method the thesis stands beside (SPEC section 7): an ensemble of ``B`` MLPs, each trained
+The peer method the thesis stands beside: an ensemble of ``B`` MLPs, each trained
 on its own bootstrap of the training transitions to predict the next observation as a Gaussian
 (PETS-style, Chua et al. 2018). At test time every member samples ``K`` particles for each
 transition; a member's error is the mean squared error between its particles and the observed next
@@ -43,7 +43,10 @@ Library use::
 
 Benchmark (prints the metrics of :mod:`oodd_logs.metrics`, plus PEDM's native per-step AUROC)::
 
-    python benchmarks/pedm.py --train train.mcap --val val.mcap --test test.mcap --snippet-len 32 --context-len 5
+    python -m benchmarks.experiments.pedm --train train.mcap --val val.mcap --test test.mcap --snippet-len 32 --context-len 5
+
+``--smoke`` fits a two-member, one-epoch ensemble (for checking the script runs); ``--out`` writes
+the JSON document to a file.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from benchmarks.common import emit
 from oodd_logs.errors import ConfigError
 from oodd_logs.metrics import EvalReport, auroc, evaluate_arrays
 from oodd_logs.reader import Episode
@@ -568,7 +572,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads (the benchmark machine is shared)")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument("--out", help="write the JSON document to this file")
+    p.add_argument("--smoke", action="store_true", help="a two-member, one-epoch ensemble on Δ = 8, C = 3")
     args = p.parse_args(argv)
+    if args.smoke:
+        args.members, args.hidden, args.epochs, args.particles = 2, 16, 1, 4
+        args.snippet_len, args.context_len, args.threads = 8, 3, 1
     torch.set_num_threads(args.threads)
     rules = []
     try:
@@ -618,6 +627,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "native_step_auroc": None if math.isnan(native) else native,
         "rules": [{**r, "metrics": r["metrics"].to_dict(episodes=False)} for r in rules],
     }
+    if args.out:
+        emit(json.dumps(doc, indent=2), args.out, echo=False)
     if args.json:
         print(json.dumps(doc, indent=2))
         return 0

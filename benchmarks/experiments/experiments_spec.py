@@ -1,4 +1,4 @@
-"""The thesis's three experiments (SPEC section 7, thesis chapter 4) as data: cells, sizes, thesis values.
+"""The thesis's three experiments (thesis chapter 4) as data: cells, sizes, thesis values.
 
 A *group* is one trained model: (env, noise level) for classic control, (env, slip p) for the grid
 world. A *cell* is a group plus one perturbation, evaluated on its own test set; all cells of a
@@ -39,7 +39,7 @@ class EnvSpec:
     Attributes:
         name: ``oodd-logs record`` scenario.
         level_name: what distinguishes the groups: ``noise`` (Gaussian σ) or ``stochasticity`` (slip p).
-        levels: every level the thesis ran; ``minimal`` the required ones (issue 7).
+        levels: every level the thesis ran; ``minimal`` the required ones.
         perturbations: every perturbation the experiment grid knows; ``minimal`` the required ones.
         onset: perturbation onset range, steps (inclusive), as in the thesis.
         n_train, n_val: episodes (thesis: 200 / 50 everywhere).
@@ -98,8 +98,8 @@ ENVS: dict[str, EnvSpec] = {
         preset="cpu-grid",
         # 250k snippet passes: all of cpu-grid's 30 epochs (early stopping after 8 without a better
         # validation loss) at every p (p = 0.4 has ~3x longer episodes, ~8k snippets an epoch).
-        # Session 1's 40k budget (14 / 9 / 5 / 3 epochs for p = 0.1 / 0.2 / 0.3 / 0.4) stopped the
-        # p >= 0.2 models while their validation loss still fell (docs/experiments.md).
+        # A 40k budget (14 / 9 / 5 / 3 epochs for p = 0.1 / 0.2 / 0.3 / 0.4) stopped the p >= 0.2
+        # models while their validation loss still fell (docs/experiments.md).
         train_budget=250_000,
         scan_stride=1,
         # 20 epochs (PEDM's default 50 with patience 8): the shared 2-core machine; benchmarks/results/pedm.md
@@ -110,7 +110,7 @@ ENVS: dict[str, EnvSpec] = {
         name="mountaincar",
         level_name="noise",
         levels=(0.001, 0.005, 0.01, 0.02, 0.05),
-        minimal=(0.01, 0.001, 0.05),  # budget order: σ=0.01 first (issue 7's order)
+        minimal=(0.01, 0.001, 0.05),  # budget order: σ=0.01 first
         perturbations=(
             "force=0.5", "force=1.5", "gravity=1.25",
             "force=0.75", "force=1.25", "force=2", "gravity=0.5", "gravity=0.75", "gravity=1.5", "gravity=2",
@@ -124,9 +124,8 @@ ENVS: dict[str, EnvSpec] = {
         pool_id_in_snippet_metrics=True,
         preset="cpu-classic",
         # 480k snippet passes: 40 epochs of 12k snippets each (a fresh random subset per epoch;
-        # the thesis trained 100 epochs over all ~18k). Session 1 used 100k (8 epochs) on a
-        # machine loaded to 6x; idle, cpu-classic (8 blocks then) trained 1,519 snippets/s on 1 thread, so 480k
-        # take ~5 min, and the 8-epoch models' validation loss was still falling.
+        # the thesis trained 100 epochs over all ~18k): a few minutes on 1 idle thread; with
+        # 100k (8 epochs) the models' validation loss was still falling.
         train_overrides={"epochs": 40},
         train_budget=480_000,
         # stride 2: halves the test scan (~10k snippets x 10 masks per cell at stride 1 took too
@@ -153,8 +152,8 @@ ENVS: dict[str, EnvSpec] = {
         pool_id_in_snippet_metrics=False,
         preset="cpu-classic",
         # 600k snippet passes: 50 epochs of 12k snippets, each epoch a fresh random subset of the
-        # ~100k stride-1 windows (the thesis: 30 epochs of all of them, 3M passes). Session 1's
-        # 100k (12 epochs at stride 12) left the model undertrained: validation loss still falling
+        # ~100k stride-1 windows (the thesis: 30 epochs of all of them, 3M passes). A 100k budget
+        # (12 epochs at stride 12) left the model undertrained: validation loss still falling
         # at the last epoch and length x1.4 at F1 0.79 (docs/experiments.md). ~7 min idle.
         train_overrides={"stride": 1, "epochs": 50},
         train_budget=600_000,
@@ -170,7 +169,7 @@ ENVS: dict[str, EnvSpec] = {
 
 #: Named grids of (env, level, perturbation) cells, in the order they run.
 GRIDS: dict[str, list[tuple[str, str]]] = {
-    # issue 7's required cells, cheapest and most informative first (the compute-budget order)
+    # the required cells, cheapest and most informative first (the compute-budget order)
     "minimal": [("gridworld", "minimal"), ("mountaincar", "minimal"), ("cartpole", "minimal")],
     "full": [("gridworld", "full"), ("mountaincar", "full"), ("cartpole", "full")],
 }

@@ -3,7 +3,9 @@
 Both loops do the same work (same env stack, policy, seeds); the recorded one also writes every step
 to an MCAP file in a temporary folder. Median of ``--repeats`` runs each, interleaved, in one process.
 
-    python benchmarks/record_speed.py --out benchmarks/results/record_speed.md
+    python -m benchmarks.speed.record_speed --repeats 7 --out benchmarks/results/record_speed.md
+
+``--smoke`` records two episodes of each scenario once.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import sys
 import tempfile
 import time
 
+from benchmarks.common import command_line, emit
 from oodd_logs.logformat import EpisodeWriter
 from oodd_logs.recorders import McapRecorder, episode_seed, load_policy, make_header, make_scenario_env
 from oodd_logs.recorders.scenarios import SCENARIOS
@@ -49,7 +52,7 @@ def _run(scenario: str, opts: dict, episodes: int, record_to: str | None) -> tup
     return steps, time.perf_counter() - t0, time.process_time() - c0
 
 
-def _per_message_costs(n: int = 20_000) -> dict[str, float]:
+def _per_message_costs(n: int = 20_000, repeat: int = 5) -> dict[str, float]:
     """Microseconds per CartPole step message: generic json.dumps vs. encode_step, EpisodeWriter.add_step
     (encoding, appending the record to the open chunk, and its share of closing 1 MiB chunks), and,
     for comparison, mcap's own ``Writer.add_message`` on already-encoded bytes."""
@@ -77,12 +80,12 @@ def _per_message_costs(n: int = 20_000) -> dict[str, float]:
         ew = EpisodeWriter(os.path.join(tmp, "m.mcap"), header)
         ew.begin_episode()
         # one long episode: its share of closing the 1 MiB chunks is included
-        add_step = min(timeit.repeat(lambda: ew.add_step(obs32, 1, 1.0, False, False, True), number=n, repeat=5)) / n * 1e6
+        add_step = min(timeit.repeat(lambda: ew.add_step(obs32, 1, 1.0, False, False, True), number=n, repeat=repeat)) / n * 1e6
         ew.end_episode(obs32)
         ew.finish()
-    def best(fn, number: int = 20_000) -> float:
-        # min of 5: the least disturbed estimate on a shared machine
-        return min(timeit.repeat(fn, number=number, repeat=5)) / number * 1e6
+    def best(fn) -> float:
+        # the minimum: the least disturbed estimate on a shared machine
+        return min(timeit.repeat(fn, number=n, repeat=repeat)) / n * 1e6
 
     return {
         "json.dumps": best(lambda: json.dumps(msg, separators=(",", ":")).encode()),
@@ -98,10 +101,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=None, help="write the markdown table here")
+    ap.add_argument("--smoke", action="store_true", help="two episodes per scenario, once: checks the script runs")
     args = ap.parse_args()
+    cases = {k: (opts, 2 if args.smoke else n) for k, (opts, n) in CASES.items()}
+    if args.smoke:
+        args.repeats = 1
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name, (opts, episodes) in CASES.items():
+        for name, (opts, episodes) in cases.items():
             bare, rec, bare_cpu, rec_cpu = [], [], [], []
             size = 0
             for r in range(args.repeats):
@@ -133,10 +140,10 @@ def main() -> None:
         lines.append(
             f"| {name} | {n} | {b:,.0f} | {w:,.0f} | {ratio:.2f}x | {cpu_ratio:.2f}x | {1e6 / w - 1e6 / b:.1f} | {bps:.1f} |"
         )
-    costs = _per_message_costs()
+    costs = _per_message_costs(200, 1) if args.smoke else _per_message_costs()
     lines += [
         "",
-        "Per step message (CartPole), microseconds, min of 5 timings: "
+        "Per step message (CartPole), microseconds, the minimum of repeated timings: "
         + ", ".join(f"{k} {v:.1f}" for k, v in costs.items())
         + ".",
         "",
@@ -145,27 +152,16 @@ def main() -> None:
         "and appends one Message record to the open chunk; the chunk (zstd), its message index and the",
         "chunk index are built in bulk when the chunk closes, at episode end (the flush that keeps a",
         "crash from losing more than the current episode) or past `chunk_size`. The file is byte for",
-        "byte what mcap's `Writer` makes for the same calls (`tests/recorders/test_episode_writer.py`),",
-        "and the golden hashes of `tests/recorders/test_golden.py` were recorded before the change.",
+        "byte what mcap's `Writer` makes for the same calls (`tests/recorders/test_episode_writer.py`).",
         "What remains per step is mostly the JSON text itself (a float32 value's exact `repr` costs about",
         "0.5 µs); the wrapper's own bookkeeping (observation copy, ground-truth lookup) measured 0.4-0.7 µs",
         "per step with a writer that does nothing (CPU time, min of 7, not part of this script).",
-        "The run committed before this change (one add_message per step) measured 1.93x (cartpole),",
-        "1.60x (mountaincar) and 2.27x (grid world).",
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}.",
-        "Command: `python benchmarks/record_speed.py"
-        + ("" if args.repeats == 5 else f" --repeats {args.repeats}")
-        + " --out benchmarks/results/record_speed.md`",
+        f"Command: `{command_line('benchmarks.speed.record_speed')}`",
         "",
     ]
-    text = "\n".join(lines)
-    if args.out:
-        tmp_out = args.out + ".tmp"
-        with open(tmp_out, "w") as f:
-            f.write(text)
-        os.replace(tmp_out, args.out)
-    print(text)
+    emit("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

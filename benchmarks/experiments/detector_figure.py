@@ -5,7 +5,9 @@ large validation set, and prints the intervals, so the figure and the numbers co
 
 Usage::
 
-    python benchmarks/detector_figure.py [--out docs/figures/detector_intervals.png] [--seed 0]
+    python -m benchmarks.experiments.detector_figure [--out docs/figures/detector_intervals.png] [--seed 0]
+
+``--smoke`` draws 200 + 200 samples and times the fit on 2,000.
 """
 
 from __future__ import annotations
@@ -66,7 +68,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--n-each", type=int, default=1000)
     ap.add_argument("--rate", type=float, default=0.05)
+    ap.add_argument("--smoke", action="store_true", help="small sample sizes: checks the script runs")
     args = ap.parse_args()
+    if args.smoke:
+        args.n_each = 200
+    n_big = 1_000 if args.smoke else 12_500
 
     rng = np.random.default_rng(args.seed)
     errors = samples(rng, args.n_each)
@@ -78,7 +84,7 @@ def main() -> None:
     draw(errors, det, args.out)
     print(f"wrote {args.out}")
 
-    big = samples(np.random.default_rng(args.seed + 1), 12_500)  # n = 25,000 -> max_win = 625
+    big = samples(np.random.default_rng(args.seed + 1), n_big)  # n = 25,000 -> max_win = 625
     times = []
     for _ in range(3):
         t0 = time.perf_counter()

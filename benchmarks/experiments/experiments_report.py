@@ -1,6 +1,6 @@
 """Tables and figures of the experiments, from ``docs/results/<env>.json``.
 
-``docs/results/<env>.json`` holds one entry per cell (written by ``benchmarks/experiments.py``);
+``docs/results/<env>.json`` holds one entry per cell (written by :mod:`benchmarks.experiments.experiments`);
 this module turns it into ``docs/results/<env>.md`` (thesis beside ours, every metric per threshold
 method, PEDM beside both, error diagnostics) and ``docs/results/<env>.png`` (the thesis's figure
 style: a metric against the perturbation multiplier, a line per noise level).
@@ -15,7 +15,7 @@ import re
 from collections.abc import Sequence
 from typing import Any
 
-from experiments_spec import ENVS
+from benchmarks.experiments.experiments_spec import ENVS
 
 __all__ = ["load_results", "save_results", "write_reports", "render_markdown", "plot_env"]
 
@@ -84,7 +84,7 @@ def render_markdown(env: str, doc: dict) -> str:
     cells = _cells(doc)
     lines = [f"# {_TITLES[env]}: the thesis's experiment at CPU scale", ""]
     lines += [
-        "Written by `benchmarks/experiments.py` from `" + env + ".json` (same folder); do not edit by hand.",
+        "Written by `python -m benchmarks.experiments.experiments` from `" + env + ".json` (same folder); do not edit by hand.",
         "Snippet metrics as defined in [docs/metrics.md](../metrics.md); the set-up, every reduction from the",
         "thesis's scale and the discussion are in [docs/experiments.md](../experiments.md).",
         "",

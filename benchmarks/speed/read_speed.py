@@ -6,7 +6,9 @@ Writes a synthetic CartPole-sized log (Box(4) observations, Discrete(2) actions)
 (c) ``oodd_logs.reader.iter_episodes`` building the numpy arrays of every episode.
 Reports the median of several repeats, in messages/s, and peak RSS growth while reading.
 
-    python benchmarks/read_speed.py --episodes 400 --steps 500 --repeats 5
+    python -m benchmarks.speed.read_speed --episodes 200 --steps 500 --repeats 5 --out "$WORK/read_speed.md"
+
+``--smoke`` reads a file of a few short episodes once.
 """
 
 from __future__ import annotations
@@ -16,12 +18,12 @@ import json
 import os
 import resource
 import statistics
-import sys
 import tempfile
 import time
 
 import numpy as np
 
+from benchmarks.common import command_line, emit
 from oodd_logs.logformat import EpisodeWriter, LogHeader
 from oodd_logs.reader import iter_episodes
 from oodd_logs.spaces import SpaceSpec
@@ -64,7 +66,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=None, help="write the markdown table here too")
+    ap.add_argument("--smoke", action="store_true", help="a few short episodes, one repeat: checks the script runs")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.episodes, args.steps, args.repeats = 4, 50, 1
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "bench.mcap")
         n = write_log(path, args.episodes, args.steps)
@@ -94,11 +99,8 @@ def main(argv: list[str] | None = None) -> None:
     ]
     for k, t in med.items():
         lines.append(f"| {k} | {t:.2f} | {n / t:,.0f} | {n / t / base:.2f}x |")
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(f"# Reading speed\n\nCommand: `python benchmarks/read_speed.py {' '.join(sys.argv[1:])}`\n\n{text}\n")
+    lines += ["", f"Command: `{command_line('benchmarks.speed.read_speed')}`"]
+    emit("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

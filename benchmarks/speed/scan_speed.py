@@ -1,22 +1,21 @@
-"""Scan speed and memory: one file, many files on a pool and on Dask, and a million-step log.
+"""Scan speed and memory: one file, many files on a pool and on Dask, long logs, the Rerun sink.
 
 Usage (artifacts from ``oodd-logs train`` + ``fit``; logs from ``oodd-logs record``)::
 
-    # (a) one file: steps/s and the share of reading, inference and writing (sidecar + .rrd),
-    #     per batch size and precision, interleaved repeats, medians; bf16's error against fp32
-    python benchmarks/scan_speed.py single --model cc.fitted.pt --log big.mcap --label cpu-classic
-    # (b) many files: 1 process (torch's threads), 1 process x 1 thread, a pool of 2 x 1 thread,
-    #     Dask LocalCluster 2 x 1 thread (cold: first use; warm: the model already loaded)
-    python benchmarks/scan_speed.py workers --model cc.fitted.pt --like big.mcap --files 6 --episodes 2 --steps 500
-    # (c) peak RSS of a scan in a fresh subprocess, for a 100k- and a 1M-step synthetic log
-    python benchmarks/scan_speed.py memory --model tiny.fitted.pt --like big.mcap --episodes 200,2000 --steps 500
-    # (c') the Rerun sink alone: memory per episode, with / without flush and RRD footer
-    python benchmarks/scan_speed.py rerun-memory --episodes 1000 --steps 50,2000
-    # (d) eager vs torch.compile, fp32 vs bf16, on the model call alone (an experiment, not in the scan)
-    python benchmarks/scan_speed.py compile --model cc.fitted.pt --threads 1
+    # one file: steps/s and the share of reading, inference and writing (sidecar + .rrd),
+    # per batch size, precision and thread count, interleaved repeats, medians; bf16's error against fp32
+    python -m benchmarks.speed.scan_speed single --model cc.fitted.pt --log s10k.mcap --label cpu-classic
+    # many files: 1 process (torch's threads), 1 process x 1 thread, a pool of 2 x 1 thread,
+    # Dask LocalCluster 2 x 1 thread (cold: first use; warm: the model already loaded)
+    python -m benchmarks.speed.scan_speed workers --model cc.fitted.pt --like s10k.mcap --files 6 --episodes 4 --steps 500
+    # peak memory of a scan in a fresh subprocess, for a 100k- and a 1M-step synthetic log
+    python -m benchmarks.speed.scan_speed memory --model tiny.fitted.pt --like s10k.mcap --episodes 200,2000 --steps 500
+    # the Rerun sink alone: memory per episode, with / without flush and RRD footer
+    python -m benchmarks.speed.scan_speed rerun-memory --episodes 1000 --steps 50,2000
 
-Every mode prints markdown table rows and the load average at its start and end: the machine is
-shared, so prefer the ratios inside one run to absolute numbers.
+Every mode prints a markdown table (and writes it to ``--out``) with the load average at its start
+and end: on a shared machine, prefer the ratios inside one run to absolute numbers. ``--smoke``
+runs a mode at toy size on a tiny model made on the spot (``benchmarks.common.smoke_artifacts``).
 """
 
 from __future__ import annotations
@@ -34,41 +33,8 @@ import time
 
 import numpy as np
 
-
-def _load() -> str:
-    a, b, c = os.getloadavg()
-    return f"load {a:.2f} {b:.2f} {c:.2f}"
-
-
-def _header_of(log: str):
-    from oodd_logs.reader import EpisodeLog
-
-    return EpisodeLog(log).header
-
-
-def synth_log(path: str, like: str, episodes: int, steps: int, seed: int = 0) -> int:
-    """A log with ``like``'s header (spaces) whose Box states follow a stable linear system with
-    noise, ``episodes`` x ``steps`` steps, written with the real writer. Returns its steps."""
-    from oodd_logs.logformat import EpisodeWriter
-
-    header = _header_of(like)
-    obs_shape = header.observation_space.shape
-    dim = int(np.prod(obs_shape))
-    rng = np.random.default_rng(seed)
-    q, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
-    a = 0.97 * q  # a rotation, slowly damped: bounded, never constant
-    act_space = header.action_space
-    w = EpisodeWriter(path, header)
-    for _ in range(episodes):
-        w.begin_episode({"onset_step": ""})
-        x = rng.normal(scale=0.05, size=dim)
-        for _t in range(steps):
-            act = int(rng.integers(act_space.n)) if act_space is not None and act_space.kind == "discrete" else None
-            w.add_step(x.reshape(obs_shape).astype(np.float32), act, 1.0, False, False, False)
-            x = a @ x + rng.normal(scale=0.01, size=dim)
-        w.end_episode(x.reshape(obs_shape).astype(np.float32), False)
-    w.finish()
-    return episodes * steps
+from benchmarks.common import REPO, emit, make_episode, make_scan, module_command, smoke_artifacts, synth_log
+from benchmarks.common import load_avg as _load
 
 
 # ------------------------------------------------------------------------------- (a) one file
@@ -101,8 +67,9 @@ def cmd_single(args) -> None:
 
     art = Artifact.load(args.model)
     out = tempfile.mkdtemp(prefix="scan_speed_")
+    lines: list[str] = []
     combos = [(t, b, p) for t in args.threads for b in args.batch_sizes for p in args.precisions]
-    print(f"<!-- single: {args.label}, {args.log}, start {_load()} -->")
+    lines.append(f"<!-- single: {args.label}, {args.log}, start {_load()} -->")
     runs: dict[tuple[int, int, str], list] = {c: [] for c in combos}
     if args.warmup:
         _scan_once(art, args.log, combos[0][1], combos[0][2], out, combos[0][0])  # caches, allocator
@@ -110,17 +77,17 @@ def cmd_single(args) -> None:
         for c in combos:  # interleaved: a change of load hits every setting alike
             # arrays kept: the bf16 / fp32 comparison below reuses the last repeat's errors
             runs[c].append(_scan_once(art, args.log, c[1], c[2], out, c[0], keep=True))
-    print(
+    lines.append(
         "| preset | log steps | threads | batch | precision | steps/s wall (median) | steps per CPU-s | read | inference "
         "| writing | 180k steps: wall at this rate |"
     )
-    print("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+    lines.append("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
     for (t, b, p), os_ in runs.items():
         steps = os_[0].steps
         tot = statistics.median(o.timings.total for o in os_)
         cpu = statistics.median(o.cpu_s for o in os_)
         share = {k: statistics.median(getattr(o.timings, k) / o.timings.total for o in os_) for k in ("read", "inference", "write")}
-        print(
+        lines.append(
             f"| {args.label} | {steps} | {t} | {b} | {p} | {steps / tot:.0f} | {steps / cpu:.0f} | {share['read']:.1%} "
             f"| {share['inference']:.1%} | {share['write']:.1%} | {180_000 / (steps / tot):.0f} s |"
         )
@@ -132,14 +99,15 @@ def cmd_single(args) -> None:
         fa = np.concatenate([e.flagged for e in a.scan.episodes])
         fb = np.concatenate([e.flagged for e in b.scan.episodes])
         rel = np.abs(eb - ea) / np.maximum(np.abs(ea), 1e-12)
-        print(
+        lines.append(
             f"\nbf16 vs fp32 on {len(fa)} snippets x {ea.shape[1]} detectors: relative error of the errors "
             f"median {np.median(rel):.2e}, p99 {np.quantile(rel, 0.99):.2e}, max {rel.max():.2e}; "
             f"combined verdict differs on {np.mean(fa != fb):.2%} of snippets ({int((fa != fb).sum())}); "
             f"flagged {fa.mean():.2%} (fp32) vs {fb.mean():.2%} (bf16)"
         )
-    print(f"<!-- end {_load()} -->")
+    lines.append(f"<!-- end {_load()} -->")
     shutil.rmtree(out, ignore_errors=True)
+    emit("\n".join(lines), args.out)
 
 
 # ----------------------------------------------------------------------------- (b) many files
@@ -148,6 +116,7 @@ def cmd_workers(args) -> None:
     from oodd_logs.scanjob import ScanJob, run_scan
 
     root = tempfile.mkdtemp(prefix="scan_workers_")
+    lines: list[str] = []
     logs, out = os.path.join(root, "logs"), os.path.join(root, "out")
     os.makedirs(logs)
     os.makedirs(out)
@@ -155,7 +124,7 @@ def cmd_workers(args) -> None:
         synth_log(os.path.join(logs, f"run{i:03d}.mcap"), args.like, args.episodes, args.steps, seed=i)
         for i in range(args.files)
     )
-    print(f"<!-- workers: {args.files} files, {steps} steps, model {args.model}, start {_load()} -->")
+    lines.append(f"<!-- workers: {args.files} files, {steps} steps, model {args.model}, start {_load()} -->")
 
     def job(**kw):
         return ScanJob(model=args.model, config=ScanConfig(device="cpu"), out_dir=out, rerun="save", force=True, **kw)
@@ -194,18 +163,19 @@ def cmd_workers(args) -> None:
                 walls[name].append(rep.wall_s)
                 warm.append(run_scan([logs], dj).wall_s)
     if starts:
-        print(f"<!-- Dask LocalCluster({args.pool} workers) start-up {statistics.median(starts):.1f} s (median, not counted) -->")
+        lines.append(f"<!-- Dask LocalCluster({args.pool} workers) start-up {statistics.median(starts):.1f} s (median, not counted) -->")
     base = statistics.median(walls[f"pool, {args.pool} workers x 1 thread"])
-    print("| how | files | steps | wall s (median) | files/s | steps/s | vs pool |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    lines.append("| how | files | steps | wall s (median) | files/s | steps/s | vs pool |")
+    lines.append("|---|---:|---:|---:|---:|---:|---:|")
     for name, w in walls.items():
         m = statistics.median(w)
-        print(f"| {name} | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x |")
+        lines.append(f"| {name} | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x |")
     if warm:
         m = statistics.median(warm)
-        print(f"| Dask, warm (model already loaded in the workers) | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x |")
-    print(f"<!-- end {_load()} -->")
+        lines.append(f"| Dask, warm (model already loaded in the workers) | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x |")
+    lines.append(f"<!-- end {_load()} -->")
     shutil.rmtree(root, ignore_errors=True)
+    emit("\n".join(lines), args.out)
 
 
 # -------------------------------------------------------------------------------- (c) memory
@@ -249,12 +219,13 @@ print(json.dumps({"steps": o.steps, "snippets": o.snippets, "seconds": time.perf
 
 def cmd_memory(args) -> None:
     root = tempfile.mkdtemp(prefix="scan_memory_")
-    print(f"<!-- memory: model {args.model}, start {_load()} -->")
-    print(
+    lines: list[str] = []
+    lines.append(f"<!-- memory: model {args.model}, start {_load()} -->")
+    lines.append(
         "| log | episodes x steps | file MB | outputs | scan s | RSS before scan MB | peak RSS MB | growth MB "
         "| anonymous: before / peak / growth MB | file-backed peak MB |"
     )
-    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+    lines.append("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")
     for n_ep in args.episodes:
         log = os.path.join(root, f"log{n_ep}.mcap")
         steps = synth_log(log, args.like, n_ep, args.steps, seed=n_ep)
@@ -268,7 +239,7 @@ def cmd_memory(args) -> None:
             r = json.loads(p.stdout.strip().splitlines()[-1])
             outs = "sidecar + .rrd" if with_rrd else "sidecar"
             mb = {k: v / 1024 for k, v in r.items() if k.endswith("_kb")}
-            print(
+            lines.append(
                 f"| {steps} steps | {n_ep} x {args.steps} | {os.path.getsize(log) / 2**20:.0f} | {outs} | {r['seconds']:.0f} "
                 f"| {mb['rss_before_kb']:.0f} | {mb['peak_kb']:.0f} | {mb['peak_kb'] - mb['rss_before_kb']:.0f} "
                 f"| {mb['anon_before_kb']:.0f} / {mb['peak_anon_kb']:.0f} / {mb['peak_anon_kb'] - mb['anon_before_kb']:.0f} "
@@ -278,16 +249,14 @@ def cmd_memory(args) -> None:
                 if os.path.exists(f):
                     os.remove(f)
         os.remove(log)
-    print(f"<!-- end {_load()} -->")
+    lines.append(f"<!-- end {_load()} -->")
     shutil.rmtree(root, ignore_errors=True)
+    emit("\n".join(lines), args.out)
 
 
 def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool, detectors: int = 3) -> dict:
     import rerun as rr
     from rerun.chunk import RrdReader
-
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-    from _synthetic_scan import make_episode, make_scan
 
     from oodd_logs.viewer import RerunSink
 
@@ -297,12 +266,7 @@ def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool, de
 
     rng = np.random.default_rng(0)
     thr = tuple((1.0, 2.0, 1.5)[j % 3] for j in range(detectors))
-    scan = make_scan("bench.mcap")
-    scan.snippet_len = 8
-    scan.detector_names = [f"mask{j}" for j in range(len(thr))]
-    scan.masks = rng.random((len(thr), 8)) < 0.5
-    scan.intervals = [[(t, float("inf"))] for t in thr]
-    scan.thresholds = list(thr)
+    scan = make_scan(thr, snippet_len=8)
     path = os.path.join(tempfile.mkdtemp(prefix="rerun_memory_"), "m.rrd")
     rec = rr.RecordingStream("oodd-logs")
     rec.set_log_time_enabled(False)
@@ -358,78 +322,48 @@ def cmd_rerun_memory(args) -> None:
         r = _rerun_memory_child(args.episodes, int(steps), flush == "1", footer == "1", args.detectors)
         print(json.dumps(r))
         return
-    print(f"<!-- rerun-memory: {args.episodes} episodes, {args.detectors} detectors, start {_load()} -->")
-    print(
+    lines: list[str] = []
+    lines.append(f"<!-- rerun-memory: {args.episodes} episodes, {args.detectors} detectors, start {_load()} -->")
+    lines.append(
         "| steps per episode | flush after each episode | RRD footer | anonymous growth MB: sending / with the close "
         "| send s | ms / episode | close s | .rrd MB | chunks / episode |"
     )
-    print("|---:|---|---|---:|---:|---:|---:|---:|---:|")
+    lines.append("|---:|---|---|---:|---:|---:|---:|---:|---:|")
     for steps in args.steps:
         for flush, footer in ((0, 1), (1, 1), (0, 0)):
             p = subprocess.run(
-                [sys.executable, os.path.abspath(__file__), "rerun-memory", "--episodes", str(args.episodes),
-                 "--detectors", str(args.detectors), "--child", f"{steps},{flush},{footer}"],
-                check=True, capture_output=True, text=True,
+                module_command("benchmarks.speed.scan_speed", "rerun-memory", "--episodes", str(args.episodes),
+                               "--detectors", str(args.detectors), "--child", f"{steps},{flush},{footer}"),
+                check=True, capture_output=True, text=True, cwd=REPO,
             )
             r = json.loads(p.stdout.strip().splitlines()[-1])
-            print(
+            lines.append(
                 f"| {steps} | {bool(flush)} | {bool(footer)} | {r['growth']:.0f} / {r['growth_close']:.0f} "
                 f"| {r['seconds']:.1f} | {1000 * r['seconds'] / args.episodes:.1f} | {r['close_s']:.2f} | {r['rrd_mb']:.0f} "
                 f"| {'unreadable' if r['chunks_per_episode'] is None else format(r['chunks_per_episode'], '.1f')} |"
             )
-    print(f"<!-- end {_load()} -->")
+    lines.append(f"<!-- end {_load()} -->")
+    emit("\n".join(lines), args.out)
 
 
-# ------------------------------------------------------------------- (d) what compile would buy
-def cmd_compile(args) -> None:
-    """Eager vs ``torch.compile`` (inductor), fp32 vs bf16, on the model's masked-error call with
-    fixed-size chunks (a compiled graph is specialised to its shapes). Not used by the scan yet."""
-    import torch
-
-    from oodd_logs.artifact import Artifact
-
-    torch.set_num_threads(args.threads)
-    art = Artifact.load(args.model)
-    m = art.model.eval()
-    masks = torch.from_numpy(np.array(art.inference["masks"], dtype=bool))
-    per = max(1, 1024 // len(masks))  # snippets per chunk, as masked_errors cuts them on CPU
-    x = torch.from_numpy(
-        np.random.default_rng(0).normal(size=(per * args.chunks, m.snippet_len, m.layout.token_width)).astype(np.float32)
-    )
-
-    def rate(bf16: bool) -> float:
-        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else torch.autocast("cpu", enabled=False)
-        with torch.inference_mode(), ctx:
-            m.masked_errors(x[:per], masks)
-            ts = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                m.masked_errors(x, masks)
-                ts.append(time.perf_counter() - t0)
-        return len(x) / statistics.median(ts)
-
-    print(f"<!-- compile: {args.model}, threads {args.threads}, start {_load()} -->")
-    print("| model call | snippets (steps)/s | vs eager fp32 | first call (compile) s |")
-    print("|---|---:|---:|---:|")
-    eager = {bf: rate(bf) for bf in (False, True)}
-    net = m.net
-    m.net = torch.compile(net, dynamic=False)
-    first = {}
-    comp = {}
-    for bf in (False, True):
-        t0 = time.perf_counter()
-        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf else torch.autocast("cpu", enabled=False)
-        with torch.inference_mode(), ctx:
-            m.masked_errors(x[:per], masks)
-        first[bf] = time.perf_counter() - t0
-        comp[bf] = rate(bf)
-    m.net = net
-    base = eager[False]
-    for bf in (False, True):
-        print(f"| eager {'bf16' if bf else 'fp32'} | {eager[bf]:.0f} | {eager[bf] / base:.2f}x | - |")
-    for bf in (False, True):
-        print(f"| compiled {'bf16' if bf else 'fp32'} | {comp[bf]:.0f} | {comp[bf] / base:.2f}x | {first[bf]:.0f} |")
-    print(f"<!-- end {_load()} -->")
+def _smoke(args) -> None:
+    """Toy sizes for ``--smoke``: a tiny model and log made next to ``--out`` unless given."""
+    if args.cmd != "rerun-memory" and not getattr(args, "model", None):
+        folder = os.path.join(os.path.dirname(os.path.abspath(args.out)) if args.out else tempfile.mkdtemp(),
+                              "smoke-artifacts")
+        args.model, log = smoke_artifacts(folder)
+        if args.cmd == "single":
+            args.log = args.log or log
+        else:
+            args.like = args.like or log
+    if args.cmd == "single":
+        args.repeats, args.threads, args.label = 1, [1], args.label or "tiny"
+    elif args.cmd == "workers":
+        args.files, args.episodes, args.steps, args.pool, args.repeats, args.dask = 2, 1, 40, 2, 1, False
+    elif args.cmd == "memory":
+        args.episodes, args.steps, args.rrd, args.threads = [2], 40, [True], 1
+    else:
+        args.episodes, args.steps = 20, [20]
 
 
 def main() -> None:
@@ -437,8 +371,8 @@ def main() -> None:
     sub = ap.add_subparsers(dest="cmd", required=True)
     ints = lambda s: [int(x) for x in s.split(",")]  # noqa: E731
     s = sub.add_parser("single")
-    s.add_argument("--model", required=True)
-    s.add_argument("--log", required=True)
+    s.add_argument("--model")
+    s.add_argument("--log")
     s.add_argument("--label", default="")
     s.add_argument("--batch-sizes", type=ints, default=[512])
     s.add_argument("--precisions", type=lambda t: t.split(","), default=["fp32", "bf16"])
@@ -446,8 +380,8 @@ def main() -> None:
     s.add_argument("--repeats", type=int, default=3)
     s.add_argument("--warmup", action="store_true", help="one untimed scan first")
     w = sub.add_parser("workers")
-    w.add_argument("--model", required=True)
-    w.add_argument("--like", required=True, help="a log whose header (spaces) the synthetic files copy")
+    w.add_argument("--model")
+    w.add_argument("--like", help="a log whose header (spaces) the synthetic files copy")
     w.add_argument("--files", type=int, default=6)
     w.add_argument("--episodes", type=int, default=2)
     w.add_argument("--steps", type=int, default=500)
@@ -455,8 +389,8 @@ def main() -> None:
     w.add_argument("--repeats", type=int, default=2)
     w.add_argument("--no-dask", dest="dask", action="store_false")
     m = sub.add_parser("memory")
-    m.add_argument("--model", required=True)
-    m.add_argument("--like", required=True)
+    m.add_argument("--model")
+    m.add_argument("--like", help="a log whose header (spaces) the synthetic logs copy")
     m.add_argument("--episodes", type=ints, default=[200, 2000])
     m.add_argument("--steps", type=int, default=500)
     m.add_argument("--threads", type=int, default=2)
@@ -467,14 +401,17 @@ def main() -> None:
     r.add_argument("--steps", type=ints, default=[50, 2000])
     r.add_argument("--detectors", type=int, default=3, help="M, the number of detectors of the synthetic scan")
     r.add_argument("--child", default=None, help=argparse.SUPPRESS)
-    c = sub.add_parser("compile")
-    c.add_argument("--model", required=True)
-    c.add_argument("--threads", type=int, default=1)
-    c.add_argument("--chunks", type=int, default=5, help="full chunks per timed call")
-    c.add_argument("--repeats", type=int, default=3)
+    for p in (s, w, m, r):
+        p.add_argument("--out", help="write the markdown table to this file too")
+        p.add_argument("--smoke", action="store_true", help="toy sizes, a tiny model: checks the mode runs")
     args = ap.parse_args()
+    if args.smoke:
+        _smoke(args)
+    need = {"single": ("model", "log"), "workers": ("model", "like"), "memory": ("model", "like")}.get(args.cmd, ())
+    missing = [f"--{n}" for n in need if not getattr(args, n)]
+    if missing:
+        ap.error(f"{args.cmd} needs {' and '.join(missing)} (or --smoke)")
     cmds = {"single": cmd_single, "workers": cmd_workers, "memory": cmd_memory, "rerun-memory": cmd_rerun_memory}
-    cmds["compile"] = cmd_compile
     cmds[args.cmd](args)
 
 

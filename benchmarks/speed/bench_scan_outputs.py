@@ -1,25 +1,25 @@
 """Time and size of the scan's outputs (sidecar MCAP, Rerun .rrd) for a synthetic scan.
 
-Usage: python benchmarks/bench_scan_outputs.py [--episodes 100] [--steps 500] [--detectors 10]
-Prints one markdown table row per output. Synthetic FileScan (no model): the cost measured is
-only the writing, which is what annotations.py and viewer.py own.
+Synthetic FileScan (no model): the cost measured is only the writing, which is what
+``oodd_logs.annotations`` and ``oodd_logs.viewer`` own. One markdown table row per output::
+
+    python -m benchmarks.speed.bench_scan_outputs --episodes 100 --steps 500 --detectors 10 --out "$WORK/outputs.md"
+
+``--smoke`` writes a few short episodes.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-from _synthetic_scan import DT_NS, START_NS, make_episode, make_scan  # noqa: E402
-
-from oodd_logs import viewer  # noqa: E402
-from oodd_logs.annotations import read_sidecar, write_sidecar  # noqa: E402
+from benchmarks.common import DT_NS, START_NS, command_line, emit, make_episode, make_scan
+from oodd_logs import viewer
+from oodd_logs.annotations import read_sidecar, write_sidecar
 
 
 def main() -> None:
@@ -28,15 +28,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--detectors", type=int, default=10)
     ap.add_argument("--snippet-len", type=int, default=32)
+    ap.add_argument("--out", help="write the markdown table to this file too")
+    ap.add_argument("--smoke", action="store_true", help="4 episodes of 60 steps: checks the script runs")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes, args.steps = 4, 60
     rng = np.random.default_rng(0)
     thr = tuple(float(t) for t in rng.uniform(0.5, 2.0, args.detectors))
-    scan = make_scan("bench.mcap")
-    scan.snippet_len = args.snippet_len
-    scan.detector_names = [f"mask{j}" for j in range(args.detectors)]
-    scan.masks = rng.random((args.detectors, args.snippet_len)) < 0.5
-    scan.intervals = [[(t, float("inf"))] for t in thr]
-    scan.thresholds = list(thr)
+    scan = make_scan(thr, snippet_len=args.snippet_len)
     scan.episodes = [
         make_episode(
             rng,
@@ -50,9 +49,12 @@ def main() -> None:
         for i in range(args.episodes)
     ]
     n_snip = sum(e.num_snippets for e in scan.episodes)
-    print(f"{args.episodes} episodes x {args.steps} steps, {args.detectors} detectors, {n_snip} snippets\n")
-    print("| output | write s | read s | size MiB |")
-    print("|---|---|---|---|")
+    lines = [
+        f"{args.episodes} episodes x {args.steps} steps, {args.detectors} detectors, {n_snip} snippets",
+        "",
+        "| output | write s | read s | size MiB |",
+        "|---|---:|---:|---:|",
+    ]
     with tempfile.TemporaryDirectory() as d:
         for steps in (True, False):
             p = os.path.join(d, f"s{steps}.oodd.mcap")
@@ -63,13 +65,15 @@ def main() -> None:
             read_sidecar(p)
             tr = time.perf_counter() - t
             name = "sidecar (with /oodd/steps)" if steps else "sidecar (steps=False)"
-            print(f"| {name} | {tw:.2f} | {tr:.2f} | {os.path.getsize(p) / 2**20:.2f} |")
+            lines.append(f"| {name} | {tw:.2f} | {tr:.2f} | {os.path.getsize(p) / 2**20:.2f} |")
         p = os.path.join(d, "scan.rrd")
         t = time.perf_counter()
         with viewer.recording(f"save:{p}") as rec:
             viewer.log_scan(rec, scan)
         tw = time.perf_counter() - t
-        print(f"| Rerun .rrd (log_scan + flush) | {tw:.2f} | - | {os.path.getsize(p) / 2**20:.2f} |")
+        lines.append(f"| Rerun .rrd (log_scan + flush) | {tw:.2f} | - | {os.path.getsize(p) / 2**20:.2f} |")
+    lines += ["", f"Command: `{command_line('benchmarks.speed.bench_scan_outputs')}`"]
+    emit("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

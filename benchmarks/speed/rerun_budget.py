@@ -8,12 +8,13 @@ blueprint), saves the file, and checks it both ways. Each setting runs in a fres
 Usage::
 
     # where the limit lies with no budget: worst-case episodes (ground truth + detections: 17 chunks)
-    python benchmarks/rerun_budget.py --episodes 3000,4000,5000 --cap none --perturbed 1
+    python -m benchmarks.speed.rerun_budget --episodes 3000,4000,5000 --cap none --perturbed 1
     # the default budget on an hour of grid world, every episode flagged (the budget fills with 17-chunk episodes)
-    python benchmarks/rerun_budget.py --episodes 7000 --cap default --perturbed 1
+    python -m benchmarks.speed.rerun_budget --episodes 7000 --cap default --perturbed 1
 
 ``--perturbed K``: every K-th episode is perturbed from its middle on (ground truth and
-flagged snippets, so detections too); 0 = none (14 chunks each, nothing flagged).
+flagged snippets, so detections too); 0 = none (14 chunks each, nothing flagged). Re-run it when
+the rerun-sdk version changes: the limit is the SDK's. ``--smoke`` feeds a few episodes.
 """
 
 from __future__ import annotations
@@ -30,15 +31,11 @@ from dataclasses import replace
 
 import numpy as np
 
-
-def _load() -> str:
-    a, b, c = os.getloadavg()
-    return f"load {a:.2f} {b:.2f} {c:.2f}"
+from benchmarks.common import REPO, START_NS, emit, make_episode, make_scan, module_command
+from benchmarks.common import load_avg as _load
 
 
 def _child(episodes: int, cap: int | None, perturbed: int, steps: int, detectors: int) -> dict:
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-    from _synthetic_scan import START_NS, make_episode, make_scan
     from rerun.chunk import RrdReader
 
     from oodd_logs import viewer
@@ -46,12 +43,7 @@ def _child(episodes: int, cap: int | None, perturbed: int, steps: int, detectors
 
     rng = np.random.default_rng(0)
     thr = tuple((1.0, 2.0, 1.5)[j % 3] for j in range(detectors))
-    scan = make_scan("bench.mcap")
-    scan.detector_names = [f"mask{j}" for j in range(detectors)]
-    scan.masks = rng.random((detectors, scan.snippet_len)) < 0.5
-    scan.intervals = [[(t, float("inf"))] for t in thr]
-    scan.thresholds = list(thr)
-    scan.episodes = []
+    scan = make_scan(thr)
     normal = make_episode(rng, 0, steps + 1, thresholds=thr)
     # onset in the middle: its late snippets' errors are 3x, so most of them are flagged
     odd = make_episode(rng, 0, steps + 1, thresholds=thr, onset=steps // 2)
@@ -105,7 +97,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=25, help="steps per episode (grid world: ~25)")
     ap.add_argument("--detectors", type=int, default=10)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--out", help="write the markdown table to this file too")
+    ap.add_argument("--smoke", action="store_true", help="a few episodes: checks the script runs")
     args = ap.parse_args()
+    if args.smoke:
+        args.episodes, args.cap, args.perturbed = "12", "8", 2
     from oodd_logs.viewer import MAX_DETAILED_EPISODES
 
     cap = {"default": MAX_DETAILED_EPISODES, "none": None}.get(args.cap.lower(), None)
@@ -115,19 +111,16 @@ def main() -> None:
     if args.child:
         print(json.dumps(_child(counts[0], cap, args.perturbed, args.steps, args.detectors)))
         return
-    print(
+    lines = [
         f"<!-- rerun-budget: cap {cap}, perturbed every {args.perturbed}, {args.steps} steps, "
-        f"M = {args.detectors}, start {_load()} -->"
-    )
-    print(
-        "| episodes fed | max_detailed_episodes | episodes logged | chunks in file | RrdReader | rrd verify | .rrd MB | s |"
-    )
-    print("|---:|---:|---:|---:|---|---|---:|---:|")
+        f"M = {args.detectors}, start {_load()} -->",
+        "| episodes fed | max_detailed_episodes | episodes logged | chunks in file | RrdReader | rrd verify | .rrd MB | s |",
+        "|---:|---:|---:|---:|---|---|---:|---:|",
+    ]
     for n in counts:
         p = subprocess.run(
-            [
-                sys.executable,
-                os.path.abspath(__file__),
+            module_command(
+                "benchmarks.speed.rerun_budget",
                 "--child",
                 "--episodes",
                 str(n),
@@ -139,21 +132,23 @@ def main() -> None:
                 str(args.steps),
                 "--detectors",
                 str(args.detectors),
-            ],
+            ),
             check=True,
             capture_output=True,
             text=True,
+            cwd=REPO,
         )
         r = json.loads(p.stdout.strip().splitlines()[-1])
         read = "unreadable" if r["chunks"] is None else "reads"
-        print(
+        lines.append(
             f"| {n} | {cap if cap is not None else 'none'} | {r['logged'] if r['logged'] is not None else '?'} "
             f"| {r['chunks'] if r['chunks'] is not None else '?'} | {read} "
             f"| {'ok' if r['verify_ok'] else 'fails: ' + r['verify_err']} | {r['rrd_mb']:.0f} | {r['seconds']:.1f} |"
         )
         for w in r["warnings"]:
-            print(f"<!-- warning: {w} -->")
-    print(f"<!-- end {_load()} -->")
+            lines.append(f"<!-- warning: {w} -->")
+    lines.append(f"<!-- end {_load()} -->")
+    emit("\n".join(lines), args.out)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,1 @@
+"""Speed and memory benchmarks: reading, recording, the model, the scan and its outputs."""

@@ -1,0 +1,229 @@
+"""Every maintained benchmark and experiment script runs at toy size and writes its table.
+
+Each script runs as its user runs it (``python -m benchmarks.... --smoke --out FILE``, a
+subprocess from the repository root); the tests read the written file back and check its
+columns and that its numbers are finite. The runs are started two at a time (the machine has
+two cores) by one fixture, so the whole file takes one pass of the slowest pair.
+``benchmarks.experiments.pedm`` has its own tests (``tests/test_pedm.py``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run(args: list[str]) -> tuple[subprocess.CompletedProcess, float]:
+    env = dict(os.environ, MPLBACKEND="Agg", OMP_NUM_THREADS="1")
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    return p, time.perf_counter() - t0
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]]:
+    """name -> (the finished process, its output). The experiment cell and the first scan (which
+    makes the shared tiny model) run first; the runs that read their outputs run after them."""
+    d = tmp_path_factory.mktemp("bench")
+    exp = d / "exp"
+    first = {
+        "experiments": (["benchmarks.experiments.experiments", "--smoke", "--results", str(exp)], exp / "gridworld.md"),
+        "scan_speed single": (["benchmarks.speed.scan_speed", "single", "--smoke", "--out", str(d / "single.md")],
+                              d / "single.md"),
+    }
+    then: dict[str, tuple[list[str], Path]] = {
+        "experiments_analysis": (["benchmarks.experiments.experiments_analysis", "--work", str(exp / "work"),
+                                  "--out", str(d / "false_alarms.md")], d / "false_alarms.md"),
+        "experiments_summary": (["benchmarks.experiments.experiments_summary", "--results", str(exp),
+                                 "--out", str(d / "summary.md")], d / "summary.md"),
+    }
+    for mode in ("workers", "memory", "rerun-memory"):
+        then[f"scan_speed {mode}"] = (["benchmarks.speed.scan_speed", mode, "--smoke", "--out", str(d / f"{mode}.md")],
+                                      d / f"{mode}.md")
+    for name in ("scan_hour", "model_speed", "read_speed", "record_speed", "sources_speed", "bench_scan_outputs",
+                 "rerun_budget"):
+        then[name] = ([f"benchmarks.speed.{name}", "--smoke", "--out", str(d / f"{name}.md")], d / f"{name}.md")
+    then["model_quality"] = (["benchmarks.experiments.model_quality", "--smoke", "--out", str(d / "mq.json")],
+                             d / "mq.json")
+    then["detector_figure"] = (["benchmarks.experiments.detector_figure", "--smoke", "--out", str(d / "fig.png")],
+                               d / "fig.png")
+    then["policy_quality"] = (["benchmarks.experiments.policy_quality", "--smoke", "--out", str(d / "policy.md")],
+                              d / "policy.md")
+    done: dict[str, tuple[subprocess.CompletedProcess, Path]] = {}
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for stage in (first, then):
+            futures = {name: pool.submit(_run, args) for name, (args, _out) in stage.items()}
+            for name, fut in futures.items():
+                proc, _seconds = fut.result()
+                done[name] = (proc, stage[name][1])
+    return done
+
+
+def _output(runs, name: str) -> Path:
+    proc, out = runs[name]
+    assert proc.returncode == 0, f"{name} failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
+    assert out.exists(), f"{name} wrote no {out.name}"
+    return out
+
+
+def _tables(text: str) -> list[list[dict[str, str]]]:
+    """The markdown tables of ``text``, each as a list of {column: cell} rows."""
+    tables, lines = [], text.splitlines()
+    for i in range(len(lines) - 1):
+        if lines[i].startswith("|") and re.fullmatch(r"\|(\s*:?-+:?\s*\|)+", lines[i + 1].strip()):
+            head = [c.strip() for c in lines[i].strip().strip("|").split("|")]
+            rows = []
+            for ln in lines[i + 2:]:
+                if not ln.startswith("|"):
+                    break
+                rows.append(dict(zip(head, (c.strip() for c in ln.strip().strip("|").split("|")), strict=True)))
+            tables.append(rows)
+    return tables
+
+
+def _num(cell: str) -> float:
+    """The first number of a cell such as ``1,234``, ``4.5%``, ``1.00x``, ``78 s`` or ``6 / 9``."""
+    m = re.search(r"-?\d[\d,]*(\.\d+)?(e[-+]?\d+)?", cell.replace("**", ""))
+    assert m, f"no number in {cell!r}"
+    return float(m.group(0).replace(",", ""))
+
+
+def _table(runs, name: str, columns: list[str], rows: int | None = None) -> list[dict[str, str]]:
+    """The one table ``name`` wrote, checked: the expected columns, ``rows`` rows, and finite
+    numbers in every one of ``columns``."""
+    tables = _tables(_output(runs, name).read_text())
+    assert len(tables) == 1, f"{name}: {len(tables)} tables"
+    table = tables[0]
+    assert table, f"{name}: empty table"
+    if rows is not None:
+        assert len(table) == rows, f"{name}: {len(table)} rows, expected {rows}"
+    for col in columns:
+        assert col in table[0], f"{name}: no column {col!r} in {list(table[0])}"
+        for row in table:
+            assert math.isfinite(_num(row[col])), f"{name}: {col} = {row[col]!r}"
+    return table
+
+
+def test_scan_speed_single(runs):
+    t = _table(runs, "scan_speed single", ["log steps", "steps/s wall (median)", "steps per CPU-s", "read",
+                                           "inference", "writing"], rows=2)
+    assert [r["precision"] for r in t] == ["fp32", "bf16"]
+    assert all(_num(r["steps/s wall (median)"]) > 0 for r in t)
+    assert "bf16 vs fp32 on" in _output(runs, "scan_speed single").read_text()
+
+
+def test_scan_speed_workers(runs):
+    t = _table(runs, "scan_speed workers", ["files", "steps", "wall s (median)", "steps/s", "vs pool"], rows=3)
+    assert {_num(r["steps"]) for r in t} == {80.0}  # 2 files x 1 episode x 40 steps
+    assert _num(t[-1]["vs pool"]) == 1.0
+
+
+def test_scan_speed_memory(runs):
+    t = _table(runs, "scan_speed memory", ["file MB", "RSS before scan MB", "peak RSS MB", "growth MB"], rows=1)
+    assert _num(t[0]["peak RSS MB"]) >= _num(t[0]["RSS before scan MB"])
+
+
+def test_scan_speed_rerun_memory(runs):
+    t = _table(runs, "scan_speed rerun-memory", ["steps per episode", "send s", "ms / episode", "close s",
+                                                 "chunks / episode"], rows=3)
+    assert {_num(r["chunks / episode"]) for r in t} == {14.0}
+
+
+def test_scan_hour(runs):
+    t = _table(runs, "scan_hour", ["steps", "snippets", "wall s (whole command)", "steps/s", "CPU s (all processes)"],
+               rows=1)
+    assert _num(t[0]["steps"]) > _num(t[0]["snippets"]) > 0
+
+
+def test_model_speed(runs):
+    t = _table(runs, "model_speed", ["L", "d_model", "Δ", "train snippets/s (range)", "train GFLOP/s",
+                                     "infer snippets/s"], rows=1)
+    assert t[0]["preset"] == "tiny" and _num(t[0]["infer snippets/s"]) > 0
+
+
+def test_read_speed(runs):
+    t = _table(runs, "read_speed", ["median s", "messages/s", "vs raw iteration"], rows=3)
+    assert t[-1]["reader"] == "oodd_logs iter_episodes"
+
+
+def test_record_speed(runs):
+    t = _table(runs, "record_speed", ["steps per run", "bare steps/s", "recorded steps/s", "slowdown", "bytes/step"],
+               rows=3)
+    assert [r["scenario"] for r in t] == ["cartpole", "mountaincar", "gridworld"]
+
+
+def test_sources_speed(runs):
+    t = _table(runs, "sources_speed", ["messages", "mcap iterate (msg/s)", "+ decode (msg/s)",
+                                       "ForeignLog episodes (msg/s)", "steps"], rows=3)
+    assert [r["encoding"] for r in t] == ["json", "protobuf", "ros2"]
+    assert len({r["steps"] for r in t}) == 1  # the same log in every encoding
+
+
+def test_bench_scan_outputs(runs):
+    t = _table(runs, "bench_scan_outputs", ["write s", "size MiB"], rows=3)
+    assert all(_num(r["size MiB"]) > 0 for r in t)
+
+
+def test_rerun_budget(runs):
+    t = _table(runs, "rerun_budget", ["episodes fed", "episodes logged", "chunks in file", ".rrd MB"], rows=1)
+    assert _num(t[0]["episodes logged"]) == 8  # the --smoke budget, of 12 fed
+    assert t[0]["RrdReader"] == "reads" and t[0]["rrd verify"] == "ok"
+
+
+def test_experiments_cell_end_to_end(runs):
+    md = _output(runs, "experiments")
+    doc = json.loads((md.parent / "gridworld.json").read_text())
+    cell = doc["cells"]["p=0.1 rotation=90"]
+    assert cell["model"]["preset"] == "tiny"
+    for method in ("intervals", "intervals_cal", "mean_std", "max"):
+        assert 0.0 <= cell["ours"][method]["ood"]["f1"] <= 1.0
+    assert set(cell["pedm"]["rules"]) == {"mean/quantile", "median/quantile"}
+    tables = _tables(md.read_text())
+    assert tables[0][0]["perturbation"] == "rotation=90"
+    assert (md.parent / "gridworld.png").stat().st_size > 0
+
+
+def test_experiments_analysis(runs):
+    t = _table(runs, "experiments_analysis", ["M", "S val"], rows=1)
+    assert t[0]["model"] == os.path.join("gridworld", "p0.1")
+    for col in (c for c in t[0] if c.startswith("r=")):
+        per_det, combined, independent = (float(x) for x in t[0][col].split(" / "))
+        assert 0.0 <= per_det <= combined <= 1.0 and 0.0 <= independent <= 1.0
+
+
+def test_experiments_summary(runs):
+    t = _table(runs, "experiments_summary", ["ID FA (intervals)"], rows=1)
+    assert (t[0]["experiment"], t[0]["level"], t[0]["perturbation"]) == ("GridWorld", "p=0.1", "rotation=90")
+
+
+def test_model_quality(runs):
+    doc = json.loads(_output(runs, "model_quality").read_text())
+    assert doc["preset"] == "tiny" and doc["epochs"] == 1
+    for key in ("best_val", "id_err_N3", "ood_err_N3", "auroc_N3"):
+        assert math.isfinite(doc[key]), key
+    assert 0.0 <= doc["auroc_N3"] <= 1.0
+
+
+def test_detector_figure(runs):
+    png = _output(runs, "detector_figure")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = runs["detector_figure"][0].stdout
+    share = float(re.search(r"flagged share of the fitting errors: ([\d.]+)", out).group(1))
+    assert 0.0 < share <= 0.1  # rate 0.05, of 400 samples
+    assert re.search(r"best of 3 = [\d.]+ s", out)
+
+
+def test_policy_quality(runs):
+    t = _table(runs, "policy_quality", ["mean return", "mean length", "success", "perturbed episodes"], rows=16)
+    assert {r["scenario"] for r in t} == {"cartpole", "mountaincar", "gridworld"}
