@@ -60,6 +60,7 @@ def describe_log(path: str | os.PathLike[str], spec: Any = None) -> dict[str, An
         "onset_range": [min(onsets), max(onsets)] if onsets else None,
         "recorder": {k: v for k, v in md.items() if k not in ("observation_space", "action_space")},
         "damaged": rep.damaged,
+        **rep.integrity(),
         "damage": rep.summary() or None,
         "warnings": rep.warnings,
         "topics": rep.topics,

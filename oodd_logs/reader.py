@@ -1,14 +1,18 @@
 """Read episode logs: MCAP files in the format of :mod:`oodd_logs.logformat`.
 
 The reader walks the file once, front to back, chunk by chunk, and hands out each episode as
-soon as its final observation arrives, so memory is bounded by the open episodes, not the file.
-It reads damaged files as far as they go and says what it salvaged:
+soon as its final observation and every step before it have arrived, so memory is bounded by the
+open episodes, not the file. It reads damaged files as far as they go and says what it salvaged:
 
 * a file cut mid-chunk, or whose writer never called ``finish()``: every complete chunk is read,
   the report says how many steps were recovered and which episode was cut;
 * a chunk whose data is corrupt (bad compression or CRC): that chunk is skipped and named;
-* episodes with missing steps or non-finite observations are split into the valid runs around
-  the bad steps, with a warning naming the episode and steps.
+* every episode's steps are checked: steps read out of order (chunks swapped) are put back in
+  step order, extra copies (a chunk or message duplicated) are dropped, the first kept, and
+  missing steps (a chunk removed, a start or tail lost) are counted, where the log clock says how
+  many; counts in :class:`ReadReport`, each named in a warning with the episode and steps;
+* episodes with missing steps, steps whose log time goes back, or non-finite observations are
+  split into the valid runs around the bad steps, so no snippet spans them.
 
 Errors the reader cannot get past (empty file, not MCAP, no episode topic) raise
 :class:`~oodd_logs.errors.LogFormatError` with the file name in the message.
@@ -30,7 +34,7 @@ import numpy as np
 from oodd_logs.errors import LogFormatError
 from oodd_logs.logformat import EPISODE_METADATA, EPISODE_TOPIC, LOG_METADATA, STEP_SCHEMA_NAME, LogHeader
 
-__all__ = ["Episode", "ReadReport", "EpisodeLog", "LogData", "read_log", "iter_episodes"]
+__all__ = ["Episode", "ReadReport", "INTEGRITY_FIELDS", "EpisodeLog", "LogData", "read_log", "iter_episodes"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
@@ -93,7 +97,15 @@ class Episode:
 
 @dataclass
 class ReadReport:
-    """What happened while reading one file."""
+    """What happened while reading one file.
+
+    The step counts are the integrity check of the episodes (in messages, one per observation):
+    ``lost_steps`` an episode should hold but the file does not, ``duplicate_steps`` dropped as
+    extra copies (of which ``conflicting_steps`` disagreed with the copy kept),
+    ``out_of_order_steps`` read after a later step of their episode and put back in order, and
+    ``time_errors`` steps whose log time is not after the previous step's. ``orphan_messages``
+    came before their channel's record, or on a channel never declared (a file out of shape).
+    """
 
     path: str
     warnings: list[str] = field(default_factory=list)
@@ -102,10 +114,29 @@ class ReadReport:
     messages_read: int = 0
     cut_episodes: list[int] = field(default_factory=list)
     topics: dict[str, int] = field(default_factory=dict)
+    lost_steps: int = 0
+    duplicate_steps: int = 0
+    out_of_order_steps: int = 0
+    conflicting_steps: int = 0
+    time_errors: int = 0
+    orphan_messages: int = 0
 
     @property
     def damaged(self) -> bool:
-        return self.truncated or self.corrupt_chunks > 0
+        return (
+            self.truncated
+            or self.corrupt_chunks > 0
+            or bool(self.cut_episodes)
+            or self.lost_steps > 0
+            or self.duplicate_steps > 0
+            or self.out_of_order_steps > 0
+            or self.time_errors > 0
+            or self.orphan_messages > 0
+        )
+
+    def integrity(self) -> dict[str, int]:
+        """The step counts, as the JSON fields ``info`` and ``scan`` report."""
+        return {k: getattr(self, k) for k in INTEGRITY_FIELDS}
 
     def warn(self, text: str) -> None:
         self.warnings.append(f"{self.path}: {text}")
@@ -119,16 +150,41 @@ class ReadReport:
             parts.append("truncated")
         if self.corrupt_chunks:
             parts.append(f"{self.corrupt_chunks} corrupt chunk(s) skipped")
+        if self.lost_steps:
+            parts.append(f"{self.lost_steps} step(s) lost")
+        if self.duplicate_steps:
+            parts.append(f"{self.duplicate_steps} duplicate step(s) dropped")
+        if self.out_of_order_steps:
+            parts.append(f"{self.out_of_order_steps} step(s) out of order, put back in order")
+        if self.time_errors:
+            parts.append(f"{self.time_errors} step(s) with log times out of order")
+        if self.orphan_messages:
+            parts.append(f"{self.orphan_messages} message(s) before or without their channel record")
         cut = f"; episode(s) {', '.join(map(str, self.cut_episodes))} cut" if self.cut_episodes else ""
-        return f"{self.path}: damaged ({', '.join(parts)}); recovered {self.messages_read} steps{cut}"
+        kept = self.messages_read - self.duplicate_steps
+        return f"{self.path}: damaged ({', '.join(parts)}); recovered {kept} steps{cut}"
+
+
+#: The integrity counts of a :class:`ReadReport`, as JSON field names.
+INTEGRITY_FIELDS = ("lost_steps", "duplicate_steps", "out_of_order_steps", "conflicting_steps", "time_errors")
 
 
 class _Accumulator:
-    """The steps of one open episode, as Python lists until the episode completes."""
+    """The steps of one open episode, as Python lists until the episode completes.
 
-    __slots__ = ("steps", "obs", "act", "rew", "term", "trunc", "pert", "times", "final")
+    ``index`` maps each step read to its position in the lists, so a later copy is dropped at once
+    (built only once a step is not the latest so far: an episode read in order never needs it);
+    ``final_step`` is the step of the final observation once read, and ``below`` counts the
+    distinct steps read up to it, so the episode is complete when ``below == final_step + 1``,
+    whatever order its chunks came in.
+    """
 
-    def __init__(self) -> None:
+    __slots__ = (
+        "steps", "obs", "act", "rew", "term", "trunc", "pert", "times", "prints", "index",
+        "final", "final_step", "below", "max_step", "late", "dups", "conflicts", "start_ns",
+    )
+
+    def __init__(self, start_ns: int) -> None:
         self.steps: list[int] = []
         self.obs: list[Any] = []
         self.act: list[Any] = []
@@ -137,7 +193,50 @@ class _Accumulator:
         self.trunc: list[bool] = []
         self.pert: list[bool] = []
         self.times: list[int] = []
+        self.prints: list[int] = []  # fingerprint of each step's message (bytes and log time)
+        self.index: dict[int, int] | None = None  # built once a step comes that is not after all others
         self.final = False
+        self.final_step: int | None = None
+        self.below = 0
+        self.max_step = -1
+        self.late: list[int] = []  # steps read after a later step of the episode
+        self.dups: list[int] = []  # steps read again (copies dropped)
+        self.conflicts: list[int] = []  # of those, the copies that differ from the one kept
+        self.start_ns = start_ns  # the episode's start on the log clock, from its first message read
+
+
+@dataclass
+class _Done:
+    """What is kept of an episode already handed out: enough to recognise later copies of its steps."""
+
+    final_step: int
+    prints: np.ndarray  # (final_step + 1,) fingerprint per step
+    dups: list[int] = field(default_factory=list)
+    conflicts: list[int] = field(default_factory=list)
+    strays: list[int] = field(default_factory=list)
+    start_ns: int = 0
+
+    @classmethod
+    def of(cls, acc: _Accumulator) -> _Done:
+        final = acc.final_step if acc.final_step is not None else acc.max_step
+        prints = np.zeros(max(final, -1) + 1, dtype=np.uint32)
+        for s, fp in zip(acc.steps, acc.prints, strict=True):
+            if s <= final:
+                prints[s] = fp
+        return cls(final, prints, start_ns=acc.start_ns)
+
+    def late_copy(self, step: int, fp: int) -> None:
+        """A step read after its episode was handed out: a copy (or a conflicting one)."""
+        if step > self.final_step:
+            self.strays.append(step)
+            return
+        self.dups.append(step)
+        if int(self.prints[step]) != fp:
+            self.conflicts.append(step)
+
+
+#: Step indices at or above this are not credible (and would overflow int64 arithmetic).
+_MAX_STEP = 1 << 53
 
 
 def _records(data: bytes | memoryview, start: int = 0) -> Iterator[tuple[int, int, int]]:
@@ -320,46 +419,98 @@ class EpisodeLog:
 
     # ------------------------------------------------------------------ episodes
     def iter_episodes(self) -> Iterator[Episode]:
-        """Stream the episodes (valid runs) in the order they complete in the file."""
+        """Stream the episodes (valid runs), each once its final observation and every step before it
+        are read, in whatever order the file holds them; the others at the end of the file.
+
+        Every episode's steps are checked: steps read again are dropped (the first copy kept),
+        steps read out of order are put back in step order, and missing steps split the episode;
+        each is counted in :attr:`report` and named in a warning.
+        """
         header = self.header
         report = self.report = ReadReport(self.path)
         schemas: dict[int, str] = {}
         episode_channels: set[int] = set()
         channel_topics: dict[int, str] = {}
         open_eps: dict[int, _Accumulator] = {}
+        done: dict[int, _Done] = {}
         has_actions = header.action_space is not None
-        loads = json.loads
+        dt = header.dt_ns
+        decode = json.JSONDecoder().decode  # json.loads without its per-call encoding sniffing
+        crc32 = zlib.crc32
+
+        def take(cid: int, log_time: int, payload: bytes) -> tuple[int, _Accumulator] | None:
+            """Add one step message to its episode; returns the episode when that completes it."""
+            try:
+                m = decode(str(payload, "utf-8"))
+                eid, step = m["episode_id"], m["step"]
+                if type(eid) is not int or type(step) is not int or not 0 <= step < _MAX_STEP:
+                    raise ValueError(f"episode_id {eid!r} and step {step!r} must be integers, the step from 0")
+                obs, act, pert = m["observation"], m["action"], m["perturbed"]
+                rew, term, trunc = m.get("reward"), m.get("terminated", False), m.get("truncated", False)
+            except (ValueError, KeyError, TypeError) as exc:
+                report.warn(f"message at log time {log_time} is not a valid episode step ({exc!r}); skipped")
+                return None
+            report.messages_read += 1
+            fp = crc32(payload) ^ (log_time & 0xFFFF_FFFF)  # tells disagreeing copies of a step apart
+            gone = done.get(eid)
+            if gone is not None:  # a later copy of an episode already handed out
+                gone.late_copy(step, fp)
+                return None
+            acc = open_eps.get(eid)
+            if acc is None:
+                acc = open_eps[eid] = _Accumulator(log_time - step * dt)
+            if step > acc.max_step:  # the usual case: the next step, or a later one after a gap
+                acc.max_step = step
+                if acc.index is not None:
+                    acc.index[step] = len(acc.steps)
+            else:  # a copy of a step read before, or one that comes late
+                if acc.index is None:
+                    acc.index = {s: i for i, s in enumerate(acc.steps)}
+                pos = acc.index.get(step)
+                if pos is not None:
+                    acc.dups.append(step)
+                    if acc.prints[pos] != fp:
+                        acc.conflicts.append(step)
+                    return None
+                acc.late.append(step)
+                acc.index[step] = len(acc.steps)
+            acc.steps.append(step)
+            acc.obs.append(obs)
+            acc.act.append(act)
+            acc.rew.append(rew)
+            acc.term.append(term)
+            acc.trunc.append(trunc)
+            acc.pert.append(pert)
+            acc.times.append(log_time)
+            acc.prints.append(fp)
+            if not has_actions:
+                return None  # no final marker: episodes end with the file
+            if act is None and acc.final_step is None:
+                acc.final, acc.final_step = True, step
+                acc.below = sum(1 for s in acc.steps if s <= step)
+            elif acc.final_step is not None and step <= acc.final_step:
+                acc.below += 1
+            if acc.final_step is not None and acc.below == acc.final_step + 1:
+                del open_eps[eid]
+                done[eid] = _Done.of(acc)
+                return eid, acc
+            return None
+
+        # messages on a channel whose record has not come yet (a damaged file may hold it only in
+        # its summary): held until it comes, then read
+        pending: dict[int, list[tuple[int, int, bytes]]] = {}
         for kind, ev in self._walk(report):
             if kind == "message":
-                cid, log_time, payload = ev
+                cid = ev[0]
                 topic = channel_topics.get(cid)
-                if topic is not None:
-                    report.topics[topic] = report.topics.get(topic, 0) + 1
-                if cid not in episode_channels:
+                if topic is None:
+                    pending.setdefault(cid, []).append(ev)
                     continue
-                try:
-                    m = loads(payload)
-                    eid = m["episode_id"]
-                    acc = open_eps.get(eid)
-                    if acc is None:
-                        acc = open_eps[eid] = _Accumulator()
-                    acc.steps.append(m["step"])
-                    acc.obs.append(m["observation"])
-                    act = m["action"]
-                    acc.act.append(act)
-                    acc.rew.append(m.get("reward"))
-                    acc.term.append(m.get("terminated", False))
-                    acc.trunc.append(m.get("truncated", False))
-                    acc.pert.append(m["perturbed"])
-                    acc.times.append(log_time)
-                except (ValueError, KeyError, TypeError) as exc:
-                    report.warn(f"message at log time {log_time} is not a valid episode step ({exc!r}); skipped")
-                    continue
-                report.messages_read += 1
-                if has_actions and act is None:
-                    acc.final = True
-                    del open_eps[eid]
-                    yield from self._finish(eid, acc, report)
+                report.topics[topic] += 1
+                if cid in episode_channels:
+                    complete = take(*ev)
+                    if complete is not None:
+                        yield from self._finish(*complete, report)
             elif kind == "channel":
                 cid, sid, topic, enc = ev
                 channel_topics[cid] = topic
@@ -371,6 +522,15 @@ class EpisodeLog:
                     if enc != "json":
                         raise LogFormatError(f"{self.path}: episode topic {topic!r} has encoding {enc!r}, expected 'json'")
                     episode_channels.add(cid)
+                held = pending.pop(cid, ())
+                report.topics[topic] += len(held)
+                report.orphan_messages += len(held)
+                if held and wanted:
+                    report.warn(f"{len(held)} message(s) on {topic!r} came before its channel record; read them there")
+                    for msg in held:
+                        complete = take(*msg)
+                        if complete is not None:
+                            yield from self._finish(*complete, report)
             elif kind == "schema":
                 schemas[ev[0]] = ev[1]
             elif kind == "metadata" and ev[0] == EPISODE_METADATA:
@@ -383,28 +543,86 @@ class EpisodeLog:
         if not episode_channels:
             found = ", ".join(f"{t} ({n} msgs)" for t, n in sorted(report.topics.items())) or "none"
             raise LogFormatError(f"{self.path}: no episode topic {self.topic or EPISODE_TOPIC!r}; topics in file: {found}")
+        if pending:
+            n = sum(map(len, pending.values()))
+            report.orphan_messages += n
+            ids = ", ".join(map(str, sorted(pending)))
+            report.warn(f"{n} message(s) on channel id(s) {ids}, which the file never declares; skipped")
+        length = self._clock_lengths(open_eps, done)
         for eid, acc in list(open_eps.items()):
             del open_eps[eid]
-            if has_actions:
+            done[eid] = _Done.of(acc)
+            yield from self._finish(eid, acc, report, length(eid))
+        for eid in self._episode_md:
+            if eid not in done:  # its metadata record is all the file holds of it
+                n = length(eid)
+                lost = n if n is not None else int(has_actions)  # at least its final observation
+                report.lost_steps += lost
                 report.cut_episodes.append(eid)
-                report.warn(f"episode {eid} was cut after {len(acc.steps)} steps (no final observation)")
-            yield from self._finish(eid, acc, report)
+                how_many = f"its {n} steps are lost" if n is not None else "the log does not say how many steps it had"
+                report.warn(f"episode {eid} was cut before its first step: no step read ({how_many})")
+        for eid, gone in done.items():
+            _warn_copies(report, eid, gone.dups, gone.conflicts)
+            if gone.strays:
+                _warn_strays(report, eid, np.unique(gone.strays), len(gone.strays), gone.final_step)
         if report.damaged:
             report.warn(report.summary().split(": ", 1)[1])
 
-    def _finish(self, eid: int, acc: _Accumulator, report: ReadReport) -> Iterator[Episode]:
+    def _clock_lengths(self, open_eps: dict[int, _Accumulator], done: dict[int, _Done]) -> Any:
+        """A function: episode id -> how many steps the episode had by the log clock, or None.
+
+        The format puts episodes on one clock, each starting ``dt_ns`` after the previous one's
+        final observation, so an episode's length is the time to the next episode's start over
+        ``dt_ns``; starts come from the ``oodd.episode`` records (which live outside the chunks),
+        else from the first step read. None for the last episode, or where the times do not fit.
+        """
+        dt = self.header.dt_ns
+        starts: dict[int, int] = {eid: d.start_ns for eid, d in done.items()}
+        starts.update({eid: a.start_ns for eid, a in open_eps.items()})
+        for eid, md in self._episode_md.items():
+            try:
+                starts[eid] = int(md["start_time_ns"])
+            except (KeyError, ValueError):
+                pass
+        points = np.unique(np.fromiter(starts.values(), dtype=np.int64, count=len(starts)))
+
+        def length(eid: int) -> int | None:
+            start = starts.get(eid)
+            if start is None or dt <= 0:
+                return None
+            i = int(np.searchsorted(points, start, side="right"))
+            if i >= len(points):
+                return None
+            span = int(points[i]) - start
+            return span // dt if span % dt == 0 else None
+
+        return length
+
+    def _finish(self, eid: int, acc: _Accumulator, report: ReadReport, clock_length: int | None = None) -> Iterator[Episode]:
+        """Check one episode's steps (order, copies, gaps, times), report what is wrong, and yield
+        its valid runs. ``clock_length``: how many steps the log clock says it had, if known."""
         header = self.header
+        has_actions = header.action_space is not None
         steps = np.asarray(acc.steps, dtype=np.int64)
         order = np.argsort(steps, kind="stable")
-        if np.any(order != np.arange(len(order))):
-            report.warn(f"episode {eid}: steps out of order; sorted")
         steps = steps[order]
-        dup = np.flatnonzero(np.diff(steps) == 0)
-        keep = np.ones(len(steps), dtype=bool)
-        if dup.size:
-            keep[dup + 1] = False
-            report.warn(f"episode {eid}: {dup.size} duplicated step(s); first copy kept")
-        order, steps = order[keep], steps[keep]
+        if acc.late:
+            report.out_of_order_steps += len(acc.late)
+            report.warn(f"episode {eid}: step(s) {_ranges(np.unique(acc.late))} read out of order; put back in step order")
+        _warn_copies(report, eid, acc.dups, acc.conflicts)
+        final = acc.final_step if has_actions else None
+        if final is not None and steps.size and steps[-1] > final:
+            beyond = steps > final
+            _warn_strays(report, eid, steps[beyond], int(beyond.sum()), final)
+            order, steps = order[~beyond], steps[~beyond]
+        self._check_lost(eid, steps, final, clock_length, report, has_actions)
+        times = np.asarray([acc.times[i] for i in order], dtype=np.int64)
+        back = np.flatnonzero(np.diff(times) <= 0)  # g: step g + 1's log time is not after step g's
+        if back.size:
+            report.time_errors += int(back.size)
+            report.warn(
+                f"episode {eid}: the log time of step(s) {_ranges(steps[back + 1])} is not after the previous step's; split there"
+            )
         try:
             obs = header.observation_space.to_array([acc.obs[i] for i in order])
         except (ValueError, TypeError) as exc:
@@ -433,16 +651,12 @@ class EpisodeLog:
         term = np.asarray([acc.term[i] for i in order], dtype=bool)
         trunc = np.asarray([acc.trunc[i] for i in order], dtype=bool)
         pert = np.asarray([acc.pert[i] for i in order], dtype=bool)
-        times = np.asarray([acc.times[i] for i in order], dtype=np.int64)
-        gaps = np.flatnonzero(np.diff(steps) > 1)
-        for g in gaps:
-            report.warn(f"episode {eid}: steps {steps[g] + 1}-{steps[g + 1] - 1} missing; split there")
-        if steps.size and steps[0] != 0:
-            report.warn(f"episode {eid}: steps 0-{steps[0] - 1} missing")
-        # A run ends at a gap, at an invalid observation, or at the end. Inside a run every step
-        # but the last must carry an action; the final observation's row is dropped from actions.
+        # A run ends at a gap, at a step whose log time goes back, at an invalid observation, or at
+        # the end. Inside a run every step but the last carries an action; the final observation's
+        # row is dropped from actions.
         brk = np.zeros(n, dtype=bool)
-        brk[gaps] = True
+        brk[np.flatnonzero(np.diff(steps) > 1)] = True
+        brk[back] = True
         md = self._episode_md.get(eid, {})
         start = 0
         while start < n:
@@ -469,6 +683,80 @@ class EpisodeLog:
                 complete=bool(acc.final and stop == n - 1) if header.action_space is not None else True,
             )
             start = stop + 1
+
+    @staticmethod
+    def _check_lost(
+        eid: int, steps: np.ndarray, final: int | None, clock_length: int | None, report: ReadReport, has_actions: bool
+    ) -> None:
+        """Count and name the steps an episode lacks: before its first step read, in gaps, and after its
+        last (up to its final observation, or to the length the log clock gives)."""
+        if steps.size and steps[0] > 0:
+            report.lost_steps += int(steps[0])
+            report.warn(f"episode {eid}: {_intervals([(0, int(steps[0]) - 1)])} missing (its start is lost)")
+        gaps = np.flatnonzero(np.diff(steps) > 1)
+        if gaps.size:
+            holes = [(int(steps[g]) + 1, int(steps[g + 1]) - 1) for g in gaps]
+            n = sum(b - a + 1 for a, b in holes)
+            report.lost_steps += n
+            report.warn(f"episode {eid}: {_intervals(holes)} missing ({n} lost); split there")
+        last_read = int(steps[-1]) if steps.size else -1
+        if final is not None:
+            return  # the final observation was read: nothing is missing after it
+        end = clock_length - 1 if clock_length is not None and clock_length - 1 > last_read else None
+        if end is not None:
+            n = end - last_read
+            report.lost_steps += n
+            if has_actions:
+                report.cut_episodes.append(eid)
+                report.warn(
+                    f"episode {eid} was cut after step {last_read}: {_intervals([(last_read + 1, end)])} "
+                    f"missing ({n} lost, by the log clock), its final observation among them"
+                )
+            else:
+                report.warn(
+                    f"episode {eid}: {_intervals([(last_read + 1, end)])} missing at its end ({n} lost, by the log clock)"
+                )
+        elif has_actions:
+            report.lost_steps += 1
+            report.cut_episodes.append(eid)
+            report.warn(
+                f"episode {eid} was cut after {last_read + 1} steps (no final observation; at least 1 step lost, "
+                "the log does not say how many)"
+            )
+
+
+def _warn_copies(report: ReadReport, eid: int, dups: list[int], conflicts: list[int]) -> None:
+    """Count and name the extra copies of an episode's steps that were dropped."""
+    if dups:
+        report.duplicate_steps += len(dups)
+        n = len(dups)
+        report.warn(
+            f"episode {eid}: step(s) {_ranges(np.unique(dups))} read more than once; "
+            f"{n} extra cop{'y' if n == 1 else 'ies'} dropped, the first kept"
+        )
+    if conflicts:
+        report.conflicting_steps += len(conflicts)
+        report.warn(
+            f"episode {eid}: the copies of step(s) {_ranges(np.unique(conflicts))} disagree "
+            "(other content or log time); the first read was kept"
+        )
+
+
+def _warn_strays(report: ReadReport, eid: int, steps: np.ndarray, n: int, final: int) -> None:
+    """Steps after an episode's final observation: a second, disagreeing copy of the episode."""
+    report.duplicate_steps += n
+    report.conflicting_steps += n
+    report.warn(
+        f"episode {eid}: step(s) {_ranges(steps)} come after its final observation (step {final}); "
+        "dropped as a conflicting copy"
+    )
+
+
+def _intervals(pairs: list[tuple[int, int]]) -> str:
+    """'steps 0-4, 9' for the inclusive step ranges [(0, 4), (9, 9)], 'step 9' for one (at most 5 ranges shown)."""
+    out = [f"{a}" if a == b else f"{a}-{b}" for a, b in pairs]
+    word = "step" if len(pairs) == 1 and pairs[0][0] == pairs[0][1] else "steps"
+    return f"{word} " + ", ".join(out[:5]) + (f" (+{len(out) - 5} more)" if len(out) > 5 else "")
 
 
 def _ranges(steps: np.ndarray) -> str:

@@ -96,6 +96,9 @@ class FileScan:
         action_names: same for actions.
         artifact_sha256: hash of the artifact used.
         input_sha256: hash of the input log.
+        damaged: the reader found damage (see the warnings).
+        integrity: the reader's step counts (``lost_steps``, ``duplicate_steps``, ...;
+            :meth:`oodd_logs.reader.ReadReport.integrity`).
     """
 
     path: str
@@ -114,6 +117,7 @@ class FileScan:
     artifact_sha256: str = ""
     input_sha256: str = ""
     damaged: bool = False
+    integrity: dict[str, int] = field(default_factory=dict)
 
     @property
     def spans(self) -> list[Span]:

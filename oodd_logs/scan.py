@@ -448,6 +448,7 @@ def scan_file(
             pool = None
         scan.warnings = list(compat_warnings) + list(log.report.warnings)
         scan.damaged = log.report.damaged
+        scan.integrity = log.report.integrity()
         t0 = time.perf_counter()
         for s in sinks:
             s.finish_file(scan)

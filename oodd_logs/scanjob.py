@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from oodd_logs.errors import ConfigError, OoddError
+from oodd_logs.reader import INTEGRITY_FIELDS
 from oodd_logs.scan import EpisodeSummary, ScanConfig, ScanOutcome, file_sha256, scan_file
 
 __all__ = [
@@ -187,6 +188,9 @@ class FileResult:
         else:
             d.update({k: self.counts.get(k) for k in ("episodes", "steps", "snippets", "flagged", "spans")})
             d["flagged_share"] = self.flagged_share
+        # the reader's step counts: known for a file read in this scan, None for a skipped one
+        integrity = self.outcome.scan.integrity if self.outcome is not None else {}
+        d.update({k: integrity.get(k) for k in INTEGRITY_FIELDS})
         d.update(
             file=self.path,
             status=self.status,
