@@ -23,7 +23,11 @@ Messages are decoded by their channel's encoding: ``json`` (with or without a sc
 Memory: decoded messages are dropped at once; only the chosen fields' values are kept, as compact
 arrays (8 bytes per value and per message time), until the episodes are cut from them. A damaged
 file is read as far as it goes: every complete chunk of a cut file, corrupt chunks skipped, with
-warnings in ``report``.
+warnings in ``report``. Each topic's messages are put in log-time order and a repeated log time is
+dropped (the first copy kept); a state topic silent inside an episode for longer than
+:data:`SILENCE_INTERVALS` of its median message intervals lost messages there, and the grid steps
+in the silence are lost steps that split the episode. The counts are in ``report``
+(:class:`~oodd_logs.reader.ReadReport`), the same fields as for oodd-logs' own logs.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ import numpy as np
 
 from oodd_logs.errors import ConfigError, LogFormatError, OoddError
 from oodd_logs.logformat import LogHeader
-from oodd_logs.reader import Episode, EpisodeLog, LogData, ReadReport
+from oodd_logs.reader import Episode, EpisodeLog, LogData, ReadReport, _ranges
 from oodd_logs.spaces import SpaceSpec
 
 __all__ = [
@@ -49,6 +53,7 @@ __all__ = [
     "PROTOBUF",
     "CDR",
     "SUPPORTED_ENCODINGS",
+    "SILENCE_INTERVALS",
     "FieldRef",
     "FieldInfo",
     "LogSpec",
@@ -78,6 +83,9 @@ CDR = "cdr"
 SUPPORTED_ENCODINGS = (JSON, PROTOBUF, CDR)
 _ROS2_SCHEMA = "ros2msg"
 _MAGIC = b"\x89MCAP0\r\n"
+#: A state topic silent for longer than this many of its median message intervals (inside an
+#: episode) has lost messages: the grid steps in the silence are lost steps, and the episode is split.
+SILENCE_INTERVALS = 2.5
 #: How many numeric fields an error message lists before it says "and N more".
 _MAX_LISTED = 40
 
@@ -840,7 +848,11 @@ class _Column:
 
 
 class _Topic:
-    """What is kept of one topic: message times and the referenced fields' values, compact."""
+    """What is kept of one topic: message times and the referenced fields' values, compact.
+
+    :meth:`settle` puts the messages in time order once the file is read, drops later copies of a
+    log time already read (the first copy is kept), and keeps the times of what it found.
+    """
 
     def __init__(self, topic: str) -> None:
         self.topic = topic
@@ -849,16 +861,46 @@ class _Topic:
         self.times = array("q")
         self.values = array("d")
         self.skipped: dict[str, int] = {}
+        self._settled: tuple[np.ndarray, np.ndarray] | None = None
+        self.late_ns = np.zeros(0, dtype=np.int64)  # times of messages read after a later one
+        self.dup_ns = np.zeros(0, dtype=np.int64)  # times read again (the copies dropped)
+        self.conflict_ns = np.zeros(0, dtype=np.int64)  # of those, the copies whose values differ
+        self.interval_ns: float | None = None  # median time between messages
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """(times (n,) int64 sorted, values (n, row_width) float64), stably sorted by time."""
+    def settle(self) -> None:
+        """Sort by time (stably), drop repeated times (keeping the first copy read), note the rest."""
         t = np.frombuffer(self.times, dtype=np.int64) if len(self.times) else np.zeros(0, dtype=np.int64)
         w = self.row_width or 0
         v = np.frombuffer(self.values, dtype=np.float64).reshape(len(t), w) if len(t) else np.zeros((0, w))
-        if len(t) > 1 and np.any(np.diff(t) < 0):
+        if len(t) > 1:
             order = np.argsort(t, kind="stable")
-            t, v = t[order], v[order]
-        return t, v
+            st = t[order]
+            dup = np.zeros(len(t), dtype=bool)
+            dup[1:] = st[1:] == st[:-1]
+            if dup.any():
+                first = np.maximum.accumulate(np.where(dup, 0, np.arange(len(t))))
+                vs = v[order]
+                same = (vs == vs[first]) | (np.isnan(vs) & np.isnan(vs[first]))
+                self.dup_ns = st[dup]
+                self.conflict_ns = st[dup & ~same.all(axis=1)]
+            # read after a later message (and not a repeated time): put back in order
+            seen_max = np.maximum.accumulate(t)
+            late = np.zeros(len(t), dtype=bool)
+            late[1:] = t[1:] < seen_max[:-1]
+            late[order[dup]] = False
+            self.late_ns = np.sort(t[late])
+            keep = order[~dup]
+            t, v = t[keep], v[keep]
+            if len(t) > 1:
+                self.interval_ns = float(np.median(np.diff(t)))
+        self._settled = (t, v)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(times (n,) int64 sorted and distinct, values (n, row_width) float64): the settled messages."""
+        if self._settled is None:
+            self.settle()
+        assert self._settled is not None
+        return self._settled
 
 
 class ForeignLog:
@@ -885,7 +927,7 @@ class ForeignLog:
         self._header: LogHeader | None = None
         self._resolved: LogSpec | None = None
         self._read_warnings: list[str] = []
-        self._read_damage: tuple[bool, int] = (False, 0)
+        self._read_damage: tuple[bool, int, int] = (False, 0, 0)
         self._read_topics: dict[str, int] = {}
         self.state_names: list[str] = []
         self.action_names: list[str] = []
@@ -910,23 +952,33 @@ class ForeignLog:
         counts: dict[int, int] = {}
         markers = array("q")
         marker_channels: set[int] = set()
+        # messages on a channel whose record has not come yet (a damaged file may hold it only in
+        # its summary): held until it comes, then read
+        pending: dict[int, list[tuple[int, bytes]]] = {}
+
+        def take(cid: int, log_time: int, data: bytes) -> None:
+            if cid in marker_channels:
+                markers.append(log_time)
+            dec = decoders.get(cid)
+            if dec is None:
+                return
+            info = channels[cid]
+            try:
+                msg = dec(data)
+            except Exception as exc:  # noqa: BLE001 - each decoder raises its own types on bad bytes
+                self._skip(topics[info.topic], f"undecodable message ({type(exc).__name__})")
+                return
+            self._add(topics[info.topic], log_time, msg)
+
         for rec in iter_mcap_records(path, report):
             kind = type(rec).__name__
             if kind == "Message":
                 cid = rec.channel_id
                 counts[cid] = counts.get(cid, 0) + 1
-                if cid in marker_channels:
-                    markers.append(rec.log_time)
-                dec = decoders.get(cid)
-                if dec is None:
+                if cid not in channels:
+                    pending.setdefault(cid, []).append((rec.log_time, rec.data))
                     continue
-                info = channels[cid]
-                try:
-                    msg = dec(rec.data)
-                except Exception as exc:  # noqa: BLE001 - each decoder raises its own types on bad bytes
-                    self._skip(topics[info.topic], f"undecodable message ({type(exc).__name__})")
-                    continue
-                self._add(topics[info.topic], rec.log_time, msg)
+                take(cid, rec.log_time, rec.data)
             elif kind == "Channel":
                 schema = schemas.get(rec.schema_id)
                 channels[rec.id] = TopicInfo(
@@ -939,8 +991,18 @@ class ForeignLog:
                         decoders[rec.id] = make_decoder(rec.message_encoding, schema, rec.topic, path)
                     except LogFormatError as exc:
                         raise LogFormatError(f"{exc}. Topics in file: {_topics_line(file_topics(path))}") from None
+                held = pending.pop(rec.id, ())
+                report.orphan_messages += len(held)
+                if held and (rec.topic in topics or rec.id in marker_channels):
+                    report.warn(f"{len(held)} message(s) on {rec.topic!r} came before its channel record; read them there")
+                for t, data in held:
+                    take(rec.id, t, data)
             elif kind == "Schema":
                 schemas[rec.id] = rec
+        if pending:
+            n = sum(map(len, pending.values()))
+            report.orphan_messages += n
+            report.warn(f"{n} message(s) on channel id(s) {', '.join(map(str, sorted(pending)))}, which the file never declares; skipped")
         inventory = self._inventory(channels, counts)
         report.topics = {}
         for t in inventory:
@@ -968,6 +1030,7 @@ class ForeignLog:
             for why, n in t.skipped.items():
                 report.warn(f"topic {t.topic!r}: {n} message(s) skipped: {why}")
             report.messages_read += len(t.times)
+            t.settle()
         self._topics = topics
         self._markers = np.unique(np.frombuffer(markers, dtype=np.int64)) if len(markers) else np.zeros(0, dtype=np.int64)
         rate = spec.rate_hz
@@ -979,7 +1042,7 @@ class ForeignLog:
         self.state_names = [n for c in self._columns("state") for n in c.names()]
         self.action_names = [n for c in self._columns("action") for n in c.names()]
         self._read_warnings = list(report.warnings)
-        self._read_damage = (report.truncated, report.corrupt_chunks)
+        self._read_damage = (report.truncated, report.corrupt_chunks, report.orphan_messages)
         self._read_topics = dict(report.topics)
         self.report = report
         self._loaded = True
@@ -1091,9 +1154,13 @@ class ForeignLog:
         spec = self.resolved_spec
         report = self.report = ReadReport(self.path)
         report.warnings.extend(self._read_warnings)
-        report.truncated, report.corrupt_chunks = self._read_damage
+        report.truncated, report.corrupt_chunks, report.orphan_messages = self._read_damage
         report.topics = dict(self._read_topics)
         report.messages_read = sum(len(t.times) for t in self._topics.values())
+        report.duplicate_steps = sum(len(t.dup_ns) for t in self._topics.values())
+        report.conflicting_steps = sum(len(t.conflict_ns) for t in self._topics.values())
+        report.out_of_order_steps = sum(len(t.late_ns) for t in self._topics.values())
+        named = {name: [np.zeros(len(x), dtype=bool) for x in (t.dup_ns, t.conflict_ns, t.late_ns)] for name, t in self._topics.items()}
         data = {name: t.arrays() for name, t in self._topics.items()}
         state_times = np.unique(np.concatenate([data[t][0] for t in spec.state_topics]))
         gap_ns = None if spec.episode_gap_s is None else int(round(spec.episode_gap_s * 1e9))
@@ -1124,6 +1191,14 @@ class ForeignLog:
                     valid &= ok
                 else:
                     aligned[name] = np.where(ok[:, None], vals, 0.0)
+            for name in self._topics:
+                self._name_copies(report, eid, name, a, b, grid, named[name])
+            lost = np.zeros(len(grid), dtype=bool)
+            for name in spec.state_topics:
+                lost |= self._silences(report, eid, name, sliced[name][0], grid, valid)
+            if lost.any():
+                report.lost_steps += int(lost.sum())
+                valid &= ~lost
             obs = _gather(aligned, state_cols, len(grid)).astype(dtype)
             act = _gather(aligned, action_cols, len(grid)).astype(dtype) if action_cols else None
             gt = (_gather(aligned, gt_cols, len(grid))[:, 0] != 0) if gt_cols else np.zeros(len(grid), dtype=bool)
@@ -1131,11 +1206,64 @@ class ForeignLog:
             if not finite[valid].all():
                 report.warn(f"episode {eid}: {int((~finite[valid]).sum())} step(s) with non-finite values; split around them")
             yield from _runs(eid, a, grid, valid & finite, obs, act, gt)
+        for name, marks in named.items():
+            for seen, what in zip(marks, _COPY_WORDS, strict=True):
+                if (~seen).any():
+                    report.warn(f"topic {name!r}: {int((~seen).sum())} message(s) outside the episodes {what}")
         if report.damaged:
             report.warn(f"damaged file: salvaged {report.messages_read} messages of the spec's topics")
 
+    def _name_copies(
+        self, report: ReadReport, eid: int, name: str, a: int, b: int, grid: np.ndarray, seen: list[np.ndarray]
+    ) -> None:
+        """Warn about one topic's repeated and late messages inside episode ``eid`` (times ``[a, b)``),
+        naming the steps that sample them; ``seen`` marks the ones named."""
+        t = self._topics[name]
+        for times, mask, what in zip((t.dup_ns, t.conflict_ns, t.late_ns), seen, _COPY_WORDS, strict=True):
+            inside = (times >= a) & (times < b)
+            if not inside.any():
+                continue
+            mask |= inside
+            # the first step that takes the message's value: at or after its time
+            steps = np.clip(np.searchsorted(grid, times[inside], side="left"), 0, len(grid) - 1)
+            report.warn(f"episode {eid}: topic {name!r}: {int(inside.sum())} message(s) at step(s) {_ranges(np.unique(steps))} {what}")
+
+    def _silences(
+        self, report: ReadReport, eid: int, name: str, times: np.ndarray, grid: np.ndarray, valid: np.ndarray
+    ) -> np.ndarray:
+        """``(K,)`` bool: the grid steps of episode ``eid`` inside a silence of state topic ``name``
+        longer than :data:`SILENCE_INTERVALS` of its median message intervals (its messages were lost
+        there: a step would only repeat a stale value); each silence is named in a warning."""
+        out = np.zeros(len(grid), dtype=bool)
+        interval = self._topics[name].interval_ns
+        if interval is None or len(times) < 2:
+            return out
+        holes = np.flatnonzero(np.diff(times) > SILENCE_INTERVALS * interval)
+        for h in holes:
+            lo = int(np.searchsorted(grid, times[h], side="right"))
+            hi = int(np.searchsorted(grid, times[h + 1], side="left"))
+            gone = np.zeros(len(grid), dtype=bool)
+            gone[lo:hi] = True
+            gone &= valid & ~out
+            if gone.any():
+                out |= gone
+                silent = (int(times[h + 1]) - int(times[h])) / 1e9
+                report.warn(
+                    f"episode {eid}: topic {name!r} is silent for {silent:.3g} s at step(s) {_ranges(np.flatnonzero(gone))} "
+                    f"({int(gone.sum())} step(s) lost); split there"
+                )
+        return out
+
     def __repr__(self) -> str:
         return f"ForeignLog({self.path!r}, {self.spec.describe()!r})"
+
+
+#: What :meth:`ForeignLog.iter_episodes` says of a topic's repeated, disagreeing and late messages.
+_COPY_WORDS = (
+    "read more than once; the extra copies dropped, the first kept",
+    "have copies that disagree; the first read was kept",
+    "read out of time order; put back in order",
+)
 
 
 def _dt_ns(rate_hz: float) -> int:

@@ -1,9 +1,9 @@
 """Episode integrity: steps lost, duplicated or out of order in a damaged file are put right where
 they can be, and always counted and named; nothing goes missing with ``damaged: false``.
 
-The logs are written by the project's own writer and damaged at the chunk level (chunks swapped,
-removed, duplicated; the summary left stale) and at the message level (a message repeated, dropped
-or changed inside a chunk).
+The logs are written by the project's own writer (and by the plain mcap writer for foreign logs)
+and damaged at the chunk level (chunks swapped, removed, duplicated; the summary left stale) and at
+the message level (a message repeated, dropped or changed inside a chunk).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import json
 
 import numpy as np
 import pytest
+from _foreign_logs import MS, T0, write_json_log
 from _mcap_surgery import OP_MESSAGE, McapParts, message_body, message_fields
 from click.testing import CliRunner
 from conftest import write_toy_log
@@ -20,6 +21,7 @@ from oodd_logs.cli.main import main
 from oodd_logs.loginfo import describe_log
 from oodd_logs.reader import INTEGRITY_FIELDS, read_log
 from oodd_logs.snippets import snippet_starts
+from oodd_logs.sources import ForeignLog, LogSpec
 
 EPISODES, STEPS = 3, 80  # 81 messages per episode, 243 in the file
 MESSAGES = EPISODES * (STEPS + 1)
@@ -389,3 +391,88 @@ def test_scan_json_has_the_counts_per_file(tmp_path):
     r = CliRunner().invoke(main, [*base, str(log)])  # up to date: skipped, the counts not known
     (skipped,) = json.loads(r.stdout)["files"]
     assert skipped["status"] == "skipped" and all(skipped[k] is None for k in INTEGRITY_FIELDS)
+
+
+# ------------------------------------------------------------------------------------ foreign logs
+def _odometry_log(path, seconds: float = 4.0):
+    """/odom at 50 Hz and /cmd at 10 Hz, in small chunks (about 14 messages each)."""
+    msgs = [("/odom", T0 + k * 20 * MS, {"x": float(k), "v": float(k % 7)}) for k in range(int(seconds * 50))]
+    msgs += [("/cmd", T0 + k * 100 * MS, {"u": float(k % 3)}) for k in range(int(seconds * 10))]
+    write_json_log(path, sorted(msgs, key=lambda m: m[1]), chunk_size=600)
+
+
+_SPEC = LogSpec(state=("/odom:x", "/odom:v"), action=("/cmd:u",), episode_gap_s=1.0)
+
+
+def _foreign(tmp_path, edit=None):
+    src = tmp_path / "robot.mcap"
+    if not src.exists():
+        _odometry_log(src)
+    path = src
+    parts = McapParts.read(src)
+    if edit is not None:
+        path, parts, _n = _damage(tmp_path, src, edit)
+    log = ForeignLog(path, _SPEC)
+    return log, list(log.iter_episodes()), parts
+
+
+def _odom_times(parts: McapParts, i: int) -> list[int]:
+    """Log times of the /odom messages in chunk ``i``."""
+    fields = [message_fields(b) for b in parts.chunk_messages(i)]
+    return [f[2] for f in fields if "x" in json.loads(f[4])]
+
+
+def test_foreign_clean_log_has_zero_counts(tmp_path):
+    log, eps, parts = _foreign(tmp_path)
+    assert not log.report.damaged and log.report.integrity() == dict.fromkeys(INTEGRITY_FIELDS, 0)
+    assert len(parts.chunks) > 10 and [e.num_observations for e in eps] == [200]  # 4 s of /odom at 50 Hz
+    info = describe_log(tmp_path / "robot.mcap", _SPEC.to_dict())
+    assert info["damaged"] is False and info["lost_steps"] == 0 and info["duplicate_steps"] == 0
+
+
+@pytest.mark.parametrize("first", [False, True])
+def test_foreign_swapped_chunks_are_sorted_and_counted(tmp_path, first):
+    """Two chunks swapped in the middle, or the first (which holds the channel records) with the next."""
+    _clean_log, clean, parts = _foreign(tmp_path)
+    i = 0 if first else len(parts.chunks) // 2
+    moved = len(parts.chunk_messages(i))
+    log, eps, _p = _foreign(tmp_path, lambda p: p.swap(i, i + 1))
+    rep = log.report
+    assert rep.damaged and rep.out_of_order_steps == moved and rep.duplicate_steps == 0 and rep.lost_steps == 0
+    assert rep.orphan_messages == (len(parts.chunk_messages(1)) if first else 0)
+    assert "read out of time order; put back in order" in "\n".join(rep.warnings) and "episode 0: topic '/odom'" in "\n".join(rep.warnings)
+    assert len(eps) == len(clean)
+    for a, b in zip(eps, clean, strict=True):
+        np.testing.assert_array_equal(a.observations, b.observations)
+        np.testing.assert_array_equal(a.actions, b.actions)
+
+
+@pytest.mark.parametrize("far", [False, True])
+def test_foreign_duplicated_chunk_is_dropped_and_counted(tmp_path, far):
+    _clean_log, clean, parts = _foreign(tmp_path)
+    i = 4
+    copied = len(parts.chunk_messages(i))
+    log, eps, damaged = _foreign(tmp_path, lambda p: p.duplicate(i, after=len(p.chunks) - 2 if far else None))
+    rep = log.report
+    assert rep.damaged and rep.duplicate_steps == copied and rep.conflicting_steps == 0 and rep.lost_steps == 0
+    assert rep.out_of_order_steps == 0
+    assert rep.messages_read == damaged.message_count() == parts.message_count() + copied
+    assert "read more than once; the extra copies dropped, the first kept" in "\n".join(rep.warnings)
+    for a, b in zip(eps, clean, strict=True):
+        np.testing.assert_array_equal(a.observations, b.observations)
+
+
+def test_foreign_removed_chunk_is_lost_steps_and_splits(tmp_path):
+    _clean_log, clean, parts = _foreign(tmp_path)
+    i = len(parts.chunks) // 2
+    odom = _odom_times(parts, i)
+    log, eps, _p = _foreign(tmp_path, lambda p: p.remove(i))
+    rep = log.report
+    # the grid is /odom's (50 Hz, anchored at its first message): one lost step per /odom message gone
+    lost_steps = [(t - T0) // (20 * MS) for t in odom]
+    assert rep.damaged and rep.lost_steps == len(lost_steps) and rep.duplicate_steps == 0
+    assert f"step(s) {lost_steps[0]}-{lost_steps[-1]} ({len(lost_steps)} step(s) lost); split there" in "\n".join(rep.warnings)
+    # split there: no run holds a lost step, so no snippet spans the silence
+    for e in eps:
+        assert not set(range(e.first_step, e.first_step + e.num_observations)) & set(lost_steps)
+    assert sum(e.num_observations for e in eps) + rep.lost_steps == sum(e.num_observations for e in clean)

@@ -161,9 +161,13 @@ def test_episode_gap_and_marker_topic_split_a_log(tmp_path):
                .iter_episodes())
     assert [len(e.observations) for e in eps] == [40, 15, 25] and [e.episode_id for e in eps] == [0, 1, 2]
     assert eps[2].log_times_ns[0] == T0 + 1500 * MS
-    # without a gap rule the grid runs through the silence, holding the last values (no future ones)
-    (whole,) = list(ForeignLog(tmp_path / "g.mcap", LogSpec(state=("/a:x",))).iter_episodes())
-    assert len(whole.observations) == 100 and whole.observations[45, 0] == 39.0
+    # without a gap rule the silence is inside one episode: its steps are lost (they would only
+    # repeat a stale value) and the episode is split there, with a warning naming them
+    log = ForeignLog(tmp_path / "g.mcap", LogSpec(state=("/a:x",)))
+    runs = list(log.iter_episodes())
+    assert [(e.episode_id, e.first_step, e.num_observations) for e in runs] == [(0, 0, 40), (0, 60, 40)]
+    assert log.report.lost_steps == 20 and log.report.damaged
+    assert any("episode 0: topic '/a' is silent" in w and "step(s) 40-59 (20 step(s) lost)" in w for w in log.report.warnings)
 
 
 def test_ground_truth_field_marks_the_perturbed_transitions(tmp_path):
