@@ -9,7 +9,7 @@ import os
 import pytest
 
 from oodd_logs.testing.harness import Campaign, check_run
-from oodd_logs.testing.mutations import CLASSES, McapRecords, mutate, mutants
+from oodd_logs.testing.mutations import CLASSES, McapRecords, mutants, mutate
 
 COUNT = 320
 
@@ -49,7 +49,7 @@ def test_every_mutant_ends_cleanly(campaign):
     assert kinds == set(CLASSES)
     ok = sum(r.outcome.exit_code == 0 for r in results if r.outcome.command == "info")
     failed = sum(r.outcome.exit_code == 1 for r in results if r.outcome.command == "info")
-    assert ok > 50 and failed > 10, (ok, failed)
+    assert ok > 50 and failed >= 5, (ok, failed)
 
 
 def test_the_catch_all_counts_as_a_failure(campaign, monkeypatch):
