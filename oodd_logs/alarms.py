@@ -1,0 +1,355 @@
+"""Alarms: the events a user reads, with the earliest moment the data showed them.
+
+Two decision rules turn a scanned episode's per-snippet results into alarm events:
+
+- ``any-detector`` (the thesis's rule): a snippet is OOD if any detector flags it; flagged
+  windows that overlap or touch merge into one event.
+- ``cusum``: a one-sided CUSUM on the log of the combined snippet score, ``S_t = max(0,
+  S_{t-1} + log(score_t) - k)``, alarming once per excursion when ``S_t > h``. :class:`CusumRule`
+  chooses ``k`` and ``h`` on nominal episodes to meet a false-alarm budget per hour.
+
+A snippet starting at step ``s`` covers steps ``s .. s + Δ - 1``; its evidence exists once step
+``s + Δ - 1`` has been observed, so an event is *detected at* the last step of the snippet that
+raised it, never earlier. Its *evidence start* is the first step of the first window that
+contributed to it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from oodd_logs.errors import ConfigError
+
+__all__ = ["Event", "RULES", "events_any_detector", "CusumRule", "cusum_path", "excursion_peaks"]
+
+#: decision rules, in the order tables show them.
+RULES = ("cusum", "any-detector")
+
+#: scores are clipped here before the log: a zero score is "as normal as it gets", not -inf.
+_MIN_SCORE = 1e-6
+
+
+@dataclass(frozen=True)
+class Event:
+    """One alarm: a run of evidence in one episode, with when it became visible.
+
+    Step indices are positions in the recorded episode; times are log times in ns.
+    """
+
+    episode_id: int
+    rule: str  #: the decision rule that raised it, one of :data:`RULES`
+    evidence_start: int  #: first step of the first window that contributed
+    detected_at: int  #: last step of the window that raised the alarm: the earliest moment
+    last_step: int  #: last step of the last contributing window
+    evidence_start_ns: int
+    detected_at_ns: int
+    end_ns: int
+    peak_score: float  #: highest combined score of the contributing windows (higher = more OOD)
+    num_snippets: int  #: contributing windows
+    detectors: tuple[str, ...] = ()  #: detectors that flagged at least one contributing window
+
+    @property
+    def duration_steps(self) -> int:
+        return self.last_step - self.evidence_start + 1
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end_ns - self.evidence_start_ns) / 1e9
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "episode_id": self.episode_id,
+            "rule": self.rule,
+            "evidence_start": self.evidence_start,
+            "detected_at": self.detected_at,
+            "last_step": self.last_step,
+            "evidence_start_ns": self.evidence_start_ns,
+            "detected_at_ns": self.detected_at_ns,
+            "end_ns": self.end_ns,
+            "duration_steps": self.duration_steps,
+            "peak_score": self.peak_score,
+            "num_snippets": self.num_snippets,
+            "detectors": list(self.detectors),
+        }
+
+
+def _fired(verdicts: np.ndarray | None, sel: np.ndarray, names: Sequence[str]) -> tuple[str, ...]:
+    if verdicts is None or not len(names):
+        return ()
+    hit = np.asarray(verdicts, dtype=bool)[sel].any(axis=0)
+    return tuple(n for n, h in zip(names, hit, strict=False) if h)
+
+
+def _event(
+    episode_id: int, rule: str, idx: np.ndarray, trigger: int, snippet_start: np.ndarray, score: np.ndarray,
+    verdicts: np.ndarray | None, names: Sequence[str], snippet_len: int, first_step: int, log_times_ns: np.ndarray,
+) -> Event:
+    """The event made of windows ``idx`` (ascending), raised by window ``trigger``."""
+    first = int(snippet_start[idx[0]])
+    last = int(snippet_start[idx].max()) + snippet_len - 1
+    at = int(snippet_start[trigger]) + snippet_len - 1
+    t = np.asarray(log_times_ns)
+    return Event(
+        episode_id=int(episode_id),
+        rule=rule,
+        evidence_start=first,
+        detected_at=at,
+        last_step=last,
+        evidence_start_ns=int(t[first - first_step]),
+        detected_at_ns=int(t[at - first_step]),
+        end_ns=int(t[last - first_step]),
+        peak_score=float(np.max(score[idx])),
+        num_snippets=int(idx.size),
+        detectors=_fired(verdicts, idx, names),
+    )
+
+
+def events_any_detector(
+    episode_id: int,
+    snippet_start: np.ndarray,
+    flagged: np.ndarray,
+    score: np.ndarray,
+    snippet_len: int,
+    first_step: int,
+    log_times_ns: np.ndarray,
+    verdicts: np.ndarray | None = None,
+    detector_names: Sequence[str] = (),
+) -> list[Event]:
+    """The thesis rule's events: flagged windows that overlap or touch, merged.
+
+    Args:
+        snippet_start: ``(S,)`` first step of each snippet, ascending.
+        flagged: ``(S,)`` bool, any detector flagged the snippet.
+        score: ``(S,)`` combined score.
+        first_step: step index of ``log_times_ns[0]``.
+        log_times_ns: ``(n + 1,)`` log time of every observation of the episode.
+        verdicts: ``(S, M)`` per-detector verdicts, to name the detectors that fired.
+    """
+    idx = np.flatnonzero(np.asarray(flagged, dtype=bool))
+    if idx.size == 0:
+        return []
+    starts = np.asarray(snippet_start)[idx]
+    ends = starts + snippet_len - 1
+    new = np.ones(idx.size, dtype=bool)
+    new[1:] = starts[1:] > np.maximum.accumulate(ends)[:-1] + 1
+    groups = np.cumsum(new) - 1
+    out = []
+    for g in range(int(groups[-1]) + 1):
+        sel = idx[groups == g]
+        out.append(_event(episode_id, "any-detector", sel, int(sel[0]), snippet_start, score, verdicts,
+                          detector_names, snippet_len, first_step, log_times_ns))
+    return out
+
+
+def _log_score(score: np.ndarray) -> np.ndarray:
+    s = np.asarray(score, dtype=np.float64)
+    return np.log(np.clip(np.nan_to_num(s, nan=np.inf), _MIN_SCORE, None))
+
+
+def cusum_path(score: np.ndarray, k: float, weight: float = 1.0) -> np.ndarray:
+    """``(S,)`` CUSUM statistic ``S_t = max(0, S_{t-1} + weight · (log(score_t) - k))``, ``S_{-1} = 0``.
+
+    ``weight`` is the scan's stride over the stride the rule was fitted at: a scan that judges
+    every fourth step adds four steps' worth of evidence per snippet.
+    """
+    x = weight * (_log_score(score) - k)
+    out = np.empty(x.shape, dtype=np.float64)
+    s = 0.0
+    for i, xi in enumerate(x.tolist()):
+        s = s + xi
+        if s < 0.0:
+            s = 0.0
+        out[i] = s
+    return out
+
+
+def _excursions(path: np.ndarray) -> list[tuple[int, int]]:
+    """``(first, last)`` index of each run where the CUSUM statistic is above 0."""
+    pos = np.concatenate([[False], path > 0, [False]])
+    d = np.diff(pos.astype(np.int8))
+    return list(zip(np.flatnonzero(d == 1).tolist(), (np.flatnonzero(d == -1) - 1).tolist(), strict=True))
+
+
+def excursion_peaks(scores: Sequence[np.ndarray], k: float) -> np.ndarray:
+    """Peak CUSUM value of every excursion above 0, over episodes (each starts at 0)."""
+    peaks = []
+    for s in scores:
+        path = cusum_path(s, k)
+        peaks.extend(float(path[a : b + 1].max()) for a, b in _excursions(path))
+    return np.asarray(peaks, dtype=np.float64)
+
+
+@dataclass
+class CusumRule:
+    """One-sided CUSUM on the log combined score, fitted to a false-alarm budget.
+
+    ``fit`` tries reference values ``k`` (quantiles of the nominal log scores below
+    ``log(design_score)``); for each, the excursions of the statistic on the nominal episodes are
+    counted and the tail of their peaks is modelled as exponential above the ``tail_peaks``-th
+    largest (a CUSUM's excursion maxima have an exponential tail), which gives the threshold ``h``
+    whose expected alarms per hour equal the budget even where the calibration data cover far less
+    than an hour. The ``k`` kept is the one with the shortest predicted delay
+    ``h / (log(design_score) - k)`` for windows whose score stays at ``design_score``.
+
+    Args:
+        alarms_per_hour: the false-alarm budget per hour of nominal operation.
+        design_score: combined score of the change the rule is tuned to catch fastest (a score
+            of 1 is a detector's threshold; 2 is an error twice past it).
+        tail_peaks: excursion peaks the exponential tail is fitted on (at least 5).
+
+    Attributes:
+        k_, h_: the fitted reference value and decision threshold.
+        stride_: stride of the calibration snippets (scans at another stride are re-weighted).
+        calibration_hours_: hours of nominal operation the rule was fitted on.
+        calibration_alarms_: alarms the fitted rule raises on those episodes.
+        expected_per_hour_: false alarms per hour the tail model predicts at ``h_``.
+        predicted_delay_: snippets from the change to the alarm at ``design_score``.
+    """
+
+    alarms_per_hour: float = 1.0
+    design_score: float = 2.0
+    tail_peaks: int = 30
+    k_: float = field(default=math.nan, init=False)
+    h_: float = field(default=math.nan, init=False)
+    stride_: int = field(default=1, init=False)
+    calibration_hours_: float = field(default=math.nan, init=False)
+    calibration_alarms_: int = field(default=0, init=False)
+    expected_per_hour_: float = field(default=math.nan, init=False)
+    predicted_delay_: float = field(default=math.nan, init=False)
+
+    def _check_params(self) -> None:
+        if not (math.isfinite(self.alarms_per_hour) and self.alarms_per_hour > 0):
+            raise ConfigError(f"alarms per hour must be > 0, got {self.alarms_per_hour}")
+        if not (math.isfinite(self.design_score) and self.design_score > 0):
+            raise ConfigError(f"the CUSUM design score must be > 0, got {self.design_score}")
+        if int(self.tail_peaks) < 5:
+            raise ConfigError(f"the CUSUM tail needs at least 5 peaks, got {self.tail_peaks}")
+
+    def _threshold(self, peaks: np.ndarray, hours: float) -> tuple[float, float]:
+        """``(h, expected alarms per hour at h)`` for these excursion peaks."""
+        p = np.sort(peaks)[::-1]
+        n_u = min(int(self.tail_peaks), len(p))
+        u = float(p[n_u - 1])
+        excess = p[: n_u - 1] - u
+        scale = float(excess.mean()) if excess.size and excess.mean() > 0 else max(abs(u), 1e-3) * 0.1
+        # the upper 90% confidence bound of the exponential scale: a budget is a ceiling, so the
+        # threshold errs high where few peaks pin the tail down
+        scale *= 1.0 + 1.2816 / math.sqrt(max(excess.size, 1))
+        rate_u = n_u / hours  # excursions per hour reaching u
+        h = u + scale * math.log(rate_u / self.alarms_per_hour) if rate_u > self.alarms_per_hour else u
+        h = max(h, 1e-9)
+        expected = rate_u * math.exp(-(h - u) / scale) if h > u else float((p > h).sum() / hours)
+        return h, expected
+
+    def fit(self, scores: Sequence[np.ndarray], hours: float, stride: int = 1) -> CusumRule:
+        """Fit on the combined scores of nominal episodes.
+
+        Args:
+            scores: per episode, ``(S_i,)`` combined snippet scores in snippet order.
+            hours: hours of nominal operation those episodes cover.
+            stride: steps between the snippets' starts.
+        """
+        self._check_params()
+        scores = [np.asarray(s, dtype=np.float64) for s in scores if len(s)]
+        if not scores or not (hours > 0):
+            raise ConfigError("the alarm budget needs nominal episodes with at least one snippet to fit on")
+        x = np.concatenate([_log_score(s) for s in scores])
+        top = math.log(self.design_score)
+        grid = sorted({float(q) for q in np.quantile(x, [0.95, 0.98, 0.99]) if q < top})
+        grid += [top - d for d in (0.5, 0.25, 0.1) if top - d > x.min()]
+        best = None
+        for k in sorted(set(grid)):
+            peaks = excursion_peaks(scores, k)
+            if len(peaks) < 5:
+                continue
+            h, expected = self._threshold(peaks, hours)
+            delay = h / (top - k)
+            if best is None or delay < best[2]:
+                best = (k, h, delay, expected)
+        if best is None:  # nominal scores almost never rise: the largest k that has any excursion
+            k = float(np.quantile(x, 0.5))
+            peaks = excursion_peaks(scores, k)
+            h = float(peaks.max()) * 1.5 if len(peaks) else 1.0
+            best = (k, h, h / max(top - k, 1e-9), 0.0)
+        self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_ = (float(v) for v in best)
+        self.stride_ = int(stride)
+        self.calibration_hours_ = float(hours)
+        self.calibration_alarms_ = int(sum(1 for p in excursion_peaks(scores, self.k_) if p > self.h_))
+        return self
+
+    def _check_fitted(self) -> None:
+        if not math.isfinite(self.h_):
+            raise ConfigError("the CUSUM rule is not fitted")
+
+    def statistic(self, score: np.ndarray, stride: int | None = None) -> np.ndarray:
+        """``(S,)`` CUSUM statistic of one episode's combined scores at the scan's ``stride``."""
+        self._check_fitted()
+        weight = (stride or self.stride_) / self.stride_
+        return cusum_path(score, self.k_, weight)
+
+    def events(
+        self,
+        episode_id: int,
+        snippet_start: np.ndarray,
+        score: np.ndarray,
+        snippet_len: int,
+        first_step: int,
+        log_times_ns: np.ndarray,
+        *,
+        stride: int | None = None,
+        verdicts: np.ndarray | None = None,
+        detector_names: Sequence[str] = (),
+    ) -> list[Event]:
+        """The alarms of one episode: one per excursion whose statistic passes ``h_``.
+
+        An event's windows are those of its excursion from where the statistic left 0 to where it
+        returned; it is detected at the first window past ``h_``.
+        """
+        path = self.statistic(score, stride)
+        out = []
+        for a, b in _excursions(path):
+            over = np.flatnonzero(path[a : b + 1] > self.h_)
+            if over.size == 0:
+                continue
+            idx = np.arange(a, b + 1)
+            out.append(_event(episode_id, "cusum", idx, a + int(over[0]), snippet_start, score, verdicts,
+                              detector_names, snippet_len, first_step, log_times_ns))
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types only: safe inside a ``weights_only`` checkpoint."""
+        self._check_fitted()
+        return {
+            "kind": "cusum",
+            "alarms_per_hour": float(self.alarms_per_hour),
+            "design_score": float(self.design_score),
+            "tail_peaks": int(self.tail_peaks),
+            "k": self.k_,
+            "h": self.h_,
+            "stride": self.stride_,
+            "calibration_hours": self.calibration_hours_,
+            "calibration_alarms": self.calibration_alarms_,
+            "expected_per_hour": self.expected_per_hour_,
+            "predicted_delay": self.predicted_delay_,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CusumRule:
+        """Inverse of :meth:`to_dict`; raises ``ValueError`` on values that cannot be a fitted rule."""
+        if d.get("kind") != "cusum":
+            raise ValueError(f"not a CUSUM rule: kind {d.get('kind')!r}")
+        rule = cls(float(d["alarms_per_hour"]), float(d["design_score"]), int(d["tail_peaks"]))
+        rule.k_, rule.h_ = float(d["k"]), float(d["h"])
+        rule.stride_ = int(d["stride"])
+        rule.calibration_hours_ = float(d["calibration_hours"])
+        rule.calibration_alarms_ = int(d["calibration_alarms"])
+        rule.expected_per_hour_ = float(d["expected_per_hour"])
+        rule.predicted_delay_ = float(d["predicted_delay"])
+        if not (math.isfinite(rule.k_) and math.isfinite(rule.h_) and rule.h_ > 0 and rule.stride_ >= 1):
+            raise ValueError(f"CUSUM rule with k={rule.k_}, h={rule.h_}, stride={rule.stride_}")
+        return rule

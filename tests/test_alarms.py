@@ -1,0 +1,123 @@
+"""Alarm events: honest timing, and a CUSUM rule that meets its false-alarm budget."""
+
+import math
+
+import numpy as np
+import pytest
+
+from oodd_logs.alarms import CusumRule, cusum_path, events_any_detector
+from oodd_logs.errors import ConfigError
+
+D = 8  # snippet length of the synthetic episodes
+HZ = 50.0
+
+
+def _nominal(rng, n, phi=0.9):
+    """Autocorrelated log-normal scores, as overlapping windows give (mostly below 1)."""
+    e = rng.normal(size=n) * math.sqrt(1 - phi**2)
+    x = np.empty(n)
+    acc = 0.0
+    for i in range(n):
+        acc = phi * acc + e[i]
+        x[i] = acc
+    return np.exp(0.5 * x - 1.5)
+
+
+def _hours(episodes):
+    return sum(len(s) + D - 1 for s in episodes) / HZ / 3600
+
+
+def test_any_detector_event_is_detected_at_the_end_of_its_first_window():
+    starts = np.arange(100, 140)
+    flagged = np.zeros(40, dtype=bool)
+    flagged[[10, 11, 12, 20, 30]] = True  # windows 10-12 and 20 touch/overlap (D=8): one event; 30 is apart
+    verdicts = np.zeros((40, 3), dtype=bool)
+    verdicts[[10, 12], 1] = True
+    verdicts[[11, 20], 2] = True
+    verdicts[30, 0] = True
+    score = np.linspace(0.1, 4.0, 40)
+    times = 1_000 + np.arange(100, 100 + 40 + D) * 20_000_000
+    ev = events_any_detector(3, starts, flagged, score, D, 100, times, verdicts, ["m0", "m1", "m2"])
+    assert len(ev) == 2
+    a, b = ev
+    assert (a.evidence_start, a.detected_at, a.last_step) == (110, 117, 127)
+    assert a.detected_at_ns == times[117 - 100] and a.evidence_start_ns == times[10]
+    assert a.detectors == ("m1", "m2") and a.num_snippets == 4
+    assert a.peak_score == pytest.approx(score[20])
+    assert (b.evidence_start, b.detected_at, b.detectors) == (130, 137, ("m0",))
+    assert a.duration_steps == 18
+
+
+def test_cusum_path_matches_its_recursion():
+    rng = np.random.default_rng(0)
+    s = np.exp(rng.normal(size=200))
+    k = 0.3
+    path = cusum_path(s, k)
+    ref, acc = [], 0.0
+    for v in s:
+        acc = max(0.0, acc + math.log(v) - k)
+        ref.append(acc)
+    np.testing.assert_allclose(path, ref)
+    np.testing.assert_allclose(cusum_path(s, k, weight=2.0), cusum_path(s**2, 2 * k))
+
+
+def test_cusum_meets_its_budget_far_beyond_the_calibration_data():
+    """Fitted on 0.25 h of nominal scores, the alarm rate on 5 fresh hours is near the budget."""
+    ratios = []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        cal = [_nominal(rng, 500) for _ in range(90)]  # 0.25 h at 50 Hz
+        rule = CusumRule(alarms_per_hour=5.0).fit(cal, _hours(cal))
+        assert rule.expected_per_hour_ == pytest.approx(5.0)
+        test = [_nominal(rng, 500) for _ in range(1800)]
+        alarms = sum(len(rule.events(0, np.arange(len(s)), s, D, 0, np.arange(len(s) + D))) for s in test)
+        ratios.append(alarms / _hours(test) / 5.0)
+    assert 0.25 < np.median(ratios) < 4.0, ratios
+    assert max(ratios) < 6.0, ratios
+
+
+def test_cusum_detects_a_shift_after_it_and_quickly():
+    rng = np.random.default_rng(2)
+    cal = [_nominal(rng, 500) for _ in range(60)]
+    rule = CusumRule(alarms_per_hour=1.0, design_score=2.0).fit(cal, _hours(cal))
+    delays = []
+    for _ in range(20):
+        s = _nominal(rng, 400)
+        s[250:] *= 6.0  # the change: scores well past the detectors' thresholds from snippet 250 on
+        ev = rule.events(0, np.arange(400), s, D, 0, np.arange(400 + D))
+        after = [e for e in ev if e.detected_at >= 250 + D - 1]
+        assert after, "the change was missed"
+        delays.append(after[0].detected_at - (250 + D - 1))
+        for e in ev:
+            assert e.evidence_start <= e.detected_at <= e.last_step
+    assert np.median(delays) <= 10
+
+
+def test_round_trip_and_bad_values():
+    rng = np.random.default_rng(3)
+    cal = [_nominal(rng, 300) for _ in range(20)]
+    rule = CusumRule().fit(cal, _hours(cal), stride=2)
+    back = CusumRule.from_dict(rule.to_dict())
+    assert back.to_dict() == rule.to_dict()
+    s = _nominal(rng, 300) * 4
+    assert back.events(0, np.arange(300), s, D, 0, np.arange(300 + D)) == rule.events(0, np.arange(300), s, D, 0, np.arange(300 + D))
+    bad = rule.to_dict() | {"h": float("nan")}
+    with pytest.raises(ValueError):
+        CusumRule.from_dict(bad)
+    with pytest.raises(ConfigError):
+        CusumRule(alarms_per_hour=0).fit(cal, 1.0)
+    with pytest.raises(ConfigError):
+        CusumRule().fit([], 1.0)
+
+
+def test_stride_reweighting_keeps_the_detection_delay():
+    rng = np.random.default_rng(4)
+    cal = [_nominal(rng, 500) for _ in range(60)]
+    rule = CusumRule().fit(cal, _hours(cal))
+    s = _nominal(rng, 400)
+    s[200:] *= 6.0
+    full = rule.events(0, np.arange(400), s, D, 0, np.arange(400 + D))
+    half = rule.events(0, np.arange(0, 400, 2), s[::2], D, 0, np.arange(400 + D), stride=2)
+    at_full = [e.detected_at for e in full if e.detected_at >= 200]
+    at_half = [e.detected_at for e in half if e.detected_at >= 200]
+    assert at_full and at_half and abs(at_half[0] - at_full[0]) <= 6
