@@ -62,8 +62,8 @@ def command_line(module: str) -> str:
 def synth_log(path: str, like: str, episodes: int, steps: int, seed: int = 0) -> int:
     """A log with ``like``'s header (spaces) whose Box states follow a stable linear system with
     noise, ``episodes`` x ``steps`` steps, written with the real writer. Returns its steps."""
-    from oodd_logs.logformat import EpisodeWriter
-    from oodd_logs.reader import EpisodeLog
+    from oodd_logs.io.logformat import EpisodeWriter
+    from oodd_logs.io.reader import EpisodeLog
 
     header = EpisodeLog(like).header
     obs_shape = header.observation_space.shape
@@ -94,7 +94,7 @@ DT_NS = 20_000_000
 
 def _spans(ep, snippet_len: int) -> list:
     """Union of the windows of consecutive or overlapping flagged snippets, as the scan builds them."""
-    from oodd_logs.results import Span
+    from oodd_logs.scan.results import Span
 
     groups: list[list[int]] = []  # [first step, last step, snippet indices...]
     for k in np.flatnonzero(ep.flagged):
@@ -116,7 +116,7 @@ def make_episode(rng: np.random.Generator, episode_id: int, n_obs: int, *, snipp
                  thresholds: tuple[float, ...] = (1.0, 2.0), onset: int | None = None, t0_ns: int = START_NS):
     """One scanned episode without a model: 3 observation columns, one action, random errors
     below the thresholds, three times larger for snippets that reach past ``onset``."""
-    from oodd_logs.results import EpisodeScan
+    from oodd_logs.scan.results import EpisodeScan
 
     steps = np.arange(n_obs)
     obs = np.stack([np.sin(steps / 5.0), np.cos(steps / 7.0), steps * 0.01], axis=1)
@@ -139,9 +139,9 @@ def make_episode(rng: np.random.Generator, episode_id: int, n_obs: int, *, snipp
 
 
 def make_scan(thresholds: tuple[float, ...], *, snippet_len: int = 8, path: str = "bench.mcap", seed: int = 0):
-    """A :class:`~oodd_logs.results.FileScan` of one detector per threshold (random masks,
+    """A :class:`~oodd_logs.scan.results.FileScan` of one detector per threshold (random masks,
     one high-side interval each) and no episodes yet: the frame for :func:`make_episode`'s."""
-    from oodd_logs.results import FileScan
+    from oodd_logs.scan.results import FileScan
 
     rng = np.random.default_rng(seed)
     return FileScan(
@@ -249,8 +249,8 @@ def smoke_artifacts(folder: str) -> tuple[str, str]:
 
             record_scenario("cartpole", path, episodes=episodes, seed=seed, noise=0.001, max_steps=60)
     if not os.path.exists(fitted):  # imported here: torch only when a model is to be made
-        from oodd_logs.fitting import fit_from_files
-        from oodd_logs.train import train_from_files
+        from oodd_logs.detect.fitting import fit_from_files
+        from oodd_logs.train.loop import train_from_files
 
         art = train_from_files([train], [val], preset="tiny", overrides={"epochs": 1, "num_threads": 1})
         art.save(model)

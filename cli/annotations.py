@@ -12,7 +12,7 @@ from oodd_logs.cli.output import console, each_file, print_json, print_lines
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
 def annotations(files: tuple[str, ...], as_json: bool) -> None:
     """List the flagged spans of scan sidecars (RUN.oodd.mcap): where the dynamics went OOD."""
-    from oodd_logs.annotations import summarize_sidecar
+    from oodd_logs.view.sidecar import summarize_sidecar
     results, failed = each_file(files, summarize_sidecar)
     if as_json:
         print_json({"files": results, "failed": failed})

@@ -25,7 +25,7 @@ def evaluate(files, model, threshold, stride, batch_size, device, per_episode, a
     All files are pooled. Snippets are ID (no perturbed step), OOD (whole reconstruction window
     perturbed) or mixed; see docs/metrics.md for every metric.
     """
-    from oodd_logs.evaluate import evaluate_files, report_rows
+    from oodd_logs.evaluation.evaluate import evaluate_files, report_rows
 
     err = err_console()
     methods = _METHODS if threshold == "all" else [threshold]

@@ -19,7 +19,7 @@ def info(files: tuple[str, ...], as_json: bool, log_spec: dict | None = None) ->
 
     Logs another tool recorded are described as the log spec reads them (--state ... or --spec FILE).
     """
-    from oodd_logs.loginfo import describe_log
+    from oodd_logs.io.loginfo import describe_log
 
     results, failed = each_file(files, lambda f: describe_log(f, log_spec))
     if as_json:

@@ -49,7 +49,7 @@ class _Group(click.Group):
 
     def invoke(self, ctx: click.Context):  # type: ignore[override]
         from oodd_logs.cli.output import numeric_warnings
-        from oodd_logs.termination import Terminated, terminate_as_interrupt
+        from oodd_logs.runtime.termination import Terminated, terminate_as_interrupt
 
         terminate_as_interrupt()  # kill (SIGTERM, SIGHUP) cleans up as Ctrl-C does
         try:

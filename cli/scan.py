@@ -13,7 +13,7 @@ EXIT_OOD = 3
 
 
 def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int) -> int | None:
-    """``auto`` -> None (the library picks, see oodd_logs.scanjob.auto_workers), else an int >= 1."""
+    """``auto`` -> None (the library picks, see oodd_logs.scan.job.auto_workers), else an int >= 1."""
     if isinstance(value, int):
         return value
     if str(value).lower() == "auto":
@@ -71,8 +71,8 @@ def scan(files, model, out, out_dir, rerun, stride, threshold, batch_size, devic
     Logs another tool recorded are read with the log spec stored in the model (the spec options
     override its keys); the annotations carry the log's own times, so they line up with it.
     """
-    from oodd_logs.scan import ScanConfig
-    from oodd_logs.scanjob import ScanJob, run_scan
+    from oodd_logs.scan.core import ScanConfig
+    from oodd_logs.scan.job import ScanJob, run_scan
 
     job = ScanJob(
         model=model,

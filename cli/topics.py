@@ -18,7 +18,7 @@ def topics(file: str, sample: int, as_json: bool) -> None:
     The fields are printed as --state / --action take them (TOPIC:FIELD); an array field can be
     named whole (one feature per element) or by element (FIELD[i]).
     """
-    from oodd_logs.topics import list_topics
+    from oodd_logs.io.topics import list_topics
 
     listing = list_topics(file, sample=sample)
     for w in listing.warnings:

@@ -63,8 +63,8 @@ def train(train_files, val_files, output, preset, as_json, quiet, force, log_spe
     Logs another tool recorded are read through a log spec (--state/--action/--rate/... or
     --spec FILE); the spec is stored in the model, so fit and scan read logs the same way.
     """
-    from oodd_logs.fileio import MODEL, check_output
-    from oodd_logs.train import train_from_files
+    from oodd_logs.io.fileio import MODEL, check_output
+    from oodd_logs.train.loop import train_from_files
 
     err = err_console()
     inputs = [*train_files, *val_files]

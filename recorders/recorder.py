@@ -1,7 +1,7 @@
 """``McapRecorder``: a gymnasium wrapper that writes every step of an env to an episode log.
 
 The wrapper is transparent: ``reset`` and ``step`` return exactly what the wrapped env returned.
-What it writes follows :mod:`oodd_logs.logformat`: per step, the observation the agent saw *before*
+What it writes follows :mod:`oodd_logs.io.logformat`: per step, the observation the agent saw *before*
 the action, the action, the reward and end flags it produced, and the ground truth ``perturbed``
 (``info["oodd_perturbed"]`` from a :class:`~oodd_logs.recorders.PerturbationWrapper` underneath,
 else its ``perturbed`` attribute, else False). When an episode ends its final observation is
@@ -11,7 +11,7 @@ Crash safety, decided here: a recorder given a *path* writes non-atomically (``a
 the final name, because it runs inside an agent's process that may die at any time, and a log
 whose writer never finished still reads back (the reader salvages every flushed episode). A
 caller who wants all-or-nothing output (``oodd-logs record``) passes its own atomic
-:class:`~oodd_logs.logformat.EpisodeWriter`, which writes to a temporary name and renames on
+:class:`~oodd_logs.io.logformat.EpisodeWriter`, which writes to a temporary name and renames on
 ``finish()``. Either way the file is finished by ``close()``, or, if the user forgets, when the
 recorder is garbage-collected or the interpreter exits (``weakref.finalize``).
 """
@@ -27,8 +27,8 @@ import numpy as np
 
 import oodd_logs
 from oodd_logs.errors import ConfigError, LogFormatError
-from oodd_logs.logformat import DEFAULT_START_NS, EpisodeWriter, LogHeader
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.io.logformat import DEFAULT_START_NS, EpisodeWriter, LogHeader
+from oodd_logs.io.spaces import SpaceSpec
 
 from .wrappers import EPISODE_INFO_KEY, PERTURBED_INFO_KEY
 
@@ -58,7 +58,7 @@ def env_id_of(env: gym.Env) -> str:
 
 
 def make_header(env: gym.Env, metadata: dict[str, Any] | None = None, dt_ns: int | None = None) -> LogHeader:
-    """The :class:`~oodd_logs.logformat.LogHeader` of a log of ``env``.
+    """The :class:`~oodd_logs.io.logformat.LogHeader` of a log of ``env``.
 
     ``metadata`` values are turned into strings; ``software_version`` and ``created_by`` are
     filled in unless given.
@@ -108,7 +108,7 @@ class McapRecorder(gym.Wrapper):
     Args:
         env: env with Box, Discrete or MultiDiscrete observation and action spaces.
         path_or_writer: output path (written non-atomically, see the module docstring) or an open
-            :class:`~oodd_logs.logformat.EpisodeWriter` (the recorder finishes it on close).
+            :class:`~oodd_logs.io.logformat.EpisodeWriter` (the recorder finishes it on close).
         scenario_metadata: file metadata (scenario, noise_std, seed, policy, ...); values become
             strings. Ignored when a writer is given (its header is already written).
         dt_ns: time between steps, ns (default: :func:`env_dt_ns`).

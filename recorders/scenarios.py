@@ -31,8 +31,8 @@ import gymnasium as gym
 import numpy as np
 
 from oodd_logs.errors import ConfigError
-from oodd_logs.fileio import LOG, check_output, temp_beside
-from oodd_logs.logformat import EpisodeWriter
+from oodd_logs.io.fileio import LOG, check_output, temp_beside
+from oodd_logs.io.logformat import EpisodeWriter
 
 from .gridworld import GRIDWORLD_ID, register_gridworld
 from .policies import CallablePolicy, Policy, load_policy

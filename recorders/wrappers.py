@@ -9,7 +9,7 @@ Two separate wrappers, so either can be used alone:
   every reset, so each episode starts under nominal dynamics. It reports the ground truth per
   transition as ``info["oodd_perturbed"]`` (and the attribute :attr:`PerturbationWrapper.perturbed`).
 
-Ground-truth convention (the one :mod:`oodd_logs.logformat` stores): the transition made by the
+Ground-truth convention (the one :mod:`oodd_logs.io.logformat` stores): the transition made by the
 ``t``-th ``step()`` call of an episode (``t`` from 0) is perturbed iff ``t >= onset``; the parameter
 is changed just before the env's ``step`` with index ``onset`` runs. An onset beyond the episode's
 end leaves the whole episode unperturbed, and the labels say so.

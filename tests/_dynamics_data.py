@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from oodd_logs.logformat import LogHeader
-from oodd_logs.reader import Episode
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.io.logformat import LogHeader
+from oodd_logs.io.reader import Episode
+from oodd_logs.io.spaces import SpaceSpec
 
 
 def make_episode(eid: int, obs: np.ndarray, actions: np.ndarray | None = None) -> Episode:

@@ -7,18 +7,18 @@ import os
 import numpy as np
 from conftest import write_toy_log
 
-from oodd_logs.logformat import EpisodeWriter, LogHeader
-from oodd_logs.reader import read_log
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.io.logformat import EpisodeWriter, LogHeader
+from oodd_logs.io.reader import read_log
+from oodd_logs.io.spaces import SpaceSpec
 
 __all__ = ["fitted_artifact", "write_toy_log", "write_wild_log", "write_cut_log"]
 
 
 def fitted_artifact(folder: str) -> str:
     """Train (tiny preset, 3 epochs, 1 thread) and fit a model on toy logs; returns its path."""
-    from oodd_logs.fitting import FitConfig, fit_inference
-    from oodd_logs.presets import get_preset
-    from oodd_logs.train import train_model
+    from oodd_logs.detect.fitting import FitConfig, fit_inference
+    from oodd_logs.train.presets import get_preset
+    from oodd_logs.train.loop import train_model
 
     train_p, val_p = os.path.join(folder, "train.mcap"), os.path.join(folder, "val.mcap")
     write_toy_log(train_p, episodes=6, steps=40, seed=1)

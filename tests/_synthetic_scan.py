@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from oodd_logs.results import EpisodeScan, FileScan, Span
+from oodd_logs.scan.results import EpisodeScan, FileScan, Span
 
 START_NS = 1_767_225_600_000_000_000
 DT_NS = 20_000_000

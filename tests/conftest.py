@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oodd_logs.logformat import EpisodeWriter, LogHeader
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.io.logformat import EpisodeWriter, LogHeader
+from oodd_logs.io.spaces import SpaceSpec
 
 
 def write_toy_log(

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from oodd_logs.alarms import CusumRule, cusum_path, events_any_detector
+from oodd_logs.detect.alarms import CusumRule, cusum_path, events_any_detector
 from oodd_logs.errors import ConfigError
 
 D = 8  # snippet length of the synthetic episodes

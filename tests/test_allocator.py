@@ -11,8 +11,8 @@ import pytest
 
 CODE = """
 import resource, torch
-from oodd_logs import allocator
-from oodd_logs.model import GMLP
+from oodd_logs.runtime import allocator
+from oodd_logs.model.gmlp import GMLP
 torch.set_num_threads(1)
 print(allocator.tune_allocator(), allocator.tune_allocator())
 net = GMLP(d_in=5, d_out=4, seq_len=32, n_blocks=2, d_model=32, d_ffn=128, generator=torch.Generator().manual_seed(0))

@@ -11,12 +11,12 @@ import pytest
 from _synthetic_scan import make_scan
 from click.testing import CliRunner
 
-import oodd_logs.annotations as ann  # not "from oodd_logs import annotations": __future__ shadows it
+import oodd_logs.view.sidecar as ann  # not "from oodd_logs import annotations": __future__ shadows it
 from oodd_logs.cli.main import main
 from oodd_logs.errors import ConfigError, LogFormatError
-from oodd_logs.logformat import EpisodeWriter, LogHeader
-from oodd_logs.results import EpisodeScan
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.io.logformat import EpisodeWriter, LogHeader
+from oodd_logs.scan.results import EpisodeScan
+from oodd_logs.io.spaces import SpaceSpec
 
 
 def _messages(path: str) -> dict[str, list[tuple[int, int, dict]]]:

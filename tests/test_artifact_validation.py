@@ -12,7 +12,7 @@ import torch
 from _scanjob_data import fitted_artifact, write_toy_log, write_wild_log
 from click.testing import CliRunner
 
-from oodd_logs.artifact import Artifact
+from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
 from oodd_logs.errors import ArtifactError
 
@@ -79,7 +79,7 @@ def _mask_shape(doc):
 
 def _wider_space(doc):
     """Encoder and header agree on a Box(3,) observation, but the weights were trained on Box(2,)."""
-    from oodd_logs.spaces import SpaceSpec
+    from oodd_logs.io.spaces import SpaceSpec
 
     space = SpaceSpec.box([-INF] * 3, [INF] * 3)
     doc["encoder"]["observation_space"] = space.to_dict()
@@ -181,7 +181,7 @@ def test_a_non_finite_error_is_flagged_not_passed():
     detector, and scores above every finite error."""
     import numpy as np
 
-    from oodd_logs.detectors import IntervalDetector, MaxDetector, MeanStdDetector
+    from oodd_logs.detect.detectors import IntervalDetector, MaxDetector, MeanStdDetector
 
     fit = np.linspace(0.0, 1.0, 50)
     errors = np.array([0.5, NAN, INF, -INF])

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from oodd_logs.detectors import (
+from oodd_logs.detect.detectors import (
     IntervalDetector,
     MaxDetector,
     MeanStdDetector,

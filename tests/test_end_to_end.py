@@ -47,7 +47,7 @@ def test_scan_summary_matches_the_log(pipeline):
 
 
 def test_sidecar_holds_every_snippet_and_span(pipeline):
-    from oodd_logs.annotations import read_sidecar
+    from oodd_logs.view.sidecar import read_sidecar
 
     d, _fit, doc = pipeline
     f = doc["files"][0]
@@ -65,7 +65,7 @@ def test_sidecar_holds_every_snippet_and_span(pipeline):
 
 
 def test_perturbation_is_flagged_more_after_onset(pipeline):
-    from oodd_logs.annotations import read_sidecar
+    from oodd_logs.view.sidecar import read_sidecar
 
     d, _fit, doc = pipeline
     side = read_sidecar(d / "test.oodd.mcap")

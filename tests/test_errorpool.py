@@ -7,10 +7,10 @@ import pytest
 import torch
 from _dynamics_data import oscillator_episodes
 
-from oodd_logs.dynamics import MaskedDynamics, snippet_errors, training_masks
-from oodd_logs.errorpool import ErrorPool
-from oodd_logs.snippets import FeatureEncoder, build_snippets
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.model.dynamics import MaskedDynamics, snippet_errors, training_masks
+from oodd_logs.scan.errorpool import ErrorPool
+from oodd_logs.model.snippets import FeatureEncoder, build_snippets
+from oodd_logs.io.spaces import SpaceSpec
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,7 @@ def test_a_worker_that_dies_is_a_clear_error_not_a_hang(model_and_masks):
     import os
     import signal
 
-    from oodd_logs.errorpool import WorkerDied
+    from oodd_logs.scan.errorpool import WorkerDied
 
     model, snippets, masks = model_and_masks
     pool = ErrorPool(model, masks, workers=1, block=4)

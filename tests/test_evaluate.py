@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from oodd_logs.cli.main import main
-from oodd_logs.detectors import METHODS
+from oodd_logs.detect.detectors import METHODS
 
 
 def _run(args: list[str], code: int = 0):
@@ -36,8 +36,8 @@ def toy(tmp_path_factory):
 
 
 def _scan(path, model, method, stride=1):
-    from oodd_logs.artifact import Artifact
-    from oodd_logs.scan import ScanConfig, scan_file
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.scan.core import ScanConfig, scan_file
 
     art = Artifact.load(model)
     return scan_file(path, art, ScanConfig(stride=stride, threshold=method, keep_arrays=True)).scan
@@ -45,8 +45,8 @@ def _scan(path, model, method, stride=1):
 
 @pytest.mark.parametrize("stride", [1, 3])
 def test_evaluate_files_matches_separate_scans_for_every_method(toy, stride):
-    from oodd_logs.evaluate import evaluate_files
-    from oodd_logs.metrics import evaluate_scans
+    from oodd_logs.evaluation.evaluate import evaluate_files
+    from oodd_logs.evaluation.metrics import evaluate_scans
 
     files = [str(toy / "ood.mcap"), str(toy / "id.mcap")]
     reports = evaluate_files(files, str(toy / "m.fitted.pt"), stride=stride)
@@ -60,9 +60,9 @@ def test_evaluate_files_matches_separate_scans_for_every_method(toy, stride):
 
 
 def test_rejudge_reproduces_a_scan_under_another_method(toy):
-    from oodd_logs.artifact import Artifact
-    from oodd_logs.evaluate import rejudge
-    from oodd_logs.fitting import load_detectors
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.evaluation.evaluate import rejudge
+    from oodd_logs.detect.fitting import load_detectors
 
     art = Artifact.load(toy / "m.fitted.pt")
     base = _scan(toy / "ood.mcap", toy / "m.fitted.pt", "intervals")
@@ -81,8 +81,8 @@ def test_rejudge_reproduces_a_scan_under_another_method(toy):
 
 
 def test_the_model_runs_once_per_episode_whatever_the_methods(toy, monkeypatch):
-    import oodd_logs.dynamics as dynamics
-    from oodd_logs.evaluate import evaluate_files
+    import oodd_logs.model.dynamics as dynamics
+    from oodd_logs.evaluation.evaluate import evaluate_files
 
     calls = []
     real = dynamics.snippet_errors
@@ -101,7 +101,7 @@ def test_the_model_runs_once_per_episode_whatever_the_methods(toy, monkeypatch):
 
 
 def test_a_perturbation_scores_above_normal_dynamics(toy):
-    from oodd_logs.evaluate import evaluate_files
+    from oodd_logs.evaluation.evaluate import evaluate_files
 
     r = evaluate_files([str(toy / "ood.mcap"), str(toy / "id.mcap")], str(toy / "m.fitted.pt"))["intervals"]
     assert r.num_perturbed_episodes == 2 and r.num_unperturbed_episodes == 2
@@ -112,11 +112,11 @@ def test_a_perturbation_scores_above_normal_dynamics(toy):
 
 
 def test_rejudge_refuses_a_scan_without_arrays(toy):
-    from oodd_logs.artifact import Artifact
+    from oodd_logs.model.artifact import Artifact
     from oodd_logs.errors import ConfigError
-    from oodd_logs.evaluate import rejudge
-    from oodd_logs.fitting import load_detectors
-    from oodd_logs.scan import ScanConfig, scan_file
+    from oodd_logs.evaluation.evaluate import rejudge
+    from oodd_logs.detect.fitting import load_detectors
+    from oodd_logs.scan.core import ScanConfig, scan_file
 
     art = Artifact.load(toy / "m.fitted.pt")
     light = scan_file(toy / "ood.mcap", art, ScanConfig(keep_arrays=False)).scan
@@ -128,7 +128,7 @@ def test_rejudge_refuses_a_scan_without_arrays(toy):
 
 
 def test_cli_json_is_one_document_with_every_method(toy):
-    from oodd_logs.evaluate import evaluate_files
+    from oodd_logs.evaluation.evaluate import evaluate_files
 
     files = [str(toy / "ood.mcap"), str(toy / "id.mcap")]
     r = _run(["evaluate", *files, "--model", str(toy / "m.fitted.pt"), "--json"])
@@ -164,7 +164,7 @@ def test_cli_errors_are_one_line(toy, tmp_path):
 
 def test_unknown_method_and_no_files_are_config_errors(toy):
     from oodd_logs.errors import ConfigError
-    from oodd_logs.evaluate import evaluate_files
+    from oodd_logs.evaluation.evaluate import evaluate_files
 
     with pytest.raises(ConfigError, match="unknown threshold method"):
         evaluate_files([str(toy / "ood.mcap")], str(toy / "m.fitted.pt"), methods=["quantile"])

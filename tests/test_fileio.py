@@ -6,7 +6,7 @@ import hashlib
 import os
 import stat
 
-from oodd_logs.fileio import sha256_file, temp_beside
+from oodd_logs.io.fileio import sha256_file, temp_beside
 
 
 def test_temp_file_gets_umask_permissions(tmp_path):

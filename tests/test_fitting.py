@@ -13,16 +13,16 @@ import torch
 from click.testing import CliRunner
 from conftest import write_toy_log
 
-from oodd_logs.artifact import Artifact
+from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
-from oodd_logs.detectors import METHODS
-from oodd_logs.dynamics import snippet_errors
+from oodd_logs.detect.detectors import METHODS
+from oodd_logs.model.dynamics import snippet_errors
 from oodd_logs.errors import ConfigError
-from oodd_logs.fitting import FitConfig, default_output_path, fit_inference, load_detectors
-from oodd_logs.presets import get_preset
-from oodd_logs.reader import read_log
-from oodd_logs.snippets import build_snippets
-from oodd_logs.train import train_model
+from oodd_logs.detect.fitting import FitConfig, default_output_path, fit_inference, load_detectors
+from oodd_logs.train.presets import get_preset
+from oodd_logs.io.reader import read_log
+from oodd_logs.model.snippets import build_snippets
+from oodd_logs.train.loop import train_model
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +157,7 @@ def test_cli_fit_tables_and_errors(trained, tmp_path):
 
 
 def test_rate_sweep_and_calibration_on_hand_made_errors():
-    from oodd_logs.fitting import calibrate_rate, rate_sweep
+    from oodd_logs.detect.fitting import calibrate_rate, rate_sweep
 
     rng = np.random.default_rng(0)
     # 4 detectors on independent half-normal errors: held-out shares follow the rate, and the

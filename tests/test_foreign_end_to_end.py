@@ -49,7 +49,7 @@ def robot(tmp_path_factory):
 
 
 def test_train_stores_the_spec_with_the_rate_it_found(robot):
-    from oodd_logs.artifact import Artifact
+    from oodd_logs.model.artifact import Artifact
 
     d, train, _scan, _t = robot
     spec = Artifact.load(d / "m.fitted.pt").log_spec
@@ -62,7 +62,7 @@ def test_train_stores_the_spec_with_the_rate_it_found(robot):
 
 
 def test_scan_flags_clearly_more_after_the_change(robot):
-    from oodd_logs.annotations import read_sidecar
+    from oodd_logs.view.sidecar import read_sidecar
 
     d, _train, scan, _t = robot
     (f,) = scan["files"]
@@ -81,7 +81,7 @@ def test_sidecar_and_rerun_carry_the_logs_own_times(robot):
     import pyarrow as pa
     from rerun.chunk import RrdReader
 
-    from oodd_logs.annotations import read_sidecar
+    from oodd_logs.view.sidecar import read_sidecar
 
     d, _train, scan, odom_times = robot
     side = read_sidecar(d / "test.oodd.mcap")

@@ -26,7 +26,7 @@ def test_mutants_are_seeded_and_damage_the_file(campaign):
         assert a.data == b.data and a.note == b.note, kind
         assert a.data != data, f"{kind} left the file as it was"
     # a record-level rebuild of an unmutated file reads back the same
-    from oodd_logs.reader import read_log
+    from oodd_logs.io.reader import read_log
 
     p = os.path.join(campaign.work, "rebuilt.mcap")
     with open(p, "wb") as f:
@@ -54,12 +54,12 @@ def test_every_mutant_ends_cleanly(campaign):
 
 def test_the_catch_all_counts_as_a_failure(campaign, monkeypatch):
     """The CLI's last-resort handler prints one line, but the harness must not take it as clean."""
-    import oodd_logs.loginfo
+    import oodd_logs.io.loginfo
 
     def boom(*a, **k):
         raise TypeError("planted bug")
 
-    monkeypatch.setattr(oodd_logs.loginfo, "describe_log", boom)
+    monkeypatch.setattr(oodd_logs.io.loginfo, "describe_log", boom)
     out = check_run(["info", campaign.log], [campaign.log], campaign.work)
     assert out.exit_code == 1 and "planted bug" in out.output
     assert not out.clean and out.traceback is not None

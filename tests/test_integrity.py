@@ -18,10 +18,10 @@ from click.testing import CliRunner
 from conftest import write_toy_log
 
 from oodd_logs.cli.main import main
-from oodd_logs.loginfo import describe_log
-from oodd_logs.reader import INTEGRITY_FIELDS, read_log
-from oodd_logs.snippets import snippet_starts
-from oodd_logs.sources import ForeignLog, LogSpec
+from oodd_logs.io.loginfo import describe_log
+from oodd_logs.io.reader import INTEGRITY_FIELDS, read_log
+from oodd_logs.model.snippets import snippet_starts
+from oodd_logs.io.sources import ForeignLog, LogSpec
 
 EPISODES, STEPS = 3, 80  # 81 messages per episode, 243 in the file
 MESSAGES = EPISODES * (STEPS + 1)
@@ -325,8 +325,8 @@ def test_a_step_whose_log_time_goes_back_splits_the_episode(tmp_path, small_chun
 
 def test_a_log_without_actions_is_checked_by_the_log_clock(tmp_path):
     """No final marker: an episode's length comes from the next one's start on the log clock."""
-    from oodd_logs.logformat import EpisodeWriter, LogHeader
-    from oodd_logs.spaces import SpaceSpec
+    from oodd_logs.io.logformat import EpisodeWriter, LogHeader
+    from oodd_logs.io.spaces import SpaceSpec
 
     path = tmp_path / "no_actions.mcap"
     header = LogHeader("Toy-v0", SpaceSpec.box([-np.inf], [np.inf]), None, 1_000_000, {})

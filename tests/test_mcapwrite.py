@@ -9,7 +9,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from oodd_logs.mcapwrite import ChunkedWriter
+from oodd_logs.io.mcapwrite import ChunkedWriter
 
 
 def _calls(seed: int, n: int) -> list[tuple]:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from oodd_logs.errors import ConfigError, LogFormatError
-from oodd_logs.metrics import (
+from oodd_logs.evaluation.metrics import (
     ID,
     MIXED,
     OOD,
@@ -20,7 +20,7 @@ from oodd_logs.metrics import (
     snippet_labels,
     step_scores_from_snippets,
 )
-from oodd_logs.results import EpisodeScan, FileScan
+from oodd_logs.scan.results import EpisodeScan, FileScan
 
 DELTA, CTX = 4, 1
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from oodd_logs.model import GMLP, SpatialGatingUnit
+from oodd_logs.model.gmlp import GMLP, SpatialGatingUnit
 
 torch.set_num_threads(1)
 

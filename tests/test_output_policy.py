@@ -14,10 +14,10 @@ import pytest
 from _scanjob_data import fitted_artifact, write_toy_log
 from click.testing import CliRunner
 
-from oodd_logs.annotations import read_sidecar, read_sidecar_metadata
-from oodd_logs.artifact import Artifact
+from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
+from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
-from oodd_logs.fileio import STALE_AFTER_S, check_output, identify_file, remove_stale_temps, sha256_file, temp_beside
+from oodd_logs.io.fileio import STALE_AFTER_S, check_output, identify_file, remove_stale_temps, sha256_file, temp_beside
 
 _TINY = ["--preset", "tiny", "--epochs", "1", "--num-threads", "1", "-q"]
 _SCAN = ["--rerun", "none", "--device", "cpu", "--workers", "1"]
@@ -285,8 +285,8 @@ def test_temp_files_are_locked_while_written_and_swept_by_age(tmp_path):
 
 
 def test_two_scans_racing_on_one_sidecar_leave_a_valid_file(files):
-    from oodd_logs.scan import ScanConfig
-    from oodd_logs.scanjob import ScanJob, run_scan
+    from oodd_logs.scan.core import ScanConfig
+    from oodd_logs.scan.job import ScanJob, run_scan
 
     job = ScanJob(model=files["model"], config=ScanConfig(device="cpu"), rerun="none", force=True)
     errors = []

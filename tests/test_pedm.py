@@ -8,9 +8,9 @@ import torch
 
 from benchmarks.experiments.pedm import PEDM, PEDMConfig, evaluate_pedm
 from oodd_logs.errors import ConfigError
-from oodd_logs.metrics import evaluate_arrays
-from oodd_logs.reader import Episode
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.evaluation.metrics import evaluate_arrays
+from oodd_logs.io.reader import Episode
+from oodd_logs.io.spaces import SpaceSpec
 
 BOX2 = SpaceSpec.box([-np.inf, -np.inf], [np.inf, np.inf])
 ACT3 = SpaceSpec.discrete(3)

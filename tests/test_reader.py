@@ -9,9 +9,9 @@ import pytest
 from conftest import write_toy_log
 
 from oodd_logs.errors import LogFormatError
-from oodd_logs.logformat import EpisodeWriter, LogHeader
-from oodd_logs.reader import EpisodeLog, read_log
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.io.logformat import EpisodeWriter, LogHeader
+from oodd_logs.io.reader import EpisodeLog, read_log
+from oodd_logs.io.spaces import SpaceSpec
 
 
 def test_round_trip_is_exact(toy_log):

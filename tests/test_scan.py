@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from conftest import write_toy_log
 
-from oodd_logs.fitting import FitConfig, fit_inference
-from oodd_logs.presets import get_preset
-from oodd_logs.reader import read_log
-from oodd_logs.scan import ScanConfig, merge_spans, scan_file
-from oodd_logs.train import train_model
+from oodd_logs.detect.fitting import FitConfig, fit_inference
+from oodd_logs.train.presets import get_preset
+from oodd_logs.io.reader import read_log
+from oodd_logs.scan.core import ScanConfig, merge_spans, scan_file
+from oodd_logs.train.loop import train_model
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +87,7 @@ def test_damaged_log_is_scanned_as_far_as_it_reads(fitted, tmp_path):
 
 
 def test_interrupted_scan_leaves_no_sidecar(fitted, tmp_path):
-    from oodd_logs.annotations import SidecarWriter
+    from oodd_logs.view.sidecar import SidecarWriter
 
     _d, art = fitted
     write_toy_log(tmp_path / "t.mcap", episodes=3, steps=50, seed=7)

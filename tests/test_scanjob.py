@@ -10,12 +10,12 @@ import pytest
 from _scanjob_data import fitted_artifact, write_cut_log, write_toy_log, write_wild_log
 from click.testing import CliRunner
 
-from oodd_logs.annotations import read_sidecar, read_sidecar_metadata
+from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
 from oodd_logs.cli.main import main
 from oodd_logs.errors import ConfigError, LogFormatError
-from oodd_logs.parallel import expand_inputs
-from oodd_logs.scan import ScanConfig
-from oodd_logs.scanjob import FAILED, SCANNED, SKIPPED, ScanJob, run_scan
+from oodd_logs.scan.parallel import expand_inputs
+from oodd_logs.scan.core import ScanConfig
+from oodd_logs.scan.job import FAILED, SCANNED, SKIPPED, ScanJob, run_scan
 
 
 @pytest.fixture(scope="module")
@@ -211,7 +211,7 @@ def test_a_cut_or_foreign_sidecar_is_not_up_to_date(tmp_path, model):
 
 # ------------------------------------------------------------------------------ --workers auto
 def test_auto_workers_splits_big_files_and_several_files_over_the_cores(tmp_path, monkeypatch):
-    import oodd_logs.scanjob as sj
+    import oodd_logs.scan.job as sj
 
     monkeypatch.setattr(sj, "usable_cores", lambda: 4)
     monkeypatch.setattr(sj, "_available_memory", lambda: None)  # whatever this machine has free

@@ -8,8 +8,8 @@ from _foreign_logs import MS, T0, TWIST_MSGDEF, protobuf_classes, write_json_log
 from click.testing import CliRunner
 
 from oodd_logs.errors import ConfigError, LogFormatError
-from oodd_logs.reader import EpisodeLog
-from oodd_logs.sources import (
+from oodd_logs.io.reader import EpisodeLog
+from oodd_logs.io.sources import (
     FieldRef,
     ForeignLog,
     LogSpec,

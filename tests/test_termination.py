@@ -82,7 +82,7 @@ def test_workers_die_with_their_parent_even_on_sigkill(tmp_path):
     code = (
         "import subprocess, sys, time\n"
         "child = subprocess.Popen([sys.executable, '-c', "
-        "'from oodd_logs.termination import die_with_parent; import time; "
+        "'from oodd_logs.runtime.termination import die_with_parent; import time; "
         "assert die_with_parent(); print(1, flush=True); time.sleep(60)'], stdout=subprocess.PIPE)\n"
         "child.stdout.readline()\n"
         "print(child.pid, flush=True)\n"
@@ -102,7 +102,7 @@ def test_workers_die_with_their_parent_even_on_sigkill(tmp_path):
 def test_sigterm_becomes_terminated_in_the_main_thread():
     code = (
         "import os, signal\n"
-        "from oodd_logs.termination import Terminated, terminate_as_interrupt\n"
+        "from oodd_logs.runtime.termination import Terminated, terminate_as_interrupt\n"
         "terminate_as_interrupt()\n"
         "try:\n"
         "    os.kill(os.getpid(), signal.SIGTERM)\n"

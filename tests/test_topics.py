@@ -10,7 +10,7 @@ from click.testing import CliRunner
 
 from oodd_logs.cli.main import main
 from oodd_logs.errors import LogFormatError
-from oodd_logs.topics import list_topics
+from oodd_logs.io.topics import list_topics
 
 
 @pytest.fixture

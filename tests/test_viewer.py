@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from _synthetic_scan import START_NS, make_episode, make_scan
 
-from oodd_logs import viewer
+from oodd_logs.view import viewer
 from oodd_logs.errors import ConfigError
-from oodd_logs.results import EpisodeScan
+from oodd_logs.scan.results import EpisodeScan
 
 pytest.importorskip("rerun")
 
@@ -409,8 +409,8 @@ def test_budget_warning_reaches_the_scan_result(tmp_path, monkeypatch):
     """End to end: a scan whose .rrd cannot hold every episode says so in its result (and --json)."""
     from _scanjob_data import fitted_artifact, write_wild_log
 
-    from oodd_logs.scan import ScanConfig
-    from oodd_logs.scanjob import ScanJob, run_scan
+    from oodd_logs.scan.core import ScanConfig
+    from oodd_logs.scan.job import ScanJob, run_scan
 
     model = fitted_artifact(str(tmp_path))
     log = str(tmp_path / "wild.mcap")

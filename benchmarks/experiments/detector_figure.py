@@ -23,7 +23,7 @@ matplotlib.use("Agg")  # no display: write the PNG only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from oodd_logs.detectors import IntervalDetector, density_scores  # noqa: E402
+from oodd_logs.detect.detectors import IntervalDetector, density_scores  # noqa: E402
 
 
 def samples(rng: np.random.Generator, n_each: int) -> np.ndarray:

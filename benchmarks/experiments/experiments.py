@@ -13,7 +13,7 @@ For each group (env, noise level or slip p) it records seeded logs (train seed 0
 test 2, unperturbed test 3) under ``--work`` (default ``oodd-exp`` in the temporary folder, never the repository),
 trains ONE model and fits it once (all three threshold methods), then for each perturbation of the
 group records the perturbed test set, scans it once and judges it with every threshold method
-(:func:`oodd_logs.evaluate.scan_for_evaluation`), and runs the PEDM baseline
+(:func:`oodd_logs.evaluation.evaluate.scan_for_evaluation`), and runs the PEDM baseline
 (:mod:`benchmarks.experiments.pedm`) on the same logs. Everything cached is reused: a second run only
 re-evaluates what is missing (``--redo`` re-evaluates, ``--retrain`` retrains).
 
@@ -107,9 +107,9 @@ def record_command(spec: EnvSpec, level: float, out: str, *, seed: int, episodes
 def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     """Train (cached) and fit (cached) the group's model; returns the fitted artifact's path and
     a summary of both stages."""
-    from oodd_logs.artifact import Artifact
-    from oodd_logs.fitting import fit_from_files
-    from oodd_logs.train import train_from_files
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.detect.fitting import fit_from_files
+    from oodd_logs.train.loop import train_from_files
 
     train, val = os.path.join(gdir, "train.mcap"), os.path.join(gdir, "val.mcap")
     model, fitted = os.path.join(gdir, "model.pt"), os.path.join(gdir, "model.fitted.pt")
@@ -163,8 +163,8 @@ def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[s
 
 def budget_epochs(train_file: str, spec: EnvSpec, overrides: dict[str, Any]) -> int:
     """The preset's epochs, cut so that epochs x training snippets stays within ``spec.train_budget``."""
-    from oodd_logs.presets import get_preset
-    from oodd_logs.reader import read_log
+    from oodd_logs.train.presets import get_preset
+    from oodd_logs.io.reader import read_log
 
     cfg = get_preset(spec.preset).train_config(**overrides)
     delta = cfg.context_len + cfg.recon_len
@@ -185,7 +185,7 @@ def _error_diagnostics(ood_scan: Any, id_scans: Sequence[Any], val_errors: np.nd
     perturbation made the dynamics *easier* to reconstruct), plus the share of OOD snippets whose
     error is below the smallest validation error (only a low-side interval can flag those).
     """
-    from oodd_logs.metrics import ID, OOD, auroc, snippet_labels
+    from oodd_logs.evaluation.metrics import ID, OOD, auroc, snippet_labels
 
     errs, labs = [], []
     for fs in [ood_scan, *id_scans]:
@@ -230,11 +230,11 @@ def calibrated_detectors(art: Any) -> tuple[list[Any], dict[str, Any]]:
     the M detectors flags it, so the scan flags more than r of ID snippets. This rule, fixed
     before any test result was seen and using validation data only, picks the largest rate in
     ``fitting.CALIBRATION_RATES`` whose held-out combined flag share (first half of the
-    validation snippets fits, second half is judged; :func:`oodd_logs.fitting.rate_sweep`) is at
+    validation snippets fits, second half is judged; :func:`oodd_logs.detect.fitting.rate_sweep`) is at
     most r, then refits every mask's detector at that rate on all validation errors.
     """
-    from oodd_logs.detectors import IntervalDetector
-    from oodd_logs.fitting import calibrate_rate
+    from oodd_logs.detect.detectors import IntervalDetector
+    from oodd_logs.detect.fitting import calibrate_rate
 
     inf = art.inference
     errs = inf["val_errors"].double().numpy()  # (S, M)
@@ -252,9 +252,9 @@ def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], sp
 
     ``calibrated``: detectors from :func:`calibrated_detectors`, judged as one more method.
     """
-    from oodd_logs.artifact import Artifact
-    from oodd_logs.evaluate import rejudge, scan_for_evaluation
-    from oodd_logs.metrics import evaluate_scans
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.evaluation.evaluate import rejudge, scan_for_evaluation
+    from oodd_logs.evaluation.metrics import evaluate_scans
 
     art = Artifact.load(fitted)
     t0 = time.perf_counter()
@@ -286,7 +286,7 @@ def fit_pedm(gdir: str, spec: EnvSpec, snippet_len: int, context_len: int, args:
     import torch
 
     from benchmarks.experiments.pedm import PEDM, PEDMConfig
-    from oodd_logs.reader import read_log
+    from oodd_logs.io.reader import read_log
 
     torch.set_num_threads(args.threads)
     train, val = read_log(os.path.join(gdir, "train.mcap")), read_log(os.path.join(gdir, "val.mcap"))
@@ -307,7 +307,7 @@ def fit_pedm(gdir: str, spec: EnvSpec, snippet_len: int, context_len: int, args:
 
 def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, spec: EnvSpec, info: dict) -> dict[str, Any]:
     from benchmarks.experiments.pedm import evaluate_pedm
-    from oodd_logs.reader import read_log
+    from oodd_logs.io.reader import read_log
 
     ood_eps = read_log(ood_file).episodes
     id_eps = read_log(id_file).episodes
@@ -337,7 +337,7 @@ def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, sp
 # --------------------------------------------------------------------------- driver
 def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Namespace) -> None:
     """One model: record, train, fit, then every requested perturbation cell (ours + PEDM)."""
-    from oodd_logs.evaluate import rejudge, scan_for_evaluation
+    from oodd_logs.evaluation.evaluate import rejudge, scan_for_evaluation
 
     spec = ENVS[env]
     gdir = group_dir(args.work, env, level)
@@ -360,7 +360,7 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
     fitted, model_info = train_and_fit(gdir, spec, args)
     model_info["seconds_train_and_fit_this_run"] = round(time.perf_counter() - t0, 1)
     id_file = os.path.join(gdir, "test-id.mcap")
-    from oodd_logs.artifact import Artifact
+    from oodd_logs.model.artifact import Artifact
 
     art = Artifact.load(fitted)
     id_scans = scan_for_evaluation([id_file], art, stride=spec.scan_stride, batch_size=args.batch_size)

@@ -49,7 +49,7 @@ class EnvSpec:
             (MountainCar, grid world), so they enter the snippet metrics; for CartPole the thesis's
             test set is perturbed episodes only, so the unperturbed ones give the false-alarm
             rates and nothing else.
-        preset: training preset (``oodd_logs.presets``).
+        preset: training preset (``oodd_logs.train.presets``).
         train_overrides: TrainConfig fields over the preset.
         fit_overrides: FitConfig fields over the preset's fit defaults.
         scan_stride: steps between test snippet starts.

@@ -41,7 +41,7 @@ Library use::
     model = PEDM(PEDMConfig(snippet_len=32, context_len=5)).fit(train, val, observation_space=obs, action_space=act)
     report = evaluate_arrays(**model.snippet_arrays(test), snippet_len=32, context_len=5)
 
-Benchmark (prints the metrics of :mod:`oodd_logs.metrics`, plus PEDM's native per-step AUROC)::
+Benchmark (prints the metrics of :mod:`oodd_logs.evaluation.metrics`, plus PEDM's native per-step AUROC)::
 
     python -m benchmarks.experiments.pedm --train train.mcap --val val.mcap --test test.mcap --snippet-len 32 --context-len 5
 
@@ -67,9 +67,9 @@ from torch import nn
 
 from benchmarks.common import emit
 from oodd_logs.errors import ConfigError
-from oodd_logs.metrics import EvalReport, auroc, evaluate_arrays
-from oodd_logs.reader import Episode
-from oodd_logs.spaces import BOX, DISCRETE, SpaceSpec
+from oodd_logs.evaluation.metrics import EvalReport, auroc, evaluate_arrays
+from oodd_logs.io.reader import Episode
+from oodd_logs.io.spaces import BOX, DISCRETE, SpaceSpec
 
 __all__ = ["PEDMConfig", "PEDM", "evaluate_pedm", "main"]
 
@@ -476,7 +476,7 @@ class PEDM:
         return self.snippet_scores(episode)
 
     def snippet_arrays(self, episodes: Sequence[Episode]) -> dict[str, list]:
-        """Per-snippet arrays of many episodes, keyed as :func:`oodd_logs.metrics.evaluate_arrays` takes them.
+        """Per-snippet arrays of many episodes, keyed as :func:`oodd_logs.evaluation.metrics.evaluate_arrays` takes them.
 
         ``evaluate_arrays(**model.snippet_arrays(eps), snippet_len=Δ, context_len=C)`` gives PEDM's
         snippet metrics and per-step AUROC on the same footing as a scan's.
@@ -551,7 +551,7 @@ def _fmt(x: Any) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Fit PEDM on a training log, then evaluate each snippet rule on labelled test logs."""
     from oodd_logs.errors import OoddError
-    from oodd_logs.reader import read_log
+    from oodd_logs.io.reader import read_log
 
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter

@@ -18,7 +18,7 @@ import tempfile
 import numpy as np
 
 from benchmarks.common import command_line, emit
-from oodd_logs.reader import read_log
+from oodd_logs.io.reader import read_log
 from oodd_logs.recorders import record_scenario
 
 CONFIGS = [

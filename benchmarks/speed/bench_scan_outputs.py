@@ -1,7 +1,7 @@
 """Time and size of the scan's outputs (sidecar MCAP, Rerun .rrd) for a synthetic scan.
 
 Synthetic FileScan (no model): the cost measured is only the writing, which is what
-``oodd_logs.annotations`` and ``oodd_logs.viewer`` own. One markdown table row per output::
+``oodd_logs.view.sidecar`` and ``oodd_logs.view.viewer`` own. One markdown table row per output::
 
     python -m benchmarks.speed.bench_scan_outputs --episodes 100 --steps 500 --detectors 10 --out "$WORK/outputs.md"
 
@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from benchmarks.common import DT_NS, START_NS, command_line, emit, make_episode, make_scan
-from oodd_logs import viewer
-from oodd_logs.annotations import read_sidecar, write_sidecar
+from oodd_logs.view import viewer
+from oodd_logs.view.sidecar import read_sidecar, write_sidecar
 
 
 def main() -> None:

@@ -29,11 +29,11 @@ import numpy as np
 import torch
 
 from benchmarks.common import emit
-from oodd_logs.dynamics import MaskedDynamics, autocast_context, training_masks
-from oodd_logs.presets import get_preset
-from oodd_logs.reader import Episode
-from oodd_logs.snippets import FeatureEncoder
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.model.dynamics import MaskedDynamics, autocast_context, training_masks
+from oodd_logs.train.presets import get_preset
+from oodd_logs.io.reader import Episode
+from oodd_logs.model.snippets import FeatureEncoder
+from oodd_logs.io.spaces import SpaceSpec
 
 #: token layouts of the thesis scenarios: CartPole / MountainCar Box states, GridWorld 10x10 cells + 4 actions
 _SPACES = {
@@ -146,7 +146,7 @@ def main() -> None:
         args.masks, args.infer_batch, args.seconds, args.repeats, args.compile = 3, 16, 0.05, 1, False
         args.ref_size = 256
     lines: list[str] = []
-    from oodd_logs.allocator import tune_allocator
+    from oodd_logs.runtime.allocator import tune_allocator
 
     tune_allocator()  # as train_model and masked_errors do in the product, from the first measurement on
 

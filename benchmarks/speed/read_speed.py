@@ -3,7 +3,7 @@
 Writes a synthetic CartPole-sized log (Box(4) observations, Discrete(2) actions), then times
 (a) ``mcap.reader.make_reader(f).iter_messages(log_time_order=False)`` touching every message,
 (b) the same plus ``json.loads`` of every payload (the least any JSON reader must do), and
-(c) ``oodd_logs.reader.iter_episodes`` building the numpy arrays of every episode.
+(c) ``oodd_logs.io.reader.iter_episodes`` building the numpy arrays of every episode.
 Reports the median of several repeats, in messages/s, and peak RSS growth while reading.
 
     python -m benchmarks.speed.read_speed --episodes 200 --steps 500 --repeats 5 --out "$WORK/read_speed.md"
@@ -24,9 +24,9 @@ import time
 import numpy as np
 
 from benchmarks.common import command_line, emit
-from oodd_logs.logformat import EpisodeWriter, LogHeader
-from oodd_logs.reader import iter_episodes
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.io.logformat import EpisodeWriter, LogHeader
+from oodd_logs.io.reader import iter_episodes
+from oodd_logs.io.spaces import SpaceSpec
 
 
 def write_log(path: str, episodes: int, steps: int, seed: int = 0) -> int:

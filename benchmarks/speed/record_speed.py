@@ -19,7 +19,7 @@ import tempfile
 import time
 
 from benchmarks.common import command_line, emit
-from oodd_logs.logformat import EpisodeWriter
+from oodd_logs.io.logformat import EpisodeWriter
 from oodd_logs.recorders import McapRecorder, episode_seed, load_policy, make_header, make_scenario_env
 from oodd_logs.recorders.scenarios import SCENARIOS
 
@@ -63,8 +63,8 @@ def _per_message_costs(n: int = 20_000, repeat: int = 5) -> dict[str, float]:
     import numpy as np
     from mcap.writer import Writer
 
-    from oodd_logs.logformat import LogHeader, encode_step
-    from oodd_logs.spaces import SpaceSpec
+    from oodd_logs.io.logformat import LogHeader, encode_step
+    from oodd_logs.io.spaces import SpaceSpec
 
     obs = [0.012340000085532665, -0.23450000584125519, 0.034499999135732651, 0.45600000023841858]
     obs32 = np.asarray(obs, dtype=np.float32)

@@ -2,7 +2,7 @@
 
 An ``.rrd`` whose footer lists too many chunks is rejected by ``rerun.chunk.RrdReader`` and
 ``rerun rrd verify`` ("TooManyTables"). This feeds synthetic scanned episodes (no model) to
-:class:`oodd_logs.viewer.RerunSink`, with the whole per-file ending (summary document and
+:class:`oodd_logs.view.viewer.RerunSink`, with the whole per-file ending (summary document and
 blueprint), saves the file, and checks it both ways. Each setting runs in a fresh process.
 
 Usage::
@@ -38,8 +38,8 @@ from benchmarks.common import load_avg as _load
 def _child(episodes: int, cap: int | None, perturbed: int, steps: int, detectors: int) -> dict:
     from rerun.chunk import RrdReader
 
-    from oodd_logs import viewer
-    from oodd_logs.results import EpisodeScan
+    from oodd_logs.view import viewer
+    from oodd_logs.scan.results import EpisodeScan
 
     rng = np.random.default_rng(0)
     thr = tuple((1.0, 2.0, 1.5)[j % 3] for j in range(detectors))
@@ -102,7 +102,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.smoke:
         args.episodes, args.cap, args.perturbed = "12", "8", 2
-    from oodd_logs.viewer import MAX_DETAILED_EPISODES
+    from oodd_logs.view.viewer import MAX_DETAILED_EPISODES
 
     cap = {"default": MAX_DETAILED_EPISODES, "none": None}.get(args.cap.lower(), None)
     if args.cap.lower() not in ("default", "none"):

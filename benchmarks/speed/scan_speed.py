@@ -41,9 +41,9 @@ from benchmarks.common import load_avg as _load
 def _scan_once(model, log, batch_size, precision, out_dir, threads, keep=False):
     import torch
 
-    from oodd_logs.annotations import SidecarWriter
-    from oodd_logs.scan import ScanConfig, scan_file
-    from oodd_logs.viewer import RerunSink, finish_recording, open_recording
+    from oodd_logs.view.sidecar import SidecarWriter
+    from oodd_logs.scan.core import ScanConfig, scan_file
+    from oodd_logs.view.viewer import RerunSink, finish_recording, open_recording
 
     torch.set_num_threads(threads)
     side = os.path.join(out_dir, "bench.oodd.mcap")
@@ -63,7 +63,7 @@ def _scan_once(model, log, batch_size, precision, out_dir, threads, keep=False):
 
 
 def cmd_single(args) -> None:
-    from oodd_logs.artifact import Artifact
+    from oodd_logs.model.artifact import Artifact
 
     art = Artifact.load(args.model)
     out = tempfile.mkdtemp(prefix="scan_speed_")
@@ -112,8 +112,8 @@ def cmd_single(args) -> None:
 
 # ----------------------------------------------------------------------------- (b) many files
 def cmd_workers(args) -> None:
-    from oodd_logs.scan import ScanConfig
-    from oodd_logs.scanjob import ScanJob, run_scan
+    from oodd_logs.scan.core import ScanConfig
+    from oodd_logs.scan.job import ScanJob, run_scan
 
     root = tempfile.mkdtemp(prefix="scan_workers_")
     lines: list[str] = []
@@ -194,10 +194,10 @@ def sample():  # anonymous memory (the scan's own) apart from file-backed pages 
             peak[k] = max(peak[k], s[k])
         time.sleep(0.05)
 threading.Thread(target=sample, daemon=True).start()
-from oodd_logs.artifact import Artifact
-from oodd_logs.annotations import SidecarWriter
-from oodd_logs.scan import ScanConfig, scan_file
-from oodd_logs.viewer import RerunSink, finish_recording, open_recording
+from oodd_logs.model.artifact import Artifact
+from oodd_logs.view.sidecar import SidecarWriter
+from oodd_logs.scan.core import ScanConfig, scan_file
+from oodd_logs.view.viewer import RerunSink, finish_recording, open_recording
 model, log, out, rrd = sys.argv[1:5]
 art = Artifact.load(model)
 base = status()
@@ -258,7 +258,7 @@ def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool, de
     import rerun as rr
     from rerun.chunk import RrdReader
 
-    from oodd_logs.viewer import RerunSink
+    from oodd_logs.view.viewer import RerunSink
 
     def anon_mb() -> float:
         with open("/proc/self/status") as f:

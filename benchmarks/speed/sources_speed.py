@@ -1,4 +1,4 @@
-"""Reading speed of foreign logs: JSON, protobuf and ROS 2 (CDR) through ``oodd_logs.sources``.
+"""Reading speed of foreign logs: JSON, protobuf and ROS 2 (CDR) through ``oodd_logs.io.sources``.
 
 Writes one synthetic robot log per encoding (``/odom`` at 50 Hz with 6 numeric fields read out of
 13, ``/cmd_vel`` at 10 Hz with 1 read), then times, median of several repeats:
@@ -20,7 +20,7 @@ import tempfile
 import time
 
 from benchmarks.common import TWIST_MSGDEF, command_line, emit, odometry, protobuf_classes, write_json_log
-from oodd_logs.sources import ForeignLog, LogSpec, make_decoder
+from oodd_logs.io.sources import ForeignLog, LogSpec, make_decoder
 
 ODOM_MSGDEF = """geometry_msgs/Point position
 geometry_msgs/Point velocity

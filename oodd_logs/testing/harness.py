@@ -114,7 +114,7 @@ def check_run(args: Sequence[str], inputs: Sequence[str], folder: str, *, timeou
 
 
 def _sidecar_problem(path: str) -> str | None:
-    from oodd_logs.annotations import read_sidecar, read_sidecar_metadata
+    from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
     from oodd_logs.errors import OoddError
 
     try:
@@ -133,8 +133,8 @@ def _sidecar_problem(path: str) -> str | None:
 def write_seed_log(path: str, *, episodes: int = 3, steps: int = 24, seed: int = 0, chunk_size: int = 700) -> None:
     """A small episode log (a damped 2-D oscillator, Discrete(3) actions) in many small chunks, so
     chunk-level mutations have several chunks to work on."""
-    from oodd_logs.logformat import EpisodeWriter, LogHeader
-    from oodd_logs.spaces import SpaceSpec
+    from oodd_logs.io.logformat import EpisodeWriter, LogHeader
+    from oodd_logs.io.spaces import SpaceSpec
 
     rng = np.random.default_rng(seed)
     header = LogHeader("Seed-v0", SpaceSpec.box([-np.inf] * 2, [np.inf] * 2), SpaceSpec.discrete(3), 20_000_000,

@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from oodd_logs.logformat import (
+from oodd_logs.io.logformat import (
     EPISODE_METADATA,
     EPISODE_TOPIC,
     LOG_METADATA,
@@ -26,8 +26,8 @@ from oodd_logs.logformat import (
     encode_value,
     value_text,
 )
-from oodd_logs.reader import read_log
-from oodd_logs.spaces import SpaceSpec
+from oodd_logs.io.reader import read_log
+from oodd_logs.io.spaces import SpaceSpec
 
 DT = 20_000_000
 START = 1_767_225_600_000_000_000

@@ -27,7 +27,7 @@ import os
 import pytest
 from mcap.reader import make_reader
 
-from oodd_logs.reader import read_log
+from oodd_logs.io.reader import read_log
 from oodd_logs.recorders import record_scenario
 
 #: Metadata keys whose value depends on the installed version, not on what was recorded.
@@ -98,8 +98,8 @@ def test_hash_sees_one_changed_value(tmp_path):
     """The hash is not blind: the same log with one step's reward changed hashes differently."""
     import numpy as np
 
-    from oodd_logs.logformat import EpisodeWriter, LogHeader
-    from oodd_logs.spaces import SpaceSpec
+    from oodd_logs.io.logformat import EpisodeWriter, LogHeader
+    from oodd_logs.io.spaces import SpaceSpec
 
     header = LogHeader(
         "Toy-v0", SpaceSpec.box([-1.0], [1.0]), SpaceSpec.discrete(2), 1_000_000, {"software_version": "x"}

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from oodd_logs.logformat import EpisodeWriter
-from oodd_logs.reader import read_log
+from oodd_logs.io.logformat import EpisodeWriter
+from oodd_logs.io.reader import read_log
 from oodd_logs.recorders import McapRecorder, PerturbationWrapper, env_dt_ns, make_header
 
 
@@ -207,7 +207,7 @@ def test_dt_from_env():
 def test_fast_step_encoding_matches_json_dumps():
     import json
 
-    from oodd_logs.logformat import encode_step
+    from oodd_logs.io.logformat import encode_step
 
     rng = np.random.default_rng(0)
     specials = [0.0, -0.0, 1e-300, 5e-324, 1.5e300, 1e16, 123456789.0, float("nan"), float("inf"), -float("inf")]

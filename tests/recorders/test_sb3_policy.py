@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 
 from oodd_logs.cli.main import main  # noqa: E402
 from oodd_logs.errors import ConfigError  # noqa: E402
-from oodd_logs.reader import read_log  # noqa: E402
+from oodd_logs.io.reader import read_log  # noqa: E402
 from oodd_logs.recorders import load_policy, make_scenario_env  # noqa: E402
 
 torch.set_num_threads(1)  # the machine is shared

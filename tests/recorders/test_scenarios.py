@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from oodd_logs.cli.main import main
 from oodd_logs.errors import ConfigError
-from oodd_logs.reader import read_log
+from oodd_logs.io.reader import read_log
 from oodd_logs.recorders import episode_seed, make_scenario_env, record_scenario
 
 

@@ -1,0 +1,1 @@
+"""Inference masks, detectors and their fitting on validation episodes."""

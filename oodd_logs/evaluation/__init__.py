@@ -1,0 +1,1 @@
+"""Evaluation against ground truth: metrics and the evaluate stage."""

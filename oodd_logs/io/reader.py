@@ -1,0 +1,955 @@
+"""Read episode logs: MCAP files in the format of :mod:`oodd_logs.io.logformat`.
+
+The reader walks the file once, front to back, chunk by chunk, and hands out each episode as
+soon as its final observation and every step before it have arrived, so memory is bounded by the
+open episodes, not the file. It reads damaged files as far as they go and says what it salvaged:
+
+* a file cut mid-chunk, or whose writer never called ``finish()``: every complete chunk is read,
+  the report says how many steps were recovered and which episode was cut;
+* a chunk whose data is corrupt (bad compression or CRC): that chunk is skipped and named;
+* every episode's steps are checked: steps read out of order (chunks swapped) are put back in
+  step order, extra copies (a chunk or message duplicated) are dropped, the first kept, and
+  missing steps (a chunk removed, a start or tail lost) are counted, where the log clock says how
+  many; counts in :class:`ReadReport`, each named in a warning with the episode and steps;
+* episodes with missing steps, steps whose log time goes back, or non-finite observations are
+  split into the valid runs around the bad steps, so no snippet spans them.
+
+Errors the reader cannot get past (empty file, not MCAP, no episode topic) raise
+:class:`~oodd_logs.errors.LogFormatError` with the file name in the message.
+"""
+
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from oodd_logs.errors import LogFormatError
+from oodd_logs.io.logformat import EPISODE_METADATA, EPISODE_TOPIC, LOG_METADATA, STEP_SCHEMA_NAME, LogHeader
+
+__all__ = ["Episode", "ReadReport", "INTEGRITY_FIELDS", "EpisodeLog", "LogData", "read_log", "iter_episodes"]
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
+
+
+@dataclass
+class Episode:
+    """One episode (or one contiguous valid run of it), as arrays.
+
+    ``n`` is the number of transitions. Observations include the final one, as in Minari.
+
+    Attributes:
+        episode_id: id within the file.
+        observations: ``(n + 1, *obs_shape)``.
+        actions: ``(n, *act_shape)``, or None when the log records no actions.
+        rewards, terminations, truncations: ``(n,)``.
+        perturbed: ``(n,)`` bool, ground truth: transition ``t -> t+1`` ran under perturbed dynamics.
+        log_times_ns: ``(n + 1,)`` int64, log time of each observation, ns.
+        first_step: step index of ``observations[0]`` within the recorded episode (non-zero for a
+            run that follows missing or invalid steps).
+        metadata: the episode's ``oodd.episode`` record (string values), if any.
+        complete: the final observation was read (False for an episode cut by damage).
+    """
+
+    episode_id: int
+    observations: np.ndarray
+    actions: np.ndarray | None
+    rewards: np.ndarray
+    terminations: np.ndarray
+    truncations: np.ndarray
+    perturbed: np.ndarray
+    log_times_ns: np.ndarray
+    first_step: int = 0
+    metadata: dict[str, str] = field(default_factory=dict)
+    complete: bool = True
+
+    @property
+    def num_steps(self) -> int:
+        """Number of transitions ``n``."""
+        return int(len(self.observations) - 1)
+
+    @property
+    def num_observations(self) -> int:
+        return int(len(self.observations))
+
+    @property
+    def observation_perturbed(self) -> np.ndarray:
+        """``(n + 1,)`` bool: observation ``t`` was produced by perturbed dynamics (``perturbed[t-1]``)."""
+        out = np.zeros(self.num_observations, dtype=bool)
+        out[1:] = self.perturbed
+        return out
+
+    @property
+    def onset_step(self) -> int | None:
+        """First transition index (within the recorded episode) under perturbed dynamics, or None."""
+        idx = np.flatnonzero(self.perturbed)
+        return int(idx[0]) + self.first_step if idx.size else None
+
+
+@dataclass
+class ReadReport:
+    """What happened while reading one file.
+
+    The step counts are the integrity check of the episodes (in messages, one per observation):
+    ``lost_steps`` an episode should hold but the file does not, ``duplicate_steps`` dropped as
+    extra copies (of which ``conflicting_steps`` disagreed with the copy kept),
+    ``out_of_order_steps`` read after a later step of their episode and put back in order, and
+    ``time_errors`` steps whose log time is not after the previous step's. ``orphan_messages``
+    came before their channel's record, or on a channel never declared (a file out of shape).
+    """
+
+    path: str
+    warnings: list[str] = field(default_factory=list)
+    truncated: bool = False
+    corrupt_chunks: int = 0
+    bad_records: int = 0
+    bad_steps: int = 0
+    messages_read: int = 0
+    cut_episodes: list[int] = field(default_factory=list)
+    topics: dict[str, int] = field(default_factory=dict)
+    lost_steps: int = 0
+    duplicate_steps: int = 0
+    out_of_order_steps: int = 0
+    conflicting_steps: int = 0
+    time_errors: int = 0
+    orphan_messages: int = 0
+
+    @property
+    def damaged(self) -> bool:
+        return (
+            self.truncated
+            or self.corrupt_chunks > 0
+            or self.bad_records > 0
+            or self.bad_steps > 0
+            or bool(self.cut_episodes)
+            or self.lost_steps > 0
+            or self.duplicate_steps > 0
+            or self.out_of_order_steps > 0
+            or self.time_errors > 0
+            or self.orphan_messages > 0
+        )
+
+    def integrity(self) -> dict[str, int]:
+        """The step counts, as the JSON fields ``info`` and ``scan`` report."""
+        return {k: getattr(self, k) for k in INTEGRITY_FIELDS}
+
+    def warn(self, text: str) -> None:
+        self.warnings.append(f"{self.path}: {text}")
+
+    def summary(self) -> str:
+        """One line on what was salvaged, or ``""`` for an undamaged file."""
+        if not self.damaged:
+            return ""
+        parts = []
+        if self.truncated:
+            parts.append("truncated")
+        if self.corrupt_chunks:
+            parts.append(f"{self.corrupt_chunks} corrupt chunk(s) skipped")
+        if self.bad_records:
+            parts.append(f"{self.bad_records} damaged record(s) skipped")
+        if self.bad_steps:
+            parts.append(f"{self.bad_steps} invalid step message(s) skipped")
+        if self.lost_steps:
+            parts.append(f"{self.lost_steps} step(s) lost")
+        if self.duplicate_steps:
+            parts.append(f"{self.duplicate_steps} duplicate step(s) dropped")
+        if self.out_of_order_steps:
+            parts.append(f"{self.out_of_order_steps} step(s) out of order, put back in order")
+        if self.time_errors:
+            parts.append(f"{self.time_errors} step(s) with log times out of order")
+        if self.orphan_messages:
+            parts.append(f"{self.orphan_messages} message(s) before or without their channel record")
+        cut = f"; episode(s) {', '.join(map(str, self.cut_episodes))} cut" if self.cut_episodes else ""
+        kept = self.messages_read - self.duplicate_steps
+        return f"{self.path}: damaged ({', '.join(parts)}); recovered {kept} steps{cut}"
+
+
+#: The integrity counts of a :class:`ReadReport`, as JSON field names.
+INTEGRITY_FIELDS = ("lost_steps", "duplicate_steps", "out_of_order_steps", "conflicting_steps", "time_errors")
+
+
+class _Accumulator:
+    """The steps of one open episode, as Python lists until the episode completes.
+
+    ``index`` maps each step read to its position in the lists, so a later copy is dropped at once
+    (built only once a step is not the latest so far: an episode read in order never needs it);
+    ``final_step`` is the step of the final observation once read, and ``below`` counts the
+    distinct steps read up to it, so the episode is complete when ``below == final_step + 1``,
+    whatever order its chunks came in.
+    """
+
+    __slots__ = (
+        "steps", "obs", "act", "rew", "term", "trunc", "pert", "times", "prints", "index",
+        "final", "final_step", "below", "max_step", "late", "dups", "conflicts", "start_ns",
+    )
+
+    def __init__(self, start_ns: int) -> None:
+        self.steps: list[int] = []
+        self.obs: list[Any] = []
+        self.act: list[Any] = []
+        self.rew: list[Any] = []
+        self.term: list[bool] = []
+        self.trunc: list[bool] = []
+        self.pert: list[bool] = []
+        self.times: list[int] = []
+        self.prints: list[int] = []  # fingerprint of each step's message (bytes and log time)
+        self.index: dict[int, int] | None = None  # built once a step comes that is not after all others
+        self.final = False
+        self.final_step: int | None = None
+        self.below = 0
+        self.max_step = -1
+        self.late: list[int] = []  # steps read after a later step of the episode
+        self.dups: list[int] = []  # steps read again (copies dropped)
+        self.conflicts: list[int] = []  # of those, the copies that differ from the one kept
+        self.start_ns = start_ns  # the episode's start on the log clock, from its first message read
+
+
+@dataclass
+class _Done:
+    """What is kept of an episode already handed out: enough to recognise later copies of its steps."""
+
+    final_step: int
+    prints: dict[int, int]  # step -> fingerprint, for the steps read (sparse: a step index may be huge)
+    dups: list[int] = field(default_factory=list)
+    conflicts: list[int] = field(default_factory=list)
+    strays: list[int] = field(default_factory=list)
+    start_ns: int = 0
+
+    @classmethod
+    def of(cls, acc: _Accumulator) -> _Done:
+        final = acc.final_step if acc.final_step is not None else acc.max_step
+        prints = {s: fp for s, fp in zip(acc.steps, acc.prints, strict=True) if s <= final}
+        return cls(final, prints, start_ns=acc.start_ns)
+
+    def late_copy(self, step: int, fp: int) -> None:
+        """A step read after its episode was handed out: a copy (or a conflicting one)."""
+        known = self.prints.get(step)
+        if step > self.final_step or known is None:
+            self.strays.append(step)
+            return
+        self.dups.append(step)
+        if known != fp:
+            self.conflicts.append(step)
+
+
+#: Step indices at or above this are not credible (and would overflow int64 arithmetic).
+_MAX_STEP = 1 << 53
+
+
+def _records(data: bytes | memoryview, start: int = 0) -> Iterator[tuple[int, int, int]]:
+    """(opcode, body_start, body_end) of each record in a byte string of records."""
+    pos, end = start, len(data)
+    while pos + 9 <= end:
+        op = data[pos]
+        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        body = pos + 9
+        if body + length > end:
+            raise EOFError("record runs past the end of its container")
+        yield op, body, body + length
+        pos = body + length
+
+
+class _BadRecord(ValueError):
+    """A record whose fields do not parse (cut strings, invalid UTF-8, out-of-range values)."""
+
+
+def _string(data: bytes, p: int, end: int) -> tuple[str, int]:
+    """The length-prefixed UTF-8 string at ``p`` and the position after it, inside ``[p, end)``."""
+    if p + 4 > end:
+        raise _BadRecord("string length past the end of the record")
+    (n,) = struct.unpack_from("<I", data, p)
+    if p + 4 + n > end:
+        raise _BadRecord(f"string of {n} bytes runs past the end of the record")
+    try:
+        return bytes(data[p + 4 : p + 4 + n]).decode(), p + 4 + n
+    except UnicodeDecodeError:
+        raise _BadRecord("a string is not valid UTF-8") from None
+
+
+def _parse_channel(data: bytes, body: int, end: int) -> tuple[int, int, str, str]:
+    """(channel_id, schema_id, topic, message_encoding) of a Channel record body."""
+    if body + 4 > end:
+        raise _BadRecord("channel record too short")
+    cid, sid = struct.unpack_from("<HH", data, body)
+    topic, p = _string(data, body + 4, end)
+    enc, _ = _string(data, p, end)
+    return cid, sid, topic, enc
+
+
+def _parse_schema_name(data: bytes, body: int, end: int) -> tuple[int, str]:
+    if body + 2 > end:
+        raise _BadRecord("schema record too short")
+    (sid,) = struct.unpack_from("<H", data, body)
+    name, _ = _string(data, body + 2, end)
+    return sid, name
+
+
+def _parse_metadata(data: bytes, body: int, end: int) -> tuple[str, dict[str, str]]:
+    name, p = _string(data, body, end)
+    if p + 4 > end:
+        raise _BadRecord("metadata record too short")
+    (maplen,) = struct.unpack_from("<I", data, p)
+    p += 4
+    stop = p + maplen
+    if stop > end:
+        raise _BadRecord("metadata map runs past the end of the record")
+    out: dict[str, str] = {}
+    while p < stop:
+        k, p = _string(data, p, stop)
+        out[k], p = _string(data, p, stop)
+    return name, out
+
+
+_MAX_TIME = (1 << 63) - 1  # log times are kept as int64 ns
+
+
+def _parse_message(data: bytes, body: int, end: int) -> tuple[int, int, Any]:
+    """(channel_id, log_time, payload) of a Message record body."""
+    if body + _MSG_HEAD.size > end:
+        raise _BadRecord("message record too short")
+    cid, _seq, log_time, _pub = _MSG_HEAD.unpack_from(data, body)
+    if log_time > _MAX_TIME:
+        raise _BadRecord(f"message log time {log_time} is out of range")
+    return cid, log_time, data[body + 22 : end]
+
+
+#: Largest chunk the reader decompresses (its declared size); far above any writer's chunk size.
+_MAX_CHUNK_BYTES = 1 << 34
+
+
+def _decompress_chunk(data: bytes, body: int, end: int) -> bytes:
+    """The records inside a Chunk record; raises ValueError on a corrupt chunk."""
+    if body + 32 > end:
+        raise ValueError("chunk record too short")
+    _start, _end, usize, crc = struct.unpack_from("<QQQI", data, body)
+    if usize > _MAX_CHUNK_BYTES:
+        raise ValueError(f"uncompressed size {usize} is impossible")
+    try:
+        compression, p = _string(data, body + 28, end)
+    except _BadRecord as exc:
+        raise ValueError(f"compression name: {exc}") from None
+    if p + 8 > end:
+        raise ValueError("chunk record too short")
+    (clen,) = struct.unpack_from("<Q", data, p)
+    if p + 8 + clen > end:
+        raise ValueError(f"compressed size {clen} runs past the end of the chunk")
+    payload = data[p + 8 : p + 8 + clen]
+    if compression == "zstd":
+        import zstandard
+
+        try:
+            declared = zstandard.frame_content_size(payload)
+            if declared >= 0 and declared != usize:
+                raise ValueError(f"zstd frame holds {declared} bytes, header says {usize}")
+            if declared >= 0:
+                raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+            else:  # no size in the frame: stream, so that a wrong header allocates nothing
+                raw = zstandard.ZstdDecompressor().decompressobj().decompress(payload)
+        except zstandard.ZstdError as exc:
+            raise ValueError(f"zstd: {exc}") from None
+    elif compression == "lz4":
+        import lz4.frame
+
+        try:
+            raw = lz4.frame.decompress(payload)
+        except RuntimeError as exc:
+            raise ValueError(f"lz4: {exc}") from None
+    elif compression == "":
+        raw = bytes(payload)
+    else:
+        raise ValueError(f"unknown compression {compression!r}")
+    if len(raw) != usize:
+        raise ValueError(f"decompressed {len(raw)} bytes, header says {usize}")
+    if crc and zlib.crc32(raw) != crc:
+        raise ValueError("CRC mismatch")
+    return raw
+
+
+def check_mcap_file(path: str, what: str = "an MCAP file") -> None:
+    """Raise :class:`LogFormatError` unless ``path`` is a regular file that starts like an MCAP file.
+
+    The one check every command runs before reading a log or sidecar: a FIFO, a device or a
+    folder named ``*.mcap`` is refused at once (opening or reading one could block or never end).
+    """
+    import stat
+
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise LogFormatError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read it ({exc.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise LogFormatError(f"{path}: is a directory, not {what}")
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else (
+            "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+        raise LogFormatError(f"{path}: is {kind}, not {what}; only regular files are read")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_MAGIC))
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read it ({exc.strerror})") from None
+    if not head:
+        raise LogFormatError(f"{path}: file is empty")
+    if head != _MAGIC:
+        raise LogFormatError(f"{path}: not an MCAP file (bad magic bytes)")
+
+
+_INT64 = 1 << 63
+_NUMBER_TYPES = {float, int}
+
+
+def _json_number(v: Any) -> bool:
+    """A JSON number a float array can hold: float, or int within int64 (bools are not numbers here)."""
+    t = type(v)
+    return t is float or (t is int and -_INT64 <= v < _INT64)
+
+
+def _json_value(v: Any, what: str) -> Any:
+    """A step's observation or action: null, a number, or a flat list of numbers."""
+    if v is None or _json_number(v):
+        return v
+    if type(v) is list:
+        types = set(map(type, v))  # C-speed scan; most arrays are all float
+        if types <= _NUMBER_TYPES and (int not in types or all(-_INT64 <= x < _INT64 for x in v if type(x) is int)):
+            return v
+    raise ValueError(f"{what} is not a number or a flat array of numbers")
+
+
+def _ok_value(v: Any) -> bool:
+    """``v`` is what :func:`_json_value` accepts (the fast check; the slow one says why not)."""
+    t = type(v)
+    if t is list:
+        types = set(map(type, v))  # C-speed scan; most arrays are all float
+        return types <= _NUMBER_TYPES and (int not in types or all(-_INT64 <= x < _INT64 for x in v if type(x) is int))
+    return v is None or t is float or (t is int and -_INT64 <= v < _INT64)
+
+
+def _parse_step(payload: Any) -> tuple[int, int, Any, Any, Any, bool, bool, bool]:
+    """(episode_id, step, observation, action, reward, terminated, truncated, perturbed) of one
+    step message; raises ValueError for anything the step schema does not allow."""
+    try:
+        m = json.loads(payload)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+    if type(m) is not dict:
+        raise ValueError(f"payload is a JSON {type(m).__name__}, not an object")
+    try:
+        eid, step, obs, act, pert = m["episode_id"], m["step"], m["observation"], m["action"], m["perturbed"]
+    except KeyError as exc:
+        raise ValueError(f"no {exc.args[0]!r}") from None
+    get = m.get
+    rew, term, trunc = get("reward"), get("terminated", False), get("truncated", False)
+    if (
+        type(eid) is int and type(step) is int and 0 <= eid < _INT64 and 0 <= step < _INT64
+        and type(term) is bool and type(trunc) is bool and type(pert) is bool
+        and (rew is None or _json_number(rew)) and _ok_value(obs) and _ok_value(act)
+    ):
+        return eid, step, obs, act, rew, term, trunc, pert
+    # the slow path only says what is wrong
+    if type(eid) is not int or not 0 <= eid < _INT64:
+        raise ValueError(f"episode_id {_short(eid)} is not a non-negative integer")
+    if type(step) is not int or not 0 <= step < _INT64:
+        raise ValueError(f"step {_short(step)} is not a non-negative integer")
+    if rew is not None and not _json_number(rew):
+        raise ValueError(f"reward {_short(rew)} is not a number")
+    for key, v in (("terminated", term), ("truncated", trunc), ("perturbed", pert)):
+        if type(v) is not bool:
+            raise ValueError(f"{key} {_short(v)} is not true or false")
+    _json_value(obs, "observation")
+    _json_value(act, "action")
+    raise ValueError("not a valid step")  # unreachable: one check above failed
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 30 else text[:27] + "..."
+
+
+class EpisodeLog:
+    """An episode log on disk, read lazily.
+
+    ``header`` is read from the file's ``oodd.log`` metadata (a short read near the start);
+    ``iter_episodes()`` streams the episodes; ``report`` fills in as the file is read.
+
+    Args:
+        path: the MCAP file.
+        topic: the episode channel's topic (default :data:`~oodd_logs.io.logformat.EPISODE_TOPIC`;
+            a channel whose schema is named ``oodd_logs.EpisodeStep`` is found on any topic).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], topic: str | None = None) -> None:
+        self.path = os.fspath(path)
+        self.topic = topic
+        self.report = ReadReport(self.path)
+        self._header: LogHeader | None = None
+        self._episode_md: dict[int, dict[str, str]] = {}
+        check_mcap_file(self.path)
+
+    # ------------------------------------------------------------------ raw walk
+    def _walk(self, report: ReadReport) -> Iterator[tuple[str, Any]]:
+        """Yield ("channel", ...), ("schema", ...), ("metadata", ...), ("message", ...) events."""
+        with open(self.path, "rb") as f:
+            # A read-only map: the OS pages the file in as the walk goes, and drops what it passed.
+            data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        size = len(data)
+        pos = len(_MAGIC)
+        # Header record: opcode 0x01; the generic record walk below skips it.
+        saw_footer = False
+        chunk_no = 0
+        try:
+            for op, body, end in _records(data, pos):
+                pos = end
+                if op == 0x06:  # Chunk
+                    chunk_no += 1
+                    try:
+                        raw = _decompress_chunk(data, body, end)
+                        inner = list(_records(raw))
+                    except (ValueError, EOFError, struct.error) as exc:
+                        report.corrupt_chunks += 1
+                        report.warn(f"chunk {chunk_no} (byte {body - 9}) is corrupt ({exc}); skipped")
+                        continue
+                    for iop, ib, ie in inner:
+                        ev = self._event(raw, iop, ib, ie, report)
+                        if ev is not None:
+                            yield ev
+                elif op == 0x02:  # Footer
+                    saw_footer = True
+                    break
+                else:
+                    ev = self._event(data, op, body, end, report)
+                    if ev is not None:
+                        yield ev
+        except (EOFError, struct.error):
+            pass
+        if not saw_footer:
+            report.truncated = True
+            report.warn(f"file ends at byte {size} without an MCAP footer (cut, or writer never finished); read up to byte {pos}")
+
+    @staticmethod
+    def _event(data: bytes, op: int, body: int, end: int, report: ReadReport) -> tuple[str, Any] | None:
+        """One record as an event; a damaged record is counted in ``report``, named, and skipped (None)."""
+        try:
+            if op == _OP_MESSAGE:
+                return "message", _parse_message(data, body, end)
+            if op == _OP_CHANNEL:
+                return "channel", _parse_channel(data, body, end)
+            if op == _OP_SCHEMA:
+                return "schema", _parse_schema_name(data, body, end)
+            if op == 0x0C:  # Metadata
+                return "metadata", _parse_metadata(data, body, end)
+        except (_BadRecord, struct.error) as exc:
+            report.bad_records += 1
+            if report.bad_records <= 5:
+                report.warn(f"a damaged record (opcode 0x{op:02x}) was skipped: {exc}")
+        return None
+
+    # ------------------------------------------------------------------ header
+    @property
+    def header(self) -> LogHeader:
+        if self._header is None:
+            self._header = self._read_header()
+        return self._header
+
+    def _read_header(self) -> LogHeader:
+        # Our writer puts the record right after the MCAP header, so this walk stops at once;
+        # a file without it is walked to the end to list its topics in the error.
+        topics: set[str] = set()
+        for kind, ev in self._walk(ReadReport(self.path)):
+            if kind == "metadata" and ev[0] == LOG_METADATA:
+                return LogHeader.from_metadata(ev[1], source=self.path)
+            if kind == "channel":
+                topics.add(ev[2])
+        found = ", ".join(sorted(topics)) or "none"
+        raise LogFormatError(
+            f"{self.path}: not an oodd-logs episode log (no {LOG_METADATA!r} metadata record); topics in file: {found}"
+        )
+
+    # ------------------------------------------------------------------ episodes
+    def iter_episodes(self) -> Iterator[Episode]:
+        """Stream the episodes (valid runs), each once its final observation and every step before it
+        are read, in whatever order the file holds them; the others at the end of the file.
+
+        Every episode's steps are checked: steps read again are dropped (the first copy kept),
+        steps read out of order are put back in step order, and missing steps split the episode;
+        each is counted in :attr:`report` and named in a warning.
+        """
+        header = self.header
+        report = self.report = ReadReport(self.path)
+        schemas: dict[int, str] = {}
+        episode_channels: set[int] = set()
+        channel_topics: dict[int, str] = {}
+        open_eps: dict[int, _Accumulator] = {}
+        done: dict[int, _Done] = {}
+        has_actions = header.action_space is not None
+        dt = header.dt_ns
+        crc32 = zlib.crc32
+
+        def take(cid: int, log_time: int, payload: bytes) -> tuple[int, _Accumulator] | None:
+            """Add one step message to its episode; returns the episode when that completes it."""
+            try:
+                eid, step, obs, act, rew, term, trunc, pert = _parse_step(payload)
+            except ValueError as exc:
+                report.bad_steps += 1
+                if report.bad_steps <= 5:
+                    report.warn(f"message at log time {log_time} is not a valid episode step ({exc}); skipped")
+                return None
+            report.messages_read += 1
+            fp = crc32(payload) ^ (log_time & 0xFFFF_FFFF)  # tells disagreeing copies of a step apart
+            gone = done.get(eid)
+            if gone is not None:  # a later copy of an episode already handed out
+                gone.late_copy(step, fp)
+                return None
+            acc = open_eps.get(eid)
+            if acc is None:
+                acc = open_eps[eid] = _Accumulator(log_time - step * dt)
+            if step > acc.max_step:  # the usual case: the next step, or a later one after a gap
+                acc.max_step = step
+                if acc.index is not None:
+                    acc.index[step] = len(acc.steps)
+            else:  # a copy of a step read before, or one that comes late
+                if acc.index is None:
+                    acc.index = {s: i for i, s in enumerate(acc.steps)}
+                pos = acc.index.get(step)
+                if pos is not None:
+                    acc.dups.append(step)
+                    if acc.prints[pos] != fp:
+                        acc.conflicts.append(step)
+                    return None
+                acc.late.append(step)
+                acc.index[step] = len(acc.steps)
+            acc.steps.append(step)
+            acc.obs.append(obs)
+            acc.act.append(act)
+            acc.rew.append(rew)
+            acc.term.append(term)
+            acc.trunc.append(trunc)
+            acc.pert.append(pert)
+            acc.times.append(log_time)
+            acc.prints.append(fp)
+            if not has_actions:
+                return None  # no final marker: episodes end with the file
+            if act is None and acc.final_step is None:
+                acc.final, acc.final_step = True, step
+                acc.below = sum(1 for s in acc.steps if s <= step)
+            elif acc.final_step is not None and step <= acc.final_step:
+                acc.below += 1
+            if acc.final_step is not None and acc.below == acc.final_step + 1:
+                del open_eps[eid]
+                done[eid] = _Done.of(acc)
+                return eid, acc
+            return None
+
+        # messages on a channel whose record has not come yet (a damaged file may hold it only in
+        # its summary): held until it comes, then read
+        pending: dict[int, list[tuple[int, int, bytes]]] = {}
+        for kind, ev in self._walk(report):
+            if kind == "message":
+                cid = ev[0]
+                topic = channel_topics.get(cid)
+                if topic is None:
+                    pending.setdefault(cid, []).append(ev)
+                    continue
+                report.topics[topic] += 1
+                if cid in episode_channels:
+                    complete = take(*ev)
+                    if complete is not None:
+                        yield from self._finish(*complete, report)
+            elif kind == "channel":
+                cid, sid, topic, enc = ev
+                channel_topics[cid] = topic
+                report.topics.setdefault(topic, 0)
+                wanted = topic == (self.topic or EPISODE_TOPIC) or schemas.get(sid) == STEP_SCHEMA_NAME
+                if self.topic is not None:
+                    wanted = topic == self.topic
+                if wanted:
+                    if enc != "json":
+                        raise LogFormatError(f"{self.path}: episode topic {topic!r} has encoding {enc!r}, expected 'json'")
+                    episode_channels.add(cid)
+                held = pending.pop(cid, ())
+                report.topics[topic] += len(held)
+                report.orphan_messages += len(held)
+                if held and wanted:
+                    report.warn(f"{len(held)} message(s) on {topic!r} came before its channel record; read them there")
+                    for msg in held:
+                        complete = take(*msg)
+                        if complete is not None:
+                            yield from self._finish(*complete, report)
+            elif kind == "schema":
+                schemas[ev[0]] = ev[1]
+            elif kind == "metadata" and ev[0] == EPISODE_METADATA:
+                try:
+                    self._episode_md[int(ev[1]["episode_id"])] = ev[1]
+                except (KeyError, ValueError):
+                    report.warn(f"an {EPISODE_METADATA!r} record has no valid episode_id; ignored")
+        if not episode_channels and report.truncated:
+            raise LogFormatError(f"{self.path}: cut before its first complete chunk; no episode data to salvage")
+        if not episode_channels:
+            found = ", ".join(f"{t} ({n} msgs)" for t, n in sorted(report.topics.items())) or "none"
+            raise LogFormatError(f"{self.path}: no episode topic {self.topic or EPISODE_TOPIC!r}; topics in file: {found}")
+        if pending:
+            n = sum(map(len, pending.values()))
+            report.orphan_messages += n
+            ids = ", ".join(map(str, sorted(pending)))
+            report.warn(f"{n} message(s) on channel id(s) {ids}, which the file never declares; skipped")
+        length = self._clock_lengths(open_eps, done)
+        for eid, acc in list(open_eps.items()):
+            del open_eps[eid]
+            done[eid] = _Done.of(acc)
+            yield from self._finish(eid, acc, report, length(eid))
+        for eid in self._episode_md:
+            if eid not in done:  # its metadata record is all the file holds of it
+                n = length(eid)
+                lost = n if n is not None else int(has_actions)  # at least its final observation
+                report.lost_steps += lost
+                report.cut_episodes.append(eid)
+                how_many = f"its {n} steps are lost" if n is not None else "the log does not say how many steps it had"
+                report.warn(f"episode {eid} was cut before its first step: no step read ({how_many})")
+        for eid, gone in done.items():
+            _warn_copies(report, eid, gone.dups, gone.conflicts)
+            if gone.strays:
+                _warn_strays(report, eid, np.unique(gone.strays), len(gone.strays), gone.final_step)
+        if report.damaged:
+            report.warn(report.summary().split(": ", 1)[1])
+
+    def _clock_lengths(self, open_eps: dict[int, _Accumulator], done: dict[int, _Done]) -> Any:
+        """A function: episode id -> how many steps the episode had by the log clock, or None.
+
+        The format puts episodes on one clock, each starting ``dt_ns`` after the previous one's
+        final observation, so an episode's length is the time to the next episode's start over
+        ``dt_ns``; starts come from the ``oodd.episode`` records (which live outside the chunks),
+        else from the first step read. None for the last episode, or where the times do not fit.
+        """
+        dt = self.header.dt_ns
+        starts: dict[int, int] = {eid: d.start_ns for eid, d in done.items()}
+        starts.update({eid: a.start_ns for eid, a in open_eps.items()})
+        for eid, md in self._episode_md.items():
+            try:
+                starts[eid] = int(md["start_time_ns"])
+            except (KeyError, ValueError):
+                pass
+        points = np.unique(np.fromiter(starts.values(), dtype=np.int64, count=len(starts)))
+
+        def length(eid: int) -> int | None:
+            start = starts.get(eid)
+            if start is None or dt <= 0:
+                return None
+            i = int(np.searchsorted(points, start, side="right"))
+            if i >= len(points):
+                return None
+            span = int(points[i]) - start
+            return span // dt if span % dt == 0 else None
+
+        return length
+
+    def _finish(self, eid: int, acc: _Accumulator, report: ReadReport, clock_length: int | None = None) -> Iterator[Episode]:
+        """Check one episode's steps (order, copies, gaps, times), report what is wrong, and yield
+        its valid runs. ``clock_length``: how many steps the log clock says it had, if known."""
+        header = self.header
+        has_actions = header.action_space is not None
+        steps = np.asarray(acc.steps, dtype=np.int64)
+        order = np.argsort(steps, kind="stable")
+        steps = steps[order]
+        if acc.late:
+            report.out_of_order_steps += len(acc.late)
+            report.warn(f"episode {eid}: step(s) {_ranges(np.unique(acc.late))} read out of order; put back in step order")
+        _warn_copies(report, eid, acc.dups, acc.conflicts)
+        final = acc.final_step if has_actions else None
+        if final is not None and steps.size and steps[-1] > final:
+            beyond = steps > final
+            _warn_strays(report, eid, steps[beyond], int(beyond.sum()), final)
+            order, steps = order[~beyond], steps[~beyond]
+        self._check_lost(eid, steps, final, clock_length, report, has_actions)
+        times = np.asarray([acc.times[i] for i in order], dtype=np.int64)
+        back = np.flatnonzero(np.diff(times) <= 0)  # g: step g + 1's log time is not after step g's
+        if back.size:
+            report.time_errors += int(back.size)
+            report.warn(
+                f"episode {eid}: the log time of step(s) {_ranges(steps[back + 1])} is not after the previous step's; split there"
+            )
+        try:
+            obs = header.observation_space.to_array([acc.obs[i] for i in order])
+        except (ValueError, TypeError) as exc:
+            report.warn(f"episode {eid}: observations do not match the observation space ({exc}); episode skipped")
+            return
+        n = len(steps)
+        valid = np.ones(n, dtype=bool)
+        if not header.observation_space.is_discrete:
+            finite = np.isfinite(obs.reshape(n, -1)).all(axis=1)
+            if not finite.all():
+                bad = steps[~finite]
+                report.warn(f"episode {eid}: non-finite observation at step(s) {_ranges(bad)}; split around them")
+                valid &= finite
+        acts = None
+        if header.action_space is not None:
+            # JSON values are flat; the final observation's missing action becomes zeros
+            filler = np.zeros(header.action_space.flat_size, dtype=header.action_space.dtype).tolist()
+            if header.action_space.kind == "discrete":
+                filler = header.action_space.start
+            try:
+                acts = header.action_space.to_array([acc.act[i] if acc.act[i] is not None else filler for i in order])
+            except (ValueError, TypeError) as exc:
+                report.warn(f"episode {eid}: actions do not match the action space ({exc}); episode skipped")
+                return
+        rew = np.array([np.nan if acc.rew[i] is None else acc.rew[i] for i in order], dtype=np.float64)
+        term = np.asarray([acc.term[i] for i in order], dtype=bool)
+        trunc = np.asarray([acc.trunc[i] for i in order], dtype=bool)
+        pert = np.asarray([acc.pert[i] for i in order], dtype=bool)
+        # A run ends at a gap, at a step whose log time goes back, at an invalid observation, or at
+        # the end. Inside a run every step but the last carries an action; the final observation's
+        # row is dropped from actions.
+        brk = np.zeros(n, dtype=bool)
+        brk[np.flatnonzero(np.diff(steps) > 1)] = True
+        brk[back] = True
+        md = self._episode_md.get(eid, {})
+        start = 0
+        while start < n:
+            while start < n and not valid[start]:
+                start += 1
+            if start >= n:
+                break
+            stop = start
+            while stop + 1 < n and valid[stop + 1] and not brk[stop]:
+                stop += 1
+            sl = slice(start, stop + 1)
+            tr = slice(start, stop)  # transitions out of observations start..stop-1
+            yield Episode(
+                episode_id=int(eid),
+                observations=obs[sl],
+                actions=None if acts is None else acts[tr],
+                rewards=rew[tr],
+                terminations=term[tr],
+                truncations=trunc[tr],
+                perturbed=pert[tr],
+                log_times_ns=times[sl],
+                first_step=int(steps[start]),
+                metadata=md,
+                complete=bool(acc.final and stop == n - 1) if header.action_space is not None else True,
+            )
+            start = stop + 1
+
+    @staticmethod
+    def _check_lost(
+        eid: int, steps: np.ndarray, final: int | None, clock_length: int | None, report: ReadReport, has_actions: bool
+    ) -> None:
+        """Count and name the steps an episode lacks: before its first step read, in gaps, and after its
+        last (up to its final observation, or to the length the log clock gives)."""
+        if steps.size and steps[0] > 0:
+            report.lost_steps += int(steps[0])
+            report.warn(f"episode {eid}: {_intervals([(0, int(steps[0]) - 1)])} missing (its start is lost)")
+        gaps = np.flatnonzero(np.diff(steps) > 1)
+        if gaps.size:
+            holes = [(int(steps[g]) + 1, int(steps[g + 1]) - 1) for g in gaps]
+            n = sum(b - a + 1 for a, b in holes)
+            report.lost_steps += n
+            report.warn(f"episode {eid}: {_intervals(holes)} missing ({n} lost); split there")
+        last_read = int(steps[-1]) if steps.size else -1
+        if final is not None:
+            return  # the final observation was read: nothing is missing after it
+        end = clock_length - 1 if clock_length is not None and clock_length - 1 > last_read else None
+        if end is not None:
+            n = end - last_read
+            report.lost_steps += n
+            if has_actions:
+                report.cut_episodes.append(eid)
+                report.warn(
+                    f"episode {eid} was cut after step {last_read}: {_intervals([(last_read + 1, end)])} "
+                    f"missing ({n} lost, by the log clock), its final observation among them"
+                )
+            else:
+                report.warn(
+                    f"episode {eid}: {_intervals([(last_read + 1, end)])} missing at its end ({n} lost, by the log clock)"
+                )
+        elif has_actions:
+            report.lost_steps += 1
+            report.cut_episodes.append(eid)
+            report.warn(
+                f"episode {eid} was cut after {last_read + 1} steps (no final observation; at least 1 step lost, "
+                "the log does not say how many)"
+            )
+
+
+def _warn_copies(report: ReadReport, eid: int, dups: list[int], conflicts: list[int]) -> None:
+    """Count and name the extra copies of an episode's steps that were dropped."""
+    if dups:
+        report.duplicate_steps += len(dups)
+        n = len(dups)
+        report.warn(
+            f"episode {eid}: step(s) {_ranges(np.unique(dups))} read more than once; "
+            f"{n} extra cop{'y' if n == 1 else 'ies'} dropped, the first kept"
+        )
+    if conflicts:
+        report.conflicting_steps += len(conflicts)
+        report.warn(
+            f"episode {eid}: the copies of step(s) {_ranges(np.unique(conflicts))} disagree "
+            "(other content or log time); the first read was kept"
+        )
+
+
+def _warn_strays(report: ReadReport, eid: int, steps: np.ndarray, n: int, final: int) -> None:
+    """Steps after an episode's final observation: a second, disagreeing copy of the episode."""
+    report.duplicate_steps += n
+    report.conflicting_steps += n
+    report.warn(
+        f"episode {eid}: step(s) {_ranges(steps)} come after its final observation (step {final}); "
+        "dropped as a conflicting copy"
+    )
+
+
+def _intervals(pairs: list[tuple[int, int]]) -> str:
+    """'steps 0-4, 9' for the inclusive step ranges [(0, 4), (9, 9)], 'step 9' for one (at most 5 ranges shown)."""
+    out = [f"{a}" if a == b else f"{a}-{b}" for a, b in pairs]
+    word = "step" if len(pairs) == 1 and pairs[0][0] == pairs[0][1] else "steps"
+    return f"{word} " + ", ".join(out[:5]) + (f" (+{len(out) - 5} more)" if len(out) > 5 else "")
+
+
+def _ranges(steps: np.ndarray) -> str:
+    """'3, 7-9' for steps [3, 7, 8, 9] (at most 5 ranges shown)."""
+    out: list[str] = []
+    if steps.size == 0:
+        return ""
+    a = b = int(steps[0])
+    for s in map(int, steps[1:]):
+        if s == b + 1:
+            b = s
+            continue
+        out.append(f"{a}" if a == b else f"{a}-{b}")
+        a = b = s
+    out.append(f"{a}" if a == b else f"{a}-{b}")
+    return ", ".join(out[:5]) + (f" (+{len(out) - 5} more)" if len(out) > 5 else "")
+
+
+@dataclass
+class LogData:
+    """A whole log in memory: header, episodes, and the read report."""
+
+    path: str
+    header: LogHeader
+    episodes: list[Episode]
+    report: ReadReport
+
+    @property
+    def num_steps(self) -> int:
+        return sum(e.num_steps for e in self.episodes)
+
+
+def read_log(path: str | os.PathLike[str], topic: str | None = None) -> LogData:
+    """Read a whole episode log into memory (see :class:`EpisodeLog` to stream instead)."""
+    log = EpisodeLog(path, topic)
+    episodes = list(log.iter_episodes())
+    return LogData(log.path, log.header, episodes, log.report)
+
+
+def iter_episodes(path: str | os.PathLike[str], topic: str | None = None) -> Iterator[Episode]:
+    """Stream the episodes of one log."""
+    return EpisodeLog(path, topic).iter_episodes()

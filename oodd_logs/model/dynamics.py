@@ -1,0 +1,294 @@
+"""The dynamics module (thesis 3.2.1): masked reconstruction of snippets with the gMLP.
+
+:class:`MaskedDynamics` wraps the network of :mod:`oodd_logs.model.gmlp` with the feature layout of a
+:class:`~oodd_logs.model.snippets.FeatureEncoder`. It owns
+
+* **masking**: a mask has one bit per step (``True`` = masked); masked tokens are set to zero and
+  every token gets one extra channel holding its mask bit;
+* **the loss**: per position, MSE averaged over the continuous state features plus cross-entropy
+  averaged over the discrete state groups (the two add when a state has both). Action columns are
+  inputs only. Training averages it over the whole snippet (visible positions included); the
+  detectors average it over the masked positions only (:meth:`MaskedDynamics.masked_errors`);
+* **inference**: :func:`snippet_errors` (numpy in, numpy out, batched over masks) and
+  :meth:`MaskedDynamics.reconstruct`.
+
+Shapes: ``B`` snippets, ``M`` masks, ``Δ`` snippet length, ``F`` token width, ``O`` output width.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from oodd_logs.runtime.allocator import tune_allocator
+from oodd_logs.errors import ConfigError
+from oodd_logs.model.gmlp import GMLP
+from oodd_logs.model.snippets import FeatureEncoder
+
+#: Bytes of one chunk's widest activation (the ``U`` output, rows x Δ x d_ffn float32) that a CPU
+#: forward pass in :meth:`MaskedDynamics.masked_errors` aims for: about the 4 MiB L2 of one core
+#: here. Measured per CPU-second at 1 thread (benchmarks/results/chunk_size.md): chunks of 1-4 MiB
+#: run cpu-classic (Δ 32, d_ffn 128: 16 KiB a row) and cpu-grid (Δ 13, d_ffn 256: 13 KiB a row)
+#: 1.2-1.4x faster than the 1024 rows used before; larger chunks leave the cache.
+CPU_CHUNK_BYTES = 4 << 20
+GPU_CHUNK_ROWS = 16384
+
+__all__ = ["MaskedDynamics", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
+
+
+def cpu_chunk_rows(snippet_len: int, d_ffn: int) -> int:
+    """(snippet, mask) rows per CPU forward pass: :data:`CPU_CHUNK_BYTES` of ``U`` output, 32 to 4096."""
+    return int(min(4096, max(32, CPU_CHUNK_BYTES // (4 * snippet_len * d_ffn))))
+
+
+def num_masked(ratio: float, recon_len: int) -> int:
+    """Masked positions for a masking ratio: ``round(ratio * R)`` (half up), at least 1, at most R."""
+    return int(min(recon_len, max(1, np.floor(ratio * recon_len + 0.5))))
+
+
+def training_masks(
+    num: int, context_len: int, recon_len: int, ratios: Sequence[float], rng: np.random.Generator
+) -> np.ndarray:
+    """Random training masks: ``(num, C + R)`` bool, ``True`` = masked.
+
+    Per mask a ratio is drawn uniformly from ``ratios`` and ``num_masked(ratio, R)`` positions of
+    the reconstruction window are masked at random; the ``C`` context positions are never masked.
+    """
+    ratios = np.asarray(ratios, dtype=np.float64)
+    if ratios.size == 0 or np.any((ratios <= 0) | (ratios > 1)):
+        raise ConfigError(f"mask ratios must be in (0, 1], got {ratios.tolist()}")
+    counts = np.array([num_masked(r, recon_len) for r in ratios])[rng.integers(0, len(ratios), size=num)]  # (num,)
+    keys = rng.random((num, recon_len))  # (num, R)
+    rank = np.argsort(np.argsort(keys, axis=1), axis=1)  # (num, R): a uniformly random permutation per row
+    out = np.zeros((num, context_len + recon_len), dtype=bool)
+    out[:, context_len:] = rank < counts[:, None]
+    return out
+
+
+def check_masks(masks: torch.Tensor | np.ndarray, context_len: int, snippet_len: int) -> None:
+    """Raise :class:`ConfigError` unless ``masks`` is ``(M, Δ)``, masks no context position and
+    masks at least one position per row."""
+    shape = tuple(masks.shape)
+    if len(shape) != 2 or shape[1] != snippet_len:
+        raise ConfigError(f"masks must have shape (M, {snippet_len}), got {shape}")
+    m = masks.cpu().numpy() if isinstance(masks, torch.Tensor) else np.asarray(masks)
+    m = m.astype(bool)
+    if m[:, :context_len].any():
+        rows = np.flatnonzero(m[:, :context_len].any(axis=1)).tolist()
+        raise ConfigError(f"mask(s) {rows} mask context positions (the first {context_len} steps are always visible)")
+    if not m.any(axis=1).all():
+        rows = np.flatnonzero(~m.any(axis=1)).tolist()
+        raise ConfigError(f"mask(s) {rows} mask nothing; an error on masked positions needs at least one")
+
+
+def autocast_context(device: torch.device | str, enabled: bool) -> contextlib.AbstractContextManager[Any]:
+    """bf16 autocast on ``device`` when ``enabled`` (matmuls in bf16, losses stay float32)."""
+    if not enabled:
+        return contextlib.nullcontext()
+    dev = torch.device(device).type
+    return torch.autocast(device_type=dev, dtype=torch.bfloat16)
+
+
+class MaskedDynamics(nn.Module):
+    """Masked-reconstruction dynamics model over snippets of ``Δ = C + R`` tokens.
+
+    Args:
+        encoder: the fitted feature encoder; gives the layout (which columns are targets) and the
+            standardisation used by :meth:`reconstruct`. Not part of the state dict (the artifact
+            stores its plain dict).
+        context_len: ``C``, always-visible leading positions.
+        recon_len: ``R``.
+        n_blocks, d_model, d_ffn: the gMLP's size (see :class:`~oodd_logs.model.gmlp.GMLP`).
+        generator: seeds the initial weights.
+    """
+
+    @classmethod
+    def from_config(cls, encoder: Any, config: Any, generator: torch.Generator | None = None) -> MaskedDynamics:
+        """The network a :class:`~oodd_logs.train.loop.TrainConfig` describes, for ``encoder``'s features."""
+        return cls(
+            encoder,
+            context_len=config.context_len,
+            recon_len=config.recon_len,
+            n_blocks=config.n_blocks,
+            d_model=config.d_model,
+            d_ffn=config.d_ffn,
+            generator=generator,
+        )
+
+    def __init__(
+        self,
+        encoder: FeatureEncoder,
+        *,
+        context_len: int,
+        recon_len: int,
+        n_blocks: int,
+        d_model: int,
+        d_ffn: int,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        if context_len < 0 or recon_len < 1:
+            raise ConfigError(f"context_len must be >= 0 and recon_len >= 1 (got {context_len}, {recon_len})")
+        self.encoder = encoder
+        self.layout = encoder.layout
+        self.context_len = int(context_len)
+        self.recon_len = int(recon_len)
+        self.snippet_len = self.context_len + self.recon_len
+        self.arch = {"n_blocks": int(n_blocks), "d_model": int(d_model), "d_ffn": int(d_ffn)}
+        lay = self.layout
+        self.net = GMLP(
+            d_in=lay.token_width + 1,
+            d_out=lay.output_width,
+            seq_len=self.snippet_len,
+            n_blocks=n_blocks,
+            d_model=d_model,
+            d_ffn=d_ffn,
+            generator=generator,
+        )
+        self._n_cont = lay.num_continuous
+        # Box states are the first num_continuous token columns (FeatureEncoder puts them there).
+        assert lay.continuous == tuple(range(self._n_cont))
+        self._groups = list(zip(lay.groups, lay.output_groups(), strict=True))  # ((token_col, size), (output_col, size))
+
+    # ----------------------------------------------------------------- core
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Predictions for every position: ``(B, Δ, O)`` float32.
+
+        Args:
+            tokens: ``(B, Δ, F)`` float32 tokens.
+            mask: ``(B, Δ)`` bool, ``True`` = masked (its token is hidden from the network).
+        """
+        m = mask.to(tokens.dtype).unsqueeze(-1)  # (B, Δ, 1)
+        x = torch.cat([tokens * (1.0 - m), m], dim=-1)  # (B, Δ, F + 1): masked tokens are zero but the last channel
+        return self.net(x).float()  # (B, Δ, O); float so losses stay float32 under autocast
+
+    def position_losses(self, pred: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """Per-position loss ``(B, Δ)``: MSE over continuous state features (mean) + CE over
+        discrete state groups (mean); targets are the state columns of ``tokens``."""
+        B, D = tokens.shape[:2]
+        total = torch.zeros(B, D, device=tokens.device, dtype=torch.float32)
+        c = self._n_cont
+        if c:
+            total = total + (pred[..., :c] - tokens[..., :c].float()).pow(2).mean(dim=-1)  # (B, Δ)
+        if self._groups:
+            ce = torch.zeros_like(total)
+            for (tcol, size), (ocol, _) in self._groups:
+                logits = pred[..., ocol : ocol + size].reshape(-1, size)  # (B·Δ, size)
+                target = tokens[..., tcol : tcol + size].argmax(dim=-1).reshape(-1)  # (B·Δ,)
+                ce = ce + F.cross_entropy(logits, target, reduction="none").view(B, D)
+            total = total + ce / len(self._groups)
+        return total
+
+    def loss(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Training loss: the per-position loss averaged over the WHOLE snippet (visible positions
+        included, as the thesis does) and the batch. Scalar."""
+        return self.position_losses(self(tokens, mask), tokens).mean()
+
+    def masked_errors(self, tokens: torch.Tensor, masks: torch.Tensor, *, chunk_rows: int | None = None) -> torch.Tensor:
+        """Each snippet's error under each mask, on MASKED positions only: ``(B, M)`` float32.
+
+        The same loss as training, averaged over the masked positions of each mask. All ``B·M``
+        (snippet, mask) pairs go through the network as one batch of ``(B·M, Δ, F)``, cut into
+        chunks of at most ``chunk_rows`` rows. Default on CPU: :func:`cpu_chunk_rows` (chunks whose
+        activations stay in a core's cache: larger ones run 1.2-1.4x slower per row), on a GPU
+        :data:`GPU_CHUNK_ROWS`. Grad mode is the caller's.
+
+        Args:
+            tokens: ``(B, Δ, F)``.
+            masks: ``(M, Δ)`` bool; may not mask context positions and must mask >= 1 position.
+        """
+        check_masks(masks, self.context_len, self.snippet_len)
+        masks = masks.to(device=tokens.device, dtype=torch.bool)
+        B, D, Fw = tokens.shape
+        M = masks.shape[0]
+        cpu = tokens.device.type == "cpu"
+        if cpu:
+            tune_allocator()
+        if chunk_rows is None:
+            chunk_rows = cpu_chunk_rows(D, self.arch["d_ffn"]) if cpu else GPU_CHUNK_ROWS
+        per = max(1, chunk_rows // M)  # snippets per chunk
+        counts = masks.sum(dim=1).to(torch.float32)  # (M,)
+        fast = not torch.is_grad_enabled() and not torch.is_autocast_enabled(tokens.device.type)
+        out = []
+        for i in range(0, B, per):
+            t = tokens[i : i + per]  # (b, Δ, F)
+            b = t.shape[0]
+            x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F): the targets
+            if fast:  # the encoder and block 1's per-token half once per snippet, not per mask
+                pred = self.net.forward_masked(t, masks).float()  # (b·M, Δ, O)
+            else:
+                pred = self(x, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
+            pos = self.position_losses(pred, x).view(b, M, D)  # (b, M, Δ)
+            out.append((pos * masks).sum(dim=-1) / counts)  # (b, M)
+        if not out:
+            return torch.zeros(0, M, device=tokens.device)
+        return torch.cat(out)
+
+    def reconstruct(self, tokens: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
+        """Decoded state predictions ``(B, Δ, obs_flat)`` float64, in raw observation units:
+        continuous features un-standardised with the encoder's statistics, discrete groups as the
+        value of their most likely cell. ``mask``: ``(B, Δ)`` or ``(Δ,)`` bool."""
+        if mask.dim() == 1:
+            mask = mask.unsqueeze(0).expand(tokens.shape[0], -1)
+        with torch.inference_mode():
+            pred = self(tokens, mask.to(tokens.device)).cpu()  # (B, Δ, O)
+        c = self._n_cont
+        cont = pred[..., :c].numpy().astype(np.float64)
+        cells = np.stack(
+            [pred[..., ocol : ocol + size].argmax(dim=-1).numpy() for _, (ocol, size) in self._groups], axis=-1
+        ) if self._groups else np.zeros((*pred.shape[:2], 0), dtype=np.int64)
+        return self.encoder.decode_state(cont, cells)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def snippet_errors(
+    model: MaskedDynamics,
+    snippets: np.ndarray,
+    masks: np.ndarray,
+    *,
+    batch_size: int = 512,
+    device: str | torch.device | None = None,
+    autocast: bool = False,
+) -> np.ndarray:
+    """Error of every snippet under every mask (masked positions only): ``(S, M)`` float64.
+
+    Args:
+        model: the dynamics model (put in eval mode here).
+        snippets: ``(S, Δ, F)`` tokens (from :func:`~oodd_logs.model.snippets.make_snippets`).
+        masks: ``(M, Δ)`` bool, ``True`` = masked.
+        batch_size: snippets moved to the device at a time; the forward passes inside are cut
+            into chunks of efficient size (see :meth:`MaskedDynamics.masked_errors`).
+        device: where to run; default the model's device.
+        autocast: bf16 autocast (see ``benchmarks/results/model_speed.md`` for its effect).
+    """
+    snippets = np.asarray(snippets, dtype=np.float32)
+    masks_np = np.asarray(masks, dtype=bool)
+    check_masks(masks_np, model.context_len, model.snippet_len)
+    if snippets.ndim != 3 or snippets.shape[1:] != (model.snippet_len, model.layout.token_width):
+        raise ConfigError(
+            f"snippets must have shape (S, {model.snippet_len}, {model.layout.token_width}), got {snippets.shape}"
+        )
+    dev = torch.device(device) if device is not None else model.device
+    if dev != model.device:
+        model = model.to(dev)
+    model.eval()
+    M = masks_np.shape[0]
+    out = np.zeros((len(snippets), M), dtype=np.float64)
+    m = torch.from_numpy(masks_np).to(dev)
+    with torch.inference_mode(), autocast_context(dev, autocast):
+        for i in range(0, len(snippets), batch_size):
+            t = torch.from_numpy(snippets[i : i + batch_size]).to(dev)
+            out[i : i + len(t)] = model.masked_errors(t, m).double().cpu().numpy()
+    return out

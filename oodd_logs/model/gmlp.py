@@ -1,0 +1,222 @@
+"""The network: a gMLP (Liu et al. 2021, "Pay Attention to MLPs") that maps token sequences to
+state predictions, with the thesis's SELU inside the spatial gate.
+
+This module is the backbone only; :mod:`oodd_logs.model.dynamics` owns masking, the loss and inference.
+
+Shapes: ``B`` batch, ``Δ`` snippet length (``seq_len``), ``d`` model width, ``f`` FFN width.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["SpatialGatingUnit", "GMLPBlock", "GMLP"]
+
+
+class SpatialGatingUnit(nn.Module):
+    """``Z1 ⊙ SELU(W · LayerNorm(Z2) + b)`` with a learned ``Δ×Δ`` matrix ``W`` across positions.
+
+    ``W`` starts uniform in ``±init_eps / Δ`` (lucidrains' choice, default ``1e-3``) and ``b`` at
+    one, so the gate starts at ``SELU(1) ≈ 1.05`` everywhere and each block behaves like a plain
+    MLP until the spatial mixing is learned.
+    """
+
+    def __init__(self, *, d_ffn: int, seq_len: int, init_eps: float = 1e-3):
+        super().__init__()
+        if d_ffn % 2:
+            raise ValueError(f"d_ffn must be even (it is split in two halves), got {d_ffn}")
+        self.seq_len = seq_len
+        self.init_eps = init_eps
+        self.norm = nn.LayerNorm(d_ffn // 2)
+        self.weight = nn.Parameter(torch.empty(seq_len, seq_len))
+        self.bias = nn.Parameter(torch.empty(seq_len))
+        self.reset_parameters()
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        eps = self.init_eps / self.seq_len
+        with torch.no_grad():
+            self.weight.uniform_(-eps, eps, generator=generator)
+            self.bias.fill_(1.0)
+        self.norm.reset_parameters()
+
+    def forward(self, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
+        """``z1, z2``: the two halves ``(Δ, B, f/2)`` (sequence-first, see :class:`GMLP`)."""
+        D, B, c = z2.shape
+        z2 = self.norm(z2)
+        # Sequence-first makes the spatial projection ONE (Δ, Δ) @ (Δ, B·f/2) matmul, no copies.
+        z2 = torch.mm(self.weight, z2.reshape(D, B * c)).view(D, B, c) + self.bias[:, None, None]  # (Δ, B, f/2)
+        return z1 * F.selu(z2)  # (Δ, B, f/2)
+
+
+class GMLPBlock(nn.Module):
+    """``x + V(SGU(GELU(U(LayerNorm(x)))))``; ``U: d -> f``, ``V: f/2 -> d``."""
+
+    def __init__(self, *, d_model: int, d_ffn: int, seq_len: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(d_model)
+        self.proj_in = nn.Linear(d_model, d_ffn)  # U
+        self.sgu = SpatialGatingUnit(d_ffn=d_ffn, seq_len=seq_len)
+        self.proj_out = nn.Linear(d_ffn // 2, d_model)  # V
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # autocast keeps the eager form: there the residual stream must stay float32
+        if not torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type):
+            return self._forward_inference(x)
+        h = self.norm(x)  # (Δ, B, d)
+        half = self.proj_in.out_features // 2
+        w, b = self.proj_in.weight, self.proj_in.bias
+        # U's two output halves as two matmuls on contiguous row blocks of its weight: the same
+        # map as U followed by a channel split, without copying the non-contiguous halves.
+        z1 = F.gelu(F.linear(h, w[:half], b[:half]))  # (Δ, B, f/2)
+        z2 = F.gelu(F.linear(h, w[half:], b[half:]))  # (Δ, B, f/2)
+        return x + self.proj_out(self.sgu(z1, z2))  # (Δ, B, d)
+
+    def _forward_inference(self, x: torch.Tensor) -> torch.Tensor:
+        """The same map without autograd (``torch.inference_mode`` / ``no_grad``), with fewer
+        passes over memory: the SGU's bias and the block's residual are folded into their matmuls
+        (``addmm``) and SELU and the gating product run in place. At these widths the elementwise
+        passes cost about as much as the matmuls. A whole scan runs 1.12x more steps per
+        CPU-second with it (benchmarks/results/inference_path.md; 1.09x and 1.16x in two earlier
+        runs of the same comparison); errors agree with the grad-mode
+        formula to float32 rounding (largest relative difference 1.8e-5 there, no verdict changed;
+        tests/test_model.py)."""
+        z1, z2 = self._tokenwise(x)
+        return self._mix(x, z1, z2)
+
+    def _tokenwise(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The per-token half of the block (no mixing across positions): ``x (..., d)`` ->
+        ``Z1 = GELU(U₁ LN(x))`` and the SGU-normed ``LN(Z2)``, each ``(..., f/2)``."""
+        half = self.proj_in.out_features // 2
+        h = self.norm(x)
+        w, b = self.proj_in.weight, self.proj_in.bias
+        z1 = F.gelu(F.linear(h, w[:half], b[:half]))
+        z2 = self.sgu.norm(F.gelu(F.linear(h, w[half:], b[half:])))
+        return z1, z2
+
+    def _mix(self, x: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
+        """The rest, from :meth:`_tokenwise`'s output: ``x + V(Z1 ⊙ SELU(W·LN(Z2) + b))``, all
+        ``(Δ, B, ·)``."""
+        D, B, d = x.shape
+        sgu = self.sgu
+        half = z2.shape[-1]
+        g = torch.addmm(sgu.bias[:, None], sgu.weight, z2.reshape(D, B * half)).view(D, B, half)  # W·z2 + b
+        F.selu(g, inplace=True)
+        g.mul_(z1)  # Z1 ⊙ SELU(W·Z2 + b)
+        out = torch.addmm(x.reshape(D * B, d), g.view(D * B, half), self.proj_out.weight.t())  # x + V·g
+        out.add_(self.proj_out.bias)
+        return out.view(D, B, d)
+
+
+class GMLP(nn.Module):
+    """Encoder ``Linear(d_in -> d)``, ``n_blocks`` gMLP blocks, decoder ``Linear(d -> d_out)``.
+
+    No positional embeddings: each block's ``W`` is position-specific.
+
+    Args:
+        d_in: token width including the mask channel (``F + 1``).
+        d_out: output width (continuous state features + logits of every discrete group).
+        seq_len: ``Δ``; fixed, since ``W`` is ``Δ×Δ``.
+        n_blocks: ``L``.
+        d_model: ``d``.
+        d_ffn: ``f`` (even).
+        generator: seeds the initial weights; None uses torch's default generator.
+    """
+
+    def __init__(
+        self,
+        *,
+        d_in: int,
+        d_out: int,
+        seq_len: int,
+        n_blocks: int,
+        d_model: int,
+        d_ffn: int,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        self.seq_len = seq_len
+        self.encoder = nn.Linear(d_in, d_model)
+        self.blocks = nn.ModuleList(
+            GMLPBlock(d_model=d_model, d_ffn=d_ffn, seq_len=seq_len) for _ in range(n_blocks)
+        )
+        # The blocks are pre-norm, so the residual stream grows with depth; norm it once before
+        # decoding (as lucidrains' to_logits does).
+        self.norm = nn.LayerNorm(d_model)
+        self.decoder = nn.Linear(d_model, d_out)
+        self.reset_parameters(generator)
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """(Re)initialise every weight from ``generator``: Linear layers as torch does by default
+        (uniform ``±1/sqrt(fan_in)``), LayerNorms to identity, SGUs as documented there."""
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                bound = 1.0 / math.sqrt(m.in_features)
+                with torch.no_grad():
+                    m.weight.uniform_(-bound, bound, generator=generator)
+                    m.bias.uniform_(-bound, bound, generator=generator)
+            elif isinstance(m, SpatialGatingUnit):
+                m.reset_parameters(generator)
+            elif isinstance(m, nn.LayerNorm):
+                m.reset_parameters()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x``: ``(B, Δ, d_in)`` -> ``(B, Δ, d_out)``."""
+        if x.dim() != 3 or x.shape[1] != self.seq_len:
+            raise ValueError(f"expected (B, {self.seq_len}, d_in) input, got {tuple(x.shape)}: sequence length must be the model's")
+        # Internally sequence-first (Δ, B, ·): Linear layers do not care, and the spatial
+        # projection becomes a single matmul (see SpatialGatingUnit.forward).
+        h = self.encoder(x.transpose(0, 1).contiguous())  # (Δ, B, d)
+        for block in self.blocks:
+            h = block(h)  # (Δ, B, d)
+        return self.decoder(self.norm(h)).transpose(0, 1)  # (B, Δ, d_out)
+
+    def forward_masked(self, tokens: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+        """Predictions for every (snippet, mask) pair, inference only: ``tokens (b, Δ, F)`` and
+        ``masks (M, Δ)`` bool -> ``(b·M, Δ, d_out)``, row ``i·M + j`` for snippet ``i`` under mask
+        ``j``; the same map as :meth:`forward` on the masked inputs ``[token·(1-m), m]``.
+
+        The encoder and the first block's per-token half see each snippet's tokens once instead
+        of once per mask: a visible token's input does not depend on the mask, and every masked
+        token's input is the same ``[0, ..., 0, 1]``. Only after the first spatial mixing do the
+        M passes differ. That saves about (M-1)/M of the first block's work and as many
+        allocations: 1.03-1.05x on cpu-classic's inference (benchmarks/results/inference_levers.md);
+        results agree with :meth:`forward` to float32 rounding (tests/test_model.py).
+        """
+        b, D, Fw = tokens.shape
+        M = masks.shape[0]
+        if D != self.seq_len or masks.shape[1] != D or self.encoder.in_features != Fw + 1:
+            raise ValueError(f"expected tokens (b, {self.seq_len}, {self.encoder.in_features - 1}) and masks (M, {self.seq_len}), "
+                             f"got {tuple(tokens.shape)} and {tuple(masks.shape)}")
+        enc = self.encoder
+        d = enc.out_features
+        rows = torch.empty(D * b + 1, d, dtype=tokens.dtype, device=tokens.device)  # every visible token, then the masked one
+        torch.addmm(enc.bias, tokens.transpose(0, 1).reshape(D * b, Fw), enc.weight[:, :Fw].t(), out=rows[:-1])
+        torch.add(enc.bias, enc.weight[:, Fw], out=rows[-1])  # encoder([0, ..., 0, 1])
+        first = self.blocks[0]
+        z1, z2 = first._tokenwise(rows)  # (D·b + 1, f/2) each
+        # Row of ``rows`` that position p of snippet i under mask j reads, in (Δ, b, M) order:
+        # its visible token p·b + i, or the masked token D·b (a gather is ~6x faster than where).
+        visible = torch.arange(D * b, device=tokens.device).view(D, b, 1)
+        index = torch.where(masks.t().reshape(D, 1, M), D * b, visible).reshape(-1)  # (Δ·b·M,)
+
+        def spread(u: torch.Tensor) -> torch.Tensor:  # (D·b + 1, c) -> (Δ, b·M, c)
+            return u.index_select(0, index).view(D, b * M, u.shape[-1])
+
+        h = first._mix(spread(rows), spread(z1), spread(z2))  # (Δ, b·M, d)
+        for block in self.blocks[1:]:
+            h = block(h)
+        return self.decoder(self.norm(h)).transpose(0, 1)  # (b·M, Δ, d_out)
+
+    def flops_per_sequence(self) -> int:
+        """Multiply-adds x 2 of one forward pass over one sequence (matmuls only), for GFLOP/s."""
+        d_in, d = self.encoder.in_features, self.encoder.out_features
+        n = self.seq_len
+        total = n * d_in * d + n * d * self.decoder.out_features
+        for b in self.blocks:
+            f = b.proj_in.out_features
+            total += n * d * f + n * (f // 2) * d + n * n * (f // 2)
+        return 2 * total

@@ -1,0 +1,505 @@
+"""Scan logs offline: every snippet of every episode through every detector.
+
+The scan streams: one episode is read, encoded, cut into snippets (stride 1 by default), run
+through the dynamics model under all inference masks in batched forward passes, judged by each
+detector, merged into flagged spans, handed to the sinks (sidecar MCAP, Rerun), and then dropped
+unless the caller asked to keep the arrays. Memory is bounded by one episode plus batches.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from oodd_logs.errors import ConfigError
+from oodd_logs.io.fileio import sha256_file
+from oodd_logs.io.reader import Episode
+from oodd_logs.scan.results import EpisodeScan, FileScan, Span
+from oodd_logs.io.sources import open_log, resolve_spec
+
+__all__ = [
+    "ScanConfig",
+    "ScanSink",
+    "EpisodeSummary",
+    "ScanTimings",
+    "scan_file",
+    "scan_episode",
+    "merge_spans",
+    "file_sha256",
+]
+
+
+@dataclass
+class ScanConfig:
+    """How to scan.
+
+    Attributes:
+        stride: steps between snippet starts; 1 scores every step, larger trades resolution for speed.
+        threshold: detector family (``intervals``, ``mean_std``, ``max``); None = the artifact's default.
+        batch_size: snippets per forward pass (each pass runs all masks, so B x M sequences).
+        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
+        precision: ``auto`` (bf16 autocast on CUDA, float32 on CPU), ``fp32`` or ``bf16``
+            (bf16 autocast on any device; see ``benchmarks/results/scan_speed.md`` for its
+            speed and error on this CPU).
+        keep_arrays: keep every episode's per-snippet arrays and observations in the returned
+            :class:`FileScan` (evaluation wants them; a scan of a huge log does not).
+        log_spec: log-spec fields over the artifact's stored spec (``oodd_logs.io.sources``); None =
+            the artifact's spec, which is None for models trained on oodd-logs' own logs.
+    """
+
+    stride: int = 1
+    threshold: str | None = None
+    batch_size: int = 512
+    device: str = "auto"
+    keep_arrays: bool = False
+    precision: str = "auto"
+    log_spec: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ConfigError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
+        if self.stride < 1:
+            raise ConfigError(f"stride must be >= 1, got {self.stride}")
+        if self.batch_size < 1:
+            raise ConfigError(f"batch size must be >= 1, got {self.batch_size}")
+
+
+class ScanSink(Protocol):
+    """Something that consumes a scan as it streams (sidecar writer, Rerun logger)."""
+
+    def begin_file(self, scan: FileScan) -> None: ...
+    def add_episode(self, scan: FileScan, episode: EpisodeScan) -> None: ...
+    def finish_file(self, scan: FileScan) -> None: ...
+    def abort(self) -> None: ...
+
+
+@dataclass
+class EpisodeSummary:
+    """The per-episode line of the scan summary."""
+
+    episode_id: int
+    first_step: int
+    steps: int
+    snippets: int
+    flagged: int
+    first_detection_step: int | None
+    first_detection_ns: int | None
+    longest_span: int
+    spans: list[Span]
+    onset_step: int | None = None
+    start_ns: int = 0  #: log time of the episode run's first observation, ns
+
+    @property
+    def flagged_share(self) -> float:
+        return self.flagged / self.snippets if self.snippets else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "episode_id": self.episode_id,
+            "first_step": self.first_step,
+            "steps": self.steps,
+            "snippets": self.snippets,
+            "flagged": self.flagged,
+            "flagged_share": self.flagged_share,
+            "first_detection_step": self.first_detection_step,
+            "first_detection_ns": self.first_detection_ns,
+            "longest_span": self.longest_span,
+            "onset_step": self.onset_step,
+            "start_ns": self.start_ns,
+            "spans": [
+                {
+                    "first_step": s.first_step,
+                    "last_step": s.last_step,
+                    "start_ns": s.start_ns,
+                    "end_ns": s.end_ns,
+                    "length": s.length,
+                    "num_snippets": s.num_snippets,
+                    "peak_score": s.peak_score,
+                }
+                for s in self.spans
+            ],
+        }
+
+
+@dataclass
+class ScanTimings:
+    """Wall time per stage, s."""
+
+    read: float = 0.0
+    inference: float = 0.0
+    write: float = 0.0
+    total: float = 0.0
+
+
+@dataclass
+class ScanOutcome:
+    """A finished scan of one file: the scan, its summary lines and its timings."""
+
+    scan: FileScan
+    summaries: list[EpisodeSummary] = field(default_factory=list)
+    timings: ScanTimings = field(default_factory=ScanTimings)
+
+    @property
+    def flagged(self) -> int:
+        return sum(s.flagged for s in self.summaries)
+
+    @property
+    def snippets(self) -> int:
+        return sum(s.snippets for s in self.summaries)
+
+    @property
+    def steps(self) -> int:
+        return sum(s.steps for s in self.summaries)
+
+    def to_dict(self) -> dict[str, Any]:
+        sc = self.scan
+        return {
+            "file": sc.path,
+            "episodes": len(self.summaries),
+            "steps": self.steps,
+            "snippets": self.snippets,
+            "flagged": self.flagged,
+            "flagged_share": self.flagged / self.snippets if self.snippets else 0.0,
+            "spans": sum(len(s.spans) for s in self.summaries),
+            "threshold_method": sc.threshold_method,
+            "detectors": sc.detector_names,
+            "unscanned": [{"episode_id": e, "observations": n} for e, n in sc.unscanned],
+            "damaged": sc.damaged,
+            "warnings": sc.warnings,
+            "timings_s": vars(self.timings),
+            "per_episode": [s.to_dict() for s in self.summaries],
+        }
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 of a file (the input log's identity in the sidecar)."""
+    return sha256_file(path)
+
+
+def merge_spans(
+    episode_id: int,
+    snippet_start: np.ndarray,
+    flagged: np.ndarray,
+    score: np.ndarray,
+    snippet_len: int,
+    steps: np.ndarray,
+    log_times_ns: np.ndarray,
+) -> list[Span]:
+    """Merge flagged snippets whose windows overlap or touch into spans of steps.
+
+    Args:
+        snippet_start: ``(S,)`` first step of each snippet (recorded-episode index).
+        flagged: ``(S,)`` bool combined verdicts.
+        score: ``(S,)`` combined scores.
+        snippet_len: Δ.
+        steps: ``(n+1,)`` step index of each observation; ``log_times_ns`` their times.
+    """
+    idx = np.flatnonzero(flagged)
+    if idx.size == 0:
+        return []
+    first = snippet_start[idx]
+    last = first + snippet_len - 1
+    # A new span starts where a flagged window begins after the previous one ended (+1: touching merges).
+    new = np.ones(idx.size, dtype=bool)
+    new[1:] = first[1:] > np.maximum.accumulate(last)[:-1] + 1
+    groups = np.cumsum(new) - 1
+    spans = []
+    base = int(steps[0])
+    for g in range(int(groups[-1]) + 1):
+        sel = groups == g
+        a, b = int(first[sel].min()), int(last[sel].max())
+        spans.append(
+            Span(
+                episode_id=int(episode_id),
+                first_step=a,
+                last_step=b,
+                start_ns=int(log_times_ns[a - base]),
+                end_ns=int(log_times_ns[b - base]),
+                num_snippets=int(sel.sum()),
+                peak_score=float(score[idx[sel]].max()),
+            )
+        )
+    return spans
+
+
+class _Scanner:
+    """The artifact's model, masks and detectors, ready to judge episodes."""
+
+    def __init__(self, artifact: Any, config: ScanConfig) -> None:
+        from oodd_logs.detect.fitting import load_detectors
+
+        where = getattr(artifact, "path", None) or "the model"
+        if getattr(artifact, "inference", None) is None:
+            raise ConfigError(
+                f"{where}: the model has no inference masks or detectors yet; run `oodd-logs fit MODEL VAL.mcap` first"
+            )
+        self.artifact = artifact
+        self.config = config
+        self.context_len = int(artifact.config.context_len)
+        self.snippet_len = int(artifact.config.context_len + artifact.config.recon_len)
+        self.masks, self.detectors = load_detectors(artifact.inference, config.threshold, source=where)
+        self.method = config.threshold or artifact.inference.get("default_method", "intervals")
+        self.device = _device(config.device)
+        # bf16 by default only on CUDA, where it is the usual inference mode; on CPU only when asked
+        # (its speed and error cost there: benchmarks/results/scan_speed.md)
+        self.autocast = config.precision == "bf16" or (config.precision == "auto" and self.device == "cuda")
+        artifact.model.to(self.device)
+        artifact.model.eval()
+
+    def snippets(self, ep: Episode) -> np.ndarray:
+        """The episode's snippets at the scan's stride: ``(S, Δ, F)`` float32 tokens."""
+        from oodd_logs.model.snippets import make_snippets
+
+        return make_snippets(self.artifact.encoder.encode(ep), self.snippet_len, self.config.stride)
+
+    def errors(self, snippets: np.ndarray) -> np.ndarray:
+        """``(S, M)`` errors of the snippets under every mask, in this process."""
+        from oodd_logs.model.dynamics import snippet_errors
+
+        return snippet_errors(
+            self.artifact.model,
+            snippets,
+            self.masks,
+            batch_size=self.config.batch_size,
+            device=self.device,
+            autocast=self.autocast,
+        )
+
+    def judge(self, ep: Episode, errors: np.ndarray | None = None) -> EpisodeScan:
+        """Score and judge one episode; ``errors`` (``(S, M)``, from :meth:`errors` of
+        :meth:`snippets`) if they were computed elsewhere (an :class:`~oodd_logs.scan.errorpool.ErrorPool`)."""
+        from oodd_logs.model.snippets import snippet_starts
+
+        starts = snippet_starts(ep.num_observations, self.snippet_len, self.config.stride) + ep.first_step
+        if errors is None:
+            errors = self.errors(self.snippets(ep))  # (S, M)
+        verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
+        scores = np.stack([d.decision_function(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
+        flagged = verdicts.any(axis=1)
+        score = scores.max(axis=1)
+        n_obs = ep.num_observations
+        steps = np.arange(ep.first_step, ep.first_step + n_obs)
+        spans = merge_spans(ep.episode_id, starts, flagged, score, self.snippet_len, steps, ep.log_times_ns)
+        acts = None if ep.actions is None else ep.actions.reshape(len(ep.actions), -1).astype(np.float64)
+        return EpisodeScan(
+            episode_id=ep.episode_id,
+            first_step=ep.first_step,
+            observations=ep.observations.reshape(n_obs, -1).astype(np.float64),
+            actions=acts,
+            log_times_ns=ep.log_times_ns,
+            snippet_start=starts.astype(np.int64),
+            errors=errors.astype(np.float64),
+            verdicts=verdicts,
+            scores=scores.astype(np.float64),
+            flagged=flagged,
+            score=score.astype(np.float64),
+            spans=spans,
+            observation_perturbed=ep.observation_perturbed,
+        )
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was asked for, but torch sees no CUDA device")
+    if name not in ("cpu", "cuda"):
+        raise ConfigError(f"unknown device {name!r}; use auto, cpu or cuda")
+    return name
+
+
+def _feature_names(space: Any, prefix: str, given: str | None = None) -> list[str]:
+    """Viewer names of a space's features: the log's own (a foreign log's field paths) if it
+    names them, else ``prefix/i``."""
+    if space is None:
+        return []
+    if given:
+        try:
+            names = json.loads(given)
+        except ValueError:
+            names = None
+        if isinstance(names, list) and len(names) == space.flat_size:
+            return [f"{prefix}/{n}" for n in map(str, names)]
+    if space.kind == "discrete":
+        return [prefix]
+    return [f"{prefix}/{i}" for i in range(space.flat_size)]
+
+
+def scan_episode(artifact: Any, episode: Episode, config: ScanConfig | None = None) -> EpisodeScan:
+    """Judge one episode (at least Δ observations) with a fitted artifact."""
+    return _Scanner(artifact, config or ScanConfig()).judge(episode)
+
+
+def scan_file(
+    path: str | os.PathLike[str],
+    artifact: Any,
+    config: ScanConfig | None = None,
+    *,
+    sinks: Iterable[ScanSink] = (),
+    on_episode: Callable[[EpisodeSummary], None] | None = None,
+    artifact_sha256: str = "",
+    error_workers: int = 1,
+    error_threads: int = 1,
+) -> ScanOutcome:
+    """Scan one log with a fitted artifact, streaming each episode to the sinks.
+
+    ``error_workers > 1`` computes the model's errors on that many processes (``error_threads``
+    torch threads each, :class:`~oodd_logs.scan.errorpool.ErrorPool`) while this process reads, judges and writes:
+    how one large log uses several cores. The result is the same as with one (CPU only; on
+    CUDA the model runs here).
+
+    Raises:
+        LogFormatError: the file cannot be read at all.
+        ConfigError / ArtifactError: the log's spaces do not match the artifact's, or no detectors.
+    """
+    config = config or ScanConfig()
+    t_start = time.perf_counter()
+    timings = ScanTimings()
+    log = open_log(path, resolve_spec(config.log_spec, getattr(artifact, "log_spec", None)))
+    header = log.header
+    compat_warnings = artifact.check_compatible(header, source=log.path)
+    scanner = _Scanner(artifact, config)
+    dets = scanner.detectors
+    scan = FileScan(
+        path=log.path,
+        snippet_len=scanner.snippet_len,
+        context_len=scanner.context_len,
+        detector_names=[f"mask{m}" for m in range(len(dets))],
+        masks=np.asarray(scanner.masks, dtype=bool),
+        intervals=[[(float(a), float(b)) for a, b in d.intervals_] for d in dets],
+        thresholds=[float(d.threshold_) for d in dets],
+        threshold_method=scanner.method,
+        observation_names=_feature_names(header.observation_space, "obs", header.metadata.get("observation_names")),
+        action_names=_feature_names(header.action_space, "action", header.metadata.get("action_names")),
+        artifact_sha256=artifact_sha256,
+        input_sha256=file_sha256(log.path),
+    )
+    sinks = list(sinks)
+    outcome = ScanOutcome(scan, timings=timings)
+    pool = None
+    if error_workers > 1 and scanner.device == "cpu":
+        from oodd_logs.scan.errorpool import ErrorPool
+
+        pool = ErrorPool(
+            artifact.model, scanner.masks, workers=error_workers, threads=error_threads,
+            batch_size=config.batch_size, autocast=scanner.autocast,
+        )
+    # episodes whose errors the pool is computing, oldest first: (episode, pending errors)
+    waiting: deque[tuple[Episode, Any]] = deque()
+
+    def finish(ep: Episode, errors: np.ndarray | None) -> None:
+        t0 = time.perf_counter()
+        es = scanner.judge(ep, errors)
+        timings.inference += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for s in sinks:
+            s.add_episode(scan, es)
+        timings.write += time.perf_counter() - t0
+        summary = _summarise(es, ep)
+        outcome.summaries.append(summary)
+        if on_episode is not None:
+            on_episode(summary)
+        if config.keep_arrays:
+            scan.episodes.append(es)
+        else:  # keep the spans, drop the arrays: memory stays bounded by one episode
+            scan.episodes.append(_light(es))
+
+    def finish_oldest() -> None:
+        ep, pending = waiting.popleft()
+        t0 = time.perf_counter()
+        errors = pending.get()
+        timings.inference += time.perf_counter() - t0
+        finish(ep, errors)
+
+    try:
+        for s in sinks:
+            s.begin_file(scan)
+        episodes = log.iter_episodes()
+        while True:
+            t0 = time.perf_counter()
+            ep = next(episodes, None)
+            timings.read += time.perf_counter() - t0
+            if ep is None:
+                break
+            if ep.num_observations < scanner.snippet_len:
+                scan.unscanned.append((ep.episode_id, ep.num_observations))
+                continue
+            if pool is None:
+                finish(ep, None)
+                continue
+            t0 = time.perf_counter()
+            waiting.append((ep, pool.submit(scanner.snippets(ep))))
+            timings.inference += time.perf_counter() - t0
+            # a few episodes ahead keep every worker busy; more would only hold memory
+            while len(waiting) > 2 * error_workers:
+                finish_oldest()
+        while waiting:
+            finish_oldest()
+        if pool is not None:
+            pool.close()
+            pool = None
+        scan.warnings = list(compat_warnings) + list(log.report.warnings)
+        scan.damaged = log.report.damaged
+        scan.integrity = log.report.integrity()
+        t0 = time.perf_counter()
+        for s in sinks:
+            s.finish_file(scan)
+        timings.write += time.perf_counter() - t0
+    except BaseException:
+        if pool is not None:
+            pool.terminate()
+        for s in sinks:
+            s.abort()
+        raise
+    timings.total = time.perf_counter() - t_start
+    return outcome
+
+
+def _summarise(es: EpisodeScan, ep: Episode) -> EpisodeSummary:
+    hit = np.flatnonzero(es.flagged)
+    first_step = first_ns = None
+    if hit.size:
+        # where the first flagged window begins: the earliest step the evidence covers
+        first_step = int(es.snippet_start[hit[0]])
+        first_ns = int(es.log_times_ns[first_step - es.first_step])
+    return EpisodeSummary(
+        episode_id=es.episode_id,
+        first_step=es.first_step,
+        steps=ep.num_steps,
+        snippets=es.num_snippets,
+        flagged=int(es.flagged.sum()),
+        first_detection_step=first_step,
+        first_detection_ns=first_ns,
+        longest_span=max((s.length for s in es.spans), default=0),
+        spans=es.spans,
+        onset_step=ep.onset_step,
+        start_ns=int(es.log_times_ns[0]),
+    )
+
+
+def _light(es: EpisodeScan) -> EpisodeScan:
+    empty = np.zeros(0)
+    return EpisodeScan(
+        episode_id=es.episode_id,
+        first_step=es.first_step,
+        observations=empty,
+        actions=None,
+        log_times_ns=np.zeros(0, dtype=np.int64),
+        snippet_start=np.zeros(0, dtype=np.int64),
+        errors=np.zeros((0, es.errors.shape[1])),
+        verdicts=np.zeros((0, es.errors.shape[1]), dtype=bool),
+        scores=np.zeros((0, es.errors.shape[1])),
+        flagged=np.zeros(0, dtype=bool),
+        score=empty,
+        spans=es.spans,
+        observation_perturbed=None,
+    )

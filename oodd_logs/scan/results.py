@@ -1,0 +1,124 @@
+"""What a scan produces: plain dataclasses of arrays, shared by scan, annotations, viewer, evaluate.
+
+Step indices are positions in the recorded episode (``Episode.first_step`` already added).
+A snippet starting at step ``s`` covers steps ``s .. s + snippet_len - 1``; its context window is
+the first ``context_len`` of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Span", "EpisodeScan", "FileScan"]
+
+
+@dataclass(frozen=True)
+class Span:
+    """A run of flagged snippets merged into one interval of steps (union of their windows)."""
+
+    episode_id: int
+    first_step: int
+    last_step: int
+    start_ns: int  #: log time of ``first_step``, ns
+    end_ns: int  #: log time of ``last_step``, ns
+    num_snippets: int  #: flagged snippets merged into the span
+    peak_score: float  #: highest combined score inside the span (higher = more OOD)
+
+    @property
+    def length(self) -> int:
+        return self.last_step - self.first_step + 1
+
+
+@dataclass
+class EpisodeScan:
+    """One scanned episode (or valid run of one).
+
+    Attributes:
+        episode_id: id within the file.
+        first_step: step index of ``observations[0]``.
+        observations: ``(n + 1, obs_dim)`` float, raw (unnormalised) observation features; a
+            discrete observation is its integer value(s) as float.
+        actions: ``(n, act_dim)`` float or None.
+        log_times_ns: ``(n + 1,)`` int64.
+        snippet_start: ``(S,)`` int64, first step of each snippet (recorded-episode index).
+        errors: ``(S, M)`` float64, each detector's error (masked positions only).
+        verdicts: ``(S, M)`` bool, each detector's OOD verdict.
+        scores: ``(S, M)`` float64, each detector's score (higher = more OOD).
+        flagged: ``(S,)`` bool, combined verdict (any detector).
+        score: ``(S,)`` float64, combined score (max over detectors).
+        spans: merged flagged spans.
+        observation_perturbed: ``(n + 1,)`` bool ground truth if the log has it, else None.
+    """
+
+    episode_id: int
+    first_step: int
+    observations: np.ndarray
+    actions: np.ndarray | None
+    log_times_ns: np.ndarray
+    snippet_start: np.ndarray
+    errors: np.ndarray
+    verdicts: np.ndarray
+    scores: np.ndarray
+    flagged: np.ndarray
+    score: np.ndarray
+    spans: list[Span] = field(default_factory=list)
+    observation_perturbed: np.ndarray | None = None
+
+    @property
+    def num_snippets(self) -> int:
+        return int(len(self.snippet_start))
+
+    @property
+    def steps(self) -> np.ndarray:
+        """``(n + 1,)`` recorded-episode step index of each observation."""
+        return np.arange(self.first_step, self.first_step + len(self.observations), dtype=np.int64)
+
+
+@dataclass
+class FileScan:
+    """The scan of one log file.
+
+    Attributes:
+        path: the scanned log.
+        snippet_len: Δ = C + R.
+        context_len: C.
+        detector_names: one per inference mask, e.g. ``"mask0"``.
+        masks: ``(M, Δ)`` bool, 1 = masked.
+        intervals: per detector, its OOD intervals on the error axis as ``(lo, hi)`` (``hi`` may be inf).
+        thresholds: per detector, the error where its final (+inf) interval starts.
+        threshold_method: ``"intervals"``, ``"mean_std"`` or ``"max"``.
+        episodes: scanned episodes.
+        unscanned: ``(episode_id, num_observations)`` of runs shorter than Δ.
+        warnings: reader warnings (damage, salvage), each naming the file.
+        observation_names: feature names for the viewer, e.g. ``["obs/0", ...]``.
+        action_names: same for actions.
+        artifact_sha256: hash of the artifact used.
+        input_sha256: hash of the input log.
+        damaged: the reader found damage (see the warnings).
+        integrity: the reader's step counts (``lost_steps``, ``duplicate_steps``, ...;
+            :meth:`oodd_logs.io.reader.ReadReport.integrity`).
+    """
+
+    path: str
+    snippet_len: int
+    context_len: int
+    detector_names: list[str]
+    masks: np.ndarray
+    intervals: list[list[tuple[float, float]]]
+    thresholds: list[float]
+    threshold_method: str
+    episodes: list[EpisodeScan] = field(default_factory=list)
+    unscanned: list[tuple[int, int]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    observation_names: list[str] = field(default_factory=list)
+    action_names: list[str] = field(default_factory=list)
+    artifact_sha256: str = ""
+    input_sha256: str = ""
+    damaged: bool = False
+    integrity: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def spans(self) -> list[Span]:
+        return [s for e in self.episodes for s in e.spans]

@@ -1,0 +1,438 @@
+"""Training the dynamics model: config, loop, best-checkpoint selection.
+
+The loop knows nothing model-specific beyond ``model.loss(tokens, mask)``: it cuts episodes into
+snippets, draws training masks, steps the optimiser, measures validation loss each epoch with a
+fixed seeded set of validation masks (so epochs are comparable), keeps the weights with the lowest
+validation loss and stops early on request.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+from oodd_logs.runtime.allocator import tune_allocator
+from oodd_logs.model.artifact import Artifact
+from oodd_logs.model.dynamics import MaskedDynamics, autocast_context, training_masks
+from oodd_logs.errors import ConfigError
+from oodd_logs.io.logformat import LogHeader
+from oodd_logs.io.reader import Episode
+from oodd_logs.model.snippets import FeatureEncoder, build_snippets
+
+__all__ = ["TrainConfig", "EpochStats", "train_model", "train_from_files", "read_training_logs", "resolve_device"]
+
+
+@dataclass
+class TrainConfig:
+    """Everything that decides a training run. CLI options of ``oodd-logs train`` map onto fields."""
+
+    #: C: steps always visible at the start of a snippet; the history the model reads dynamics from.
+    context_len: int = 5
+    #: R: steps after the context in which positions are masked and reconstructed.
+    recon_len: int = 27
+    #: L: gMLP blocks. The thesis used 24 (classic control) / 48 (grid world); on a CPU budget fewer
+    #: blocks trained for more steps reached lower validation loss (docs/model.md).
+    n_blocks: int = 24
+    #: model width; the thesis does not give it. 2-4 feature states did as well at 32 as at 64 (docs/model.md).
+    d_model: int = 64
+    #: FFN width (even; half of it is gated). 4x d_model as in the gMLP paper.
+    d_ffn: int = 256
+    #: masking ratios drawn per snippet; the thesis found a single ratio best ((0.9,) / (0.8,)).
+    mask_ratios: tuple[float, ...] = (0.9,)
+    #: AdamW learning rate; chosen by measurement (docs/model.md).
+    lr: float = 1e-3
+    #: snippets per step; larger batches run faster per snippet on CPU, too large slows learning.
+    batch_size: int = 128
+    #: passes over the training snippets (the thesis: 100 MountainCar, 30 CartPole).
+    epochs: int = 30
+    #: AdamW decoupled weight decay; 0 by default because the data, not the weights, are small.
+    weight_decay: float = 0.0
+    #: stop after this many epochs without a lower validation loss; None = run all epochs.
+    early_stop_patience: int | None = None
+    #: steps between training snippet starts; >1 subsamples the heavily overlapping windows of
+    #: long episodes (CartPole: ~500 steps) to fit a CPU time budget.
+    stride: int = 1
+    #: steps between validation snippet starts; validation snippets are fixed for the whole run.
+    val_stride: int = 1
+    #: cap on training snippets per epoch: a fresh random subset each epoch when there are more.
+    #: Windows of long episodes overlap heavily, so this bounds the time per epoch by the budget,
+    #: not by the data size (CartPole gives 4x MountainCar's snippets); None = all every epoch.
+    max_epoch_snippets: int | None = None
+    #: append actions to the tokens as inputs (the thesis did for grid world, not classic control).
+    use_actions: bool = False
+    #: seeds the weights, the shuffling and the training / validation masks.
+    seed: int = 0
+    #: "auto" (cuda when available), "cpu" or "cuda".
+    device: str = "auto"
+    #: torch intra-op threads for this run (restored afterwards); None = leave torch's setting.
+    #: 1 by default: on the 2-core machine, 2 threads ran ~1.5x faster while the other core was
+    #: free but collapsed (often 10x slower) whenever other work ran (benchmarks/results/model_speed.md).
+    num_threads: int | None = 1
+    #: bf16 autocast (AMX on this CPU): +40 % training at the thesis sizes, -15 % at d_model 32,
+    #: same loss within 3 % (benchmarks/results/model_speed.md).
+    autocast: bool = False
+    #: clip the gradient norm (deep residual stacks occasionally spike early); None = no clipping.
+    grad_clip: float | None = 1.0
+    #: cosine-decay the learning rate to 10% of ``lr`` over the run (steadier final epochs).
+    cosine_lr: bool = True
+
+    def __post_init__(self) -> None:
+        self.mask_ratios = tuple(float(r) for r in self.mask_ratios)
+
+    @property
+    def snippet_len(self) -> int:
+        """Δ = C + R."""
+        return self.context_len + self.recon_len
+
+    def validate(self) -> TrainConfig:
+        """Raise :class:`ConfigError` naming the first invalid field; returns self."""
+        checks = [
+            (self.context_len >= 0, "context_len must be >= 0"),
+            (self.recon_len >= 1, "recon_len must be >= 1"),
+            (self.n_blocks >= 1, "n_blocks must be >= 1"),
+            (self.d_model >= 1, "d_model must be >= 1"),
+            (self.d_ffn >= 2 and self.d_ffn % 2 == 0, "d_ffn must be even and >= 2"),
+            (len(self.mask_ratios) > 0 and all(0 < r <= 1 for r in self.mask_ratios), "mask_ratios must be in (0, 1]"),
+            (self.lr > 0, "lr must be > 0"),
+            (self.batch_size >= 1, "batch_size must be >= 1"),
+            (self.epochs >= 1, "epochs must be >= 1"),
+            (self.weight_decay >= 0, "weight_decay must be >= 0"),
+            (self.early_stop_patience is None or self.early_stop_patience >= 1, "early_stop_patience must be >= 1"),
+            (self.stride >= 1 and self.val_stride >= 1, "stride and val_stride must be >= 1"),
+            (self.max_epoch_snippets is None or self.max_epoch_snippets >= 1, "max_epoch_snippets must be >= 1"),
+            (self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda"),
+            (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
+            (self.grad_clip is None or self.grad_clip > 0, "grad_clip must be > 0"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(f"invalid training config: {msg}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["mask_ratios"] = list(self.mask_ratios)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """Known fields only (an artifact from a newer build may carry more)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: (tuple(v) if k == "mask_ratios" else v) for k, v in d.items() if k in names})
+
+
+@dataclass(frozen=True)
+class EpochStats:
+    """What the progress callback gets after each epoch."""
+
+    epoch: int  #: 1-based
+    epochs: int
+    train_loss: float  #: mean training loss over the epoch's batches
+    val_loss: float  #: whole-snippet loss on the validation set (fixed masks)
+    val_masked_error: float  #: same, averaged over masked positions only (what detectors see)
+    best: bool  #: lowest validation loss so far
+    snippets_per_s: float  #: training throughput this epoch
+    seconds: float  #: wall time of the epoch (train + validation)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` -> cuda when available, else cpu. Asking for cuda without one is a ConfigError."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device cuda requested but torch sees no CUDA device")
+    return torch.device(device)
+
+
+@dataclass
+class _ValSet:
+    tokens: torch.Tensor  # (V, Δ, F)
+    masks: torch.Tensor  # (V, Δ) bool, fixed for the whole run
+    batch: int = field(default=1024)
+
+
+def _evaluate(model: MaskedDynamics, val: _ValSet, use_autocast: bool) -> tuple[float, float]:
+    """(whole-snippet loss, masked-positions-only error) on the validation set, per-snippet means."""
+    model.eval()
+    total, masked, n = 0.0, 0.0, 0
+    with torch.inference_mode(), autocast_context(val.tokens.device, use_autocast):
+        for i in range(0, len(val.tokens), val.batch):
+            t, m = val.tokens[i : i + val.batch], val.masks[i : i + val.batch]
+            pos = model.position_losses(model(t, m), t)  # (b, Δ)
+            total += float(pos.mean(dim=1).sum())
+            masked += float(((pos * m).sum(dim=1) / m.sum(dim=1)).sum())
+            n += len(t)
+    return total / n, masked / n
+
+
+def train_model(
+    train_episodes: Sequence[Episode],
+    val_episodes: Sequence[Episode],
+    header: LogHeader,
+    config: TrainConfig,
+    progress: Callable[[EpochStats], None] | None = None,
+    *,
+    preset: str = "",
+) -> Artifact:
+    """Fit the feature encoder and train a :class:`MaskedDynamics` model.
+
+    Args:
+        train_episodes, val_episodes: episodes of normal operation (all from logs with ``header``'s spaces).
+        header: the logs' header; its spaces and env id go into the artifact.
+        config: the run's settings.
+        progress: called after every epoch.
+        preset: name of the preset the config came from (recorded in the artifact; fit uses it
+            to pick its defaults).
+
+    Returns:
+        The artifact, holding the weights with the lowest validation loss (``inference`` unset).
+    """
+    config.validate()
+    if not train_episodes:
+        raise ConfigError("no training episodes")
+    if not val_episodes:
+        raise ConfigError("no validation episodes (validation picks the checkpoint to keep)")
+    dev = resolve_device(config.device)
+    if dev.type == "cpu":
+        tune_allocator()
+    old_threads = torch.get_num_threads()
+    if config.num_threads is not None:
+        torch.set_num_threads(config.num_threads)
+    try:
+        return _train(train_episodes, val_episodes, header, config, progress, preset, dev)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _train(
+    train_episodes: Sequence[Episode],
+    val_episodes: Sequence[Episode],
+    header: LogHeader,
+    config: TrainConfig,
+    progress: Callable[[EpochStats], None] | None,
+    preset: str,
+    dev: torch.device,
+) -> Artifact:
+    D = config.snippet_len
+    encoder = FeatureEncoder(header.observation_space, header.action_space, use_actions=config.use_actions)
+    encoder.fit(train_episodes)
+    train_set = build_snippets(train_episodes, encoder, D, config.stride)
+    val_set = build_snippets(val_episodes, encoder, D, config.val_stride)
+    for name, s, eps in (("training", train_set, train_episodes), ("validation", val_set, val_episodes)):
+        if len(s) == 0:
+            longest = max(e.num_observations for e in eps)
+            raise ConfigError(
+                f"no {name} snippets: every {name} episode is shorter than the snippet length {D} "
+                f"(longest has {longest} observations); lower context_len/recon_len"
+            )
+
+    # Independent streams for weights, shuffling, training masks and validation masks, so changing
+    # e.g. the number of epochs does not change the validation masks.
+    seeds = np.random.SeedSequence(config.seed).spawn(4)
+    weight_gen = torch.Generator().manual_seed(int(seeds[0].generate_state(1)[0]))
+    shuffle_rng = np.random.default_rng(seeds[1])
+    mask_rng = np.random.default_rng(seeds[2])
+    val_rng = np.random.default_rng(seeds[3])
+
+    model = MaskedDynamics.from_config(encoder, config, generator=weight_gen).to(dev)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+
+    x_train = torch.from_numpy(train_set.snippets).to(dev)  # (S, Δ, F)
+    val = _ValSet(
+        torch.from_numpy(val_set.snippets).to(dev),
+        torch.from_numpy(
+            training_masks(len(val_set), config.context_len, config.recon_len, config.mask_ratios, val_rng)
+        ).to(dev),
+    )
+    S_all, B = len(x_train), config.batch_size
+    S = min(S_all, config.max_epoch_snippets or S_all)  # snippets per epoch
+    steps_per_epoch = math.ceil(S / B)
+    total_steps = steps_per_epoch * config.epochs
+
+    def lr_at(step: int) -> float:
+        if not config.cosine_lr:
+            return config.lr
+        frac = min(1.0, step / max(1, total_steps))
+        return config.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+    history: list[dict[str, Any]] = []
+    best_loss, best_state, best_epoch, since_best = math.inf, None, 0, 0
+    step = 0
+    t_start = time.perf_counter()
+    for epoch in range(1, config.epochs + 1):
+        model.train()
+        t0 = time.perf_counter()
+        perm = torch.from_numpy(shuffle_rng.permutation(S_all)[:S]).to(dev)
+        masks = torch.from_numpy(
+            training_masks(S, config.context_len, config.recon_len, config.mask_ratios, mask_rng)
+        ).to(dev)  # (S, Δ), one per snippet, fresh each epoch
+        loss_sum = torch.zeros((), device=dev)  # summed on the device: no host sync per step on a GPU
+        for i in range(0, S, B):
+            idx = perm[i : i + B]
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step)
+            with autocast_context(dev, config.autocast):
+                loss = model.loss(x_train[idx], masks[i : i + B])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if config.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            opt.step()
+            loss_sum += loss.detach() * len(idx)
+            step += 1
+        train_time = time.perf_counter() - t0
+        val_loss, val_masked = _evaluate(model, val, config.autocast)
+        improved = val_loss < best_loss
+        if improved:
+            best_loss, best_epoch, since_best = val_loss, epoch, 0
+            best_state = copy.deepcopy({k: v.detach().cpu() for k, v in model.state_dict().items()})
+        else:
+            since_best += 1
+        stats = EpochStats(
+            epoch=epoch,
+            epochs=config.epochs,
+            train_loss=float(loss_sum) / S,
+            val_loss=val_loss,
+            val_masked_error=val_masked,
+            best=improved,
+            snippets_per_s=S / train_time if train_time > 0 else float("inf"),
+            seconds=time.perf_counter() - t0,
+        )
+        history.append(stats.to_dict())
+        if progress is not None:
+            progress(stats)
+        if not math.isfinite(stats.train_loss):
+            raise ConfigError(f"training diverged at epoch {epoch} (loss {stats.train_loss}); lower lr")
+        if config.early_stop_patience is not None and since_best >= config.early_stop_patience:
+            break
+
+    assert best_state is not None
+    model.load_state_dict(best_state)
+    model.eval()
+    return Artifact(
+        config=config,
+        encoder=encoder,
+        header=header,
+        model=model,
+        history=history,
+        preset=preset,
+        summary={
+            "epochs_run": len(history),
+            "best_epoch": best_epoch,
+            "best_val_loss": best_loss,
+            "train_snippets": int(S_all),
+            "epoch_snippets": int(S),
+            "val_snippets": int(len(val_set)),
+            "too_short_train": len(train_set.too_short),
+            "too_short_val": len(val_set.too_short),
+            "seconds": time.perf_counter() - t_start,
+            "device": str(dev),
+            "parameters": model.num_parameters(),
+        },
+    )
+
+
+def read_training_logs(
+    files: Sequence[str],
+    role: str,
+    reference: tuple[str, LogHeader] | None = None,
+    warn: Callable[[str], None] | None = None,
+    spec: Any = None,
+) -> tuple[list[Episode], tuple[str, LogHeader]]:
+    """Read logs and check that all have the same spaces as ``reference`` (the first file read).
+
+    ``spec`` (a :class:`~oodd_logs.io.sources.LogSpec`) reads logs other tools recorded; None reads
+    oodd-logs' own format.
+
+    Returns:
+        the episodes of all files, and ``(file, header)`` of the reference.
+    """
+    from oodd_logs.model.artifact import spaces_compatible
+    from oodd_logs.io.sources import read_any
+
+    episodes: list[Episode] = []
+    for f in files:
+        log = read_any(f, spec)
+        for w in log.report.warnings:
+            if warn is not None:
+                warn(w if w.startswith(str(f)) else f"{f}: {w}")
+        if reference is None:
+            reference = (str(f), log.header)
+        ref_file, ref = reference
+        for what, a, b in (
+            ("observation", log.header.observation_space, ref.observation_space),
+            ("action", log.header.action_space, ref.action_space),
+        ):
+            if not spaces_compatible(a, b):
+                da = a.describe() if a is not None else "none"
+                db = b.describe() if b is not None else "none"
+                raise ConfigError(f"{f}: {what} space {da} differs from {ref_file}'s ({db}); train on logs of one environment")
+        if not log.episodes:
+            raise ConfigError(f"{f}: no episodes to {role} on")
+        episodes.extend(log.episodes)
+    assert reference is not None
+    return episodes, reference
+
+
+def _files_label(files: Sequence[str]) -> str:
+    return str(files[0]) if len(files) == 1 else f"{files[0]} and {len(files) - 1} more"
+
+
+def train_from_files(
+    train_files: Sequence[str],
+    val_files: Sequence[str],
+    *,
+    preset: str = "auto",
+    overrides: dict[str, Any] | None = None,
+    progress: Callable[[EpochStats], None] | None = None,
+    warn: Callable[[str], None] | None = None,
+    spec: Any = None,
+) -> Artifact:
+    """Read training and validation logs, pick the preset, apply overrides, train.
+
+    Args:
+        train_files, val_files: episode logs; all must share the first file's spaces.
+        preset: a name from :mod:`oodd_logs.train.presets`, or ``auto`` (``cpu-grid`` for discrete
+            observations, ``cpu-classic`` otherwise).
+        overrides: TrainConfig fields to set over the preset (None values ignored).
+        progress: per-epoch callback.
+        warn: receives reader warnings (damaged files, salvage), each naming its file.
+        spec: how to read logs other tools recorded (:class:`~oodd_logs.io.sources.LogSpec` or its
+            dict form); its rate is fixed on the first training log and it is stored in the
+            artifact, so fit and scan read logs the same way. None: oodd-logs' own logs.
+    """
+    from oodd_logs.train.presets import default_preset_for, get_preset
+    from oodd_logs.io.sources import resolve_rate, resolve_spec
+
+    if not train_files:
+        raise ConfigError("no training logs given")
+    if not val_files:
+        raise ConfigError("no validation logs given (--val)")
+    spec = resolve_rate(resolve_spec(spec), train_files[0])  # one step grid for every log of the run
+    train_eps, ref = read_training_logs(train_files, "train", None, warn, spec)
+    val_eps, _ = read_training_logs(val_files, "validate", ref, warn, spec)
+    header = ref[1]
+    name = default_preset_for(header.observation_space) if preset == "auto" else preset
+    overrides = dict(overrides or {})
+    bad = set(overrides) - {f.name for f in fields(TrainConfig)}
+    if bad:
+        raise ConfigError(f"unknown training option(s): {', '.join(sorted(bad))}")
+    config = get_preset(name).train_config(**overrides)
+    if config.use_actions and header.action_space is None:
+        raise ConfigError(f"{ref[0]}: the log records no actions but preset {name!r} uses them; pass --no-actions")
+    try:
+        artifact = train_model(train_eps, val_eps, header, config, progress, preset=name)
+    except ConfigError as exc:  # name the logs: "no training snippets", "diverged" are about them
+        raise ConfigError(f"training on {_files_label(train_files)} (validation {_files_label(val_files)}): {exc}") from None
+    artifact.log_spec = spec.to_dict() if spec is not None else None
+    return artifact

@@ -1,0 +1,157 @@
+"""Named settings for training and fitting: the thesis's, CPU-sized ones, and a tiny one for tests.
+
+Each :class:`Preset` pairs a :class:`~oodd_logs.train.loop.TrainConfig` with the :class:`FitDefaults`
+the fit stage (inference masks, detectors) starts from. ``oodd-logs train --preset NAME`` takes the
+training half, every CLI option overrides one field; the preset's name is stored in the artifact
+so ``fit`` can pick the matching defaults (:func:`fit_defaults_for`).
+
+Why the CPU presets have the sizes they have is measured and written down in ``docs/model.md``
+and ``benchmarks/results/model_speed.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from oodd_logs.errors import ConfigError
+from oodd_logs.io.spaces import SpaceSpec
+from oodd_logs.train.loop import TrainConfig
+
+__all__ = ["FitDefaults", "Preset", "PRESETS", "get_preset", "preset_names", "default_preset_for", "fit_defaults_for"]
+
+
+@dataclass(frozen=True)
+class FitDefaults:
+    """Defaults of the fit stage (thesis 3.2.2-3.2.3; names as in the thesis's tables A.1-A.4)."""
+
+    num_inf_masks: int  #: M, inference masks kept (one detector each)
+    min_unmasked: int  #: fewest visible positions in the reconstruction window of a candidate mask
+    max_unmasked: int  #: most visible positions (inclusive)
+    num_per_unmasked: int  #: random candidate masks drawn per visible count
+    pwr: float  #: β in ε_adj = N^β · ε (0 = no adjustment)
+    detection_err_rate: float  #: share of validation errors taken as low-density (OOD)
+    min_error_dist: float  #: intervals narrower than this are dropped (error units)
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    description: str
+    train: TrainConfig
+    fit: FitDefaults
+
+    def train_config(self, **overrides: object) -> TrainConfig:
+        """A fresh, validated copy of the training config with ``overrides`` applied."""
+        try:
+            cfg = dataclasses.replace(self.train, **overrides)
+        except TypeError as exc:
+            raise ConfigError(f"preset {self.name}: {exc}") from None
+        return cfg.validate()
+
+
+# Classic control (thesis 4.1-4.2): N in [2, 5], rate 0.05 as in the text's figure. Tables A.2-A.3
+# are missing, so num_per_unmasked (10), pwr and min_error_dist reuse grid-world-like values.
+_CLASSIC_FIT = FitDefaults(
+    num_inf_masks=10, min_unmasked=2, max_unmasked=5, num_per_unmasked=10, pwr=0.27,
+    detection_err_rate=0.05, min_error_dist=0.05,
+)
+# Grid world: thesis table A.4, exactly.
+_GRID_FIT = FitDefaults(
+    num_inf_masks=10, min_unmasked=3, max_unmasked=6, num_per_unmasked=6, pwr=0.27,
+    detection_err_rate=0.01, min_error_dist=0.05,
+)
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in [
+        Preset(
+            "thesis-classic",
+            "thesis sizes for classic control (C=5, R=27, 24 blocks, ratio 0.9); slow on CPU",
+            TrainConfig(
+                context_len=5, recon_len=27, n_blocks=24, d_model=64, d_ffn=256, mask_ratios=(0.9,),
+                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=False,
+                autocast=True,  # +40 % training speed at this size on the AMX CPU; loss within 3 % in an A/B
+            ),
+            _CLASSIC_FIT,
+        ),
+        Preset(
+            "thesis-grid",
+            "thesis sizes for grid world (C=5, R=8, 48 blocks, ratio 0.8, actions as inputs); slow on CPU",
+            TrainConfig(
+                context_len=5, recon_len=8, n_blocks=48, d_model=64, d_ffn=256, mask_ratios=(0.8,),
+                lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=True,
+            ),
+            _GRID_FIT,
+        ),
+        # Measured (docs/model.md): within a few CPU minutes a narrow 8-block model reached about half
+        # the MountainCar validation loss of 16-24-block ones, and width 64 did not help CartPole.
+        # 6 blocks, not 8: an hour at 50 Hz scans in 96 s instead of 121 s on 2 cores (issue 6's
+        # target is < 120 s), MountainCar detects as well (F1 equal or higher on all nine cells),
+        # CartPole length x1.4 about 0.01 F1 lower over two seeds
+        # (benchmarks/results/preset_blocks.md). 12k fresh snippets per epoch make CartPole (94k
+        # snippets) and MountainCar (18k) cost the same per epoch.
+        Preset(
+            "cpu-classic",
+            "classic control sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
+            TrainConfig(
+                context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.9,),
+                lr=4e-3, batch_size=128, epochs=20, stride=1, val_stride=4, max_epoch_snippets=12_000,
+                use_actions=False,
+            ),
+            _CLASSIC_FIT,
+        ),
+        # Measured: lr 1e-3 separated rotated dynamics far better than 2e-3 (AUROC 0.985 vs 0.949)
+        # at the same validation loss. The grid model overfits 200 short episodes, hence early
+        # stopping, and 3 blocks rather than the 12 chosen first: over three training seeds on the
+        # experiment's cells 3 blocks overfit least and raised slip p = 0.3 from OOD F1 0.32 to
+        # 0.50 on average, within the seed spread elsewhere (benchmarks/results/gridworld_variants.md).
+        Preset(
+            "cpu-grid",
+            "grid world sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
+            TrainConfig(
+                context_len=5, recon_len=8, n_blocks=3, d_model=64, d_ffn=256, mask_ratios=(0.8,),
+                lr=1e-3, batch_size=128, epochs=30, early_stop_patience=8, stride=1, use_actions=True,
+            ),
+            _GRID_FIT,
+        ),
+        Preset(
+            "tiny",
+            "for tests: trains toy data in seconds",
+            TrainConfig(
+                context_len=3, recon_len=5, n_blocks=2, d_model=32, d_ffn=64, mask_ratios=(0.8,),
+                lr=3e-3, batch_size=64, epochs=5, stride=1, use_actions=False,
+            ),
+            FitDefaults(
+                num_inf_masks=3, min_unmasked=1, max_unmasked=2, num_per_unmasked=3, pwr=0.0,
+                detection_err_rate=0.05, min_error_dist=0.0,
+            ),
+        ),
+    ]
+}
+
+
+def preset_names() -> list[str]:
+    return list(PRESETS)
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
+
+
+def default_preset_for(observation_space: SpaceSpec) -> str:
+    """The CPU preset for a log: ``cpu-grid`` for discrete observations, else ``cpu-classic``."""
+    return "cpu-grid" if observation_space.is_discrete else "cpu-classic"
+
+
+def fit_defaults_for(preset: str, observation_space: SpaceSpec | None = None) -> FitDefaults:
+    """Fit defaults of a preset (e.g. ``artifact.preset``); an unknown or empty name falls back to
+    the default preset for ``observation_space`` (classic control if that is None too)."""
+    if preset in PRESETS:
+        return PRESETS[preset].fit
+    if observation_space is not None:
+        return PRESETS[default_preset_for(observation_space)].fit
+    return _CLASSIC_FIT

@@ -1,0 +1,1 @@
+"""What a scan writes for people: the sidecar MCAP and the Rerun recording."""
