@@ -304,8 +304,10 @@ def check_output(
     if not writing:
         return
     fd, tmp = temp_beside(path, hidden=True)  # the probe: raises "cannot write" where it fails
-    os.close(fd)
-    os.remove(tmp)
+    try:
+        os.close(fd)
+    finally:  # an interrupt here must not leave the probe behind
+        os.remove(tmp)
     remove_stale_temps(path, warn=warn)
 
 
