@@ -49,9 +49,11 @@ class _Group(click.Group):
 
     def invoke(self, ctx: click.Context):  # type: ignore[override]
         from oodd_logs.cli.output import numeric_warnings
+        from oodd_logs.runtime.allocator import tune_allocator
         from oodd_logs.runtime.termination import Terminated, terminate_as_interrupt
 
         terminate_as_interrupt()  # kill (SIGTERM, SIGHUP) cleans up as Ctrl-C does
+        tune_allocator()  # the command's process is ours (a library call never changes it)
         try:
             with numeric_warnings(_inputs(ctx)):
                 return super().invoke(ctx)

@@ -48,7 +48,7 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @click.option("--actions/--no-actions", "use_actions", default=None, help="Use actions as inputs.")
 @click.option("--seed", type=int, help="Seed of weights, shuffling and masks.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to train (auto: cuda if available).")
-@click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default).")
+@click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default, also when not given).")
 @click.option("--autocast/--no-autocast", default=None, help="bf16 autocast.")
 @click.option("--grad-clip", type=click.FloatRange(min=0), help="Gradient-norm clip (0 = off).")
 @click.option("--cosine-lr/--no-cosine-lr", default=None, help="Cosine learning-rate decay.")

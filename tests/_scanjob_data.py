@@ -1,4 +1,4 @@
-"""A tiny fitted artifact and small logs for the scan-job and parallel tests (seconds to build)."""
+"""Small logs for the scan-job and parallel tests: a wild one the tiny model must flag, a cut one."""
 
 from __future__ import annotations
 
@@ -8,28 +8,9 @@ import numpy as np
 from conftest import write_toy_log
 
 from oodd_logs.io.logformat import EpisodeWriter, LogHeader
-from oodd_logs.io.reader import read_log
 from oodd_logs.io.spaces import SpaceSpec
 
-__all__ = ["fitted_artifact", "write_toy_log", "write_wild_log", "write_cut_log"]
-
-
-def fitted_artifact(folder: str) -> str:
-    """Train (tiny preset, 3 epochs, 1 thread) and fit a model on toy logs; returns its path."""
-    from oodd_logs.detect.fitting import FitConfig, fit_inference
-    from oodd_logs.train.presets import get_preset
-    from oodd_logs.train.loop import train_model
-
-    train_p, val_p = os.path.join(folder, "train.mcap"), os.path.join(folder, "val.mcap")
-    write_toy_log(train_p, episodes=6, steps=40, seed=1)
-    write_toy_log(val_p, episodes=3, steps=40, seed=2)
-    train, val = read_log(train_p), read_log(val_p)
-    cfg = get_preset("tiny").train_config(epochs=3, seed=0, num_threads=1, device="cpu")
-    art = train_model(train.episodes, val.episodes, train.header, cfg, preset="tiny")
-    fit_inference(art, val.episodes, FitConfig.from_preset("tiny", num_threads=1, device="cpu"))
-    path = os.path.join(folder, "model.fitted.pt")
-    art.save(path)
-    return path
+__all__ = ["write_toy_log", "write_wild_log", "write_cut_log"]
 
 
 def write_wild_log(path, *, episodes: int = 2, steps: int = 30, seed: int = 9) -> None:

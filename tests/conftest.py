@@ -1,6 +1,10 @@
-"""Shared tiny fixtures: small episode logs written with the real writer."""
+"""Shared tiny fixtures: small episode logs written with the real writer, one tiny trained model,
+and a helper that runs the command line in-process."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,3 +65,51 @@ def toy_log(tmp_path):
     path = tmp_path / "toy.mcap"
     written = write_toy_log(path)
     return path, written
+
+
+@dataclass(frozen=True)
+class TinyModel:
+    """Paths of the session's tiny model and its logs; read-only: copy a file before changing it."""
+
+    dir: Path
+    train: str  #: toy log, 6 episodes of 40 steps (seed 1)
+    val: str  #: toy log, 3 episodes of 40 steps (seed 2)
+    model: str  #: trained (tiny preset, 3 epochs, seed 0), not fitted
+    fitted: str  #: the same model with its masks and detectors fitted on ``val``
+
+    def read(self):
+        """``(train, val)`` as read by :func:`oodd_logs.io.reader.read_log`."""
+        from oodd_logs.io.reader import read_log
+
+        return read_log(self.train), read_log(self.val)
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory) -> TinyModel:
+    """The one tiny model the suite trains: small toy logs, a few seconds on one thread."""
+    from oodd_logs.detect.fitting import FitConfig, fit_inference
+    from oodd_logs.train.loop import train_model
+    from oodd_logs.train.presets import get_preset
+
+    d = tmp_path_factory.mktemp("tiny-model")
+    write_toy_log(d / "train.mcap", episodes=6, steps=40, seed=1)
+    write_toy_log(d / "val.mcap", episodes=3, steps=40, seed=2)
+    found = TinyModel(d, str(d / "train.mcap"), str(d / "val.mcap"), str(d / "model.pt"), str(d / "model.fitted.pt"))
+    train, val = found.read()
+    cfg = get_preset("tiny").train_config(epochs=3, seed=0, num_threads=1, device="cpu")
+    art = train_model(train.episodes, val.episodes, train.header, cfg, preset="tiny")
+    art.save(found.model)
+    fit_inference(art, val.episodes, FitConfig.from_preset("tiny", num_threads=1, device="cpu"))
+    art.save(found.fitted)
+    return found
+
+
+def run_cli(args: list, code: int = 0):
+    """Run ``oodd-logs ARGS`` in this process; assert its exit code and return click's result."""
+    from click.testing import CliRunner
+
+    from oodd_logs.cli.main import main
+
+    r = CliRunner().invoke(main, [str(a) for a in args])
+    assert r.exit_code == code, f"{args[0]} exited {r.exit_code}: {r.output}\n{r.exception!r}"
+    return r

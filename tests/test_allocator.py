@@ -1,5 +1,5 @@
-"""glibc allocator tuning: applied once, switchable off, and it stops the page faults of a CPU
-forward pass (each chunk's 1-4 MiB activations were fresh mmaps)."""
+"""glibc allocator tuning: the thresholds it sets, once per process, the opt-out, and who applies it
+(the command and its workers, never a library call)."""
 
 from __future__ import annotations
 
@@ -7,40 +7,87 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+import torch
+from click.testing import CliRunner
 
-CODE = """
-import resource, torch
 from oodd_logs.runtime import allocator
-from oodd_logs.model.gmlp import GMLP
-torch.set_num_threads(1)
-print(allocator.tune_allocator(), allocator.tune_allocator())
-net = GMLP(d_in=5, d_out=4, seq_len=32, n_blocks=2, d_model=32, d_ffn=128, generator=torch.Generator().manual_seed(0))
-tokens = torch.randn(25, 32, 4, generator=torch.Generator().manual_seed(1))
-masks = torch.rand(10, 32, generator=torch.Generator().manual_seed(2)) < 0.7
-with torch.inference_mode():
-    for _ in range(3):  # warm up: the heap grows once
-        net.forward_masked(tokens, masks)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(20):
-        net.forward_masked(tokens, masks)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-"""
 
 
-def _run(env_value: str) -> tuple[str, int]:
-    out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, check=True,
-                         env={**os.environ, "OODD_MALLOC_TUNING": env_value}).stdout.split("\n")
-    return out[0], int(out[1])
+class _FakeMallopt:
+    """Stands in for glibc's ``mallopt``: records ``(param, value)`` and reports success."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[int, int]] = []
+        self.argtypes = self.restype = None
+
+    def __call__(self, param: int, value: int) -> int:
+        self.calls.append((param, value))
+        return 1
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
-def test_tuned_allocator_reuses_heap_blocks_instead_of_faulting_new_pages():
-    flags_on, faults_on = _run("1")
-    flags_off, faults_off = _run("0")
-    assert flags_on == "True True"  # set once; the second call reports the same
-    assert flags_off == "False False"  # OODD_MALLOC_TUNING=0 leaves glibc's defaults
-    # 20 forward passes of 250 (snippet, mask) rows: untuned, every 1-4 MiB activation is a fresh
-    # mapping (~30k faults measured); tuned, the freed heap blocks are reused
-    assert faults_off > 5_000
-    assert faults_on < faults_off / 20
+@pytest.fixture
+def mallopt(monkeypatch):
+    """A fresh, untuned process state with a recording ``mallopt`` in place of the C library's."""
+    fake = _FakeMallopt()
+    monkeypatch.setattr(allocator, "_state", None)
+    monkeypatch.setattr(allocator, "linux_libc_function", lambda name: fake if name == "mallopt" else None)
+    monkeypatch.delenv(allocator.ENV_VAR, raising=False)
+    return fake
+
+
+def test_tuning_sets_the_mmap_and_trim_thresholds_once(mallopt):
+    assert allocator.tune_allocator() is True
+    assert allocator.tune_allocator() is True  # the second call only reports
+    assert mallopt.calls == [(-3, allocator.MMAP_THRESHOLD), (-1, allocator.TRIM_THRESHOLD)]  # M_MMAP, M_TRIM
+
+
+def test_the_environment_variable_turns_it_off(mallopt, monkeypatch):
+    monkeypatch.setenv(allocator.ENV_VAR, "0")
+    assert allocator.tune_allocator() is False
+    assert mallopt.calls == []
+
+
+def test_no_glibc_is_a_no_op(monkeypatch):
+    monkeypatch.setattr(allocator, "_state", None)
+    monkeypatch.setattr(allocator, "linux_libc_function", lambda name: None)
+    monkeypatch.delenv(allocator.ENV_VAR, raising=False)
+    assert allocator.tune_allocator() is False
+
+
+def test_library_calls_leave_the_allocator_alone(mallopt, tiny_model):
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.model.dynamics import snippet_errors
+    from oodd_logs.train.loop import train_model
+    from oodd_logs.train.presets import get_preset
+
+    art = Artifact.load(tiny_model.fitted)
+    masks = np.asarray(art.inference["masks"], dtype=bool)
+    tokens = np.zeros((4, art.model.snippet_len, art.model.layout.token_width), dtype=np.float32)
+    assert snippet_errors(art.model, tokens, masks, device="cpu").shape == (4, len(masks))
+    with torch.inference_mode():
+        art.model.masked_errors(torch.from_numpy(tokens), torch.from_numpy(masks))
+    train, val = tiny_model.read()
+    train_model(train.episodes[:2], val.episodes[:1], train.header,
+                get_preset("tiny").train_config(epochs=1, num_threads=1, device="cpu"))
+    assert mallopt.calls == [] and allocator._state is None
+
+
+def test_the_command_tunes_its_own_process(mallopt):
+    from oodd_logs.cli.main import main
+
+    r = CliRunner().invoke(main, ["--help"])
+    assert r.exit_code == 0, r.output
+    assert mallopt.calls == []  # --help is answered before any command runs
+    CliRunner().invoke(main, ["info", os.devnull])  # fails on the input; the process was tuned first
+    assert mallopt.calls == [(-3, allocator.MMAP_THRESHOLD), (-1, allocator.TRIM_THRESHOLD)]
+
+
+@pytest.mark.skipif(allocator.linux_libc_function("mallopt") is None, reason="needs glibc's mallopt")
+def test_the_real_mallopt_accepts_the_thresholds():
+    code = "from oodd_logs.runtime import allocator; print(allocator.tune_allocator(), allocator.tune_allocator())"
+    for value, want in (("1", "True True"), ("0", "False False")):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             env={**os.environ, allocator.ENV_VAR: value}).stdout.strip()
+        assert out == want

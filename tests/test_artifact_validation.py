@@ -6,10 +6,11 @@ from __future__ import annotations
 import json
 import math
 import re
+import shutil
 
 import pytest
 import torch
-from _scanjob_data import fitted_artifact, write_toy_log, write_wild_log
+from _scanjob_data import write_toy_log, write_wild_log
 from click.testing import CliRunner
 
 from oodd_logs.model.artifact import Artifact
@@ -21,10 +22,11 @@ NAN, INF = math.nan, math.inf
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory):
+def model(tmp_path_factory, tiny_model):
     """A tiny fitted model, an in-distribution log, a log it must flag, and a clean scan of both."""
     d = tmp_path_factory.mktemp("validation")
-    path = fitted_artifact(str(d))
+    path = tiny_model.fitted
+    shutil.copyfile(tiny_model.val, d / "val.mcap")
     write_toy_log(d / "normal.mcap", episodes=2, steps=40, seed=3)
     write_wild_log(d / "wild.mcap")
     return {"dir": d, "path": path, "doc": torch.load(path, weights_only=True)}

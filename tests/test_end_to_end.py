@@ -7,29 +7,24 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import run_cli
 
 from oodd_logs.cli.main import main
-
-
-def _run(args: list[str], code: int = 0):
-    r = CliRunner().invoke(main, args)
-    assert r.exit_code == code, f"{args[0]} exited {r.exit_code}: {r.output}\n{r.exception!r}"
-    return r
 
 
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
     d = tmp_path_factory.mktemp("e2e")
     common = ["--max-steps", "120", "--noise", "0.001"]
-    _run(["record", "cartpole", "-o", str(d / "train.mcap"), "--episodes", "6", "--seed", "1", *common])
-    _run(["record", "cartpole", "-o", str(d / "val.mcap"), "--episodes", "3", "--seed", "2", *common])
+    run_cli(["record", "cartpole", "-o", str(d / "train.mcap"), "--episodes", "6", "--seed", "1", *common])
+    run_cli(["record", "cartpole", "-o", str(d / "val.mcap"), "--episodes", "3", "--seed", "2", *common])
     # force x 4: every push moves the cart four times as far; onset early so most snippets are perturbed
-    _run(["record", "cartpole", "-o", str(d / "test.mcap"), "--episodes", "2", "--seed", "3",
+    run_cli(["record", "cartpole", "-o", str(d / "test.mcap"), "--episodes", "2", "--seed", "3",
           "--perturb", "force_mag=4", "--onset", "40:45", *common])
-    _run(["train", str(d / "train.mcap"), "--val", str(d / "val.mcap"), "-o", str(d / "m.pt"),
+    run_cli(["train", str(d / "train.mcap"), "--val", str(d / "val.mcap"), "-o", str(d / "m.pt"),
           "--preset", "tiny", "--epochs", "4", "--seed", "0", "-q"])
-    fit = _run(["fit", str(d / "m.pt"), str(d / "val.mcap"), "-o", str(d / "m.fitted.pt"), "--json"])
-    scan = _run(["scan", str(d / "test.mcap"), "--model", str(d / "m.fitted.pt"), "--out-dir", str(d), "--json"])
+    fit = run_cli(["fit", str(d / "m.pt"), str(d / "val.mcap"), "-o", str(d / "m.fitted.pt"), "--json"])
+    scan = run_cli(["scan", str(d / "test.mcap"), "--model", str(d / "m.fitted.pt"), "--out-dir", str(d), "--json"])
     return d, json.loads(fit.stdout), json.loads(scan.stdout)
 
 
@@ -41,7 +36,10 @@ def test_scan_summary_matches_the_log(pipeline):
     assert f["steps"] == 240
     # tiny preset: Δ = 8, stride 1 -> 121 - 8 + 1 snippets per episode
     assert f["snippets"] == 2 * (121 - 8 + 1)
-    assert [e["onset_step"] for e in f["per_episode"]] == [e["onset_step"] for e in f["per_episode"]]
+    # each episode's onset as the scan reports it is the one the recorder labelled in the log
+    from oodd_logs.io.reader import read_log
+
+    assert [e["onset_step"] for e in f["per_episode"]] == [ep.onset_step for ep in read_log(d / "test.mcap").episodes]
     assert all(40 <= e["onset_step"] <= 45 for e in f["per_episode"])
     assert f["sidecar"].endswith("test.oodd.mcap") and f["rerun"].startswith("save:")
 
@@ -61,7 +59,7 @@ def test_sidecar_holds_every_snippet_and_span(pipeline):
     for s in side.spans:
         inside = (side.episode_id == s.episode_id) & (side.first_step >= s.first_step) & (side.last_step <= s.last_step)
         assert side.flagged[inside].sum() == s.num_snippets
-    assert side.metadata["input_file"].endswith("test.mcap") if "input_file" in side.metadata else True
+    assert side.metadata["input_file"] == "test.mcap"
 
 
 def test_perturbation_is_flagged_more_after_onset(pipeline):
@@ -106,7 +104,7 @@ def test_input_log_is_untouched_and_fail_on_ood(pipeline):
 
 def test_annotations_lists_the_spans(pipeline):
     d, _fit, doc = pipeline
-    r = _run(["annotations", str(d / "test.oodd.mcap"), "--json"])
+    r = run_cli(["annotations", str(d / "test.oodd.mcap"), "--json"])
     out = json.loads(r.stdout)
     assert json.dumps(out)  # one document
     assert str(doc["files"][0]["spans"]) in r.stdout
@@ -117,7 +115,7 @@ def test_scan_refuses_an_unfitted_model_and_mismatched_log(pipeline, tmp_path):
     r = CliRunner().invoke(main, ["scan", str(d / "test.mcap"), "--model", str(d / "m.pt"), "--rerun", "none",
                                   "--out-dir", str(tmp_path)])
     assert r.exit_code == 1 and "fit" in r.stderr and "Traceback" not in r.output
-    _run(["record", "gridworld", "-o", str(tmp_path / "grid.mcap"), "--episodes", "1", "--seed", "0"])
+    run_cli(["record", "gridworld", "-o", str(tmp_path / "grid.mcap"), "--episodes", "1", "--seed", "0"])
     r = CliRunner().invoke(main, ["scan", str(tmp_path / "grid.mcap"), "--model", str(d / "m.fitted.pt"),
                                   "--rerun", "none", "--out-dir", str(tmp_path)])
     assert r.exit_code == 1

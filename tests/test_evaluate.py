@@ -7,15 +7,10 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import run_cli
 
 from oodd_logs.cli.main import main
 from oodd_logs.detect.detectors import METHODS
-
-
-def _run(args: list[str], code: int = 0):
-    r = CliRunner().invoke(main, args)
-    assert r.exit_code == code, f"{args[0]} exited {r.exit_code}: {r.output}\n{r.exception!r}"
-    return r
 
 
 @pytest.fixture(scope="module")
@@ -23,15 +18,15 @@ def toy(tmp_path_factory):
     """A fitted tiny model and two labelled test logs (perturbed, unperturbed) at toy size."""
     d = tmp_path_factory.mktemp("evaluate")
     common = ["--max-steps", "100", "--noise", "0.001"]
-    _run(["record", "cartpole", "-o", str(d / "train.mcap"), "--episodes", "5", "--seed", "1", *common])
-    _run(["record", "cartpole", "-o", str(d / "val.mcap"), "--episodes", "3", "--seed", "2", *common])
+    run_cli(["record", "cartpole", "-o", str(d / "train.mcap"), "--episodes", "5", "--seed", "1", *common])
+    run_cli(["record", "cartpole", "-o", str(d / "val.mcap"), "--episodes", "3", "--seed", "2", *common])
     # force x 4 from an early onset: most snippets of these episodes are perturbed
-    _run(["record", "cartpole", "-o", str(d / "ood.mcap"), "--episodes", "2", "--seed", "3",
+    run_cli(["record", "cartpole", "-o", str(d / "ood.mcap"), "--episodes", "2", "--seed", "3",
           "--perturb", "force_mag=4", "--onset", "30:35", *common])
-    _run(["record", "cartpole", "-o", str(d / "id.mcap"), "--episodes", "2", "--seed", "4", *common])
-    _run(["train", str(d / "train.mcap"), "--val", str(d / "val.mcap"), "-o", str(d / "m.pt"),
+    run_cli(["record", "cartpole", "-o", str(d / "id.mcap"), "--episodes", "2", "--seed", "4", *common])
+    run_cli(["train", str(d / "train.mcap"), "--val", str(d / "val.mcap"), "-o", str(d / "m.pt"),
           "--preset", "tiny", "--epochs", "3", "--seed", "0", "-q"])
-    _run(["fit", str(d / "m.pt"), str(d / "val.mcap"), "-o", str(d / "m.fitted.pt")])
+    run_cli(["fit", str(d / "m.pt"), str(d / "val.mcap"), "-o", str(d / "m.fitted.pt")])
     return d
 
 
@@ -60,9 +55,9 @@ def test_evaluate_files_matches_separate_scans_for_every_method(toy, stride):
 
 
 def test_rejudge_reproduces_a_scan_under_another_method(toy):
-    from oodd_logs.model.artifact import Artifact
-    from oodd_logs.evaluation.evaluate import rejudge
     from oodd_logs.detect.fitting import load_detectors
+    from oodd_logs.evaluation.evaluate import rejudge
+    from oodd_logs.model.artifact import Artifact
 
     art = Artifact.load(toy / "m.fitted.pt")
     base = _scan(toy / "ood.mcap", toy / "m.fitted.pt", "intervals")
@@ -112,10 +107,10 @@ def test_a_perturbation_scores_above_normal_dynamics(toy):
 
 
 def test_rejudge_refuses_a_scan_without_arrays(toy):
-    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.detect.fitting import load_detectors
     from oodd_logs.errors import ConfigError
     from oodd_logs.evaluation.evaluate import rejudge
-    from oodd_logs.detect.fitting import load_detectors
+    from oodd_logs.model.artifact import Artifact
     from oodd_logs.scan.core import ScanConfig, scan_file
 
     art = Artifact.load(toy / "m.fitted.pt")
@@ -131,20 +126,20 @@ def test_cli_json_is_one_document_with_every_method(toy):
     from oodd_logs.evaluation.evaluate import evaluate_files
 
     files = [str(toy / "ood.mcap"), str(toy / "id.mcap")]
-    r = _run(["evaluate", *files, "--model", str(toy / "m.fitted.pt"), "--json"])
+    r = run_cli(["evaluate", *files, "--model", str(toy / "m.fitted.pt"), "--json"])
     doc = json.loads(r.stdout)
     assert set(doc["methods"]) == set(METHODS)
     want = evaluate_files(files, str(toy / "m.fitted.pt"))
     for m in METHODS:
         assert doc["methods"][m] == json.loads(json.dumps(want[m].to_dict(episodes=False))), m
         assert "episodes" not in doc["methods"][m]
-    r = _run(["evaluate", files[0], "--model", str(toy / "m.fitted.pt"), "--threshold", "max", "--json", "--per-episode"])
+    r = run_cli(["evaluate", files[0], "--model", str(toy / "m.fitted.pt"), "--threshold", "max", "--json", "--per-episode"])
     doc = json.loads(r.stdout)
     assert list(doc["methods"]) == ["max"] and len(doc["methods"]["max"]["episodes"]) == 2
 
 
 def test_cli_table_has_a_column_per_method_and_the_headline_rows(toy):
-    r = _run(["evaluate", str(toy / "ood.mcap"), str(toy / "id.mcap"), "--model", str(toy / "m.fitted.pt"),
+    r = run_cli(["evaluate", str(toy / "ood.mcap"), str(toy / "id.mcap"), "--model", str(toy / "m.fitted.pt"),
               "--stride", "2"])
     for word in ("intervals", "mean_std", "max", "OOD F1", "ID precision", "ID recall", "mixed flagged",
                  "per-step AUROC", "delay median", "false alarms"):

@@ -6,12 +6,12 @@ import dataclasses
 import hashlib
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from conftest import write_toy_log
 
 from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
@@ -22,21 +22,17 @@ from oodd_logs.detect.fitting import FitConfig, default_output_path, fit_inferen
 from oodd_logs.train.presets import get_preset
 from oodd_logs.io.reader import read_log
 from oodd_logs.model.snippets import build_snippets
-from oodd_logs.train.loop import train_model
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny model (C=3, R=5) trained on toy oscillator logs, saved, plus its validation log."""
+def trained(tmp_path_factory, tiny_model):
+    """The session's tiny model (C=3, R=5), unfitted, and its validation log, copied to a folder of
+    this module's own (the fit command writes beside the model)."""
     d = tmp_path_factory.mktemp("fit")
-    write_toy_log(d / "train.mcap", episodes=6, steps=30, seed=1)
-    write_toy_log(d / "val.mcap", episodes=4, steps=30, seed=2)
-    train = read_log(d / "train.mcap")
+    shutil.copyfile(tiny_model.model, d / "model.pt")
+    shutil.copyfile(tiny_model.val, d / "val.mcap")
     val = read_log(d / "val.mcap")
-    cfg = get_preset("tiny").train_config(epochs=2, num_threads=1)
-    art = train_model(train.episodes, val.episodes, train.header, cfg, preset="tiny")
-    path = art.save(d / "model.pt")
-    return {"dir": d, "model": path, "val": d / "val.mcap", "val_episodes": val.episodes}
+    return {"dir": d, "model": str(d / "model.pt"), "val": d / "val.mcap", "val_episodes": val.episodes}
 
 
 def small_config(**kw) -> FitConfig:
@@ -61,7 +57,7 @@ def test_fit_inference_fills_the_artifact(trained):
     np.testing.assert_allclose(inf["eps_adj"], np.asarray(inf["eps"]) * visible**0.27)
     assert set(inf["detectors"]) == set(METHODS) and all(len(v) == 4 for v in inf["detectors"].values())
     assert inf["val_errors"].shape == (res.num_snippets, 4) and inf["val_errors"].dtype == torch.float32
-    assert res.num_snippets == 4 * (31 - 8 + 1)
+    assert res.num_snippets == 3 * (41 - 8 + 1)
     for method in METHODS:
         share = inf["val_flag_share"][method]
         assert share["combined"] >= max(share["per_detector"])

@@ -13,21 +13,13 @@ import json
 import numpy as np
 import pytest
 from _foreign_logs import T0, odometry, write_json_log
-from click.testing import CliRunner
-
-from oodd_logs.cli.main import main
+from conftest import run_cli
 
 SECOND = 10**9
 TEST_START = T0 + 200 * SECOND
 CHANGE_S = 8.0
 SPEC = ["--state", "/odom:pose.pose.position.x", "--state", "/odom:twist.twist.linear.x",
         "--action", "/cmd_vel:linear.x", "--episode-gap", "1s"]
-
-
-def _run(args: list[str]):
-    r = CliRunner().invoke(main, args)
-    assert r.exit_code == 0, f"{args[0]} exited {r.exit_code}: {r.output}\n{r.exception!r}"
-    return r
 
 
 @pytest.fixture(scope="module")
@@ -38,12 +30,12 @@ def robot(tmp_path_factory):
     write_json_log(d / "val.mcap", odometry(8.0, seed=2, start_ns=T0 + 100 * SECOND))
     test_msgs = odometry(16.0, seed=3, change_at=CHANGE_S, start_ns=TEST_START)
     write_json_log(d / "test.mcap", test_msgs)
-    # one thread: on a shared 2-core machine two busy-waiting threads run this tiny model 10x slower
-    train = _run(["train", str(d / "train.mcap"), "--val", str(d / "val.mcap"), "-o", str(d / "m.pt"), *SPEC,
+    # one thread: comparable run times wherever the suite runs, and no threads waiting on each other
+    train = run_cli(["train", str(d / "train.mcap"), "--val", str(d / "val.mcap"), "-o", str(d / "m.pt"), *SPEC,
                   "--preset", "tiny", "--actions", "--stride", "2", "--val-stride", "2", "--batch-size", "16",
                   "--seed", "0", "--num-threads", "1", "-q", "--json"])
-    _run(["fit", str(d / "m.pt"), str(d / "val.mcap"), "-o", str(d / "m.fitted.pt"), "--num-threads", "1", "--json"])
-    scan = _run(["scan", str(d / "test.mcap"), "--model", str(d / "m.fitted.pt"), "--out-dir", str(d), "--json"])
+    run_cli(["fit", str(d / "m.pt"), str(d / "val.mcap"), "-o", str(d / "m.fitted.pt"), "--num-threads", "1", "--json"])
+    scan = run_cli(["scan", str(d / "test.mcap"), "--model", str(d / "m.fitted.pt"), "--out-dir", str(d), "--json"])
     odom_times = np.array([t for topic, t, _m in test_msgs if topic == "/odom"])
     return d, json.loads(train.stdout), json.loads(scan.stdout), odom_times
 
@@ -102,9 +94,9 @@ def test_sidecar_and_rerun_carry_the_logs_own_times(robot):
 
 def test_info_and_topics_describe_the_foreign_log(robot):
     d, _train, _scan, _t = robot
-    r = _run(["info", str(d / "test.mcap"), *SPEC, "--json"])
+    r = run_cli(["info", str(d / "test.mcap"), *SPEC, "--json"])
     (doc,) = json.loads(r.stdout)["files"]
     assert doc["source"] == "mcap" and doc["observation_space"]["shape"] == [2]
     assert doc["time_range_ns"][0] == TEST_START + 40_000_000
-    r = _run(["topics", str(d / "test.mcap")])
+    r = run_cli(["topics", str(d / "test.mcap")])
     assert "/odom:pose.pose.position.x" in r.stdout and "50 Hz" in r.stdout

@@ -374,10 +374,8 @@ def test_info_json_has_the_counts(tmp_path, small_chunks):
     assert clean["damaged"] is False and all(clean[k] == 0 for k in INTEGRITY_FIELDS)
 
 
-def test_scan_json_has_the_counts_per_file(tmp_path):
-    from _scanjob_data import fitted_artifact
-
-    model = fitted_artifact(str(tmp_path))
+def test_scan_json_has_the_counts_per_file(tmp_path, tiny_model):
+    model = tiny_model.fitted
     log = tmp_path / "a.mcap"
     write_toy_log(log, episodes=2, steps=40, chunk_size=800)
     out, parts, _n = _damage(tmp_path, log, lambda p: p.duplicate(3))

@@ -11,7 +11,7 @@ import threading
 import time
 
 import pytest
-from _scanjob_data import fitted_artifact, write_toy_log
+from _scanjob_data import write_toy_log
 from click.testing import CliRunner
 
 from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
@@ -24,12 +24,11 @@ _SCAN = ["--rerun", "none", "--device", "cpu", "--workers", "1"]
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world(tmp_path_factory, tiny_model):
     """A fitted tiny model, its training and validation logs, and a log to scan (read-only use)."""
     d = tmp_path_factory.mktemp("world")
-    model = fitted_artifact(str(d))
     write_toy_log(d / "run.mcap", episodes=2, steps=30, seed=3)
-    return {"dir": d, "model": model, "train": str(d / "train.mcap"), "val": str(d / "val.mcap"),
+    return {"dir": d, "model": tiny_model.fitted, "train": tiny_model.train, "val": tiny_model.val,
             "run": str(d / "run.mcap")}
 
 

@@ -8,7 +8,7 @@ import pickle
 
 import numpy as np
 import pytest
-from _scanjob_data import fitted_artifact, write_cut_log, write_toy_log, write_wild_log
+from _scanjob_data import write_cut_log, write_toy_log, write_wild_log
 from click.testing import CliRunner
 
 from oodd_logs.scan import parallel
@@ -20,10 +20,10 @@ from oodd_logs.scan.job import FAILED, SCANNED, SKIPPED, ScanJob, run_scan
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tmp_path_factory, tiny_model):
     """A model, three small logs plus a cut one, and their serial (in-process) sidecars for reference."""
     root = tmp_path_factory.mktemp("par")
-    model = fitted_artifact(str(root))
+    model = tiny_model.fitted
     logs = root / "logs"
     logs.mkdir()
     write_toy_log(logs / "a.mcap", episodes=2, steps=30, seed=0)

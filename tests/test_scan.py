@@ -2,30 +2,18 @@
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
 from conftest import write_toy_log
 
-from oodd_logs.detect.fitting import FitConfig, fit_inference
-from oodd_logs.train.presets import get_preset
-from oodd_logs.io.reader import read_log
+from oodd_logs.model.artifact import Artifact
 from oodd_logs.scan.core import ScanConfig, merge_spans, scan_file
-from oodd_logs.train.loop import train_model
 
 
 @pytest.fixture(scope="module")
-def fitted(tmp_path_factory):
-    d = tmp_path_factory.mktemp("scan")
-    write_toy_log(d / "train.mcap", episodes=6, steps=60, seed=1)
-    write_toy_log(d / "val.mcap", episodes=3, steps=60, seed=2)
-    train, val = read_log(d / "train.mcap"), read_log(d / "val.mcap")
-    cfg = dataclasses.replace(get_preset("tiny").train, epochs=3, seed=0, num_threads=1)
-    art = train_model(train.episodes, val.episodes, train.header, cfg, preset="tiny")
-    fit_inference(art, val.episodes, FitConfig.from_preset("tiny", train.header.observation_space))
-    art.save(d / "m.pt")
-    return d, art
+def fitted(tiny_model):
+    return tiny_model.dir, Artifact.load(tiny_model.fitted)
 
 
 def test_merge_spans_unions_touching_windows():

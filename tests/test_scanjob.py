@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 import pytest
-from _scanjob_data import fitted_artifact, write_cut_log, write_toy_log, write_wild_log
+from _scanjob_data import write_cut_log, write_toy_log, write_wild_log
 from click.testing import CliRunner
 
 from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
@@ -19,8 +19,8 @@ from oodd_logs.scan.job import FAILED, SCANNED, SKIPPED, ScanJob, run_scan
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory):
-    return fitted_artifact(str(tmp_path_factory.mktemp("model")))
+def model(tiny_model):
+    return tiny_model.fitted
 
 
 def _job(model, **kw):
@@ -214,7 +214,7 @@ def test_auto_workers_splits_big_files_and_several_files_over_the_cores(tmp_path
     import oodd_logs.scan.job as sj
 
     monkeypatch.setattr(sj, "usable_cores", lambda: 4)
-    monkeypatch.setattr(sj, "_available_memory", lambda: None)  # whatever this machine has free
+    monkeypatch.setattr(sj, "_available_memory", lambda: None)  # whatever the host has free
     small, big = tmp_path / "small.mcap", tmp_path / "big.mcap"
     small.write_bytes(b"x" * 1000)
     with open(big, "wb") as f:  # sparse: the size is what counts
@@ -235,10 +235,10 @@ def test_auto_workers_splits_big_files_and_several_files_over_the_cores(tmp_path
     assert sj.auto_workers([str(big)], job) == 1
     monkeypatch.setattr(sj, "_available_memory", lambda: None)
     monkeypatch.setattr(sj, "usable_cores", lambda: 4)
-    monkeypatch.setattr(sj, "_on_cuda", lambda config: True)
+    monkeypatch.setattr(sj, "on_cuda", lambda config: True)
     assert sj.auto_workers([str(big)], job) == 1  # one process feeds a GPU
     monkeypatch.setattr(sj, "usable_cores", lambda: 1)
-    monkeypatch.setattr(sj, "_on_cuda", lambda config: False)
+    monkeypatch.setattr(sj, "on_cuda", lambda config: False)
     assert sj.auto_workers([str(big), str(small)], job) == 1
 
 

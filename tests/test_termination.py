@@ -9,7 +9,7 @@ import sys
 import time
 
 import pytest
-from _scanjob_data import fitted_artifact, write_toy_log
+from _scanjob_data import write_toy_log
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="signals, prctl and /proc")
 
@@ -30,9 +30,8 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _scan_with_workers(tmp_path):
+def _scan_with_workers(tmp_path, model):
     """A scan of a log large enough to be split over 2 worker processes, once both are up."""
-    model = fitted_artifact(str(tmp_path))
     log = str(tmp_path / "big.mcap")
     write_toy_log(log, episodes=100, steps=1000, seed=4)
     out = tmp_path / "out"
@@ -59,8 +58,8 @@ def _gone(pids: list[int], seconds: float = 10) -> bool:
     return not any(_alive(p) for p in pids)
 
 
-def test_sigterm_stops_a_scan_with_workers_cleanly(tmp_path):
-    proc, workers, out = _scan_with_workers(tmp_path)
+def test_sigterm_stops_a_scan_with_workers_cleanly(tmp_path, tiny_model):
+    proc, workers, out = _scan_with_workers(tmp_path, tiny_model.fitted)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + signal.SIGTERM
@@ -69,9 +68,9 @@ def test_sigterm_stops_a_scan_with_workers_cleanly(tmp_path):
     assert _gone(workers)
 
 
-def test_a_scan_killed_with_sigkill_leaves_no_worker_running(tmp_path):
+def test_a_scan_killed_with_sigkill_leaves_no_worker_running(tmp_path, tiny_model):
     """No cleanup runs in the parent; the kernel ends the workers, even those still starting."""
-    proc, workers, _ = _scan_with_workers(tmp_path)
+    proc, workers, _ = _scan_with_workers(tmp_path, tiny_model.fitted)
     proc.kill()
     proc.wait()
     assert _gone(workers)

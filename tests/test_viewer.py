@@ -320,7 +320,7 @@ def test_failed_logging_leaves_no_partial_rrd(scan, tmp_path):
     assert os.listdir(tmp_path) == []
 
 
-# ------------------------------------------------------------------- episode budget (issue 6)
+# ------------------------------------------------------------------------------ episode budget
 # 12 episodes, cap 6: 4 logged whatever they hold, then 2 more only if flagged, then none.
 _FLAGGED = {1, 5, 7, 9, 10}
 _LOGGED = {0, 1, 2, 3, 5, 7}
@@ -405,14 +405,14 @@ def test_no_budget_note_when_everything_fits(chunks, scan, tmp_path):
         viewer.RerunSink(None, max_detailed_episodes=-1)
 
 
-def test_budget_warning_reaches_the_scan_result(tmp_path, monkeypatch):
+def test_budget_warning_reaches_the_scan_result(tmp_path, monkeypatch, tiny_model):
     """End to end: a scan whose .rrd cannot hold every episode says so in its result (and --json)."""
-    from _scanjob_data import fitted_artifact, write_wild_log
+    from _scanjob_data import write_wild_log
 
     from oodd_logs.scan.core import ScanConfig
     from oodd_logs.scan.job import ScanJob, run_scan
 
-    model = fitted_artifact(str(tmp_path))
+    model = tiny_model.fitted
     log = str(tmp_path / "wild.mcap")
     write_wild_log(log, episodes=5, steps=20)  # every episode flagged
     # the scan job builds its own sink: give it a cap of 3 (2 in full, 1 more if flagged)

@@ -148,7 +148,7 @@ def main() -> None:
     lines: list[str] = []
     from oodd_logs.runtime.allocator import tune_allocator
 
-    tune_allocator()  # as train_model and masked_errors do in the product, from the first measurement on
+    tune_allocator()  # as the oodd-logs command does, from the first measurement on
 
     lines.append(f"torch {torch.__version__}, {platform.machine()}, {os.cpu_count()} CPUs, load average at the start "
           f"{os.getloadavg()[0]:.1f}; M = {args.masks} inference masks, "

@@ -182,6 +182,8 @@ def cmd_workers(args) -> None:
 _CHILD = r"""
 import json, os, resource, sys, threading, time
 import torch
+from oodd_logs.runtime.allocator import tune_allocator
+tune_allocator()  # as the oodd-logs command does
 torch.set_num_threads(int(sys.argv[5]))
 peak = {"RssAnon": 0, "RssFile": 0}
 def status():
@@ -405,6 +407,9 @@ def main() -> None:
         p.add_argument("--out", help="write the markdown table to this file too")
         p.add_argument("--smoke", action="store_true", help="toy sizes, a tiny model: checks the mode runs")
     args = ap.parse_args()
+    from oodd_logs.runtime.allocator import tune_allocator
+
+    tune_allocator()  # in-process scans run as under the oodd-logs command
     if args.smoke:
         _smoke(args)
     need = {"single": ("model", "log"), "workers": ("model", "like"), "memory": ("model", "like")}.get(args.cmd, ())

@@ -104,7 +104,7 @@ class FitConfig:
     #: "auto" (cuda when available), "cpu" or "cuda".
     device: str = "auto"
     #: torch intra-op threads for the fit (restored afterwards); None = leave torch's setting.
-    num_threads: int | None = 2
+    num_threads: int | None = None
 
     def validate(self) -> FitConfig:
         """Raise :class:`ConfigError` naming the first invalid field; returns self."""

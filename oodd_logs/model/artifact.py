@@ -44,7 +44,7 @@ from oodd_logs.io.spaces import SpaceSpec
 
 if TYPE_CHECKING:
     from oodd_logs.model.dynamics import MaskedDynamics
-    from oodd_logs.train.loop import TrainConfig
+    from oodd_logs.train.config import TrainConfig
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "Artifact", "spaces_compatible", "check_fields"]
 
@@ -368,7 +368,7 @@ class Artifact:
 
         from oodd_logs.model.dynamics import MaskedDynamics
         from oodd_logs.detect.fitting import check_inference
-        from oodd_logs.train.loop import TrainConfig
+        from oodd_logs.train.config import TrainConfig
 
         kinds = {"config": dict, "encoder": dict, "header": dict, "state_dict": dict}
         optional = {"software_version": str, "preset": str, "history": list, "summary": dict,

@@ -26,16 +26,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from oodd_logs.runtime.allocator import tune_allocator
 from oodd_logs.errors import ConfigError
 from oodd_logs.model.gmlp import GMLP
 from oodd_logs.model.snippets import FeatureEncoder
 
 #: Bytes of one chunk's widest activation (the ``U`` output, rows x Δ x d_ffn float32) that a CPU
-#: forward pass in :meth:`MaskedDynamics.masked_errors` aims for: about the 4 MiB L2 of one core
-#: here. Measured per CPU-second at 1 thread (benchmarks/results/chunk_size.md): chunks of 1-4 MiB
-#: run cpu-classic (Δ 32, d_ffn 128: 16 KiB a row) and cpu-grid (Δ 13, d_ffn 256: 13 KiB a row)
-#: 1.2-1.4x faster than the 1024 rows used before; larger chunks leave the cache.
+#: forward pass in :meth:`MaskedDynamics.masked_errors` aims for: about one core's L2 cache, so
+#: the chunk's activations stay in it (benchmarks/results/chunk_size.md).
 CPU_CHUNK_BYTES = 4 << 20
 GPU_CHUNK_ROWS = 16384
 
@@ -200,7 +197,7 @@ class MaskedDynamics(nn.Module):
         The same loss as training, averaged over the masked positions of each mask. All ``B·M``
         (snippet, mask) pairs go through the network as one batch of ``(B·M, Δ, F)``, cut into
         chunks of at most ``chunk_rows`` rows. Default on CPU: :func:`cpu_chunk_rows` (chunks whose
-        activations stay in a core's cache: larger ones run 1.2-1.4x slower per row), on a GPU
+        activations stay in a core's cache), on a GPU
         :data:`GPU_CHUNK_ROWS`. Grad mode is the caller's.
 
         Args:
@@ -212,8 +209,6 @@ class MaskedDynamics(nn.Module):
         B, D, Fw = tokens.shape
         M = masks.shape[0]
         cpu = tokens.device.type == "cpu"
-        if cpu:
-            tune_allocator()
         if chunk_rows is None:
             chunk_rows = cpu_chunk_rows(D, self.arch["d_ffn"]) if cpu else GPU_CHUNK_ROWS
         per = max(1, chunk_rows // M)  # snippets per chunk

@@ -76,14 +76,11 @@ class GMLPBlock(nn.Module):
         return x + self.proj_out(self.sgu(z1, z2))  # (Δ, B, d)
 
     def _forward_inference(self, x: torch.Tensor) -> torch.Tensor:
-        """The same map without autograd (``torch.inference_mode`` / ``no_grad``), with fewer
-        passes over memory: the SGU's bias and the block's residual are folded into their matmuls
-        (``addmm``) and SELU and the gating product run in place. At these widths the elementwise
-        passes cost about as much as the matmuls. A whole scan runs 1.12x more steps per
-        CPU-second with it (benchmarks/results/inference_path.md; 1.09x and 1.16x in two earlier
-        runs of the same comparison); errors agree with the grad-mode
-        formula to float32 rounding (largest relative difference 1.8e-5 there, no verdict changed;
-        tests/test_model.py)."""
+        """The same map without autograd, with fewer passes over memory: the SGU's bias and the
+        block's residual are folded into their matmuls (``addmm``) and SELU and the gating product
+        run in place, because at these widths the elementwise passes cost about as much as the
+        matmuls (benchmarks/results/inference_path.md). Agrees with the grad-mode formula to
+        float32 rounding (tests/test_model.py)."""
         z1, z2 = self._tokenwise(x)
         return self._mix(x, z1, z2)
 
@@ -183,8 +180,8 @@ class GMLP(nn.Module):
         of once per mask: a visible token's input does not depend on the mask, and every masked
         token's input is the same ``[0, ..., 0, 1]``. Only after the first spatial mixing do the
         M passes differ. That saves about (M-1)/M of the first block's work and as many
-        allocations: 1.03-1.05x on cpu-classic's inference (benchmarks/results/inference_levers.md);
-        results agree with :meth:`forward` to float32 rounding (tests/test_model.py).
+        allocations (benchmarks/results/inference_levers.md); results agree with :meth:`forward`
+        to float32 rounding (tests/test_model.py).
         """
         b, D, Fw = tokens.shape
         M = masks.shape[0]
@@ -199,7 +196,7 @@ class GMLP(nn.Module):
         first = self.blocks[0]
         z1, z2 = first._tokenwise(rows)  # (D·b + 1, f/2) each
         # Row of ``rows`` that position p of snippet i under mask j reads, in (Δ, b, M) order:
-        # its visible token p·b + i, or the masked token D·b (a gather is ~6x faster than where).
+        # its visible token p·b + i, or the masked token D·b (a gather is much faster than ``where``).
         visible = torch.arange(D * b, device=tokens.device).view(D, b, 1)
         index = torch.where(masks.t().reshape(D, 1, M), D * b, visible).reshape(-1)  # (Δ·b·M,)
 

@@ -52,9 +52,11 @@ _state: tuple[Any, np.ndarray, int, bool] | None = None
 
 def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int, autocast: bool) -> None:
     global _state
+    from oodd_logs.runtime.allocator import tune_allocator
     from oodd_logs.runtime.termination import die_with_parent
 
     die_with_parent()  # first: an orphan would block on its task queue forever
+    tune_allocator()  # this process is ours: the CPU forward passes reuse heap blocks
     import torch
 
     torch.set_num_threads(threads)

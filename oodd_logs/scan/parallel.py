@@ -3,7 +3,7 @@
 Scanning is embarrassingly parallel over files, so both backends map ONE function,
 :func:`scan_file_task`, over the file list. It lives in this importable module (spawned pool
 workers and Dask workers import it by name), keeps the model loaded once per process, and
-returns a small picklable :class:`~oodd_logs.scan.job.FileResult` (summaries, never arrays).
+returns a small picklable :class:`~oodd_logs.scan.onefile.FileResult` (summaries, never arrays).
 Each file is owned by the one task that scans it, which alone writes its sidecar and ``.rrd``.
 
 Why processes and not threads: the per-snippet work is many small matmuls, which scale worse
@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from oodd_logs.errors import ArtifactError, ConfigError, OoddError
-from oodd_logs.scan.job import FAILED, FileResult, ScanJob, _worker_name, scan_one
+from oodd_logs.scan.onefile import FAILED, FileResult, ScanJob, scan_one, worker_name
 
 __all__ = [
     "expand_inputs",
@@ -128,7 +128,7 @@ def _artifact(model: str, sha256: str) -> Any:
             got = art.sha256()
             if got != sha256:
                 raise ArtifactError(
-                    f"{model}: worker {_worker_name()} reads a different file (sha256 {got[:12]}...) than the "
+                    f"{model}: worker {worker_name()} reads a different file (sha256 {got[:12]}...) than the "
                     f"client hashed ({sha256[:12]}...); every worker must see the same artifact at that path"
                 )
             _cache.clear()
@@ -143,9 +143,11 @@ def init_worker(model: str, artifact_sha256: str, threads: int) -> None:
     breaking the pool (which would hide the reason).
     """
     global _init_error
+    from oodd_logs.runtime.allocator import tune_allocator
     from oodd_logs.runtime.termination import die_with_parent
 
     die_with_parent()  # first: an orphan would block on its task queue forever
+    tune_allocator()  # this process is ours: the CPU forward passes reuse heap blocks
     import torch
 
     torch.set_num_threads(threads)
@@ -163,23 +165,26 @@ def scan_file_task(path: str, job: ScanJob, artifact_sha256: str, threads: int |
         job: the scan job (``job.rerun`` is resolved here, where the file is written).
         artifact_sha256: hash of the artifact as the client saw it; a worker that reads another
             file at ``job.model`` fails the file instead of scanning with another model.
-        threads: torch threads to set first (Dask tasks; pool workers set theirs in
-            :func:`init_worker`).
+        threads: torch threads to set first, and the allocator tuned (Dask tasks, in a worker
+            process of the cluster; pool workers do both in :func:`init_worker`).
 
     Returns:
         A :class:`FileResult` without episode arrays; errors come back inside it, never raised.
     """
     t0 = time.perf_counter()
     if _init_error is not None:
-        return FileResult(path, status=FAILED, error=_init_error, worker=_worker_name())
+        return FileResult(path, status=FAILED, error=_init_error, worker=worker_name())
     try:
         if threads is not None:
             import torch
 
+            from oodd_logs.runtime.allocator import tune_allocator
+
+            tune_allocator()
             torch.set_num_threads(threads)
         artifact = _artifact(job.model, artifact_sha256)
     except OoddError as exc:
-        return FileResult(path, status=FAILED, error=str(exc), worker=_worker_name(), seconds=time.perf_counter() - t0)
+        return FileResult(path, status=FAILED, error=str(exc), worker=worker_name(), seconds=time.perf_counter() - t0)
     result = scan_one(path, job, artifact, artifact_sha256)
     if result.outcome is not None:
         result.outcome.scan.episodes = []  # the spans travel in the summaries; arrays stay here

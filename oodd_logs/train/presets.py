@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from oodd_logs.errors import ConfigError
 from oodd_logs.io.spaces import SpaceSpec
-from oodd_logs.train.loop import TrainConfig
+from oodd_logs.train.config import TrainConfig
 
 __all__ = ["FitDefaults", "Preset", "PRESETS", "get_preset", "preset_names", "default_preset_for", "fit_defaults_for"]
 
@@ -71,7 +71,7 @@ PRESETS: dict[str, Preset] = {
             TrainConfig(
                 context_len=5, recon_len=27, n_blocks=24, d_model=64, d_ffn=256, mask_ratios=(0.9,),
                 lr=1e-3, batch_size=128, epochs=30, stride=1, use_actions=False,
-                autocast=True,  # +40 % training speed at this size on the AMX CPU; loss within 3 % in an A/B
+                autocast=True,  # faster at this size on CPUs with bf16 matrix units, same loss (model_speed.md)
             ),
             _CLASSIC_FIT,
         ),
@@ -84,16 +84,13 @@ PRESETS: dict[str, Preset] = {
             ),
             _GRID_FIT,
         ),
-        # Measured (docs/model.md): within a few CPU minutes a narrow 8-block model reached about half
-        # the MountainCar validation loss of 16-24-block ones, and width 64 did not help CartPole.
-        # 6 blocks, not 8: an hour at 50 Hz scans in 96 s instead of 121 s on 2 cores (issue 6's
-        # target is < 120 s), MountainCar detects as well (F1 equal or higher on all nine cells),
-        # CartPole length x1.4 about 0.01 F1 lower over two seeds
-        # (benchmarks/results/preset_blocks.md). 12k fresh snippets per epoch make CartPole (94k
-        # snippets) and MountainCar (18k) cost the same per epoch.
+        # A narrow, shallow model: on a CPU budget it reached lower validation loss than deeper
+        # ones (docs/model.md), and 6 blocks scan an hour-long log faster than 8
+        # while detecting about as well as 8 (benchmarks/results/preset_blocks.md). 12k fresh
+        # snippets per epoch make long-episode and short-episode environments cost the same per epoch.
         Preset(
             "cpu-classic",
-            "classic control sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
+            "classic control sized to train 200 + 50 episodes in minutes on a CPU",
             TrainConfig(
                 context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.9,),
                 lr=4e-3, batch_size=128, epochs=20, stride=1, val_stride=4, max_epoch_snippets=12_000,
@@ -101,14 +98,12 @@ PRESETS: dict[str, Preset] = {
             ),
             _CLASSIC_FIT,
         ),
-        # Measured: lr 1e-3 separated rotated dynamics far better than 2e-3 (AUROC 0.985 vs 0.949)
-        # at the same validation loss. The grid model overfits 200 short episodes, hence early
-        # stopping, and 3 blocks rather than the 12 chosen first: over three training seeds on the
-        # experiment's cells 3 blocks overfit least and raised slip p = 0.3 from OOD F1 0.32 to
-        # 0.50 on average, within the seed spread elsewhere (benchmarks/results/gridworld_variants.md).
+        # lr 1e-3 separated changed dynamics better than 2e-3 at the same validation loss. The grid
+        # model overfits 200 short episodes, hence early stopping and 3 blocks, which overfit
+        # least over three training seeds (benchmarks/results/gridworld_variants.md).
         Preset(
             "cpu-grid",
-            "grid world sized to train 200 + 50 episodes in under ~10 min on 2 CPU cores",
+            "grid world sized to train 200 + 50 episodes in minutes on a CPU",
             TrainConfig(
                 context_len=5, recon_len=8, n_blocks=3, d_model=64, d_ffn=256, mask_ratios=(0.8,),
                 lr=1e-3, batch_size=128, epochs=30, early_stop_patience=8, stride=1, use_actions=True,

@@ -75,6 +75,8 @@ __all__ = [
     "finish_recording",
     "discard_recording",
     "recording",
+    "parse_target",
+    "recording_id",
     "recording_id_for",
     "file_entity",
     "episode_entity",
@@ -97,11 +99,9 @@ MAX_EPISODE_TABS = 12
 
 #: Episodes one file may log in detail (:class:`RerunSink`); the rest are counted in the
 #: summary. An ``.rrd`` whose footer lists too many chunks cannot be read back (RrdReader and
-#: ``rerun rrd verify``: "TooManyTables"). Measured with rerun-sdk 0.41 on the worst case, every
-#: episode with ground truth and detections (17 chunks): 4,000 episodes (68,002 chunks) read
-#: back, 4,200 (71,400) did not; 3,000 (51,003 chunks with the summary) read back, also at 500
-#: steps an episode (``python benchmarks/rerun_budget.py``, benchmarks/results/scan_speed.md (c)).
-#: The budget is per scanned file (``oodd-logs scan`` writes one recording per file); a sink
+#: ``rerun rrd verify``: "TooManyTables"); this budget stays clear of that limit in the worst
+#: case, every episode with ground truth and detections (``python -m benchmarks.speed.rerun_budget``,
+#: benchmarks/results/scan_speed.md (c)). The budget is per scanned file (``oodd-logs scan`` writes one recording per file); a sink
 #: that streams several files into one recording allows this many for each of them.
 MAX_DETAILED_EPISODES = 3000
 #: Share of the budget logged unconditionally; the rest is kept for flagged episodes, so a
@@ -128,7 +128,9 @@ _TARGETS = "save:PATH.rrd, spawn, connect, connect:URL or none"
 
 
 # ------------------------------------------------------------------------------ where data goes
-def _parse_target(target: str) -> tuple[str, str]:
+def parse_target(target: str) -> tuple[str, str]:
+    """``(kind, argument)`` of a viewer target: ``("save", PATH)``, ``("spawn", "")``,
+    ``("connect", URL or "")`` or ``("none", "")``; a :class:`ConfigError` for anything else."""
     kind, _, arg = target.strip().partition(":")
     kind = kind.lower()
     if kind in ("none", "spawn") and not arg:
@@ -183,7 +185,7 @@ def open_recording(
     """
     from oodd_logs.io.fileio import temp_beside
 
-    kind, arg = _parse_target(target)
+    kind, arg = parse_target(target)
     if kind == "none":
         return None
     fd = tmp = None
@@ -221,7 +223,7 @@ def finish_recording(rec: rr.RecordingStream | None, target: str) -> None:
     try:
         rec.flush()
         rec.disconnect()
-        kind, arg = _parse_target(target)
+        kind, arg = parse_target(target)
         if kind == "save":
             fd, tmp = _PENDING.pop(id(rec))
             try:
@@ -249,10 +251,16 @@ def recording(
     finish_recording(rec, target)
 
 
+def recording_id(path: str | os.PathLike[str], artifact_sha256: str) -> str:
+    """The recording id of a scan of the log at ``path`` with an artifact (UUID5 of the absolute
+    path and the artifact's hash): rescanning a log, changed or not, replaces its recording in a
+    running viewer instead of adding one."""
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"oodd-logs:{os.path.abspath(path)}:{artifact_sha256}"))
+
+
 def recording_id_for(scan: FileScan) -> str:
-    """A recording id fixed by the scanned log and the artifact (UUID5 of their hashes)."""
-    key = scan.input_sha256 or os.path.abspath(scan.path)
-    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"oodd-logs:{key}:{scan.artifact_sha256}"))
+    """:func:`recording_id` of a scanned file."""
+    return recording_id(scan.path, scan.artifact_sha256)
 
 
 # -------------------------------------------------------------------------------- entity paths
