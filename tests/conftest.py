@@ -69,7 +69,7 @@ def toy_log(tmp_path):
 
 @dataclass(frozen=True)
 class TinyModel:
-    """Paths of the session's tiny model and its logs; read-only: copy a file before changing it."""
+    """Paths of the suite's tiny model and its logs; read-only: copy a file before changing it."""
 
     dir: Path
     train: str  #: toy log, 6 episodes of 40 steps (seed 1)

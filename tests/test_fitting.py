@@ -26,7 +26,7 @@ from oodd_logs.model.snippets import build_snippets
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, tiny_model):
-    """The session's tiny model (C=3, R=5), unfitted, and its validation log, copied to a folder of
+    """The suite's tiny model (C=3, R=5), unfitted, and its validation log, copied to a folder of
     this module's own (the fit command writes beside the model)."""
     d = tmp_path_factory.mktemp("fit")
     shutil.copyfile(tiny_model.model, d / "model.pt")
