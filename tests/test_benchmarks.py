@@ -60,6 +60,8 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
                                d / "fig.png")
     then["policy_quality"] = (["benchmarks.experiments.policy_quality", "--smoke", "--out", str(d / "policy.md")],
                               d / "policy.md")
+    then["fuzz_inputs"] = (["benchmarks.robustness.fuzz_inputs", "--smoke", "--out", str(d / "fuzz.md")],
+                           d / "fuzz.md")
     done: dict[str, tuple[subprocess.CompletedProcess, Path]] = {}
     with ThreadPoolExecutor(max_workers=2) as pool:
         for stage in (first, then):
@@ -227,3 +229,16 @@ def test_detector_figure(runs):
 def test_policy_quality(runs):
     t = _table(runs, "policy_quality", ["mean return", "mean length", "success", "perturbed episodes"], rows=16)
     assert {r["scenario"] for r in t} == {"cartpole", "mountaincar", "gridworld"}
+
+
+def test_fuzz_inputs(runs):
+    cols = ["mutants", "runs", "exit 0", "exit 1", "tracebacks", "hangs", "inputs changed", "other problems"]
+    t = _table(runs, "fuzz_inputs", cols, rows=15)  # one row per mutation class, then all
+    total = t[-1]
+    assert total["class"] == "**all**" and _num(total["mutants"]) == 37
+    assert _num(total["runs"]) == _num(total["exit 0"]) + _num(total["exit 1"]) >= 37
+    for col in ("tracebacks", "hangs", "inputs changed", "other problems"):
+        assert _num(total[col]) == 0, col
+    text = _output(runs, "fuzz_inputs").read_text()
+    for cmd in ("info", "topics", "scan", "evaluate", "train", "fit", "annotations"):
+        assert re.search(rf"\b{cmd} [1-9]", text), f"{cmd} never ran"

@@ -2,7 +2,7 @@
 
 A clean run exits 0 or 1 (one ``error: FILE: problem`` line), within a time limit, leaves its input
 bytes unchanged and no temporary file behind, and any sidecar it writes reads back whole. The test
-suite and ``benchmarks/fuzz_inputs.py`` share this code, so both check the same things.
+suite and ``benchmarks.robustness.fuzz_inputs`` share this code, so both check the same things.
 """
 
 from __future__ import annotations

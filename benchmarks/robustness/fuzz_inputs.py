@@ -7,7 +7,9 @@ table: runs by mutation class, exit codes, tracebacks (including the CLI's last-
 hangs, inputs changed and other problems (temporary files left, incomplete sidecars, error lines
 that do not name the file, raw Python warnings). Exits 1 when any run was not clean.
 
-    python benchmarks/fuzz_inputs.py --count 1000 --seed 0 --out benchmarks/results/fuzz_inputs.md
+    python -m benchmarks.robustness.fuzz_inputs --count 1000 --seed 0 --out benchmarks/results/fuzz_inputs.md
+
+``--smoke`` runs 37 mutants: the first that take every command in turn (evaluate's first is the 37th).
 """
 
 from __future__ import annotations
@@ -18,8 +20,12 @@ import sys
 import tempfile
 import time
 
+from benchmarks.common import command_line, emit
 from oodd_logs.testing.harness import Campaign
 from oodd_logs.testing.mutations import CLASSES
+
+#: Mutants of ``--smoke``: the fewest that run every command at least once.
+SMOKE_COUNT = 37
 
 
 def main() -> int:
@@ -27,8 +33,11 @@ def main() -> int:
     ap.add_argument("--count", type=int, default=1000, help="mutants (each goes through one to four commands)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the first mutant; mutant k has seed + k")
     ap.add_argument("--timeout", type=float, default=20.0, help="seconds one command may run before it counts as a hang")
-    ap.add_argument("--out", help="also write the report (markdown) here")
+    ap.add_argument("--out", default=None, help="write the markdown table here too")
+    ap.add_argument("--smoke", action="store_true", help=f"{SMOKE_COUNT} mutants: checks the script runs")
     args = ap.parse_args()
+    if args.smoke:
+        args.count = SMOKE_COUNT
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as folder:
@@ -55,8 +64,7 @@ def main() -> int:
     lines = [
         "# Fuzzing the inputs",
         "",
-        f"Command: `python benchmarks/fuzz_inputs.py --count {args.count} --seed {args.seed}"
-        + (f" --out {args.out}`" if args.out else "`"),
+        f"Command: `{command_line('benchmarks.robustness.fuzz_inputs')}`",
         "",
         f"{args.count} mutants of three seed files (an episode log, a foreign JSON log, a scan sidecar), "
         f"{len(results)} command runs in-process ({', '.join(f'{k} {v}' for k, v in sorted(per_cmd.items()))}), "
@@ -75,11 +83,7 @@ def main() -> int:
     if bad:
         lines += ["", "Runs that were not clean (first 20):", ""]
         lines += [f"- {r.describe()}" for r in bad[:20]]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
+    emit("\n".join(lines), args.out)
     return 1 if bad else 0
 
 

@@ -1,0 +1,1 @@
+"""Robustness checks: every command that reads a file, run on damaged and hostile inputs."""
