@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import click
 
+from oodd_logs.cli.logspec import INPUT_FILE
 from oodd_logs.cli.output import console, each_file, print_json, print_lines
 
 
 @click.command()
-@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.argument("files", nargs=-1, required=True, type=INPUT_FILE)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
 def annotations(files: tuple[str, ...], as_json: bool) -> None:
     """List the flagged spans of scan sidecars (RUN.oodd.mcap): where the dynamics went OOD."""

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import click
 
+from oodd_logs.cli.logspec import INPUT_FILE
 from oodd_logs.cli.output import console, err_console, print_json, progress
 
 _METHODS = ["intervals", "mean_std", "max"]
 
 
 @click.command()
-@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
-@click.option("--model", "-m", "model", required=True, type=click.Path(dir_okay=False), help="Fitted artifact (from `oodd-logs fit`).")
+@click.argument("files", nargs=-1, required=True, type=INPUT_FILE)
+@click.option("--model", "-m", "model", required=True, type=INPUT_FILE, help="Fitted artifact (from `oodd-logs fit`).")
 @click.option("--threshold", type=click.Choice([*_METHODS, "all"]), default="all", show_default=True,
               help="Threshold method to score; all = every method (the model runs once either way).")
 @click.option("--stride", default=1, show_default=True, type=click.IntRange(min=1), help="Steps between snippet starts.")

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import click
 
-from oodd_logs.cli.logspec import logspec_options
+from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
 from oodd_logs.cli.output import console, err_console, print_json
 
 _METHODS = ["intervals", "mean_std", "max"]
 
 
 @click.command()
-@click.argument("model", type=click.Path(dir_okay=False))
-@click.argument("val_files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.argument("model", type=INPUT_FILE)
+@click.argument("val_files", nargs=-1, required=True, type=INPUT_FILE)
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
               help="Fitted artifact to write (default: MODEL with suffix .fitted.pt; MODEL itself only if named here).")
 @click.option("--threshold", type=click.Choice(_METHODS), help="Default threshold method for scan.  [default: intervals]")

@@ -6,12 +6,12 @@ import json
 
 import click
 
-from oodd_logs.cli.logspec import logspec_options
+from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
 from oodd_logs.cli.output import console, each_file, print_json, print_lines
 
 
 @click.command()
-@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.argument("files", nargs=-1, required=True, type=INPUT_FILE)
 @logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
 def info(files: tuple[str, ...], as_json: bool, log_spec: dict | None = None) -> None:

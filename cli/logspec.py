@@ -4,7 +4,8 @@ One decorator, :func:`logspec_options`, adds ``--spec FILE``, ``--state``, ``--a
 ``--episode-gap``, ``--episode-topic`` and ``--ground-truth``, and hands the command ONE argument,
 ``log_spec``: the spec fields given (a dict; the spec file's keys overridden by each option), or
 None when none was given. ``oodd_logs.io.sources.resolve_spec`` turns it into a spec, filling the
-fields not given from a model's stored spec.
+fields not given from a model's stored spec. The spec file counts as an input of the run, so no
+output of the run may replace it.
 """
 
 from __future__ import annotations
@@ -15,7 +16,11 @@ from typing import Any
 
 import click
 
-__all__ = ["logspec_options", "DURATION"]
+__all__ = ["logspec_options", "DURATION", "INPUT_FILE"]
+
+#: The type of every input file argument: click checks nothing, so a folder, FIFO or device given
+#: where a file is read fails in the reader, with one ``error: FILE: problem`` line and exit 1.
+INPUT_FILE = click.Path()
 
 
 class _Duration(click.ParamType):
@@ -38,7 +43,7 @@ class _Duration(click.ParamType):
 DURATION = _Duration()
 
 _OPTIONS = [
-    click.option("--spec", "spec_file", type=click.Path(dir_okay=False), metavar="FILE",
+    click.option("--spec", "spec_file", type=INPUT_FILE, metavar="FILE",
                  help="Log spec (TOML) of a log another tool recorded: state/action fields, rate, episodes. "
                       "Options below override its keys. See docs/foreign-logs.md."),
     click.option("--state", "state", multiple=True, metavar="TOPIC:FIELD",
@@ -67,13 +72,15 @@ def logspec_options(command: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, spec_file: str | None, state: tuple[str, ...], action: tuple[str, ...],
                 rate: float | None, episode_gap: float | None, episode_topic: str | None,
                 ground_truth: str | None, **kwargs: Any) -> Any:
+        from oodd_logs.io.fileio import run_inputs
         from oodd_logs.io.sources import spec_from_options
 
         kwargs["log_spec"] = spec_from_options(
             spec_file=spec_file, state=state, action=action, rate=rate, episode_gap=episode_gap,
             episode_topic=episode_topic, ground_truth=ground_truth,
         )
-        return command(*args, **kwargs)
+        with run_inputs(spec_file):  # the spec is an input: no output of the run may replace it
+            return command(*args, **kwargs)
 
     for option in reversed(_OPTIONS):
         wrapper = option(wrapper)

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from oodd_logs.cli.logspec import logspec_options
+from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
 from oodd_logs.cli.output import console, err_console, print_json, progress
 
 EXIT_OOD = 3
@@ -29,7 +29,7 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
 
 @click.command()
 @click.argument("files", nargs=-1, required=True, metavar="LOG_DIR_OR_GLOB...", type=click.Path())
-@click.option("--model", "-m", "model", required=True, type=click.Path(dir_okay=False), help="Fitted artifact (from `oodd-logs fit`).")
+@click.option("--model", "-m", "model", required=True, type=INPUT_FILE, help="Fitted artifact (from `oodd-logs fit`).")
 @click.option("-o", "--out", default=None, type=click.Path(dir_okay=False), help="Sidecar path (one input file only). Default: RUN.oodd.mcap beside the log.")
 @click.option("--out-dir", default=None, type=click.Path(file_okay=False), help="Write sidecars (and .rrd files) into this folder.")
 @click.option("--rerun", "rerun", default="auto", show_default=True,

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import click
 
+from oodd_logs.cli.logspec import INPUT_FILE
 from oodd_logs.cli.output import console, err_console, print_json
 
 
 @click.command()
-@click.argument("file", type=click.Path(dir_okay=False))
+@click.argument("file", type=INPUT_FILE)
 @click.option("--sample", default=10, show_default=True, type=click.IntRange(min=1),
               help="Messages per topic decoded to find the fields.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from oodd_logs.cli.logspec import logspec_options
+from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
 from oodd_logs.cli.output import console, err_console, print_json
 
 _PRESETS = ["auto", "thesis-classic", "thesis-grid", "cpu-classic", "cpu-grid", "tiny"]
@@ -23,8 +23,8 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 
 
 @click.command()
-@click.argument("train_files", nargs=-1, required=True, type=click.Path(dir_okay=False))
-@click.option("--val", "val_files", multiple=True, required=True, type=click.Path(dir_okay=False),
+@click.argument("train_files", nargs=-1, required=True, type=INPUT_FILE)
+@click.option("--val", "val_files", multiple=True, required=True, type=INPUT_FILE,
               help="Validation log (repeat for several). Picks the checkpoint to keep.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Model artifact to write.")
 @click.option("--preset", type=click.Choice(_PRESETS), default="auto", show_default=True,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import collections
 import os
 
+import numpy as np
 import pytest
 
 from oodd_logs.testing.harness import Campaign, check_run
@@ -65,31 +66,44 @@ def test_the_catch_all_counts_as_a_failure(campaign, monkeypatch):
     assert not out.clean and out.traceback is not None
 
 
+_WHERE = ["info", "topics", "scan", "evaluate", "train", "train --val", "fit", "annotations",
+          "scan --model", "evaluate --model", "fit MODEL", "info --spec", "train --spec"]
+
+
 @pytest.mark.parametrize("kind", ["fifo", "device", "folder"])
-@pytest.mark.parametrize("command", ["info", "topics", "scan", "evaluate", "train", "fit", "annotations"])
-def test_non_regular_files_are_refused_at_once(campaign, tmp_path, kind, command):
-    path = str(tmp_path / "x.mcap")
+@pytest.mark.parametrize("where", _WHERE)
+def test_non_regular_files_are_refused_at_once(campaign, tmp_path, kind, where):
+    """A FIFO, a device or a folder where a command reads a file (a log, a model, a spec) is one
+    error line naming it and exit 1, at once; never click's usage error."""
+    name = "x.pt" if "-model" in where or "MODEL" in where else "x.toml" if "spec" in where else "x.mcap"
+    path = str(tmp_path / name)
     if kind == "fifo":
         os.mkfifo(path)
     elif kind == "device":
         os.symlink("/dev/zero", path)
     else:
         os.mkdir(path)
+    c, out_dir, model = campaign, str(tmp_path), str(tmp_path / "m.pt")
+    train = ["--preset", "tiny", "--epochs", "1", "-o", model]
     argv = {
         "info": ["info", path], "topics": ["topics", path], "annotations": ["annotations", path],
-        "scan": ["scan", path, "--model", campaign.fitted, "--rerun", "none", "--workers", "1", "--out-dir", str(tmp_path)],
-        "evaluate": ["evaluate", path, "--model", campaign.fitted, "--device", "cpu"],
-        "train": ["train", path, "--val", path, "-o", str(tmp_path / "m.pt"), "--preset", "tiny", "--epochs", "1"],
-        "fit": ["fit", campaign.model, path, "-o", str(tmp_path / "f.pt")],
-    }[command]
+        "scan": ["scan", path, "--model", c.fitted, "--rerun", "none", "--workers", "1", "--out-dir", out_dir],
+        "evaluate": ["evaluate", path, "--model", c.fitted, "--device", "cpu"],
+        "train": ["train", path, "--val", c.val, *train],
+        "train --val": ["train", c.log, "--val", path, *train],
+        "fit": ["fit", c.model, path, "-o", str(tmp_path / "f.pt")],
+        "scan --model": ["scan", c.log, "--model", path, "--rerun", "none", "--workers", "1", "--out-dir", out_dir],
+        "evaluate --model": ["evaluate", c.log, "--model", path, "--device", "cpu"],
+        "fit MODEL": ["fit", path, c.val, "-o", str(tmp_path / "f.pt")],
+        "info --spec": ["info", c.foreign, "--spec", path],
+        "train --spec": ["train", c.foreign, "--val", c.foreign, "--spec", path, *train],
+    }[where]
     out = check_run(argv, [], str(tmp_path), timeout_s=10)
     assert not out.hang and out.traceback is None
-    if kind == "folder" and command != "scan":  # click refuses a folder for a file argument (usage error)
-        assert out.exit_code == 2 and "is a directory" in out.output
-        return
     assert out.exit_code == 1, out.output
     errors = [ln for ln in out.output.splitlines() if ln.startswith("error:")]
-    assert len(errors) == 1 and "x.mcap" in errors[0], out.output
+    assert len(errors) == 1 and f"{path}: " in errors[0], out.output
+    assert not os.path.exists(model) and not os.path.exists(tmp_path / "f.pt")
 
 
 @pytest.mark.parametrize("rate", ["1e9", "1e7", "1e5"])
@@ -136,3 +150,38 @@ def test_overflowing_observations_give_one_warning_line_per_file(tmp_path):
     warned = [ln for ln in out.output.splitlines() if "too large for floating point" in ln]
     assert len(warned) == 1 and warned[0].startswith(f"warning: {p}: ")
     assert "RuntimeWarning" not in out.output
+
+
+def test_values_too_large_for_a_float32_log_are_warnings_naming_the_file(campaign, tmp_path):
+    """±1e308 in an episode log of float32 observations: split around, warned about per file and
+    episode, never a numpy RuntimeWarning; info, scan and train all go on."""
+    from oodd_logs.io.logformat import EpisodeWriter
+    from oodd_logs.io.reader import EpisodeLog
+
+    p = str(tmp_path / "big.mcap")
+    header = EpisodeLog(campaign.log).header
+    assert header.observation_space.dtype == "float32"
+    rng = np.random.default_rng(0)
+    with EpisodeWriter(p, header) as w:
+        for e in range(3):
+            w.begin_episode({"onset_step": ""})
+            for t in range(30):
+                x = rng.normal(size=2)
+                if t == 20:
+                    x[e % 2] = 1e308 if e % 2 else -1e308
+                w.add_step(x, int(rng.integers(3)), 1.0, False, t == 29, False)
+            w.end_episode(rng.normal(size=2), False)
+    runs = [
+        ["info", p],
+        ["scan", p, "--model", campaign.fitted, "--rerun", "none", "--workers", "1", "--out-dir", str(tmp_path),
+         "--device", "cpu"],
+        ["train", p, "--val", p, "-o", str(tmp_path / "m.pt"), "--preset", "tiny", "--epochs", "1", "--device", "cpu",
+         "-q"],
+    ]
+    for argv in runs:
+        out = check_run(argv, [p], str(tmp_path), timeout_s=60)
+        assert out.clean and out.exit_code == 0, (argv[0], out.output)
+        assert "RuntimeWarning" not in out.output and "Warning:" not in out.output
+        warned = [ln for ln in out.output.splitlines() if ln.startswith("warning:")]
+        assert warned and all(ln.startswith(f"warning: {p}: ") for ln in warned), out.output
+        assert all("step(s) 20" in ln for ln in warned), warned

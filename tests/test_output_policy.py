@@ -14,10 +14,10 @@ import pytest
 from _scanjob_data import fitted_artifact, write_toy_log
 from click.testing import CliRunner
 
-from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
-from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
 from oodd_logs.io.fileio import STALE_AFTER_S, check_output, identify_file, remove_stale_temps, sha256_file, temp_beside
+from oodd_logs.model.artifact import Artifact
+from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
 
 _TINY = ["--preset", "tiny", "--epochs", "1", "--num-threads", "1", "-q"]
 _SCAN = ["--rerun", "none", "--device", "cpu", "--workers", "1"]
@@ -181,6 +181,32 @@ def test_scan_writes_over_another_kind_only_with_force(files, tmp_path):
                   "--rerun", f"save:{tmp_path / 'own.rrd'}", "--stride", "3"])
     assert again.exit_code == 0, again.output
     assert identify_file(str(tmp_path / "own.rrd")).kind == "rrd"
+
+
+# ---------------------------------------------------------------------------------- --spec FILE
+def test_no_output_goes_over_the_log_spec(tmp_path):
+    """The ``--spec`` file is an input of train, fit and scan: refused as an output even with --force."""
+    from oodd_logs.testing.harness import write_foreign_seed_log
+
+    log = str(tmp_path / "foreign.mcap")
+    args = write_foreign_seed_log(log)  # --state A --state B --action C
+    spec = tmp_path / "s.toml"
+    spec.write_text(f"state = {[args[1], args[3]]!r}\naction = [{args[5]!r}]\n".replace("'", '"'))
+    link = _alias(str(spec), "symlink", tmp_path)
+    before = _hashes(str(spec), log)
+    train = ["train", log, "--val", log, "--spec", spec, *_TINY]
+    for target in (spec, link):
+        _refused(_cli([*train, "-o", target, "--force"]), target, "this run reads")
+    model, fitted = tmp_path / "m.pt", tmp_path / "f.pt"
+    assert _cli([*train, "-o", model]).exit_code == 0
+    _refused(_cli(["fit", model, log, "--spec", spec, "-o", spec, "--force", "--num-threads", "1"]), spec, "this run reads")
+    assert _cli(["fit", model, log, "--spec", spec, "-o", fitted, "--num-threads", "1"]).exit_code == 0
+    scan = ["scan", log, "--model", fitted, "--spec", spec, "--device", "cpu", "--workers", "1", "--force"]
+    _refused(_cli([*scan, "--rerun", "none", "-o", spec]), spec, "this run reads")
+    _refused(_cli([*scan, "--rerun", f"save:{link}"]), link, "this run reads")
+    assert _hashes(str(spec), log) == before
+    # the spec counts only while its run lasts
+    check_output(str(spec), "model", force=True, writing=False)
 
 
 # -------------------------------------------------------------------------------------- record

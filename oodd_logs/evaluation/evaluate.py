@@ -140,7 +140,7 @@ def scan_for_evaluation(
     for m in methods:
         masks, dets = load_detectors(art.inference, m, source=art.path)
         if masks0 is not None and not np.array_equal(masks, masks0):  # pragma: no cover - one fit has one mask set
-            raise ConfigError(f"threshold methods {methods[0]} and {m} use different masks; refit the model")
+            raise ConfigError(f"{art.path}: threshold methods {methods[0]} and {m} use different masks; refit the model")
         masks0 = masks
         judges[m] = dets
     out: dict[str, list[FileScan]] = {m: [] for m in methods}

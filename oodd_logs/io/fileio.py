@@ -3,9 +3,9 @@ complete, and the removal of temporary files a stopped run left behind.
 
 Every command that writes calls :func:`check_output` for each output before writing it:
 
-* never over a file the same run reads (its logs, its model) or another output of the same run,
-  compared by resolved path and by device/inode, so symlinks and hardlinks count; ``force``
-  does not lift this;
+* never over a file the same run reads (its logs, its model, its log spec: see
+  :func:`run_inputs`) or another output of the same run, compared by resolved path and by
+  device/inode, so symlinks and hardlinks count; ``force`` does not lift this;
 * never over an existing file of another kind than the output (told by content, not by name:
   MCAP magic and the sidecar's ``oodd`` record, PyTorch's zip archive with the artifact marker,
   Rerun's ``RRF`` magic) unless ``force``; re-writing the command's own kind of output (a
@@ -19,13 +19,14 @@ can tell a killed run's leftovers (unlocked) from a live writer's file (locked) 
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import re
 import stat
 import tempfile
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 from oodd_logs.errors import ConfigError
@@ -39,6 +40,7 @@ __all__ = [
     "temp_beside",
     "sha256_file",
     "check_output",
+    "run_inputs",
     "identify_file",
     "FoundFile",
     "remove_stale_temps",
@@ -161,8 +163,8 @@ class FoundFile:
 def _sidecar_record(path: str) -> dict[str, str] | None:
     """The ``oodd`` record of an MCAP: from its summary, else from the records before the first
     message (a sidecar writes its first ``oodd`` record right after the header); None if absent."""
-    from oodd_logs.view.sidecar import SIDECAR_METADATA, read_sidecar_metadata
     from oodd_logs.errors import LogFormatError
+    from oodd_logs.view.sidecar import SIDECAR_METADATA, read_sidecar_metadata
 
     try:
         return read_sidecar_metadata(path)[0]
@@ -245,6 +247,23 @@ def _annotates(found: FoundFile, log: str) -> bool:
 
 
 # -------------------------------------------------------------------------------- the policy
+#: Files the running command reads that its writers are not told of (see :func:`run_inputs`).
+_RUN_INPUTS: list[str] = []
+
+
+@contextlib.contextmanager
+def run_inputs(*paths: str | os.PathLike[str] | None) -> Iterator[None]:
+    """Count ``paths`` among the inputs of every :func:`check_output` call in this process while
+    the block runs: files a command reads beside its logs and model, such as a ``--spec`` file."""
+    added = [os.fspath(p) for p in paths if p]
+    _RUN_INPUTS.extend(added)
+    try:
+        yield
+    finally:
+        for p in added:
+            _RUN_INPUTS.remove(p)
+
+
 def check_output(
     path: str,
     kind: str,
@@ -263,7 +282,8 @@ def check_output(
     Args:
         path: the output file.
         kind: what the command writes there: :data:`LOG`, :data:`MODEL`, :data:`SIDECAR`, :data:`RRD`.
-        inputs: files the run reads; ``path`` may be none of them (``force`` or not).
+        inputs: files the run reads; ``path`` may be none of them (``force`` or not), nor any
+            file registered with :func:`run_inputs`.
         outputs: the run's other outputs; ``path`` may be none of them either.
         replaces: inputs the command may rewrite in place (``fit -o MODEL``).
         source: for a sidecar, the log it annotates: only that log's sidecar may be replaced.
@@ -281,7 +301,7 @@ def check_output(
     if os.path.isdir(path):
         raise ConfigError(f"{path}: cannot write: is a folder")
     allowed = {os.path.realpath(p) for p in replaces if p}
-    for other in inputs:
+    for other in [*inputs, *_RUN_INPUTS]:
         if other and _same_file(path, other) and os.path.realpath(other) not in allowed:
             raise ConfigError(
                 f"{path}: is {_describe_input(other)} this run reads; refusing to write {what} over it"

@@ -395,7 +395,9 @@ def _load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
         except ModuleNotFoundError:
             raise ConfigError(f"{path}: reading TOML spec files needs Python 3.11 or the tomli package") from None
     if not os.path.isfile(path):
-        raise ConfigError(f"{path}: no such spec file")
+        raise ConfigError(f"{path}: " + ("is a directory, not a spec file" if os.path.isdir(path) else
+                                         "no such spec file" if not os.path.exists(path) else
+                                         "is not a regular file, not a spec file"))
     try:
         with open(path, "rb") as f:
             doc = tomllib.load(f)
@@ -640,7 +642,7 @@ def make_decoder(message_encoding: str, schema: Any, topic: str, path: str) -> C
         try:
             from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoders
         except ImportError:
-            raise OoddError("reading protobuf topics needs the mcap-protobuf-support package") from None
+            raise OoddError(f"{path}: reading protobuf topics needs the mcap-protobuf-support package") from None
         try:
             decoder = ProtobufDecoders().decoder_for(PROTOBUF, schema)
         except Exception as exc:  # noqa: BLE001 - descriptor parsing raises protobuf's and mcap's errors
@@ -656,7 +658,7 @@ def make_decoder(message_encoding: str, schema: Any, topic: str, path: str) -> C
         try:
             from mcap_ros2.decoder import DecoderFactory as Ros2Decoders
         except ImportError:
-            raise OoddError("reading ROS 2 topics needs the mcap-ros2-support package") from None
+            raise OoddError(f"{path}: reading ROS 2 topics needs the mcap-ros2-support package") from None
         try:
             decoder = Ros2Decoders().decoder_for(CDR, schema)
         except Exception as exc:  # noqa: BLE001 - msgdef parsing raises several types

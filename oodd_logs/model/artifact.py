@@ -330,6 +330,8 @@ class Artifact:
             raise ArtifactError(f"{path}: no such file")
         if os.path.isdir(path):
             raise ArtifactError(f"{path}: is a folder, not a model artifact")
+        if not os.path.isfile(path):  # a FIFO or a device: reading one could block or never end
+            raise ArtifactError(f"{path}: is not a regular file, not a model artifact; only regular files are read")
         try:
             with warnings.catch_warnings():
                 # torch warns about pickle protocols of foreign files; the error below says it all
