@@ -93,23 +93,12 @@ DT_NS = 20_000_000
 
 
 def _spans(ep, snippet_len: int) -> list:
-    """Union of the windows of consecutive or overlapping flagged snippets, as the scan builds them."""
-    from oodd_logs.scan.results import Span
+    """The spans the scan builds from these flagged snippets (the any-detector rule)."""
+    from oodd_logs.detect.alarms import events_any_detector
 
-    groups: list[list[int]] = []  # [first step, last step, snippet indices...]
-    for k in np.flatnonzero(ep.flagged):
-        a, b = int(ep.snippet_start[k]), int(ep.snippet_start[k]) + snippet_len - 1
-        if groups and a <= groups[-1][1] + 1:
-            groups[-1][1] = max(groups[-1][1], b)
-            groups[-1].append(int(k))
-        else:
-            groups.append([a, b, int(k)])
-    return [
-        Span(episode_id=ep.episode_id, first_step=a, last_step=b,
-             start_ns=int(ep.log_times_ns[a - ep.first_step]), end_ns=int(ep.log_times_ns[b - ep.first_step]),
-             num_snippets=len(ks), peak_score=float(ep.score[ks].max()))
-        for a, b, *ks in groups
-    ]
+    names = [f"mask{j}" for j in range(ep.verdicts.shape[1])]
+    return events_any_detector(ep.episode_id, ep.snippet_start, ep.flagged, ep.score, snippet_len, ep.first_step,
+                               ep.log_times_ns, ep.verdicts, names)
 
 
 def make_episode(rng: np.random.Generator, episode_id: int, n_obs: int, *, snippet_len: int = 8,

@@ -11,7 +11,8 @@ from oodd_logs.cli.output import console, each_file, print_json, print_lines
 @click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
 def annotations(files: tuple[str, ...], as_json: bool) -> None:
-    """List the flagged spans of scan sidecars (RUN.oodd.mcap): where the dynamics went OOD."""
+    """List the alarms of scan sidecars (RUN.oodd.mcap): when the data showed OOD dynamics
+    (the alarm's step and log time) and which steps the evidence covers."""
     from oodd_logs.view.sidecar import summarize_sidecar
     results, failed = each_file(files, summarize_sidecar)
     if as_json:
@@ -47,36 +48,35 @@ def _table(r: dict) -> None:
         short = ", ".join(f"{u['episode_id']} ({u['num_observations']} obs)" for u in r["unscanned"])
         out.print(f"not scanned (shorter than a snippet): {short}", highlight=False)
     if not r["spans"]:
-        out.print("no OOD spans", highlight=False)
+        out.print("no OOD alarms", highlight=False)
         return
-    starts = [datetime.fromtimestamp(sp["start_ns"] // 1_000_000_000, tz=timezone.utc) for sp in r["spans"]]
-    days = {d.date() for d in starts}
+    # every time shown is when the data showed the alarm (detected_at), never the evidence start
+    alarms = [datetime.fromtimestamp(sp["detected_at_ns"] // 1_000_000_000, tz=timezone.utc) for sp in r["spans"]]
+    days = {d.date() for d in alarms}
     # One date for the whole table keeps the rows narrow; logs spanning days show it per row.
     fmt = "%H:%M:%S" if len(days) == 1 else "%Y-%m-%d %H:%M:%S"
     if len(days) == 1:
-        out.print(f"spans (times UTC on {next(iter(days))}):", highlight=False)
+        out.print(f"alarms (times UTC on {next(iter(days))}):", highlight=False)
     t = Table(title_justify="left")
     for col, just in [
         ("ep", "right"),
-        ("steps", "right"),
-        ("len", "right"),
-        ("start", "left"),
+        ("alarm", "left"),
+        ("evidence", "right"),
         ("dur", "right"),
         ("snippets", "right"),
         ("peak", "right"),
         ("detectors", "left"),
     ]:
         # Only the detector list may wrap; numbers and times stay whole.
-        t.add_column(col, justify=just, no_wrap=col != "detectors", min_width=12 if col == "start" else None)
-    for s, start in zip(r["spans"], starts, strict=True):
-        ms = (s["start_ns"] % 1_000_000_000) // 1_000_000
+        t.add_column(col, justify=just, no_wrap=col != "detectors")
+    for s, at in zip(r["spans"], alarms, strict=True):
+        ms = (s["detected_at_ns"] % 1_000_000_000) // 1_000_000
         peak = "-" if s["peak_score"] is None else f"{s['peak_score']:.4g}"
         t.add_row(
             str(s["episode_id"]),
-            f"{s['first_step']}-{s['last_step']}",
-            str(s["length"]),
-            f"{start:{fmt}}.{ms:03d}",
-            f"{(s['end_ns'] - s['start_ns']) / 1e9:.3f}s",
+            f"{s['detected_at']} at {at:{fmt}}.{ms:03d}",
+            f"{s['evidence_start']}-{s['last_step']} ({s['length']})",
+            f"{s['duration_s']:.3f}s",
             str(s["num_snippets"]),
             peak,
             ", ".join(s["detectors"]),

@@ -172,20 +172,19 @@ def _tables(results) -> None:
             continue
         o = r.outcome
         t = Table(title=f"{r.path}  ({o.scan.threshold_method}, {len(o.scan.detector_names)} detectors)", title_justify="left")
-        for col in ("episode", "steps", "snippets", "flagged", "first detection", "longest span", "onset (truth)"):
+        for col in ("episode", "steps", "snippets", "flagged", "first alarm", "longest span", "onset (truth)",
+                    "alarm vs onset"):
             t.add_column(col, justify="right")
         for s in o.summaries:
-            first = "-"
-            if s.first_detection_step is not None:
-                first = f"step {s.first_detection_step} (t+{(s.first_detection_ns - s.start_ns) / 1e9:.2f} s)"
             t.add_row(
                 str(s.episode_id) + (f" @{s.first_step}" if s.first_step else ""),
                 str(s.steps),
                 str(s.snippets),
                 f"{s.flagged_share:.1%}",
-                first,
+                _first_alarm(s),
                 f"{s.longest_span} steps" if s.longest_span else "-",
                 "-" if s.onset_step is None else f"step {s.onset_step}",
+                _versus_onset(s),
             )
         out.print(t)
         share = o.flagged / o.snippets if o.snippets else 0.0
@@ -202,3 +201,26 @@ def _tables(results) -> None:
         elif r.rerun:
             out.print(f"rerun:       sent to {r.rerun}", markup=False, highlight=False)
         out.print("foxglove:    open the log and its sidecar together to see /oodd/* beside the log's topics", markup=False, highlight=False)
+
+
+def _first_alarm(s) -> str:
+    """When the data first showed an alarm: the last step of its first flagged window, and its
+    log time since the episode's first observation."""
+    if s.first_detection_step is None:
+        return "-"
+    return f"alarm at step {s.first_detection_step} (t+{(s.first_detection_ns - s.start_ns) / 1e9:.2f} s)"
+
+
+def _versus_onset(s) -> str:
+    """The first alarm against the labelled onset; a pre-onset alarm says so, with the delay
+    ``evaluate`` counts (the first flagged window ending at or after the onset) where there is one."""
+    if s.onset_step is None:
+        return "-"
+    off = s.first_alarm_offset
+    if off is None:
+        return "no alarm"
+    if off >= 0:
+        return f"+{off} after onset"
+    text = f"{-off} before onset: pre-onset alarm"
+    d = s.onset_delay
+    return text + (f"; flagged +{d} after" if d is not None else "; nothing flagged after onset")

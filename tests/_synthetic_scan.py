@@ -10,8 +10,10 @@ START_NS = 1_767_225_600_000_000_000
 DT_NS = 20_000_000
 
 
-def merge_spans(ep: EpisodeScan, snippet_len: int) -> list[Span]:
-    """Union of the windows of consecutive/overlapping flagged snippets, like the scan does."""
+def merge_spans(ep: EpisodeScan, snippet_len: int, names: list[str] | None = None) -> list[Span]:
+    """Union of the windows of consecutive/overlapping flagged snippets, like the scan does,
+    written out independently of the library so the tests can compare against it."""
+    names = names if names is not None else [f"mask{j}" for j in range(ep.verdicts.shape[1])]
     spans: list[Span] = []
     cur: list[int] | None = None  # [first, last, n, snippet idx...]
     for k in np.flatnonzero(ep.flagged):
@@ -21,15 +23,17 @@ def merge_spans(ep: EpisodeScan, snippet_len: int) -> list[Span]:
             cur.append(int(k))
         else:
             if cur is not None:
-                spans.append(_span(ep, cur))
+                spans.append(_span(ep, cur, snippet_len, names))
             cur = [a, b, int(k)]
     if cur is not None:
-        spans.append(_span(ep, cur))
+        spans.append(_span(ep, cur, snippet_len, names))
     return spans
 
 
-def _span(ep: EpisodeScan, cur: list[int]) -> Span:
+def _span(ep: EpisodeScan, cur: list[int], snippet_len: int, names: list[str]) -> Span:
     a, b, ks = cur[0], cur[1], cur[2:]
+    at = int(ep.snippet_start[ks[0]]) + snippet_len - 1  # the first window's last step
+    fired = ep.verdicts[ks].any(axis=0)
     return Span(
         episode_id=ep.episode_id,
         first_step=a,
@@ -38,6 +42,9 @@ def _span(ep: EpisodeScan, cur: list[int]) -> Span:
         end_ns=int(ep.log_times_ns[b - ep.first_step]),
         num_snippets=len(ks),
         peak_score=float(ep.score[ks].max()),
+        detected_at=at,
+        detected_at_ns=int(ep.log_times_ns[at - ep.first_step]),
+        detectors=tuple(n for n, f in zip(names, fired, strict=True) if f),
     )
 
 

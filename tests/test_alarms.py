@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from oodd_logs.detect.alarms import CusumRule, cusum_path, events_any_detector
+from oodd_logs.detect.alarms import CusumRule, alarm_groups, cusum_path, events_any_detector, onset_delay
 from oodd_logs.errors import ConfigError
+from oodd_logs.scan.results import Span
 
 D = 8  # snippet length of the synthetic episodes
 HZ = 50.0
@@ -45,7 +46,31 @@ def test_any_detector_event_is_detected_at_the_end_of_its_first_window():
     assert a.detectors == ("m1", "m2") and a.num_snippets == 4
     assert a.peak_score == pytest.approx(score[20])
     assert (b.evidence_start, b.detected_at, b.detectors) == (130, 137, ("m0",))
-    assert a.duration_steps == 18
+    assert a.duration_steps == 18 and a.duration_s == pytest.approx(17 * 0.02)
+    # the scan's one span type: evidence start is its first step, the rule is named
+    assert isinstance(a, Span) and a.first_step == 110 and a.last_step == 127 and a.rule == "any-detector"
+    assert a.start_ns == times[10] and a.end_ns == times[27]
+    d = a.to_dict()
+    assert (d["detected_at"], d["evidence_start"], d["detectors"], d["length"]) == (117, 110, ["m1", "m2"], 18)
+
+
+def test_alarm_groups_do_not_depend_on_snippet_order():
+    starts = np.array([30, 10, 12, 50, 11])
+    flagged = np.array([True, True, True, False, True])
+    groups = alarm_groups(starts, flagged, 8)
+    assert [starts[g].tolist() for g in groups] == [[10, 11, 12], [30]]
+    assert alarm_groups(starts, np.zeros(5, dtype=bool), 8) == []
+
+
+def test_onset_delay_is_to_the_first_flagged_window_ending_at_or_after_the_onset():
+    starts = np.arange(0, 40)
+    flagged = np.isin(starts, [2, 16])  # windows 2-9 (before the onset) and 16-23
+    assert onset_delay(starts, flagged, 8, 12) == 23 - 12
+    assert onset_delay(starts, flagged, 8, 9) == 0  # the window ending at the onset step counts
+    assert onset_delay(starts, flagged, 8, 30) is None and onset_delay(starts, flagged, 8, None) is None
+    # equal to the alarm's detected_at when the alarm was raised after the onset
+    (_, late) = events_any_detector(0, starts, flagged, flagged.astype(float), 8, 0, np.arange(48))
+    assert onset_delay(starts, flagged, 8, 12) == late.detected_at - 12
 
 
 def test_cusum_path_matches_its_recursion():

@@ -93,16 +93,22 @@ def test_messages_are_time_ordered_and_placed_at_the_right_times(sidecar, scan):
 
     spans = scan.spans
     assert spans, "fixture must contain a flagged span"
-    assert [(t, m["first_step"], m["last_step"], m["length"]) for t, _, m in msgs[ann.SPAN_TOPIC]] == [
-        (s.start_ns, s.first_step, s.last_step, s.length) for s in spans
+    # stamped at the alarm (the last step of the first flagged window), never at the evidence start
+    assert [(t, m["detected_at"], m["evidence_start"], m["first_step"], m["last_step"], m["length"])
+            for t, _, m in msgs[ann.SPAN_TOPIC]] == [
+        (s.detected_at_ns, s.detected_at, s.first_step, s.first_step, s.last_step, s.length) for s in spans
     ]
+    for t, _, m in msgs[ann.SPAN_TOPIC]:
+        assert m["detected_at"] == m["evidence_start"] + scan.snippet_len - 1 and t == m["detected_at_ns"] > m["start_ns"]
     events = msgs[ann.EVENT_TOPIC]
     assert len(events) == len(spans)
     for (t, _, ev), s in zip(events, spans, strict=True):
-        assert t == s.start_ns
-        assert ev["timestamp"]["sec"] * 1_000_000_000 + ev["timestamp"]["nsec"] == s.start_ns
+        assert t == s.detected_at_ns
+        assert ev["timestamp"]["sec"] * 1_000_000_000 + ev["timestamp"]["nsec"] == s.detected_at_ns
         assert ev["level"] == ann.LOG_LEVEL_WARNING and ev["name"] == "oodd-logs" and ev["file"] == "run.mcap"
-        assert f"steps {s.first_step}-{s.last_step}" in ev["message"]
+        assert f"alarm at step {s.detected_at}" in ev["message"]
+        assert f"evidence from step {s.first_step}" in ev["message"]
+        assert f"detectors {', '.join(s.detectors)}" in ev["message"] and f"peak {s.peak_score:.4g}" in ev["message"]
 
 
 def test_step_trace_scores_the_snippet_that_ends_there(sidecar, scan):
@@ -250,13 +256,22 @@ def test_cli_lists_spans_as_table_and_json(sidecar, scan, tmp_path):
     doc = json.loads(res.stdout)
     f = doc["files"][0]
     assert doc["failed"] == [] and f["snippets"] == sum(e.num_snippets for e in scan.episodes)
-    assert [(s["episode_id"], s["first_step"], s["last_step"]) for s in f["spans"]] == [
-        (s.episode_id, s.first_step, s.last_step) for s in scan.spans
-    ]
+    assert f["spans"] == [s.to_dict() for s in scan.spans]
+    for d, s in zip(f["spans"], scan.spans, strict=True):
+        assert (d["detected_at"], d["detected_at_ns"], d["evidence_start"]) == (s.detected_at, s.detected_at_ns, s.first_step)
+        assert d["detectors"] == list(s.detectors) and d["duration_s"] == pytest.approx((s.end_ns - s.start_ns) / 1e9)
     res = runner.invoke(main, ["annotations", sidecar])
     assert res.exit_code == 0
     s = scan.spans[0]
     assert f"{s.first_step}-{s.last_step}" in res.stdout and "run.mcap" in res.stdout
+    # the table's time is the alarm's, never the evidence start's
+    from datetime import datetime, timezone
+
+    def clock(ns):
+        return f"{datetime.fromtimestamp(ns // 10**9, tz=timezone.utc):%H:%M:%S}.{ns % 10**9 // 10**6:03d}"
+
+    row = next(line for line in res.stdout.splitlines() if f"{s.first_step}-{s.last_step}" in line)
+    assert f"{s.detected_at} at {clock(s.detected_at_ns)}" in row and clock(s.start_ns) not in row
 
     bad = tmp_path / "bad.oodd.mcap"
     bad.write_bytes(b"garbage")
@@ -280,6 +295,9 @@ def test_payloads_are_canonical_json_with_the_documented_key_order(scan, tmp_pat
         ann.SNIPPET_TOPIC: ["episode_id", "first_step", "last_step", "first_log_time_ns", "last_log_time_ns",
                             "errors", "verdicts", "scores", "flagged", "score"],
         ann.STEP_TOPIC: ["episode_id", "step", "score", "flagged", "in_span"],
+        ann.SPAN_TOPIC: ["episode_id", "rule", "detected_at", "detected_at_ns", "evidence_start", "first_step",
+                         "last_step", "start_ns", "end_ns", "length", "duration_s", "num_snippets", "peak_score",
+                         "detectors"],
     }
     seen = dict.fromkeys(keys, 0)
     with open(p, "rb") as f:
@@ -291,5 +309,6 @@ def test_payloads_are_canonical_json_with_the_documented_key_order(scan, tmp_pat
                 seen[ch.topic] += 1
     assert seen[ann.SNIPPET_TOPIC] == sum(e.num_snippets for e in scan.episodes)
     assert seen[ann.STEP_TOPIC] == sum(len(e.log_times_ns) for e in scan.episodes)
+    assert seen[ann.SPAN_TOPIC] == len(scan.spans)
     first = [m for _, _, m in _messages(p)[ann.SNIPPET_TOPIC] if m["episode_id"] == scan.episodes[0].episode_id]
     assert first[1]["errors"][0] is None and math.copysign(1, first[4]["scores"][1]) == -1

@@ -192,6 +192,24 @@ def test_detection_delay_by_hand():
     assert rep.num_unperturbed_episodes == 0 and math.isnan(rep.episode_false_alarm_rate)
 
 
+def test_delay_of_an_alarm_raised_before_the_onset():
+    """An alarm raised before the onset is a pre-onset alarm; where its span runs on past the
+    onset, the delay is to its first window ending at or after the onset (as the scan says)."""
+    from oodd_logs.detect.alarms import events_any_detector
+
+    n_obs, onset = 40, 10
+    start = _starts(n_obs)
+    straddle = np.isin(start, [6, 8])  # windows 6-9 and 8-11: one alarm, detected at 9 < onset
+    apart = np.isin(start, [2, 20])  # alarms detected at 5 and at 23
+    eps = [(start, f, f.astype(float), _pert(n_obs, onset)) for f in (straddle, apart)]
+    rep = evaluate_arrays(*map(list, zip(*eps, strict=True)), snippet_len=DELTA, context_len=CTX)
+    assert [r.delay for r in rep.episodes] == [11 - onset, 23 - onset]
+    assert [r.pre_onset_alarm for r in rep.episodes] == [True, True]
+    times = np.arange(n_obs)
+    (span,) = events_any_detector(0, start, straddle, straddle.astype(float), DELTA, 0, times)
+    assert span.detected_at == 9 < onset <= span.last_step
+
+
 def test_onset_after_last_snippet_is_unscorable():
     # 10 observations, Δ = 4: the last snippet ends at 9; an onset at 9 is scorable, none later.
     start = _starts(10)

@@ -39,6 +39,26 @@ def test_merge_spans_unions_touching_windows():
     assert [(s.first_step, s.last_step, s.num_snippets) for s in spans] == [(10, 27, 4), (29, 36, 1)]
     assert spans[0].start_ns == 100 and spans[1].end_ns == 360
     assert spans[1].peak_score == pytest.approx(1.0)
+    # detected where the first window of each span ends; no detectors named without verdicts
+    assert [(s.detected_at, s.detected_at_ns) for s in spans] == [(17, 170), (36, 360)]
+    assert spans[0].detectors == ()
+    verdicts = np.zeros((20, 3), dtype=bool)
+    verdicts[[0, 10], 2] = True
+    verdicts[[1, 2, 19], 0] = True
+    named = merge_spans(7, starts, flagged, score, 8, steps, times, verdicts, ["a", "b", "c"])
+    assert [s.detectors for s in named] == [("a", "c"), ("a",)]
+
+
+def test_merge_spans_matches_the_fixture_oracle():
+    """The library's spans equal the independent merge of the synthetic fixture, field by field."""
+    from _synthetic_scan import make_scan
+
+    scan = make_scan()
+    for ep in scan.episodes:
+        got = merge_spans(ep.episode_id, ep.snippet_start, ep.flagged, ep.score, scan.snippet_len, ep.steps,
+                          ep.log_times_ns, ep.verdicts, scan.detector_names)
+        assert got == ep.spans
+    assert scan.spans
 
 
 def test_scan_counts_and_spans_match_the_arrays(fitted, tmp_path):

@@ -187,12 +187,28 @@ def test_state_lanes_change_exactly_where_the_verdicts_do(chunks, scan):
     assert truth["step"][1] == 30  # the fixture's onset
 
 
-def test_text_log_at_each_span_start(chunks, scan):
+def test_alarm_text_at_detected_at_and_lane_over_the_evidence(chunks, scan):
     ep = scan.episodes[1]
-    d = _temporal(chunks, f"{viewer.episode_entity(scan, ep.episode_id)}/detections")
-    assert d["step"] == [s.first_step for s in ep.spans]
+    e = viewer.episode_entity(scan, ep.episode_id)
+    d = _temporal(chunks, f"{e}/detections")
+    assert ep.spans and d["step"] == [s.detected_at for s in ep.spans]
+    # the alarm sits where the first flagged window ends, on both timelines
+    first = int(np.flatnonzero(ep.flagged)[0])
+    assert d["step"][0] == ep.snippet_start[first] + scan.snippet_len - 1
+    assert d["log_time"] == [s.detected_at_ns for s in ep.spans]
     assert all(lvl == ["WARN"] for lvl in d["TextLog:level"])
-    assert f"steps {ep.spans[0].first_step}-{ep.spans[0].last_step}" in d["TextLog:text"][0][0]
+    s0 = ep.spans[0]
+    assert f"alarm at step {s0.detected_at}" in d["TextLog:text"][0][0]
+    assert f"evidence from step {s0.first_step}" in d["TextLog:text"][0][0]
+    lane = _temporal(chunks, f"{e}/verdict/alarm")
+    changes = [(step, state[0]) for step, state in zip(lane["step"], lane["StateChange:state"], strict=True)]
+    want = []
+    for s in ep.spans:
+        want += [(s.first_step, "alarm: evidence (not yet known)"), (s.detected_at, "alarm: raised")]
+        if s.last_step + 1 < ep.first_step + len(ep.log_times_ns):
+            want.append((s.last_step + 1, "alarm: none"))
+    assert changes == want
+    assert f"{viewer.episode_entity(scan, 0)}/verdict/alarm" not in chunks  # nothing flagged there
 
 
 def _scan_with(num_detectors: int, path: str, episodes: int = 3):
@@ -232,8 +248,9 @@ def test_chunks_per_episode_do_not_grow_with_the_number_of_detectors(tmp_path):
         d = _temporal(_read(path), f"{viewer.episode_entity(scan, 1)}/errors")
         np.testing.assert_array_equal(np.array(d["Scalars:scalars"]), scan.episodes[1].errors)  # (S, M)
     assert per_episode[2] == per_episode[6]
-    # 7 entities x (style + data), plus ground truth (2) and the detections (1) when perturbed
-    assert per_episode[2] == [14, 17, 14]
+    # 7 entities x (style + data), plus ground truth (2), the alarm lane (2) and the detections (1)
+    # when perturbed
+    assert per_episode[2] == [14, 19, 14]
 
 
 def test_blueprint_and_recording_id(rrd, scan):

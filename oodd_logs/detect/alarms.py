@@ -11,7 +11,8 @@ Two decision rules turn a scanned episode's per-snippet results into alarm event
 A snippet starting at step ``s`` covers steps ``s .. s + Δ - 1``; its evidence exists once step
 ``s + Δ - 1`` has been observed, so an event is *detected at* the last step of the snippet that
 raised it, never earlier. Its *evidence start* is the first step of the first window that
-contributed to it.
+contributed to it. Events are :class:`~oodd_logs.scan.results.Span` objects, the one alarm type
+the scan, the sidecar, the viewer and evaluation share.
 """
 
 from __future__ import annotations
@@ -24,58 +25,15 @@ from typing import Any
 import numpy as np
 
 from oodd_logs.errors import ConfigError
+from oodd_logs.scan.results import Span
 
-__all__ = ["Event", "RULES", "events_any_detector", "CusumRule", "cusum_path", "excursion_peaks"]
+__all__ = ["RULES", "alarm_groups", "events_any_detector", "onset_delay", "CusumRule", "cusum_path", "excursion_peaks"]
 
 #: decision rules, in the order tables show them.
 RULES = ("cusum", "any-detector")
 
 #: scores are clipped here before the log: a zero score is "as normal as it gets", not -inf.
 _MIN_SCORE = 1e-6
-
-
-@dataclass(frozen=True)
-class Event:
-    """One alarm: a run of evidence in one episode, with when it became visible.
-
-    Step indices are positions in the recorded episode; times are log times in ns.
-    """
-
-    episode_id: int
-    rule: str  #: the decision rule that raised it, one of :data:`RULES`
-    evidence_start: int  #: first step of the first window that contributed
-    detected_at: int  #: last step of the window that raised the alarm: the earliest moment
-    last_step: int  #: last step of the last contributing window
-    evidence_start_ns: int
-    detected_at_ns: int
-    end_ns: int
-    peak_score: float  #: highest combined score of the contributing windows (higher = more OOD)
-    num_snippets: int  #: contributing windows
-    detectors: tuple[str, ...] = ()  #: detectors that flagged at least one contributing window
-
-    @property
-    def duration_steps(self) -> int:
-        return self.last_step - self.evidence_start + 1
-
-    @property
-    def duration_s(self) -> float:
-        return (self.end_ns - self.evidence_start_ns) / 1e9
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "episode_id": self.episode_id,
-            "rule": self.rule,
-            "evidence_start": self.evidence_start,
-            "detected_at": self.detected_at,
-            "last_step": self.last_step,
-            "evidence_start_ns": self.evidence_start_ns,
-            "detected_at_ns": self.detected_at_ns,
-            "end_ns": self.end_ns,
-            "duration_steps": self.duration_steps,
-            "peak_score": self.peak_score,
-            "num_snippets": self.num_snippets,
-            "detectors": list(self.detectors),
-        }
 
 
 def _fired(verdicts: np.ndarray | None, sel: np.ndarray, names: Sequence[str]) -> tuple[str, ...]:
@@ -88,25 +46,58 @@ def _fired(verdicts: np.ndarray | None, sel: np.ndarray, names: Sequence[str]) -
 def _event(
     episode_id: int, rule: str, idx: np.ndarray, trigger: int, snippet_start: np.ndarray, score: np.ndarray,
     verdicts: np.ndarray | None, names: Sequence[str], snippet_len: int, first_step: int, log_times_ns: np.ndarray,
-) -> Event:
-    """The event made of windows ``idx`` (ascending), raised by window ``trigger``."""
-    first = int(snippet_start[idx[0]])
-    last = int(snippet_start[idx].max()) + snippet_len - 1
+) -> Span:
+    """The event made of windows ``idx``, raised by window ``trigger``."""
+    starts = np.asarray(snippet_start)[idx]
+    first = int(starts.min())
+    last = int(starts.max()) + snippet_len - 1
     at = int(snippet_start[trigger]) + snippet_len - 1
     t = np.asarray(log_times_ns)
-    return Event(
+    return Span(
         episode_id=int(episode_id),
-        rule=rule,
-        evidence_start=first,
-        detected_at=at,
+        first_step=first,
         last_step=last,
-        evidence_start_ns=int(t[first - first_step]),
-        detected_at_ns=int(t[at - first_step]),
+        start_ns=int(t[first - first_step]),
         end_ns=int(t[last - first_step]),
-        peak_score=float(np.max(score[idx])),
         num_snippets=int(idx.size),
+        peak_score=float(np.max(np.asarray(score)[idx])),
+        detected_at=at,
+        detected_at_ns=int(t[at - first_step]),
         detectors=_fired(verdicts, idx, names),
+        rule=rule,
     )
+
+
+def alarm_groups(snippet_start: np.ndarray, flagged: np.ndarray, snippet_len: int) -> list[np.ndarray]:
+    """The thesis rule's alarms as snippet indices: flagged windows that overlap or touch, one
+    array per alarm, each in start order (its first entry is the window that raised it)."""
+    start = np.asarray(snippet_start, dtype=np.int64)
+    idx = np.flatnonzero(np.asarray(flagged, dtype=bool))
+    if idx.size == 0:
+        return []
+    idx = idx[np.argsort(start[idx], kind="stable")]
+    starts = start[idx]
+    ends = starts + snippet_len - 1
+    new = np.ones(idx.size, dtype=bool)
+    new[1:] = starts[1:] > np.maximum.accumulate(ends)[:-1] + 1
+    return np.split(idx, np.flatnonzero(new)[1:])
+
+
+def onset_delay(
+    snippet_start: np.ndarray, flagged: np.ndarray, snippet_len: int, onset: int | None
+) -> int | None:
+    """Steps from ``onset`` to the first flagged window's last step at or after it (0 = at the
+    onset step); None without an onset or such a window.
+
+    That is the ``detected_at`` of the first alarm raised at or after the onset; where an alarm
+    raised before the onset runs on past it (a pre-onset alarm), the first of its windows to end
+    at or after the onset counts, the evidence after the onset that keeps it raised.
+    """
+    if onset is None:
+        return None
+    end = np.asarray(snippet_start, dtype=np.int64) + snippet_len - 1
+    hit = end[np.asarray(flagged, dtype=bool) & (end >= onset)]
+    return int(hit.min()) - int(onset) if hit.size else None
 
 
 def events_any_detector(
@@ -119,31 +110,22 @@ def events_any_detector(
     log_times_ns: np.ndarray,
     verdicts: np.ndarray | None = None,
     detector_names: Sequence[str] = (),
-) -> list[Event]:
-    """The thesis rule's events: flagged windows that overlap or touch, merged.
+) -> list[Span]:
+    """The thesis rule's events: flagged windows that overlap or touch, merged into spans.
 
     Args:
-        snippet_start: ``(S,)`` first step of each snippet, ascending.
+        snippet_start: ``(S,)`` first step of each snippet.
         flagged: ``(S,)`` bool, any detector flagged the snippet.
         score: ``(S,)`` combined score.
         first_step: step index of ``log_times_ns[0]``.
         log_times_ns: ``(n + 1,)`` log time of every observation of the episode.
         verdicts: ``(S, M)`` per-detector verdicts, to name the detectors that fired.
     """
-    idx = np.flatnonzero(np.asarray(flagged, dtype=bool))
-    if idx.size == 0:
-        return []
-    starts = np.asarray(snippet_start)[idx]
-    ends = starts + snippet_len - 1
-    new = np.ones(idx.size, dtype=bool)
-    new[1:] = starts[1:] > np.maximum.accumulate(ends)[:-1] + 1
-    groups = np.cumsum(new) - 1
-    out = []
-    for g in range(int(groups[-1]) + 1):
-        sel = idx[groups == g]
-        out.append(_event(episode_id, "any-detector", sel, int(sel[0]), snippet_start, score, verdicts,
-                          detector_names, snippet_len, first_step, log_times_ns))
-    return out
+    return [
+        _event(episode_id, "any-detector", sel, int(sel[0]), snippet_start, score, verdicts,
+               detector_names, snippet_len, first_step, log_times_ns)
+        for sel in alarm_groups(snippet_start, flagged, snippet_len)
+    ]
 
 
 def _log_score(score: np.ndarray) -> np.ndarray:
@@ -304,7 +286,7 @@ class CusumRule:
         stride: int | None = None,
         verdicts: np.ndarray | None = None,
         detector_names: Sequence[str] = (),
-    ) -> list[Event]:
+    ) -> list[Span]:
         """The alarms of one episode: one per excursion whose statistic passes ``h_``.
 
         An event's windows are those of its excursion from where the statistic left 0 to where it

@@ -70,7 +70,8 @@ def rejudge(scan: FileScan, method: str, detectors: Sequence[Any]) -> FileScan:
         flagged = verdicts.any(axis=1) if verdicts.size else np.zeros(es.num_snippets, dtype=bool)
         score = scores.max(axis=1) if scores.size else np.zeros(es.num_snippets)
         spans = merge_spans(
-            es.episode_id, es.snippet_start, flagged, score, scan.snippet_len, es.steps, es.log_times_ns
+            es.episode_id, es.snippet_start, flagged, score, scan.snippet_len, es.steps, es.log_times_ns,
+            verdicts, scan.detector_names,
         )
         episodes.append(
             replace(

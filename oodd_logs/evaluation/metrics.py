@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from oodd_logs.detect.alarms import onset_delay
 from oodd_logs.errors import ConfigError, LogFormatError
 from oodd_logs.scan.results import FileScan
 
@@ -210,8 +211,11 @@ class EpisodeEval:
         num_id, num_ood, num_mixed: snippets of each ground-truth label.
         onset: recorded-episode step of the first perturbed observation, or None (unperturbed).
         delay: steps from ``onset`` to the last step of the first flagged snippet that ends at or
-            after the onset; None if no such snippet (or unperturbed).
-        pre_onset_alarm: this perturbed episode has a flagged snippet that ends before the onset.
+            after the onset (:func:`oodd_logs.detect.alarms.onset_delay`, the scan summary's
+            definition too): the ``detected_at`` of the first alarm raised after the onset;
+            None if no such snippet (or unperturbed).
+        pre_onset_alarm: this perturbed episode has an alarm detected before the onset (a
+            flagged snippet that ends before it).
         scorable: for a perturbed episode, some snippet ends at or after the onset, so a delay
             can be measured; unscorable episodes are left out of the detection statistics.
     """
@@ -256,8 +260,8 @@ class EvalReport:
         detected_share: ``num_detected / num_perturbed_episodes``.
         delay_median, delay_p90, delay_mean: over detected episodes, in steps (p90 by linear
             interpolation, numpy's default); NaN if none detected.
-        pre_onset_alarm_share: share of scorable perturbed episodes with a flagged snippet ending
-            before the onset (a false alarm in the ID part of a perturbed episode).
+        pre_onset_alarm_share: share of scorable perturbed episodes with an alarm detected before
+            the onset (a flagged snippet ending before it: a false alarm in the ID part).
         num_unperturbed_episodes: unperturbed episodes with at least one snippet.
         episode_false_alarm_rate: share of those with any flagged snippet.
         snippet_false_alarm_rate: share of their snippets flagged.
@@ -384,16 +388,12 @@ def evaluate_arrays(
         delay, scorable, pre_alarm = None, False, False
         if onset is not None:
             end = start + snippet_len - 1
-            # Snippets come in start order from the scan, but sort anyway: "first" means earliest end.
-            order = np.argsort(end, kind="stable")
-            end, flag_o = end[order], flag[order]
             after = end >= onset
             scorable = bool(after.any())
-            hits = np.flatnonzero(after & flag_o)
-            if hits.size:
-                delay = int(end[hits[0]] - onset)
-            # Snippets ending before the onset hold no perturbed step, so they are all ID.
-            pre_alarm = bool((flag_o & ~after).any())
+            delay = onset_delay(start, flag, snippet_len, onset)  # the scan summary's definition too
+            # Snippets ending before the onset hold no perturbed step, so they are all ID: such a
+            # flagged one means an alarm was raised before the onset.
+            pre_alarm = bool((flag & ~after).any())
         rows.append(
             EpisodeEval(
                 source=src[k],

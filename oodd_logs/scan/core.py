@@ -12,7 +12,7 @@ import json
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -82,7 +82,12 @@ class ScanSink(Protocol):
 
 @dataclass
 class EpisodeSummary:
-    """The per-episode line of the scan summary."""
+    """The per-episode line of the scan summary.
+
+    ``first_detection_step`` / ``first_detection_ns`` are the first span's ``detected_at``: the
+    last step (and its log time) of the first flagged window, the earliest moment the data
+    showed anything; ``evidence_start`` is that window's first step.
+    """
 
     episode_id: int
     first_step: int
@@ -95,10 +100,22 @@ class EpisodeSummary:
     spans: list[Span]
     onset_step: int | None = None
     start_ns: int = 0  #: log time of the episode run's first observation, ns
+    evidence_start: int | None = None  #: first step of the first flagged window
+    #: the delay ``evaluate`` reports (:func:`oodd_logs.detect.alarms.onset_delay`): steps from the
+    #: onset to the first flagged window's last step at or after it; None without either
+    onset_delay: int | None = None
 
     @property
     def flagged_share(self) -> float:
         return self.flagged / self.snippets if self.snippets else 0.0
+
+    @property
+    def first_alarm_offset(self) -> int | None:
+        """Steps from the labelled onset to the first alarm, negative for a pre-onset alarm;
+        None without an onset or an alarm."""
+        if self.onset_step is None or self.first_detection_step is None:
+            return None
+        return self.first_detection_step - self.onset_step
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -110,21 +127,13 @@ class EpisodeSummary:
             "flagged_share": self.flagged_share,
             "first_detection_step": self.first_detection_step,
             "first_detection_ns": self.first_detection_ns,
+            "evidence_start": self.evidence_start,
             "longest_span": self.longest_span,
             "onset_step": self.onset_step,
+            "first_alarm_offset": self.first_alarm_offset,
+            "onset_delay": self.onset_delay,
             "start_ns": self.start_ns,
-            "spans": [
-                {
-                    "first_step": s.first_step,
-                    "last_step": s.last_step,
-                    "start_ns": s.start_ns,
-                    "end_ns": s.end_ns,
-                    "length": s.length,
-                    "num_snippets": s.num_snippets,
-                    "peak_score": s.peak_score,
-                }
-                for s in self.spans
-            ],
+            "spans": [s.to_dict() for s in self.spans],
         }
 
 
@@ -191,8 +200,11 @@ def merge_spans(
     snippet_len: int,
     steps: np.ndarray,
     log_times_ns: np.ndarray,
+    verdicts: np.ndarray | None = None,
+    detector_names: Sequence[str] = (),
 ) -> list[Span]:
-    """Merge flagged snippets whose windows overlap or touch into spans of steps.
+    """Merge flagged snippets whose windows overlap or touch into spans (the thesis's
+    any-detector rule, :func:`oodd_logs.detect.alarms.events_any_detector`).
 
     Args:
         snippet_start: ``(S,)`` first step of each snippet (recorded-episode index).
@@ -200,33 +212,14 @@ def merge_spans(
         score: ``(S,)`` combined scores.
         snippet_len: Δ.
         steps: ``(n+1,)`` step index of each observation; ``log_times_ns`` their times.
+        verdicts: ``(S, M)`` per-detector verdicts and ``detector_names`` their names, so each
+            span names the detectors that fired in it.
     """
-    idx = np.flatnonzero(flagged)
-    if idx.size == 0:
-        return []
-    first = snippet_start[idx]
-    last = first + snippet_len - 1
-    # A new span starts where a flagged window begins after the previous one ended (+1: touching merges).
-    new = np.ones(idx.size, dtype=bool)
-    new[1:] = first[1:] > np.maximum.accumulate(last)[:-1] + 1
-    groups = np.cumsum(new) - 1
-    spans = []
-    base = int(steps[0])
-    for g in range(int(groups[-1]) + 1):
-        sel = groups == g
-        a, b = int(first[sel].min()), int(last[sel].max())
-        spans.append(
-            Span(
-                episode_id=int(episode_id),
-                first_step=a,
-                last_step=b,
-                start_ns=int(log_times_ns[a - base]),
-                end_ns=int(log_times_ns[b - base]),
-                num_snippets=int(sel.sum()),
-                peak_score=float(score[idx[sel]].max()),
-            )
-        )
-    return spans
+    from oodd_logs.detect.alarms import events_any_detector
+
+    return events_any_detector(
+        episode_id, snippet_start, flagged, score, snippet_len, int(steps[0]), log_times_ns, verdicts, detector_names
+    )
 
 
 class _Scanner:
@@ -286,7 +279,8 @@ class _Scanner:
         score = scores.max(axis=1)
         n_obs = ep.num_observations
         steps = np.arange(ep.first_step, ep.first_step + n_obs)
-        spans = merge_spans(ep.episode_id, starts, flagged, score, self.snippet_len, steps, ep.log_times_ns)
+        spans = merge_spans(ep.episode_id, starts, flagged, score, self.snippet_len, steps, ep.log_times_ns,
+                            verdicts, [f"mask{m}" for m in range(len(self.detectors))])
         acts = None if ep.actions is None else ep.actions.reshape(len(ep.actions), -1).astype(np.float64)
         return EpisodeScan(
             episode_id=ep.episode_id,
@@ -404,7 +398,7 @@ def scan_file(
         for s in sinks:
             s.add_episode(scan, es)
         timings.write += time.perf_counter() - t0
-        summary = _summarise(es, ep)
+        summary = _summarise(es, ep, scanner.snippet_len)
         outcome.summaries.append(summary)
         if on_episode is not None:
             on_episode(summary)
@@ -464,25 +458,25 @@ def scan_file(
     return outcome
 
 
-def _summarise(es: EpisodeScan, ep: Episode) -> EpisodeSummary:
-    hit = np.flatnonzero(es.flagged)
-    first_step = first_ns = None
-    if hit.size:
-        # where the first flagged window begins: the earliest step the evidence covers
-        first_step = int(es.snippet_start[hit[0]])
-        first_ns = int(es.log_times_ns[first_step - es.first_step])
+def _summarise(es: EpisodeScan, ep: Episode, snippet_len: int) -> EpisodeSummary:
+    from oodd_logs.detect.alarms import onset_delay
+
+    # the alarm is the unit: the first span's detected_at, never the window's first step
+    first = min(es.spans, key=lambda sp: sp.detected_at, default=None)
     return EpisodeSummary(
         episode_id=es.episode_id,
         first_step=es.first_step,
         steps=ep.num_steps,
         snippets=es.num_snippets,
         flagged=int(es.flagged.sum()),
-        first_detection_step=first_step,
-        first_detection_ns=first_ns,
+        first_detection_step=None if first is None else first.detected_at,
+        first_detection_ns=None if first is None else first.detected_at_ns,
         longest_span=max((s.length for s in es.spans), default=0),
         spans=es.spans,
         onset_step=ep.onset_step,
         start_ns=int(es.log_times_ns[0]),
+        evidence_start=None if first is None else first.evidence_start,
+        onset_delay=onset_delay(es.snippet_start, es.flagged, snippet_len, ep.onset_step),
     )
 
 

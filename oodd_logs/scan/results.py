@@ -7,7 +7,9 @@ the first ``context_len`` of them.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -16,19 +18,66 @@ __all__ = ["Span", "EpisodeScan", "FileScan"]
 
 @dataclass(frozen=True)
 class Span:
-    """A run of flagged snippets merged into one interval of steps (union of their windows)."""
+    """One alarm: a run of flagged snippets merged into one interval of steps, with the moment
+    the data first showed it.
+
+    A snippet starting at step ``s`` covers steps ``s .. s + Δ - 1`` and can only be judged once
+    step ``s + Δ - 1`` has been observed, so a span is *detected at* the last step of the window
+    that raised it, never at its ``first_step`` (the *evidence start*).
+    """
 
     episode_id: int
-    first_step: int
-    last_step: int
+    first_step: int  #: evidence start: first step of the first contributing window
+    last_step: int  #: last step of the last contributing window
     start_ns: int  #: log time of ``first_step``, ns
     end_ns: int  #: log time of ``last_step``, ns
     num_snippets: int  #: flagged snippets merged into the span
     peak_score: float  #: highest combined score inside the span (higher = more OOD)
+    detected_at: int  #: last step of the window that raised the alarm: the earliest moment
+    detected_at_ns: int  #: log time of ``detected_at``, ns
+    detectors: tuple[str, ...] = ()  #: detectors that flagged at least one window of the span
+    rule: str = "any-detector"  #: the decision rule that raised it
+
+    @property
+    def evidence_start(self) -> int:
+        return self.first_step
+
+    @property
+    def evidence_start_ns(self) -> int:
+        return self.start_ns
 
     @property
     def length(self) -> int:
         return self.last_step - self.first_step + 1
+
+    @property
+    def duration_steps(self) -> int:
+        return self.length
+
+    @property
+    def duration_s(self) -> float:
+        """Log time from the evidence start to the span's last step, s."""
+        return (self.end_ns - self.start_ns) / 1e9
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready, keys in the documented order (``peak_score`` None where not finite)."""
+        peak = float(self.peak_score)
+        return {
+            "episode_id": int(self.episode_id),
+            "rule": self.rule,
+            "detected_at": int(self.detected_at),
+            "detected_at_ns": int(self.detected_at_ns),
+            "evidence_start": int(self.first_step),
+            "first_step": int(self.first_step),
+            "last_step": int(self.last_step),
+            "start_ns": int(self.start_ns),
+            "end_ns": int(self.end_ns),
+            "length": int(self.length),
+            "duration_s": self.duration_s,
+            "num_snippets": int(self.num_snippets),
+            "peak_score": peak if math.isfinite(peak) else None,
+            "detectors": list(self.detectors),
+        }
 
 
 @dataclass

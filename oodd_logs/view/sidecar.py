@@ -10,8 +10,10 @@ Channels (all times integer ns, ``publish_time = log_time``, messages of every t
 ``log_time`` order):
 
 * :data:`SNIPPET_TOPIC`: one message per snippet at the log time of its **first** step.
-* :data:`SPAN_TOPIC`: one message per merged flagged span at its start.
-* :data:`EVENT_TOPIC`: one ``foxglove.Log`` (level WARNING) per span, at its start.
+* :data:`SPAN_TOPIC`: one message per merged flagged span (an alarm) at its ``detected_at``, the
+  last step of its first flagged window: a window's evidence exists only once its last step has
+  been observed.
+* :data:`EVENT_TOPIC`: one ``foxglove.Log`` (level WARNING) per span, at its ``detected_at``.
 * :data:`STEP_TOPIC` (optional): one message per scanned step: the combined score of the snippet
   that *ends* there (what an online detector would know at that step) and whether the step lies
   in a flagged span. It makes a step-aligned trace for plots and state panels.
@@ -60,9 +62,10 @@ __all__ = [
     "read_sidecar",
     "read_sidecar_metadata",
     "summarize_sidecar",
+    "event_text",
 ]
 
-SIDECAR_FORMAT_VERSION = "1"
+SIDECAR_FORMAT_VERSION = "2"
 SIDECAR_METADATA = "oodd"
 SNIPPET_TOPIC = "/oodd/snippets"
 SPAN_TOPIC = "/oodd/spans"
@@ -104,20 +107,28 @@ SNIPPET_SCHEMA: dict[str, Any] = {
 SPAN_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": SPAN_SCHEMA_NAME,
-    "description": "A run of flagged snippets merged into one interval of steps (union of their windows).",
+    "description": "One alarm: a run of flagged snippets merged into one interval of steps (union of their "
+    "windows), stamped at detected_at, the last step of its first flagged window (when the data first showed it).",
     "type": "object",
     "properties": {
         "episode_id": _INT,
-        "first_step": _INT,
-        "last_step": {**_INT, "description": "inclusive"},
+        "rule": {"type": "string", "description": "the decision rule that raised the alarm"},
+        "detected_at": {**_INT, "description": "last step of the first flagged window: the earliest moment"},
+        "detected_at_ns": {**_INT, "description": "log time of detected_at, ns"},
+        "evidence_start": {**_INT, "description": "first step of the first flagged window"},
+        "first_step": {**_INT, "description": "= evidence_start"},
+        "last_step": {**_INT, "description": "last step of the last flagged window, inclusive"},
         "start_ns": {**_INT, "description": "log time of first_step, ns"},
         "end_ns": {**_INT, "description": "log time of last_step, ns"},
         "length": {**_INT, "description": "steps in the span"},
+        "duration_s": {"type": "number", "description": "end_ns - start_ns, s"},
         "num_snippets": {**_INT, "description": "flagged snippets merged into the span"},
         "peak_score": {**_NUM, "description": "highest combined score in the span"},
-        "detectors": {"type": "array", "items": {"type": "string"}, "description": "detectors that flagged inside"},
+        "detectors": {"type": "array", "items": {"type": "string"},
+                      "description": "detectors that flagged at least one window of the span"},
     },
-    "required": ["episode_id", "first_step", "last_step", "start_ns", "end_ns", "length", "num_snippets"],
+    "required": ["episode_id", "detected_at", "detected_at_ns", "evidence_start", "first_step", "last_step",
+                 "start_ns", "end_ns", "length", "num_snippets"],
 }
 STEP_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -213,6 +224,16 @@ def _check_episode(scan: FileScan, ep: EpisodeScan) -> None:
         raise ValueError(f"{scan.path}: episode {ep.episode_id}: a snippet lies outside its {n_obs} observations")
 
 
+def event_text(sp: Span) -> str:
+    """The one-line alarm text of ``/oodd/events`` and the Rerun detections."""
+    dets = ", ".join(sp.detectors) or "none named"
+    return (
+        f"OOD alarm at step {sp.detected_at} (episode {sp.episode_id}): evidence from step {sp.evidence_start}, "
+        f"peak {sp.peak_score:.4g}, detectors {dets}; span steps {sp.first_step}-{sp.last_step} "
+        f"({sp.duration_steps} steps, {sp.duration_s:.3f} s, {sp.num_snippets} flagged snippets)"
+    )
+
+
 def _episode_records(scan: FileScan, ep: EpisodeScan, with_steps: bool) -> list[tuple[int, str, bytes]]:
     """(log_time_ns, topic, payload) of one episode's messages."""
     out: list[tuple[int, str, bytes]] = []
@@ -240,37 +261,19 @@ def _episode_records(scan: FileScan, ep: EpisodeScan, with_steps: bool) -> list[
         )
         out.append((t_first[k], SNIPPET_TOPIC, data.encode()))
     flagged = np.asarray(ep.flagged, dtype=bool)
-    verdicts = np.asarray(ep.verdicts, dtype=bool).reshape(ep.num_snippets, len(names))
     for sp in ep.spans:
-        inside = flagged & (starts >= sp.first_step) & (lasts <= sp.last_step)
-        dets = [names[j] for j in np.flatnonzero(verdicts[inside].any(axis=0))] if inside.any() else []
-        span_msg = {
-            "episode_id": int(sp.episode_id),
-            "first_step": int(sp.first_step),
-            "last_step": int(sp.last_step),
-            "start_ns": int(sp.start_ns),
-            "end_ns": int(sp.end_ns),
-            "length": int(sp.length),
-            "num_snippets": int(sp.num_snippets),
-            "peak_score": _num(sp.peak_score),
-            "detectors": dets,
-        }
-        out.append((int(sp.start_ns), SPAN_TOPIC, _dumps(span_msg)))
-        text = (
-            f"OOD dynamics in episode {sp.episode_id}, steps {sp.first_step}-{sp.last_step} "
-            f"({sp.length} steps, {sp.num_snippets} flagged snippets, peak score {sp.peak_score:.4g}"
-            + (f"; detectors {', '.join(dets)}" if dets else "")
-            + ")"
-        )
+        # both stamped at the alarm: the earliest moment the data showed it, never the evidence start
+        at = int(sp.detected_at_ns)
+        out.append((at, SPAN_TOPIC, _dumps(sp.to_dict())))
         log_msg = {
-            "timestamp": {"sec": int(sp.start_ns) // 1_000_000_000, "nsec": int(sp.start_ns) % 1_000_000_000},
+            "timestamp": {"sec": at // 1_000_000_000, "nsec": at % 1_000_000_000},
             "level": LOG_LEVEL_WARNING,
-            "message": text,
+            "message": event_text(sp),
             "name": _LOG_NAME,
             "file": os.path.basename(scan.path),
             "line": 0,
         }
-        out.append((int(sp.start_ns), EVENT_TOPIC, _dumps(log_msg)))
+        out.append((at, EVENT_TOPIC, _dumps(log_msg)))
     if with_steps:
         n_obs = len(times)
         step_score = np.full(n_obs, -np.inf)
@@ -719,6 +722,12 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
         try:
             if not isinstance(m, dict):
                 raise TypeError(f"a JSON {type(m).__name__}, not an object")
+            dets = _list(m.get("detectors", []))
+            if not all(isinstance(d, str) for d in dets):
+                raise TypeError("a detector name is not a string")
+            rule = m.get("rule", "any-detector")
+            if not isinstance(rule, str):
+                raise TypeError("the rule is not a string")
             span = Span(
                 episode_id=_int(m["episode_id"]),
                 first_step=_int(m["first_step"]),
@@ -727,10 +736,11 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
                 end_ns=_int(m["end_ns"]),
                 num_snippets=_int(m["num_snippets"]),
                 peak_score=_nan(m.get("peak_score")),
+                detected_at=_int(m["detected_at"]),
+                detected_at_ns=_int(m["detected_at_ns"]),
+                detectors=tuple(dets),
+                rule=rule,
             )
-            dets = _list(m.get("detectors", []))
-            if not all(isinstance(d, str) for d in dets):
-                raise TypeError("a detector name is not a string")
             spans.append(span)
             span_dets.append(list(dets))
         except (KeyError, TypeError, ValueError) as exc:
@@ -829,20 +839,7 @@ def summarize_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:
         "episodes": int(len(np.unique(sc.episode_id))),
         "snippets": sc.num_snippets,
         "flagged_snippets": int(np.count_nonzero(sc.flagged)),
-        "spans": [
-            {
-                "episode_id": s.episode_id,
-                "first_step": s.first_step,
-                "last_step": s.last_step,
-                "length": s.length,
-                "start_ns": s.start_ns,
-                "end_ns": s.end_ns,
-                "num_snippets": s.num_snippets,
-                "peak_score": _num(s.peak_score),
-                "detectors": d,
-            }
-            for s, d in zip(sc.spans, sc.span_detectors, strict=True)
-        ],
+        "spans": [s.to_dict() for s in sc.spans],
         "unscanned": [{"episode_id": e, "num_observations": k} for e, k in sc.unscanned],
         "warnings": sc.warnings,
         "damaged": sc.damaged,

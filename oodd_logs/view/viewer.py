@@ -12,8 +12,9 @@ automatic ``log_time`` (the wall clock of the logging call) is switched off on t
 columns and static data, so it never adds wall-clock times either.
 
 **Snippet-level values (errors, scores, verdicts) sit at the snippet's last step**: that is the
-first moment an online detector could have known them. Spans and their text entries sit at the
-span's first step, the start of the steps the flagged windows cover.
+first moment an online detector could have known them. So does each span's alarm: its text entry
+sits at ``detected_at``, the last step of its first flagged window; the ``verdict/alarm`` lane
+shades the steps its evidence covers, the part before ``detected_at`` in its own state.
 
 Entity layout (``<log>`` is the log's file name without ``.mcap``, made path-safe; M detectors)::
 
@@ -31,9 +32,11 @@ Entity layout (``<log>`` is the log's file name without ``.mcap``, made path-saf
     /oodd/<log>/episode_<id>/verdict/ood      StateChange, M + 1 lanes: "combined", then each
                                               detector; states "<lane>: ID" / "<lane>: OOD"
     /oodd/<log>/episode_<id>/verdict/ground_truth  normal / perturbed, when the log has labels
-    /oodd/<log>/episode_<id>/detections       TextLog at each span start
+    /oodd/<log>/episode_<id>/verdict/alarm    StateChange: none / evidence (not yet known) / raised,
+                                              over each span, raised from its detected_at
+    /oodd/<log>/episode_<id>/detections       TextLog at each span's detected_at
 
-**An episode costs the same few chunks whatever M is** (at most 17: a static style chunk and
+**An episode costs the same few chunks whatever M is** (at most 19: a static style chunk and
 one data chunk per entity, none of a detector's own): the ``.rrd`` footer keeps a manifest row
 per chunk until the file closes, so per-detector entities made the memory and the write time of
 a many-episode scan grow with M (benchmarks/results/scan_speed.md, section (c)). The default
@@ -101,6 +104,8 @@ MAX_EPISODE_TABS = 12
 #: episode with ground truth and detections (17 chunks): 4,000 episodes (68,002 chunks) read
 #: back, 4,200 (71,400) did not; 3,000 (51,003 chunks with the summary) read back, also at 500
 #: steps an episode (``python benchmarks/rerun_budget.py``, benchmarks/results/scan_speed.md (c)).
+#: With the alarm lane an episode with detections costs 19 chunks: 3,000 of them are 57,003
+#: chunks, still below the 68,002 that read back.
 #: The budget is per scanned file (``oodd-logs scan`` writes one recording per file); a sink
 #: that streams several files into one recording allows this many for each of them.
 MAX_DETAILED_EPISODES = 3000
@@ -117,6 +122,7 @@ _ID, _OOD = "ID", "OOD"
 _NORMAL, _PERTURBED = "normal", "perturbed"
 _GREEN, _RED, _GREY = 0x4CAF50FF, 0xE53935FF, 0x9E9E9EFF
 _BOUND_COLOR = 0xFF9800FF
+_AMBER = 0xFFC107FF
 
 
 def _colors(*rgba: int) -> np.ndarray:
@@ -399,7 +405,7 @@ class _FileStyle:
 def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan, style: _FileStyle | None = None) -> None:
     """Send one episode in a fixed number of chunks, whatever the number of detectors M.
 
-    At most 17 chunks (9 entities, each a static style chunk and one ``send_columns`` chunk; no
+    At most 19 chunks (10 entities, each a static style chunk and one ``send_columns`` chunk; no
     style for the detections): every detector shares the ``errors``, ``bounds`` and
     ``verdict/ood`` entities as series / lanes of one column, since the ``.rrd`` footer keeps a
     row per chunk until the file closes (benchmarks/results/scan_speed.md (c)).
@@ -460,17 +466,46 @@ def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan, style
     )
 
     if ep.spans:
-        texts = [
-            f"OOD dynamics: steps {s.first_step}-{s.last_step} ({s.length} steps, "
-            f"{s.num_snippets} flagged snippets, peak score {s.peak_score:.4g})"
-            for s in ep.spans
-        ]
-        first = np.asarray([s.first_step for s in ep.spans], dtype=np.int64)
-        rec.send_columns(
-            f"{e}/detections",
-            indexes=_indexes(ep, first),
-            columns=rr.TextLog.columns(text=texts, level=["WARN"] * len(texts)),
-        )
+        _log_alarms(rec, e, ep)
+
+
+#: states of an episode's ``verdict/alarm`` lane
+_QUIET, _EVIDENCE, _ALARM = "alarm: none", "alarm: evidence (not yet known)", "alarm: raised"
+
+
+def _log_alarms(rec: rr.RecordingStream, e: str, ep: EpisodeScan) -> None:
+    """Each span as a text entry at its ``detected_at`` (when the data showed it) and as a lane
+    shaded from its evidence start to its end, the part before ``detected_at`` set apart."""
+    import rerun as rr
+
+    from oodd_logs.view.sidecar import event_text
+
+    at = np.asarray([s.detected_at for s in ep.spans], dtype=np.int64)
+    texts = [event_text(s) for s in ep.spans]
+    rec.send_columns(
+        f"{e}/detections", indexes=_indexes(ep, at), columns=rr.TextLog.columns(text=texts, level=["WARN"] * len(texts))
+    )
+    end_of_episode = ep.first_step + len(ep.log_times_ns) - 1
+    steps, states = [], []
+    for s in ep.spans:  # spans are at least one step apart: only a one-step window shares a step
+        for step, state in ((s.first_step, _EVIDENCE), (s.detected_at, _ALARM), (s.last_step + 1, _QUIET)):
+            if step > end_of_episode:
+                continue
+            if steps and steps[-1] == step:
+                states[-1] = state
+            else:
+                steps.append(step)
+                states.append(state)
+    rec.log(
+        f"{e}/verdict/alarm",
+        rr.StateConfiguration(values=[_QUIET, _EVIDENCE, _ALARM], colors=_colors(_GREY, _AMBER, _RED)),
+        static=True,
+    )
+    rec.send_columns(
+        f"{e}/verdict/alarm",
+        indexes=_indexes(ep, np.asarray(steps, dtype=np.int64)),
+        columns=rr.StateChange.columns(state=states),
+    )
 
 
 def _fmt_interval(lo: float, hi: float) -> str:
@@ -650,7 +685,7 @@ class RerunSink:
     covering every file this sink has seen, so several files can share one recording. The
     stream itself belongs to the caller (see :func:`recording`), so ``abort`` leaves it open.
 
-    **Episode budget.** Each episode costs up to 17 chunks and an ``.rrd`` of too many chunks
+    **Episode budget.** Each episode costs up to 19 chunks and an ``.rrd`` of too many chunks
     cannot be read back, so a file logs at most ``max_detailed_episodes`` episodes, decided in
     stream order: the first two thirds of them whatever they hold, then only episodes with a
     flagged snippet (what a forensic user opens) until the budget is full, then none. The first
