@@ -47,8 +47,8 @@ def fit(model, val_files, output, as_json, force, log_spec=None, **options) -> N
     left untouched unless `-o MODEL` is given. Logs another tool recorded are read with the log
     spec stored in MODEL; the spec options override its keys for this run.
     """
-    from oodd_logs.io.fileio import MODEL, check_output
     from oodd_logs.detect.fitting import default_output_path, fit_from_files
+    from oodd_logs.io.fileio import MODEL, check_output
 
     err = err_console()
     out_path = output if output is not None else default_output_path(model)

@@ -10,7 +10,6 @@ import json
 
 import numpy as np
 import pytest
-from _scanjob_data import fitted_artifact
 from click.testing import CliRunner
 
 from oodd_logs.cli.main import main
@@ -43,12 +42,12 @@ def write_change_log(path, *, episodes: int = 2, seed: int = 2) -> None:
 
 
 @pytest.fixture(scope="module")
-def scanned(tmp_path_factory):
+def scanned(tmp_path_factory, tiny_model):
     from oodd_logs.model.artifact import Artifact
     from oodd_logs.scan.core import ScanConfig, scan_file
 
     root = tmp_path_factory.mktemp("timing")
-    model = fitted_artifact(str(root))
+    model = tiny_model.fitted
     log = str(root / "change.mcap")
     write_change_log(log)
     outcome = scan_file(log, Artifact.load(model), ScanConfig(device="cpu", keep_arrays=True))

@@ -15,8 +15,8 @@ import oodd_logs.view.sidecar as ann  # not "from oodd_logs import annotations":
 from oodd_logs.cli.main import main
 from oodd_logs.errors import ConfigError, LogFormatError
 from oodd_logs.io.logformat import EpisodeWriter, LogHeader
-from oodd_logs.scan.results import EpisodeScan
 from oodd_logs.io.spaces import SpaceSpec
+from oodd_logs.scan.results import EpisodeScan
 
 
 def _messages(path: str) -> dict[str, list[tuple[int, int, dict]]]:

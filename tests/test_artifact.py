@@ -12,15 +12,15 @@ import pytest
 import torch
 from _dynamics_data import GRID_HEADER, OSC_HEADER, grid_episodes, oscillator_episodes
 
+from oodd_logs.detect.fitting import FitConfig, fit_inference
+from oodd_logs.errors import ArtifactError, ConfigError
+from oodd_logs.io.logformat import LogHeader
+from oodd_logs.io.spaces import SpaceSpec
 from oodd_logs.model.artifact import FORMAT_VERSION, Artifact
 from oodd_logs.model.dynamics import snippet_errors, training_masks
-from oodd_logs.errors import ArtifactError, ConfigError
-from oodd_logs.detect.fitting import FitConfig, fit_inference
-from oodd_logs.io.logformat import LogHeader
-from oodd_logs.train.presets import get_preset
 from oodd_logs.model.snippets import build_snippets
-from oodd_logs.io.spaces import SpaceSpec
 from oodd_logs.train.loop import train_model
+from oodd_logs.train.presets import get_preset
 
 torch.set_num_threads(1)
 

@@ -13,9 +13,9 @@ import torch
 from _scanjob_data import write_toy_log, write_wild_log
 from click.testing import CliRunner
 
-from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
 from oodd_logs.errors import ArtifactError
+from oodd_logs.model.artifact import Artifact
 
 torch.set_num_threads(1)
 NAN, INF = math.nan, math.inf

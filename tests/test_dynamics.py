@@ -7,10 +7,10 @@ import pytest
 import torch
 from _dynamics_data import grid_episodes, oscillator_episodes
 
-from oodd_logs.model.dynamics import MaskedDynamics, check_masks, num_masked, snippet_errors, training_masks
 from oodd_logs.errors import ConfigError
-from oodd_logs.model.snippets import FeatureEncoder, build_snippets
 from oodd_logs.io.spaces import SpaceSpec
+from oodd_logs.model.dynamics import MaskedDynamics, check_masks, num_masked, snippet_errors, training_masks
+from oodd_logs.model.snippets import FeatureEncoder, build_snippets
 
 torch.set_num_threads(1)
 C, R = 3, 6

@@ -7,10 +7,10 @@ import pytest
 import torch
 from _dynamics_data import oscillator_episodes
 
-from oodd_logs.model.dynamics import MaskedDynamics, snippet_errors, training_masks
-from oodd_logs.scan.errorpool import ErrorPool
-from oodd_logs.model.snippets import FeatureEncoder, build_snippets
 from oodd_logs.io.spaces import SpaceSpec
+from oodd_logs.model.dynamics import MaskedDynamics, snippet_errors, training_masks
+from oodd_logs.model.snippets import FeatureEncoder, build_snippets
+from oodd_logs.scan.errorpool import ErrorPool
 
 
 @pytest.fixture(scope="module")

@@ -13,15 +13,15 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
 from oodd_logs.detect.detectors import METHODS
-from oodd_logs.model.dynamics import snippet_errors
-from oodd_logs.errors import ConfigError
 from oodd_logs.detect.fitting import FitConfig, default_output_path, fit_inference, load_detectors
-from oodd_logs.train.presets import get_preset
+from oodd_logs.errors import ConfigError
 from oodd_logs.io.reader import read_log
+from oodd_logs.model.artifact import Artifact
+from oodd_logs.model.dynamics import snippet_errors
 from oodd_logs.model.snippets import build_snippets
+from oodd_logs.train.presets import get_preset
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oodd_logs.errors import ConfigError
 from oodd_logs.detect.masks import candidate_masks, mask_from_string, mask_to_string, select_masks
+from oodd_logs.errors import ConfigError
 
 
 def test_candidates_keep_context_visible_and_exact_counts():

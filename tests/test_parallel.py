@@ -11,12 +11,12 @@ import pytest
 from _scanjob_data import write_cut_log, write_toy_log, write_wild_log
 from click.testing import CliRunner
 
-from oodd_logs.scan import parallel
-from oodd_logs.view.sidecar import read_sidecar
-from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
+from oodd_logs.model.artifact import Artifact
+from oodd_logs.scan import parallel
 from oodd_logs.scan.core import ScanConfig
 from oodd_logs.scan.job import FAILED, SCANNED, SKIPPED, ScanJob, run_scan
+from oodd_logs.view.sidecar import read_sidecar
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ import pytest
 from _dynamics_data import grid_episodes, make_episode, oscillator_episodes
 
 from oodd_logs.errors import ConfigError, LogFormatError
-from oodd_logs.model.snippets import FeatureEncoder, build_snippets, make_snippets, snippet_starts
 from oodd_logs.io.spaces import SpaceSpec
+from oodd_logs.model.snippets import FeatureEncoder, build_snippets, make_snippets, snippet_starts
 
 BOX2 = SpaceSpec.box([-10, -10], [10, 10])
 

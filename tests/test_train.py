@@ -11,15 +11,15 @@ from _dynamics_data import GRID_HEADER, OSC_HEADER, grid_episodes, oscillator_ep
 from click.testing import CliRunner
 from conftest import write_toy_log
 
-from oodd_logs.model.artifact import Artifact
 from oodd_logs.cli.main import main
-from oodd_logs.model.dynamics import snippet_errors, training_masks
 from oodd_logs.errors import ConfigError
 from oodd_logs.io.logformat import EpisodeWriter, LogHeader
-from oodd_logs.train.presets import PRESETS, fit_defaults_for, get_preset
-from oodd_logs.model.snippets import build_snippets
 from oodd_logs.io.spaces import SpaceSpec
+from oodd_logs.model.artifact import Artifact
+from oodd_logs.model.dynamics import snippet_errors, training_masks
+from oodd_logs.model.snippets import build_snippets
 from oodd_logs.train.loop import TrainConfig, train_model
+from oodd_logs.train.presets import PRESETS, fit_defaults_for, get_preset
 
 torch.set_num_threads(1)
 

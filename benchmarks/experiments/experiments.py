@@ -107,8 +107,8 @@ def record_command(spec: EnvSpec, level: float, out: str, *, seed: int, episodes
 def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     """Train (cached) and fit (cached) the group's model; returns the fitted artifact's path and
     a summary of both stages."""
-    from oodd_logs.model.artifact import Artifact
     from oodd_logs.detect.fitting import fit_from_files
+    from oodd_logs.model.artifact import Artifact
     from oodd_logs.train.loop import train_from_files
 
     train, val = os.path.join(gdir, "train.mcap"), os.path.join(gdir, "val.mcap")
@@ -163,8 +163,8 @@ def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[s
 
 def budget_epochs(train_file: str, spec: EnvSpec, overrides: dict[str, Any]) -> int:
     """The preset's epochs, cut so that epochs x training snippets stays within ``spec.train_budget``."""
-    from oodd_logs.train.presets import get_preset
     from oodd_logs.io.reader import read_log
+    from oodd_logs.train.presets import get_preset
 
     cfg = get_preset(spec.preset).train_config(**overrides)
     delta = cfg.context_len + cfg.recon_len
@@ -252,9 +252,9 @@ def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], sp
 
     ``calibrated``: detectors from :func:`calibrated_detectors`, judged as one more method.
     """
-    from oodd_logs.model.artifact import Artifact
     from oodd_logs.evaluation.evaluate import rejudge, scan_for_evaluation
     from oodd_logs.evaluation.metrics import evaluate_scans
+    from oodd_logs.model.artifact import Artifact
 
     art = Artifact.load(fitted)
     t0 = time.perf_counter()

@@ -28,8 +28,8 @@ RATES = (0.002, 0.005, 0.01, 0.02, 0.05)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from oodd_logs.model.artifact import Artifact
     from oodd_logs.detect.fitting import rate_sweep
+    from oodd_logs.model.artifact import Artifact
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", default=DEFAULT_WORK, help="the experiments' cache of models (default %(default)s)")

@@ -29,11 +29,11 @@ import numpy as np
 import torch
 
 from benchmarks.common import emit
-from oodd_logs.model.dynamics import snippet_errors
-from oodd_logs.train.presets import get_preset
 from oodd_logs.io.reader import read_log
+from oodd_logs.model.dynamics import snippet_errors
 from oodd_logs.model.snippets import build_snippets
 from oodd_logs.train.loop import train_model
+from oodd_logs.train.presets import get_preset
 
 
 def _smoke_logs(folder: str) -> None:

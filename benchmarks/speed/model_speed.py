@@ -29,11 +29,11 @@ import numpy as np
 import torch
 
 from benchmarks.common import emit
-from oodd_logs.model.dynamics import MaskedDynamics, autocast_context, training_masks
-from oodd_logs.train.presets import get_preset
 from oodd_logs.io.reader import Episode
-from oodd_logs.model.snippets import FeatureEncoder
 from oodd_logs.io.spaces import SpaceSpec
+from oodd_logs.model.dynamics import MaskedDynamics, autocast_context, training_masks
+from oodd_logs.model.snippets import FeatureEncoder
+from oodd_logs.train.presets import get_preset
 
 #: token layouts of the thesis scenarios: CartPole / MountainCar Box states, GridWorld 10x10 cells + 4 actions
 _SPACES = {

@@ -38,8 +38,8 @@ from benchmarks.common import load_avg as _load
 def _child(episodes: int, cap: int | None, perturbed: int, steps: int, detectors: int) -> dict:
     from rerun.chunk import RrdReader
 
-    from oodd_logs.view import viewer
     from oodd_logs.scan.results import EpisodeScan
+    from oodd_logs.view import viewer
 
     rng = np.random.default_rng(0)
     thr = tuple((1.0, 2.0, 1.5)[j % 3] for j in range(detectors))

@@ -41,8 +41,8 @@ from benchmarks.common import load_avg as _load
 def _scan_once(model, log, batch_size, precision, out_dir, threads, keep=False):
     import torch
 
-    from oodd_logs.view.sidecar import SidecarWriter
     from oodd_logs.scan.core import ScanConfig, scan_file
+    from oodd_logs.view.sidecar import SidecarWriter
     from oodd_logs.view.viewer import RerunSink, finish_recording, open_recording
 
     torch.set_num_threads(threads)

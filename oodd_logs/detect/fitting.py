@@ -35,12 +35,12 @@ from oodd_logs.detect.detectors import (
     combine,
     detector_from_dict,
 )
-from oodd_logs.errors import ArtifactError, ConfigError
 from oodd_logs.detect.masks import MaskSelection, candidate_masks, mask_to_string, select_masks
+from oodd_logs.errors import ArtifactError, ConfigError
 
 if TYPE_CHECKING:
-    from oodd_logs.model.artifact import Artifact
     from oodd_logs.io.reader import Episode
+    from oodd_logs.model.artifact import Artifact
 
 __all__ = [
     "FitConfig",
@@ -410,8 +410,8 @@ def check_inference(inference: Any, context_len: int, snippet_len: int) -> None:
     Everything :func:`fit_inference` writes is checked, so a damaged or edited file is refused
     when it is loaded, never turned into masks or detectors that quietly flag nothing.
     """
-    from oodd_logs.model.artifact import check_fields
     from oodd_logs.detect.masks import check_saved_masks
+    from oodd_logs.model.artifact import check_fields
 
     if not isinstance(inference, dict):
         raise ValueError(f"inference is a {type(inference).__name__}, not a dict")
@@ -564,8 +564,8 @@ def fit_from_files(
         spec: log-spec fields over the model's stored spec (``oodd_logs.io.sources``), for logs other
             tools recorded; None: the model's spec (None for models trained on oodd-logs' own logs).
     """
-    from oodd_logs.model.artifact import Artifact
     from oodd_logs.io.sources import read_any, resolve_spec
+    from oodd_logs.model.artifact import Artifact
 
     if not val_files:
         raise ConfigError("no validation logs given")

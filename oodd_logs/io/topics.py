@@ -19,7 +19,14 @@ import numpy as np
 from oodd_logs.errors import LogFormatError
 from oodd_logs.io.logformat import LOG_METADATA
 from oodd_logs.io.reader import ReadReport
-from oodd_logs.io.sources import FieldInfo, check_mcap_file, iter_mcap_records, make_decoder, median_rate, numeric_fields
+from oodd_logs.io.sources import (
+    FieldInfo,
+    check_mcap_file,
+    iter_mcap_records,
+    make_decoder,
+    median_rate,
+    numeric_fields,
+)
 
 __all__ = ["TopicSummary", "TopicListing", "list_topics"]
 

@@ -39,8 +39,8 @@ import numpy as np
 from oodd_logs.errors import ArtifactError, ConfigError, OoddError
 from oodd_logs.io.fileio import sha256_file, temp_beside
 from oodd_logs.io.logformat import LogHeader
-from oodd_logs.model.snippets import FeatureEncoder
 from oodd_logs.io.spaces import SpaceSpec
+from oodd_logs.model.snippets import FeatureEncoder
 
 if TYPE_CHECKING:
     from oodd_logs.model.dynamics import MaskedDynamics
@@ -368,8 +368,8 @@ class Artifact:
         """
         import torch
 
-        from oodd_logs.model.dynamics import MaskedDynamics
         from oodd_logs.detect.fitting import check_inference
+        from oodd_logs.model.dynamics import MaskedDynamics
         from oodd_logs.train.config import TrainConfig
 
         kinds = {"config": dict, "encoder": dict, "header": dict, "state_dict": dict}

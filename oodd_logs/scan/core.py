@@ -21,8 +21,8 @@ import numpy as np
 from oodd_logs.errors import ConfigError
 from oodd_logs.io.fileio import sha256_file
 from oodd_logs.io.reader import Episode
-from oodd_logs.scan.results import EpisodeScan, FileScan, Span
 from oodd_logs.io.sources import open_log, resolve_spec
+from oodd_logs.scan.results import EpisodeScan, FileScan, Span
 
 __all__ = [
     "ScanConfig",

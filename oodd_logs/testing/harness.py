@@ -114,8 +114,8 @@ def check_run(args: Sequence[str], inputs: Sequence[str], folder: str, *, timeou
 
 
 def _sidecar_problem(path: str) -> str | None:
-    from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
     from oodd_logs.errors import OoddError
+    from oodd_logs.view.sidecar import read_sidecar, read_sidecar_metadata
 
     try:
         md, _topics = read_sidecar_metadata(path)  # needs the footer and summary
