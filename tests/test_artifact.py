@@ -34,7 +34,6 @@ def grid_artifact():
 def test_round_trip_is_exact(tmp_path, grid_artifact):
     art = grid_artifact
     fit_inference(art, grid_episodes(2, 15, 2), FitConfig.from_preset("tiny", num_threads=1, device="cpu"))
-    art.inference["masks"] = torch.tensor(art.inference["masks"], dtype=torch.bool)  # a tensor reads back too
     path = art.save(tmp_path / "m.pt")
     assert os.listdir(tmp_path) == ["m.pt"]  # no temporary file left behind
     back = Artifact.load(path)
@@ -44,8 +43,7 @@ def test_round_trip_is_exact(tmp_path, grid_artifact):
     assert back.header.observation_space == GRID_HEADER.observation_space and back.header.env_id == "Grid-v0"
     assert back.encoder.to_dict() == art.encoder.to_dict()
     assert back.summary == art.summary and back.software_version == art.software_version
-    assert torch.equal(back.inference["masks"], art.inference["masks"])
-    assert back.inference["detectors"] == art.inference["detectors"]
+    assert back.inference == art.inference and back.inference is not art.inference
     snip = build_snippets(grid_episodes(2, 15, 3), back.encoder, back.snippet_len).snippets
     masks = training_masks(4, 3, 5, (0.8,), np.random.default_rng(0))
     np.testing.assert_array_equal(snippet_errors(back.model, snip, masks), snippet_errors(art.model, snip, masks))
@@ -105,11 +103,13 @@ def test_refuses_other_files_and_versions(tmp_path, grid_artifact):
 
 
 def test_inference_payload_must_load_safely(tmp_path, grid_artifact):
-    grid_artifact.inference = {"masks": np.zeros((2, 8), bool)}
-    with pytest.raises(ConfigError, match=r"artifact inference\['masks'\] is a numpy.ndarray"):
+    fit_inference(grid_artifact, grid_episodes(2, 15, 2), FitConfig.from_preset("tiny", num_threads=1, device="cpu"))
+    grid_artifact.inference.rules = {"hold": {"window": np.zeros(3)}}
+    with pytest.raises(ConfigError, match=r"artifact inference\['rules'\]\['hold'\]\['window'\] is a numpy.ndarray"):
         grid_artifact.save(tmp_path / "m.pt")
-    grid_artifact.inference = {"detectors": [{"threshold": np.float64(0.5)}]}
-    with pytest.raises(ConfigError, match=r"\['detectors'\]\[0\]\['threshold'\] is a numpy.float64"):
+    grid_artifact.inference.rules = None
+    grid_artifact.inference.calibration = {"target": 0.05, "rate": np.float64(0.01), "sweep": []}
+    with pytest.raises(ConfigError, match=r"\['calibration'\]\['rate'\] is a numpy.float64"):
         grid_artifact.save(tmp_path / "m.pt")
     assert os.listdir(tmp_path) == []
     grid_artifact.inference = None

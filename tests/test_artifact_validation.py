@@ -163,7 +163,7 @@ def test_fit_and_evaluate_refuse_a_tampered_model(model, tmp_path, name):
 def test_clean_model_survives_the_round_trip_and_scans_the_same(model, tmp_path):
     copy = _tampered(model, tmp_path, lambda doc: None)  # loaded and saved again, nothing changed
     art = Artifact.load(copy)
-    assert art.inference["detectors"] == model["doc"]["inference"]["detectors"]
+    assert art.inference.to_dict()["detectors"] == model["doc"]["inference"]["detectors"]
     docs = []
     for i, path in enumerate((model["path"], copy)):
         r = _scan(path, model["dir"] / "wild.mcap", tmp_path / f"out{i}", "--json")

@@ -16,7 +16,6 @@ from oodd_logs.detect.detectors import (
     density_scores,
     detector_from_dict,
     find_intervals,
-    make_detector,
 )
 from oodd_logs.errors import ConfigError
 
@@ -196,8 +195,6 @@ def test_bad_input_and_hyperparameters():
         IntervalDetector(rate=1.5).fit(np.arange(10.0))
     with pytest.raises(ConfigError):
         IntervalDetector(min_dist_mode="percent").fit(np.arange(10.0))
-    with pytest.raises(ConfigError):
-        make_detector("median")
     with pytest.raises(ValueError, match="finite"):
         MeanStdDetector().fit(np.array([1.0, np.nan, 2.0]))
     with pytest.raises(ValueError, match="not fitted"):

@@ -62,12 +62,11 @@ def test_evaluate_files_matches_separate_scans_for_every_method(toy, stride):
 def test_rejudge_reproduces_a_scan_under_another_method(toy):
     from oodd_logs.model.artifact import Artifact
     from oodd_logs.evaluation.evaluate import rejudge
-    from oodd_logs.detect.fitting import load_detectors
 
     art = Artifact.load(toy / "m.fitted.pt")
     base = _scan(toy / "ood.mcap", toy / "m.fitted.pt", "intervals")
     for m in ("mean_std", "max"):
-        _masks, dets = load_detectors(art.inference, m)
+        dets = art.inference.detectors_for(m)
         got = rejudge(base, m, dets)
         want = _scan(toy / "ood.mcap", toy / "m.fitted.pt", m)
         assert got.threshold_method == m and got.thresholds == want.thresholds and got.intervals == want.intervals
@@ -115,12 +114,11 @@ def test_rejudge_refuses_a_scan_without_arrays(toy):
     from oodd_logs.model.artifact import Artifact
     from oodd_logs.errors import ConfigError
     from oodd_logs.evaluation.evaluate import rejudge
-    from oodd_logs.detect.fitting import load_detectors
     from oodd_logs.scan.core import ScanConfig, scan_file
 
     art = Artifact.load(toy / "m.fitted.pt")
     light = scan_file(toy / "ood.mcap", art, ScanConfig(keep_arrays=False)).scan
-    _m, dets = load_detectors(art.inference, "max")
+    dets = art.inference.detectors_for("max")
     with pytest.raises(ConfigError, match="keep_arrays"):
         rejudge(light, "max", dets)
     with pytest.raises(ConfigError, match="3 max detectors for 2 masks|detectors for"):

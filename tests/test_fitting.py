@@ -18,7 +18,8 @@ from oodd_logs.cli.main import main
 from oodd_logs.detect.detectors import METHODS
 from oodd_logs.model.dynamics import snippet_errors
 from oodd_logs.errors import ConfigError
-from oodd_logs.detect.fitting import FitConfig, default_output_path, fit_inference, load_detectors
+from oodd_logs.detect.fitting import FitConfig, default_output_path, fit_inference
+from oodd_logs.detect.inference import fitted_state
 from oodd_logs.train.presets import get_preset
 from oodd_logs.io.reader import read_log
 from oodd_logs.model.snippets import build_snippets
@@ -50,25 +51,27 @@ def test_fit_inference_fills_the_artifact(trained):
     art = Artifact.load(trained["model"])
     res = fit_inference(art, trained["val_episodes"], small_config())
     inf = art.inference
-    masks = np.asarray(inf["masks"], dtype=bool)
-    assert masks.shape == (4, 8)
+    masks = inf.masks
+    assert masks.shape == (4, 8) and masks.dtype == bool
     assert not masks[:, :3].any()
     visible = (~masks[:, 3:]).sum(axis=1)
-    assert visible.tolist() == inf["visible_counts"] and ((1 <= visible) & (visible <= 3)).all()
+    assert visible.tolist() == inf.visible_counts and ((1 <= visible) & (visible <= 3)).all()
     assert len(res.selection.candidates) == 9  # 3 visible counts x 3 each
     # chosen = the lowest eps_adj of all candidates
-    assert max(inf["eps_adj"]) <= np.delete(res.selection.candidate_eps_adj, res.selection.index).min()
-    np.testing.assert_allclose(inf["eps_adj"], np.asarray(inf["eps"]) * visible**0.27)
-    assert set(inf["detectors"]) == set(METHODS) and all(len(v) == 4 for v in inf["detectors"].values())
-    assert inf["val_errors"].shape == (res.num_snippets, 4) and inf["val_errors"].dtype == torch.float32
+    assert max(inf.eps_adj) <= np.delete(res.selection.candidate_eps_adj, res.selection.index).min()
+    np.testing.assert_allclose(inf.eps_adj, np.asarray(inf.eps) * visible**0.27)
+    assert set(inf.detectors) == set(METHODS) and all(len(v) == 4 for v in inf.detectors.values())
+    assert inf.val_errors.shape == (res.num_snippets, 4) and inf.val_errors.dtype == np.float32
+    stored = inf.to_dict()["val_errors"]
+    assert stored.dtype == torch.float32 and np.array_equal(stored.numpy(), inf.val_errors)
     assert res.num_snippets == 4 * (31 - 8 + 1)
     for method in METHODS:
-        share = inf["val_flag_share"][method]
+        share = inf.val_flag_share[method]
         assert share["combined"] >= max(share["per_detector"])
         assert share["combined"] <= sum(share["per_detector"]) + 1e-12
     # each interval detector flags at most 2 * floor(rate * S / 2) of its own validation errors
     cap = 2 * max(1, int(0.5 * 0.05 * res.num_snippets)) / res.num_snippets
-    assert all(s <= cap + 1e-12 for s in inf["val_flag_share"]["intervals"]["per_detector"])
+    assert all(s <= cap + 1e-12 for s in inf.val_flag_share["intervals"]["per_detector"])
     for dets in res.detectors.values():
         for d in dets:
             assert d.intervals_[-1][1] == math.inf
@@ -79,14 +82,15 @@ def test_saved_detectors_reproduce_the_validation_verdicts(trained, tmp_path):
     res = fit_inference(art, trained["val_episodes"], small_config())
     back = Artifact.load(art.save(tmp_path / "fitted.pt"))  # weights_only load of the inference dict
     snippets = build_snippets(trained["val_episodes"], back.encoder, back.snippet_len).snippets
+    assert back.inference == art.inference
     for method in METHODS:
-        masks, dets = load_detectors(back.inference, method)
+        masks = back.inference.masks
         np.testing.assert_array_equal(masks, res.selection.masks)
         errors = snippet_errors(back.model, snippets, masks)  # (S, M)
-        np.testing.assert_allclose(errors, back.inference["val_errors"].numpy(), rtol=1e-5)
-        verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(dets)], axis=1)
-        assert verdicts.any(axis=1).mean() == pytest.approx(res.val_flag_share[method]["combined"], abs=1.5 / len(errors))
-    masks, dets = load_detectors(back.inference)  # default method
+        np.testing.assert_allclose(errors, back.inference.val_errors, rtol=1e-5)
+        flagged = back.inference.judge(errors, method).flagged
+        assert flagged.mean() == pytest.approx(res.val_flag_share[method]["combined"], abs=1.5 / len(errors))
+    dets = back.inference.detectors_for()  # default method
     assert type(dets[0]).__name__ == "IntervalDetector"
 
 
@@ -94,8 +98,7 @@ def test_same_seed_same_fit(trained):
     a = fit_inference(Artifact.load(trained["model"]), trained["val_episodes"], small_config(seed=5))
     b = fit_inference(Artifact.load(trained["model"]), trained["val_episodes"], small_config(seed=5))
     np.testing.assert_array_equal(a.selection.candidates, b.selection.candidates)
-    assert a.inference["masks"] == b.inference["masks"]
-    assert a.inference["detectors"] == b.inference["detectors"]
+    assert a.inference == b.inference
     c = fit_inference(Artifact.load(trained["model"]), trained["val_episodes"], small_config(seed=6))
     assert not np.array_equal(a.selection.candidates, c.selection.candidates)
 
@@ -115,7 +118,7 @@ def test_fit_errors_are_clear(trained):
     with pytest.raises(ConfigError, match="invalid fit config"):
         fit_inference(art, trained["val_episodes"], small_config(threshold="median"))
     with pytest.raises(ConfigError, match="run `oodd-logs fit"):
-        load_detectors(None)
+        fitted_state(Artifact.load(trained["model"]))
 
 
 def test_cli_fit_writes_a_new_artifact(trained, tmp_path):
@@ -130,7 +133,7 @@ def test_cli_fit_writes_a_new_artifact(trained, tmp_path):
     assert hashlib.sha256(open(model, "rb").read()).hexdigest() == before  # input untouched
     assert Artifact.load(model).inference is None
     fitted = Artifact.load(out)
-    assert fitted.inference["default_method"] == "mean_std"
+    assert fitted.inference.default_method == "mean_std"
     # unset options come from the model's preset (tiny: 3 masks of 1..2 visible steps), set ones win
     tiny = get_preset("tiny").fit
     assert len(doc["masks"]) == tiny.num_inf_masks and doc["config"]["pwr"] == 0.5
@@ -184,14 +187,14 @@ def test_rate_sweep_and_calibration_on_hand_made_errors():
 def test_fit_with_a_false_alarm_rate_calibrates_the_interval_detectors(trained):
     art = Artifact.load(trained["model"])
     res = fit_inference(art, trained["val_episodes"], small_config(false_alarm_rate=0.05))
-    cal = art.inference["calibration"]
+    cal = art.inference.calibration
     assert cal["target"] == 0.05 and cal["rate"] == res.config.detection_err_rate
-    assert art.inference["fit_config"]["detection_err_rate"] == cal["rate"]
+    assert art.inference.fit_config["detection_err_rate"] == cal["rate"]
     # the stored detectors were fitted at the chosen rate
-    assert {d["params"]["rate"] for d in art.inference["detectors"]["intervals"]} == {cal["rate"]}
+    assert {d.rate for d in art.inference.detectors["intervals"]} == {cal["rate"]}
     plain = Artifact.load(trained["model"])
     fit_inference(plain, trained["val_episodes"], small_config())
-    assert plain.inference["calibration"] is None
+    assert plain.inference.calibration is None
     with pytest.raises(ConfigError, match="false_alarm_rate"):
         small_config(false_alarm_rate=1.5).validate()
     r = CliRunner().invoke(main, ["fit", str(trained["model"]), str(trained["val"]), "-o",

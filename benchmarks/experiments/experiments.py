@@ -142,18 +142,19 @@ def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[s
         log(f"fitted {fitted} in {time.perf_counter() - t0:.1f} s; validation flag share "
             + ", ".join(f"{m} {v['combined']:.3f}" for m, v in fr.val_flag_share.items()))
     art = Artifact.load(fitted)
-    inf = art.inference or {}
+    inf = art.inference
+    shares = (inf.val_flag_share if inf is not None else None) or {}
     info = {
         "preset": art.preset,
         "train_config": art.config.to_dict(),
         "train_overrides": overrides,
         "train_summary": art.summary,
-        "fit_config": inf.get("fit_config"),
+        "fit_config": inf.fit_config if inf is not None else None,
         "fit_overrides": fit_over,
-        "masks": inf.get("mask_strings"),
-        "val_flag_share": {m: v["combined"] for m, v in (inf.get("val_flag_share") or {}).items()},
-        "val_flag_share_per_detector": {m: v["per_detector"] for m, v in (inf.get("val_flag_share") or {}).items()},
-        "num_val_snippets": inf.get("num_val_snippets"),
+        "masks": inf.mask_strings if inf is not None else None,
+        "val_flag_share": {m: v["combined"] for m, v in shares.items()},
+        "val_flag_share_per_detector": {m: v["per_detector"] for m, v in shares.items()},
+        "num_val_snippets": inf.num_val_snippets if inf is not None else None,
     }
     with open(info_path + ".tmp", "w") as f:
         json.dump(info, f, indent=1, default=str)
@@ -237,8 +238,8 @@ def calibrated_detectors(art: Any) -> tuple[list[Any], dict[str, Any]]:
     from oodd_logs.detect.fitting import calibrate_rate
 
     inf = art.inference
-    errs = inf["val_errors"].double().numpy()  # (S, M)
-    fc = inf["fit_config"]
+    errs = inf.val_errors.astype(np.float64)  # (S, M)
+    fc = inf.fit_config
     target = float(fc["detection_err_rate"])
     kw = {"min_dist": fc["min_error_dist"], "min_dist_mode": fc["min_error_dist_mode"]}
     rate, sweep = calibrate_rate(errs, target, **kw)
@@ -273,8 +274,8 @@ def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], sp
             "snippet_rate": _nan_none(clean.snippet_false_alarm_rate),
         }
     val_errors = None
-    if art.inference is not None and "val_errors" in art.inference:
-        val_errors = art.inference["val_errors"].double().numpy()
+    if art.inference is not None and art.inference.val_errors is not None:
+        val_errors = art.inference.val_errors.astype(np.float64)
     first = next(iter(ood))
     diag = _error_diagnostics(ood[first][0], id_scans[first], val_errors)
     return {"ours": ours, "false_alarms": fa, "diagnostics": diag, "scan_seconds": seconds}

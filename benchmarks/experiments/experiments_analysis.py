@@ -28,6 +28,8 @@ RATES = (0.002, 0.005, 0.01, 0.02, 0.05)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import numpy as np
+
     from oodd_logs.model.artifact import Artifact
     from oodd_logs.detect.fitting import rate_sweep
 
@@ -52,11 +54,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ]
     for path in sorted(glob.glob(os.path.join(args.work, "*", "*", "model.fitted.pt"))):
         art = Artifact.load(path)
-        inf = art.inference or {}
-        if "val_errors" not in inf:
+        inf = art.inference
+        if inf is None or inf.val_errors is None:
             continue
-        fc = inf.get("fit_config", {})
-        errs = inf["val_errors"].double().numpy()
+        fc = inf.fit_config or {}
+        errs = inf.val_errors.astype(np.float64)
         rows = rate_sweep(errs, args.rates, min_dist=fc.get("min_error_dist", 0.05),
                           min_dist_mode=fc.get("min_error_dist_mode", "relative"))
         name = os.path.relpath(os.path.dirname(path), args.work)

@@ -40,7 +40,6 @@ __all__ = [
     "density_scores",
     "find_intervals",
     "check_intervals",
-    "make_detector",
     "detector_from_dict",
     "combine",
     "combined_score",
@@ -515,14 +514,6 @@ _KINDS: dict[str, type[_Detector]] = {
 }
 
 
-def make_detector(method: str, **params: Any) -> _Detector:
-    """An unfitted detector for a method name in :data:`METHODS`."""
-    try:
-        return _KINDS[method](**params)
-    except KeyError:
-        raise ConfigError(f"unknown threshold method {method!r}; choose one of {', '.join(METHODS)}") from None
-
-
 def detector_from_dict(d: dict[str, Any]) -> _Detector:
     """Rebuild a fitted detector from :meth:`to_dict` output; ValueError if it is damaged."""
     try:
@@ -533,7 +524,7 @@ def detector_from_dict(d: dict[str, Any]) -> _Detector:
 
 
 # --------------------------------------------------------------------------------------------
-# Combining detectors
+# Combining detectors (:func:`oodd_logs.detect.inference.judge_errors` applies both)
 # --------------------------------------------------------------------------------------------
 
 

@@ -10,10 +10,10 @@
    their columns of that error matrix are the ``(S, M)`` validation errors of the chosen masks;
 4. fit one detector per mask for EVERY threshold method (``intervals``, ``mean_std``, ``max``),
    so ``scan --threshold`` can switch without refitting;
-5. store all of it as plain types and tensors in ``artifact.inference``.
+5. store all of it in ``artifact.inference``, an :class:`~oodd_logs.detect.inference.InferenceState`.
 
-:func:`load_detectors` is the inverse that ``scan`` uses; :func:`check_inference` is what
-:meth:`oodd_logs.model.artifact.Artifact.load` checks a stored section with.
+:func:`fit_logs` does the same from validation log files, :func:`fit_from_files` also loads the
+model and writes the fitted one.
 """
 
 from __future__ import annotations
@@ -27,16 +27,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from oodd_logs.detect.detectors import (
-    METHODS,
-    IntervalDetector,
-    MaxDetector,
-    MeanStdDetector,
-    combine,
-    detector_from_dict,
-)
+from oodd_logs.detect.detectors import METHODS, IntervalDetector, MaxDetector, MeanStdDetector
+from oodd_logs.detect.inference import INFERENCE_VERSION, InferenceState, judge_errors
+from oodd_logs.detect.masks import MaskSelection, candidate_masks, select_masks
 from oodd_logs.errors import ArtifactError, ConfigError
-from oodd_logs.detect.masks import MaskSelection, candidate_masks, mask_to_string, select_masks
 
 if TYPE_CHECKING:
     from oodd_logs.model.artifact import Artifact
@@ -46,18 +40,14 @@ __all__ = [
     "FitConfig",
     "FitResult",
     "fit_inference",
+    "fit_logs",
     "fit_from_files",
-    "load_detectors",
-    "check_inference",
+    "read_validation_logs",
     "default_output_path",
     "rate_sweep",
     "calibrate_rate",
     "CALIBRATION_RATES",
 ]
-
-#: Version of the ``artifact.inference`` layout written here.
-INFERENCE_VERSION = 1
-
 
 @dataclass
 class FitConfig:
@@ -158,7 +148,7 @@ class FitResult:
         num_episodes: validation episodes given.
         too_short: ``(episode_index, num_observations)`` of validation episodes shorter than Δ.
         config: the config used (``stride`` resolved).
-        inference: the dict stored in ``artifact.inference``.
+        inference: the state stored in ``artifact.inference``.
         seconds: wall time, s (``error_seconds`` of it in the candidate error call).
         output: file written by :func:`fit_from_files`, else None.
         warnings: reader and compatibility warnings, each naming its file.
@@ -171,7 +161,7 @@ class FitResult:
     num_episodes: int
     too_short: list[tuple[int, int]]
     config: FitConfig
-    inference: dict[str, Any]
+    inference: InferenceState
     seconds: float = 0.0
     error_seconds: float = 0.0
     output: str | None = None
@@ -200,7 +190,7 @@ class FitResult:
             ],
             "default_method": self.config.threshold,
             "val_flag_share": {meth: self.val_flag_share[meth]["combined"] for meth in METHODS},
-            "calibration": self.inference.get("calibration"),
+            "calibration": self.inference.calibration,
             "seconds": self.seconds,
             "error_seconds": self.error_seconds,
             "warnings": list(self.warnings),
@@ -241,10 +231,11 @@ def rate_sweep(
     fit, held = e[:half], e[half:]
     out = []
     for r in rates:
-        v = np.stack([IntervalDetector(rate=r, min_dist=min_dist, min_dist_mode=min_dist_mode).fit(fit[:, m])
-                      .predict(held[:, m]) for m in range(e.shape[1])], axis=1)  # (S - S/2, M)
-        p = v.mean(axis=0)
-        out.append({"rate": float(r), "per_detector": float(p.mean()), "combined": float(combine(v).mean()),
+        dets = [IntervalDetector(rate=r, min_dist=min_dist, min_dist_mode=min_dist_mode).fit(fit[:, m])
+                for m in range(e.shape[1])]
+        judged = judge_errors(held, dets)  # (S - S/2, M)
+        p = judged.verdicts.mean(axis=0)
+        out.append({"rate": float(r), "per_detector": float(p.mean()), "combined": float(judged.flagged.mean()),
                     "independent": float(1 - np.prod(1 - p))})
     return out
 
@@ -290,11 +281,8 @@ def fit_inference(
         source: names the validation data in error messages (e.g. the files).
 
     Returns:
-        :class:`FitResult`. ``artifact.inference`` then holds, as plain types and tensors,
-        ``masks`` (M x Δ bools), ``mask_strings``, ``visible_counts``, ``eps``, ``eps_adj``,
-        ``detectors`` (method -> list of ``to_dict()``), ``default_method``, ``fit_config``,
-        ``val_flag_share``, ``val_errors`` (float32 tensor (S, M)), ``context_len``,
-        ``snippet_len``, ``num_val_snippets``, ``version``.
+        :class:`FitResult`; ``artifact.inference`` then holds the new
+        :class:`~oodd_logs.detect.inference.InferenceState`.
     """
     import torch
 
@@ -358,30 +346,29 @@ def fit_inference(
     shares: dict[str, dict[str, Any]] = {}
     for method in METHODS:
         dets = [factories[method]().fit(errors[:, m]) for m in range(errors.shape[1])]
-        verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(dets)], axis=1)  # (S, M)
+        judged = judge_errors(errors, dets)  # (S, M)
         detectors[method] = dets
         shares[method] = {
-            "per_detector": [float(v) for v in verdicts.mean(axis=0)],
-            "combined": float(combine(verdicts).mean()),
+            "per_detector": [float(v) for v in judged.verdicts.mean(axis=0)],
+            "combined": float(judged.flagged.mean()),
         }
 
-    inference = {
-        "version": INFERENCE_VERSION,
-        "context_len": C,
-        "snippet_len": D,
-        "masks": [[bool(b) for b in row] for row in selection.masks],
-        "mask_strings": [mask_to_string(m, C) for m in selection.masks],
-        "visible_counts": [int(n) for n in selection.visible_counts],
-        "eps": [float(x) for x in selection.eps],
-        "eps_adj": [float(x) for x in selection.eps_adj],
-        "detectors": {method: [d.to_dict() for d in dets] for method, dets in detectors.items()},
-        "default_method": config.threshold,
-        "fit_config": asdict(config),
-        "val_flag_share": shares,
-        "num_val_snippets": S,
-        "val_errors": torch.from_numpy(errors.astype(np.float32)),  # (S, M), for refits and plots
-        "calibration": calibration,
-    }
+    inference = InferenceState(
+        version=INFERENCE_VERSION,
+        context_len=C,
+        snippet_len=D,
+        masks=np.asarray(selection.masks, dtype=bool),
+        eps=[float(x) for x in selection.eps],
+        eps_adj=[float(x) for x in selection.eps_adj],
+        detectors=detectors,
+        default_method=config.threshold,
+        fit_config=asdict(config),
+        val_flag_share=shares,
+        num_val_snippets=S,
+        val_errors=errors.astype(np.float32),  # (S, M), for refits and plots
+        calibration=calibration,
+        source=artifact.path,
+    )
     artifact.inference = inference
     return FitResult(
         selection=selection,
@@ -397,145 +384,6 @@ def fit_inference(
     )
 
 
-def _finite_list(value: Any, n: int, what: str, low: float = -math.inf, high: float = math.inf) -> None:
-    if (not isinstance(value, (list, tuple)) or len(value) != n
-            or not all(type(x) in (int, float) and math.isfinite(x) and low <= x <= high for x in value)):
-        raise ValueError(f"{what} must be {n} finite number(s) in [{low}, {high}]")
-
-
-def check_inference(inference: Any, context_len: int, snippet_len: int) -> None:
-    """Raise ValueError naming the first field of a stored ``artifact.inference`` that is missing,
-    of the wrong type or inconsistent with the model (``context_len`` C, ``snippet_len`` Δ).
-
-    Everything :func:`fit_inference` writes is checked, so a damaged or edited file is refused
-    when it is loaded, never turned into masks or detectors that quietly flag nothing.
-    """
-    from oodd_logs.model.artifact import check_fields
-    from oodd_logs.detect.masks import check_saved_masks
-
-    if not isinstance(inference, dict):
-        raise ValueError(f"inference is a {type(inference).__name__}, not a dict")
-    for key in ("version", "context_len", "snippet_len", "masks", "detectors", "default_method"):
-        if key not in inference:
-            raise ValueError(f"inference lacks {key!r}")
-    if inference["version"] != INFERENCE_VERSION or type(inference["version"]) is not int:
-        raise ValueError(f"inference version {inference['version']!r:.40}; this build reads {INFERENCE_VERSION}")
-    for key, want in (("context_len", context_len), ("snippet_len", snippet_len)):
-        if type(inference[key]) is not int or inference[key] != want:
-            raise ValueError(f"inference {key} is {inference[key]!r:.40}, the model's is {want}")
-    try:
-        masks = check_saved_masks(inference["masks"], context_len, snippet_len)
-    except ValueError as exc:
-        raise ValueError(f"inference {exc}") from None
-    M = len(masks)
-    if "mask_strings" in inference and inference["mask_strings"] != [mask_to_string(m, context_len) for m in masks]:
-        raise ValueError("inference mask_strings do not describe its masks")
-    if "visible_counts" in inference:
-        visible = [int(n) for n in (~masks[:, context_len:]).sum(axis=1)]
-        if inference["visible_counts"] != visible or not all(type(n) is int for n in inference["visible_counts"]):
-            raise ValueError("inference visible_counts do not match its masks")
-    for key in ("eps", "eps_adj"):
-        if key in inference:
-            _finite_list(inference[key], M, f"inference {key}", low=0.0)
-
-    saved = inference["detectors"]
-    if not isinstance(saved, dict) or not saved:
-        raise ValueError("inference detectors must be a non-empty dict of threshold method -> detectors")
-    for method, dets in saved.items():
-        if method not in METHODS:
-            raise ValueError(f"inference detectors hold unknown threshold method {method!r:.40}")
-        if not isinstance(dets, (list, tuple)) or len(dets) != M:
-            n = len(dets) if isinstance(dets, (list, tuple)) else type(dets).__name__
-            raise ValueError(f"inference has {n} {method} detector(s) for {M} mask(s); it needs one per mask")
-        for i, d in enumerate(dets):
-            try:
-                det = detector_from_dict(d)
-            except ValueError as exc:
-                raise ValueError(f"inference {method} detector {i}: {exc}") from None
-            if det.kind != method:
-                raise ValueError(f"inference {method} detector {i} is a {det.kind} detector")
-    default = inference["default_method"]
-    if not isinstance(default, str) or default not in saved:
-        raise ValueError(f"inference default_method {default!r:.40} is not one of its methods ({', '.join(saved)})")
-
-    if "fit_config" in inference:
-        cfg = inference["fit_config"]
-        check_fields(FitConfig, cfg, "inference fit_config")
-        names = {f.name for f in fields(FitConfig)}
-        try:
-            FitConfig(**{k: v for k, v in cfg.items() if k in names}).validate()
-        except ConfigError as exc:
-            raise ValueError(f"inference fit_config: {exc}") from None
-    if "val_flag_share" in inference:
-        shares = inference["val_flag_share"]
-        if not isinstance(shares, dict) or set(shares) != set(saved):
-            raise ValueError("inference val_flag_share must have one entry per threshold method")
-        for method, share in shares.items():
-            if not isinstance(share, dict) or set(share) != {"per_detector", "combined"}:
-                raise ValueError(f"inference val_flag_share[{method!r}] must hold per_detector and combined")
-            _finite_list(share["per_detector"], M, f"inference val_flag_share[{method!r}] per_detector", 0.0, 1.0)
-            _finite_list([share["combined"]], 1, f"inference val_flag_share[{method!r}] combined", 0.0, 1.0)
-    num = inference.get("num_val_snippets")
-    if "num_val_snippets" in inference and (type(num) is not int or num < 2):
-        raise ValueError(f"inference num_val_snippets is {num!r:.40}, not an integer >= 2")
-    errors = inference.get("val_errors")
-    if errors is not None:
-        import torch
-
-        if not isinstance(errors, torch.Tensor) or not errors.is_floating_point() or errors.ndim != 2:
-            raise ValueError("inference val_errors must be a 2-d float tensor (snippets, masks)")
-        if errors.shape[1] != M or (num is not None and errors.shape[0] != num):
-            raise ValueError(f"inference val_errors have shape {tuple(errors.shape)}, expected ({num}, {M})")
-        if not bool(torch.isfinite(errors).all()):
-            raise ValueError("inference val_errors hold non-finite values")
-    cal = inference.get("calibration")
-    if cal is not None:
-        if not isinstance(cal, dict) or not {"target", "rate", "sweep"} <= set(cal) or not isinstance(cal["sweep"], list):
-            raise ValueError("inference calibration must hold target, rate and sweep")
-        _finite_list([cal["target"], cal["rate"]], 2, "inference calibration target and rate", 0.0, 1.0)
-
-
-def load_detectors(
-    inference: dict[str, Any] | None, method: str | None = None, *, source: str | None = None
-) -> tuple[np.ndarray, list[Any]]:
-    """The masks and fitted detectors saved by :func:`fit_inference`, for ``scan``.
-
-    Args:
-        inference: ``artifact.inference``.
-        method: ``intervals``, ``mean_std`` or ``max``; None = the fit's default method.
-        source: the model file, which every error message starts with.
-
-    Returns:
-        ``(masks (M, Δ) bool, [M detectors])``, detector ``m`` judging mask ``m``'s errors.
-    """
-    where = source or "the model"
-    if not inference:
-        raise ConfigError(f"{where}: the model has no inference masks or detectors yet; "
-                          "run `oodd-logs fit MODEL VAL.mcap` first")
-    try:
-        method = method or inference["default_method"]
-        saved = inference["detectors"]
-        if not isinstance(saved, dict):
-            raise TypeError(f"detectors is a {type(saved).__name__}, not a table of methods")
-        if method not in saved:
-            raise ConfigError(
-                f"{where}: threshold method {method!r} is not in the model; it has {', '.join(saved)} "
-                "(refit to add others)"
-            )
-        masks = np.asarray(inference["masks"], dtype=bool)
-        dets = [detector_from_dict(d) for d in saved[method]]
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ArtifactError(
-            f"{where}: damaged inference section ({type(exc).__name__}: {exc}); refit or retrain it"
-        ) from None
-    if masks.ndim != 2 or len(dets) != len(masks):
-        raise ArtifactError(
-            f"{where}: damaged inference section: {len(dets)} detectors for masks of shape {masks.shape}; "
-            "refit or retrain it"
-        )
-    return masks, dets
-
-
 def default_output_path(model_path: str | os.PathLike[str]) -> str:
     """Where ``fit`` writes by default: ``model.pt`` -> ``model.fitted.pt`` (never the input)."""
     path = os.fspath(model_path)
@@ -543,36 +391,16 @@ def default_output_path(model_path: str | os.PathLike[str]) -> str:
     return stem + ".fitted.pt"
 
 
-def fit_from_files(
-    model_path: str | os.PathLike[str],
+def read_validation_logs(
+    artifact: Artifact,
     val_files: Sequence[str | os.PathLike[str]],
-    output: str | os.PathLike[str] | None = None,
     *,
-    overrides: dict[str, Any] | None = None,
     warn: Callable[[str], None] | None = None,
     spec: Any = None,
-) -> FitResult:
-    """Load a model, read validation logs, fit, and write the fitted artifact to a NEW file.
-
-    Args:
-        model_path: a trained artifact.
-        val_files: validation logs of normal operation.
-        output: file to write; default :func:`default_output_path` (never ``model_path`` itself
-            unless given explicitly). Written atomically.
-        overrides: :class:`FitConfig` fields over the preset's defaults (None values ignored).
-        warn: receives warnings (damaged logs, other env id, perturbed validation steps).
-        spec: log-spec fields over the model's stored spec (``oodd_logs.io.sources``), for logs other
-            tools recorded; None: the model's spec (None for models trained on oodd-logs' own logs).
-    """
-    from oodd_logs.model.artifact import Artifact
+) -> tuple[list[Episode], list[str]]:
+    """The episodes of validation logs, checked against the model's spaces, and the warnings
+    (damaged logs, another env id, perturbed steps), each naming its file and also sent to ``warn``."""
     from oodd_logs.io.sources import read_any, resolve_spec
-
-    if not val_files:
-        raise ConfigError("no validation logs given")
-    artifact = Artifact.load(model_path)
-    config = FitConfig.from_preset(artifact.preset, artifact.header.observation_space, **(overrides or {}))
-    config.validate()
-    out = os.fspath(output) if output is not None else default_output_path(model_path)
 
     notes: list[str] = []
 
@@ -598,9 +426,57 @@ def fit_from_files(
             note(f"{f}: {perturbed} of {len(log.episodes)} episode(s) have perturbed steps; "
                  "validation logs should hold normal operation only")
         episodes.extend(log.episodes)
+    return episodes, notes
+
+
+def fit_logs(
+    artifact: Artifact,
+    val_files: Sequence[str | os.PathLike[str]],
+    *,
+    overrides: dict[str, Any] | None = None,
+    warn: Callable[[str], None] | None = None,
+    spec: Any = None,
+) -> FitResult:
+    """Read validation logs and fit ``artifact`` on them in memory (``artifact.inference`` is replaced).
+
+    Args:
+        artifact: a trained model.
+        val_files: validation logs of normal operation.
+        overrides: :class:`FitConfig` fields over the preset's defaults (None values ignored).
+        warn: receives warnings (damaged logs, other env id, perturbed validation steps).
+        spec: log-spec fields over the model's stored spec (``oodd_logs.io.sources``), for logs other
+            tools recorded; None: the model's spec (None for models trained on oodd-logs' own logs).
+    """
+    if not val_files:
+        raise ConfigError("no validation logs given")
+    config = FitConfig.from_preset(artifact.preset, artifact.header.observation_space, **(overrides or {}))
+    config.validate()
+    episodes, notes = read_validation_logs(artifact, val_files, warn=warn, spec=spec)
     source = ", ".join(os.fspath(f) for f in val_files)
     result = fit_inference(artifact, episodes, config, source=source)
+    result.warnings = notes
+    return result
+
+
+def fit_from_files(
+    model_path: str | os.PathLike[str],
+    val_files: Sequence[str | os.PathLike[str]],
+    output: str | os.PathLike[str] | None = None,
+    *,
+    overrides: dict[str, Any] | None = None,
+    warn: Callable[[str], None] | None = None,
+    spec: Any = None,
+) -> FitResult:
+    """Load a model, fit it on validation logs (:func:`fit_logs`), and write the fitted artifact
+    to a NEW file: ``output``, default :func:`default_output_path` (never ``model_path`` itself
+    unless given explicitly), written atomically."""
+    from oodd_logs.model.artifact import Artifact
+
+    if not val_files:
+        raise ConfigError("no validation logs given")
+    artifact = Artifact.load(model_path)
+    out = os.fspath(output) if output is not None else default_output_path(model_path)
+    result = fit_logs(artifact, val_files, overrides=overrides, warn=warn, spec=spec)
     artifact.save(out)
     result.output = out
-    result.warnings = notes
     return result

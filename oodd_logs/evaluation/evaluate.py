@@ -1,7 +1,7 @@
 """The evaluate stage: scan labelled logs once, judge them with every threshold method, score them.
 
-The model's per-snippet errors do not depend on the threshold method (SPEC 5: every method judges
-the same masked-position errors of the same inference masks), so :func:`evaluate_files` runs the
+The model's per-snippet errors do not depend on the threshold method (every method judges the
+same masked-position errors of the same inference masks), so :func:`evaluate_files` runs the
 model ONCE per file and re-judges those errors with each method's detectors
 (:func:`rejudge`). Each method's judged scans then go through
 :func:`oodd_logs.evaluation.metrics.evaluate_scans`, the one module that defines every metric
@@ -52,6 +52,7 @@ def rejudge(scan: FileScan, method: str, detectors: Sequence[Any]) -> FileScan:
         verdicts ``(S, M)``, scores ``(S, M)``, combined verdict / score ``(S,)``, spans,
         intervals and thresholds. ``scan`` is not modified.
     """
+    from oodd_logs.detect.inference import judge_errors
     from oodd_logs.scan.core import merge_spans
 
     if len(detectors) != len(scan.detector_names):
@@ -64,21 +65,17 @@ def rejudge(scan: FileScan, method: str, detectors: Sequence[Any]) -> FileScan:
         # a scan without kept arrays has empty observations (every scanned episode has >= Δ of them)
         if len(es.observations) == 0 or es.errors.shape[0] != es.num_snippets:
             raise ConfigError(f"{scan.path}: episode {es.episode_id} was scanned without its arrays (keep_arrays=True)")
-        errors = es.errors  # (S, M)
-        verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(detectors)], axis=1)  # (S, M)
-        scores = np.stack([d.decision_function(errors[:, m]) for m, d in enumerate(detectors)], axis=1)
-        flagged = verdicts.any(axis=1) if verdicts.size else np.zeros(es.num_snippets, dtype=bool)
-        score = scores.max(axis=1) if scores.size else np.zeros(es.num_snippets)
+        judged = judge_errors(es.errors, detectors)  # errors (S, M)
         spans = merge_spans(
-            es.episode_id, es.snippet_start, flagged, score, scan.snippet_len, es.steps, es.log_times_ns
+            es.episode_id, es.snippet_start, judged.flagged, judged.score, scan.snippet_len, es.steps, es.log_times_ns
         )
         episodes.append(
             replace(
                 es,
-                verdicts=verdicts,
-                scores=scores.astype(np.float64),
-                flagged=flagged,
-                score=score.astype(np.float64),
+                verdicts=judged.verdicts,
+                scores=judged.scores,
+                flagged=judged.flagged,
+                score=judged.score,
                 spans=spans,
             )
         )
@@ -128,21 +125,15 @@ def scan_for_evaluation(
     Returns:
         method -> one :class:`FileScan` per file (in ``test_files`` order), with arrays.
     """
-    from oodd_logs.detect.fitting import load_detectors
+    from oodd_logs.detect.inference import fitted_state
     from oodd_logs.scan.core import ScanConfig, scan_file
 
     methods = _check_methods(methods)
     if not test_files:
         raise ConfigError("no test logs to evaluate")
     art = _load(artifact)
-    judges: dict[str, list[Any]] = {}
-    masks0: np.ndarray | None = None
-    for m in methods:
-        masks, dets = load_detectors(art.inference, m, source=art.path)
-        if masks0 is not None and not np.array_equal(masks, masks0):  # pragma: no cover - one fit has one mask set
-            raise ConfigError(f"threshold methods {methods[0]} and {m} use different masks; refit the model")
-        masks0 = masks
-        judges[m] = dets
+    state = fitted_state(art)
+    judges = {m: state.detectors_for(m) for m in methods}  # one fit: every method judges the same masks
     out: dict[str, list[FileScan]] = {m: [] for m in methods}
     # The model runs once, under the first method; the others only re-judge its errors.
     config = ScanConfig(stride=stride, threshold=methods[0], batch_size=batch_size, device=device, keep_arrays=True)

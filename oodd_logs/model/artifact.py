@@ -13,7 +13,7 @@ The file is ``torch.save`` of a plain dict (strings, numbers, lists, dicts, tens
 ``state_dict``      the model's weights (CPU tensors)
 ``history``         per-epoch training statistics
 ``summary``         training summary (epochs run, best validation loss, ...)
-``inference``       what ``fit`` adds (masks, detectors), plain types and tensors; None before fit
+``inference``       what ``fit`` adds (masks, detectors): ``InferenceState.to_dict()``; None before fit
 ``log_spec``        how the training logs were read when they were not oodd-logs' own (topics,
                     fields, rate: ``oodd_logs.io.sources.LogSpec.to_dict()``); None for our logs
 =================== ==========================================================================
@@ -43,6 +43,7 @@ from oodd_logs.model.snippets import FeatureEncoder
 from oodd_logs.io.spaces import SpaceSpec
 
 if TYPE_CHECKING:
+    from oodd_logs.detect.inference import InferenceState
     from oodd_logs.model.dynamics import MaskedDynamics
     from oodd_logs.train.loop import TrainConfig
 
@@ -239,8 +240,8 @@ class Artifact:
         model: the dynamics model (eval mode).
         history: per-epoch statistics (:class:`~oodd_logs.train.loop.EpochStats` dicts).
         software_version: oodd-logs version that trained it.
-        inference: filled by ``fit`` (masks, detectors), plain types and tensors; checked on load
-            (:func:`oodd_logs.detect.fitting.check_inference`).
+        inference: filled by ``fit``: the masks and detectors
+            (:class:`~oodd_logs.detect.inference.InferenceState`, checked field by field on load).
         preset: preset the config came from, "" if none.
         summary: training summary (epochs run, best epoch, best validation loss, sizes, time).
         path: file it was loaded from or last saved to.
@@ -254,7 +255,7 @@ class Artifact:
     model: MaskedDynamics
     history: list[dict[str, Any]] = field(default_factory=list)
     software_version: str = field(default_factory=_software_version)
-    inference: dict[str, Any] | None = None
+    inference: InferenceState | None = None
     preset: str = ""
     summary: dict[str, Any] = field(default_factory=dict)
     path: str | None = None
@@ -270,8 +271,9 @@ class Artifact:
 
     # ----------------------------------------------------------------- save / load
     def to_dict(self) -> dict[str, Any]:
-        if self.inference is not None:
-            _check_payload(self.inference, "artifact inference")
+        inference = None if self.inference is None else self.inference.to_dict()
+        if inference is not None:
+            _check_payload(inference, "artifact inference")
         return {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -283,7 +285,7 @@ class Artifact:
             "state_dict": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
             "history": list(self.history),
             "summary": dict(self.summary),
-            "inference": self.inference,
+            "inference": inference,
             "log_spec": self.log_spec,
         }
 
@@ -306,6 +308,8 @@ class Artifact:
                 os.remove(tmp)
             raise
         self.path = path
+        if self.inference is not None:
+            self.inference.source = path
         return path
 
     @classmethod
@@ -314,7 +318,7 @@ class Artifact:
 
         Every stored field is checked before it becomes an object: config values in range,
         standardisation finite with std > 0, spaces consistent with the weights, weights finite,
-        and the fitted masks and detectors (:func:`oodd_logs.detect.fitting.check_inference`).
+        and the fitted masks and detectors (:meth:`oodd_logs.detect.inference.InferenceState.from_dict`).
 
         Raises:
             ArtifactError: starting with the file's path: missing file, not an artifact
@@ -350,6 +354,8 @@ class Artifact:
             return cls._from_doc(doc, path, device)
         except _Invalid as exc:
             raise ArtifactError(f"{path}: {exc}; refit or retrain it") from None
+        except ArtifactError:  # already one line naming the file (the inference section)
+            raise
         except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RuntimeError,
                 OoddError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -367,7 +373,7 @@ class Artifact:
         import torch
 
         from oodd_logs.model.dynamics import MaskedDynamics
-        from oodd_logs.detect.fitting import check_inference
+        from oodd_logs.detect.inference import InferenceState
         from oodd_logs.train.loop import TrainConfig
 
         kinds = {"config": dict, "encoder": dict, "header": dict, "state_dict": dict}
@@ -427,10 +433,9 @@ class Artifact:
 
         inference = doc.get("inference")
         if inference is not None:
-            try:
-                check_inference(inference, config.context_len, config.snippet_len)
-            except ValueError as exc:
-                raise _Invalid(str(exc)) from None
+            inference = InferenceState.from_dict(
+                inference, context_len=config.context_len, snippet_len=config.snippet_len, source=path
+            )
         model.to(device).eval()
         return cls(
             config=config,

@@ -233,19 +233,16 @@ class _Scanner:
     """The artifact's model, masks and detectors, ready to judge episodes."""
 
     def __init__(self, artifact: Any, config: ScanConfig) -> None:
-        from oodd_logs.detect.fitting import load_detectors
+        from oodd_logs.detect.inference import fitted_state
 
-        where = getattr(artifact, "path", None) or "the model"
-        if getattr(artifact, "inference", None) is None:
-            raise ConfigError(
-                f"{where}: the model has no inference masks or detectors yet; run `oodd-logs fit MODEL VAL.mcap` first"
-            )
+        self.state = fitted_state(artifact)
         self.artifact = artifact
         self.config = config
         self.context_len = int(artifact.config.context_len)
         self.snippet_len = int(artifact.config.context_len + artifact.config.recon_len)
-        self.masks, self.detectors = load_detectors(artifact.inference, config.threshold, source=where)
-        self.method = config.threshold or artifact.inference.get("default_method", "intervals")
+        self.method = self.state.resolve_method(config.threshold)
+        self.masks = self.state.masks
+        self.detectors = self.state.detectors_for(self.method)
         self.device = _device(config.device)
         # bf16 by default only on CUDA, where it is the usual inference mode; on CPU only when asked
         # (its speed and error cost there: benchmarks/results/scan_speed.md)
@@ -280,10 +277,8 @@ class _Scanner:
         starts = snippet_starts(ep.num_observations, self.snippet_len, self.config.stride) + ep.first_step
         if errors is None:
             errors = self.errors(self.snippets(ep))  # (S, M)
-        verdicts = np.stack([d.predict(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
-        scores = np.stack([d.decision_function(errors[:, m]) for m, d in enumerate(self.detectors)], axis=1)
-        flagged = verdicts.any(axis=1)
-        score = scores.max(axis=1)
+        judged = self.state.judge(errors, self.method)
+        flagged, score = judged.flagged, judged.score
         n_obs = ep.num_observations
         steps = np.arange(ep.first_step, ep.first_step + n_obs)
         spans = merge_spans(ep.episode_id, starts, flagged, score, self.snippet_len, steps, ep.log_times_ns)
@@ -296,8 +291,8 @@ class _Scanner:
             log_times_ns=ep.log_times_ns,
             snippet_start=starts.astype(np.int64),
             errors=errors.astype(np.float64),
-            verdicts=verdicts,
-            scores=scores.astype(np.float64),
+            verdicts=judged.verdicts,
+            scores=judged.scores,
             flagged=flagged,
             score=score.astype(np.float64),
             spans=spans,
@@ -335,8 +330,15 @@ def _feature_names(space: Any, prefix: str, given: str | None = None) -> list[st
 
 
 def scan_episode(artifact: Any, episode: Episode, config: ScanConfig | None = None) -> EpisodeScan:
-    """Judge one episode (at least Δ observations) with a fitted artifact."""
-    return _Scanner(artifact, config or ScanConfig()).judge(episode)
+    """Judge one episode (at least Δ observations) with a fitted artifact: the arrays of every
+    snippet (errors, verdicts, scores) and its flagged spans."""
+    scanner = _Scanner(artifact, config or ScanConfig())
+    if episode.num_observations < scanner.snippet_len:
+        raise ConfigError(
+            f"episode {episode.episode_id} has {episode.num_observations} observation(s); "
+            f"the model judges snippets of {scanner.snippet_len}"
+        )
+    return scanner.judge(episode)
 
 
 def scan_file(
