@@ -47,8 +47,9 @@ def fit(model, val_files, output, as_json, force, log_spec=None, **options) -> N
     left untouched unless `-o MODEL` is given. Logs another tool recorded are read with the log
     spec stored in MODEL; the spec options override its keys for this run.
     """
+    from oodd_logs.detect.fitting import default_output_path
+    from oodd_logs.detector import Detector
     from oodd_logs.io.fileio import MODEL, check_output
-    from oodd_logs.detect.fitting import default_output_path, fit_from_files
 
     err = err_console()
     out_path = output if output is not None else default_output_path(model)
@@ -61,7 +62,9 @@ def fit(model, val_files, output, as_json, force, log_spec=None, **options) -> N
     def warn(text: str) -> None:
         err.print(f"warning: {text}", markup=False, highlight=False)
 
-    result = fit_from_files(model, val_files, out_path, overrides=overrides, warn=warn, spec=log_spec)
+    detector = Detector.load(model).refit(val_files, warn=warn, log_spec=log_spec, **overrides)
+    result = detector.fit_result_
+    result.output = detector.save(out_path)
     doc = result.to_dict()
     if as_json:
         print_json(doc)

@@ -372,8 +372,8 @@ class Artifact:
         """
         import torch
 
-        from oodd_logs.model.dynamics import MaskedDynamics
         from oodd_logs.detect.inference import InferenceState
+        from oodd_logs.model.dynamics import MaskedDynamics
         from oodd_logs.train.loop import TrainConfig
 
         kinds = {"config": dict, "encoder": dict, "header": dict, "state_dict": dict}
