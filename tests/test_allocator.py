@@ -63,7 +63,7 @@ def test_library_calls_leave_the_allocator_alone(mallopt, tiny_model):
     from oodd_logs.train.presets import get_preset
 
     art = Artifact.load(tiny_model.fitted)
-    masks = np.asarray(art.inference["masks"], dtype=bool)
+    masks = np.asarray(art.inference.masks, dtype=bool)
     tokens = np.zeros((4, art.model.snippet_len, art.model.layout.token_width), dtype=np.float32)
     assert snippet_errors(art.model, tokens, masks, device="cpu").shape == (4, len(masks))
     with torch.inference_mode():

@@ -15,8 +15,6 @@ PACKAGES = {"oodd_logs": "oodd_logs", "cli": "oodd_logs.cli", "recorders": "oodd
 #: function-level imports that close a cycle and are owned elsewhere: (importer, imported). Each is
 #: lazy on purpose and runs only after both modules are loaded; remove an entry once it is untangled.
 LAZY_CYCLE_EDGES = {
-    # loading an artifact checks its inference section with the fit stage's checker
-    ("oodd_logs.model.artifact", "oodd_logs.detect.fitting"),
     # the output policy recognises a sidecar by reading its metadata
     ("oodd_logs.io.fileio", "oodd_logs.view.sidecar"),
 }

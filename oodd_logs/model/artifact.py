@@ -13,7 +13,7 @@ The file is ``torch.save`` of a plain dict (strings, numbers, lists, dicts, tens
 ``state_dict``      the model's weights (CPU tensors)
 ``history``         per-epoch training statistics
 ``summary``         training summary (epochs run, best validation loss, ...)
-``inference``       what ``fit`` adds (masks, detectors), plain types and tensors; None before fit
+``inference``       what ``fit`` adds (masks, detectors): ``InferenceState.to_dict()``; None before fit
 ``log_spec``        how the training logs were read when they were not oodd-logs' own (topics,
                     fields, rate: ``oodd_logs.io.sources.LogSpec.to_dict()``); None for our logs
 =================== ==========================================================================
@@ -27,8 +27,6 @@ bounds) would otherwise load as a model that flags nothing: any problem is an :c
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -36,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from oodd_logs.checks import check_fields
 from oodd_logs.errors import ArtifactError, ConfigError, OoddError
 from oodd_logs.io.fileio import sha256_file, temp_beside
 from oodd_logs.io.logformat import LogHeader
@@ -43,6 +42,7 @@ from oodd_logs.io.spaces import SpaceSpec
 from oodd_logs.model.snippets import FeatureEncoder
 
 if TYPE_CHECKING:
+    from oodd_logs.detect.inference import InferenceState
     from oodd_logs.model.dynamics import MaskedDynamics
     from oodd_logs.train.config import TrainConfig
 
@@ -98,36 +98,6 @@ def _check_payload(value: Any, where: str) -> None:
 
 class _Invalid(Exception):
     """A stored field that fails its check; :meth:`Artifact.load` turns it into an ArtifactError."""
-
-
-def _type_ok(value: Any, annotation: str) -> bool:
-    for alt in (a.strip() for a in annotation.split("|")):
-        if alt == "None" and value is None:
-            return True
-        if alt == "int" and type(value) is int:
-            return True
-        if alt == "float" and type(value) in (int, float) and math.isfinite(value):
-            return True
-        if alt in ("bool", "str") and type(value).__name__ == alt:
-            return True
-        if alt.startswith("tuple") and isinstance(value, (list, tuple)) and all(
-            type(x) in (int, float) and math.isfinite(x) for x in value
-        ):
-            return True
-        if alt not in ("None", "int", "float", "bool", "str") and not alt.startswith("tuple"):
-            return True  # a type this check does not know: the class's own validation judges it
-    return False
-
-
-def check_fields(cls: type, d: Any, where: str) -> None:
-    """Raise ValueError unless ``d`` is a dict whose keys that are fields of the dataclass ``cls``
-    hold values of the field's type (ints as ints, floats finite, bools as bools). Unknown keys
-    pass: a newer build may store more."""
-    if not isinstance(d, dict):
-        raise ValueError(f"{where} is a {type(d).__name__}, not a dict")
-    for f in dataclasses.fields(cls):
-        if f.name in d and not _type_ok(d[f.name], str(f.type)):
-            raise ValueError(f"{where} {f.name} is {d[f.name]!r:.60}, not of type {f.type}")
 
 
 def _numbers(value: Any, n: int, where: str) -> np.ndarray:
@@ -239,8 +209,8 @@ class Artifact:
         model: the dynamics model (eval mode).
         history: per-epoch statistics (:class:`~oodd_logs.train.loop.EpochStats` dicts).
         software_version: oodd-logs version that trained it.
-        inference: filled by ``fit`` (masks, detectors), plain types and tensors; checked on load
-            (:func:`oodd_logs.detect.fitting.check_inference`).
+        inference: filled by ``fit``: the masks and detectors
+            (:class:`~oodd_logs.detect.inference.InferenceState`, checked field by field on load).
         preset: preset the config came from, "" if none.
         summary: training summary (epochs run, best epoch, best validation loss, sizes, time).
         path: file it was loaded from or last saved to.
@@ -254,7 +224,7 @@ class Artifact:
     model: MaskedDynamics
     history: list[dict[str, Any]] = field(default_factory=list)
     software_version: str = field(default_factory=_software_version)
-    inference: dict[str, Any] | None = None
+    inference: InferenceState | None = None
     preset: str = ""
     summary: dict[str, Any] = field(default_factory=dict)
     path: str | None = None
@@ -270,8 +240,9 @@ class Artifact:
 
     # ----------------------------------------------------------------- save / load
     def to_dict(self) -> dict[str, Any]:
-        if self.inference is not None:
-            _check_payload(self.inference, "artifact inference")
+        inference = None if self.inference is None else self.inference.to_dict()
+        if inference is not None:
+            _check_payload(inference, "artifact inference")
         return {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -283,7 +254,7 @@ class Artifact:
             "state_dict": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
             "history": list(self.history),
             "summary": dict(self.summary),
-            "inference": self.inference,
+            "inference": inference,
             "log_spec": self.log_spec,
         }
 
@@ -306,6 +277,8 @@ class Artifact:
                 os.remove(tmp)
             raise
         self.path = path
+        if self.inference is not None:
+            self.inference.source = path
         return path
 
     @classmethod
@@ -314,7 +287,7 @@ class Artifact:
 
         Every stored field is checked before it becomes an object: config values in range,
         standardisation finite with std > 0, spaces consistent with the weights, weights finite,
-        and the fitted masks and detectors (:func:`oodd_logs.detect.fitting.check_inference`).
+        and the fitted masks and detectors (:meth:`oodd_logs.detect.inference.InferenceState.from_dict`).
 
         Raises:
             ArtifactError: starting with the file's path: missing file, not an artifact
@@ -352,6 +325,8 @@ class Artifact:
             return cls._from_doc(doc, path, device)
         except _Invalid as exc:
             raise ArtifactError(f"{path}: {exc}; refit or retrain it") from None
+        except ArtifactError:  # already one line naming the file (the inference section)
+            raise
         except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, RuntimeError,
                 OoddError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -368,7 +343,7 @@ class Artifact:
         """
         import torch
 
-        from oodd_logs.detect.fitting import check_inference
+        from oodd_logs.detect.inference import InferenceState
         from oodd_logs.model.dynamics import MaskedDynamics
         from oodd_logs.train.config import TrainConfig
 
@@ -429,10 +404,9 @@ class Artifact:
 
         inference = doc.get("inference")
         if inference is not None:
-            try:
-                check_inference(inference, config.context_len, config.snippet_len)
-            except ValueError as exc:
-                raise _Invalid(str(exc)) from None
+            inference = InferenceState.from_dict(
+                inference, context_len=config.context_len, snippet_len=config.snippet_len, source=path
+            )
         model.to(device).eval()
         return cls(
             config=config,

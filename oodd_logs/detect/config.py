@@ -1,0 +1,98 @@
+"""The fit stage's settings: one dataclass, stored with the fitted model."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from oodd_logs.detect.detectors import METHODS
+from oodd_logs.errors import ConfigError
+
+__all__ = ["FitConfig"]
+
+
+@dataclass
+class FitConfig:
+    """Everything that decides a fit. ``oodd-logs fit`` options map onto fields; unset ones come
+    from the preset the model was trained with (:func:`oodd_logs.train.presets.fit_defaults_for`)."""
+
+    #: M: inference masks kept, one detector each. More masks catch more kinds of deviation but
+    #: every one adds its false alarms (the snippet is OOD if ANY detector says so). Thesis: 10.
+    num_inf_masks: int = 10
+    #: fewest visible steps N in the reconstruction window of a candidate mask. Visible steps pin
+    #: the reconstruction down where the dynamics are noisy. Thesis: 2 (classic), 3 (grid world).
+    min_unmasked: int = 2
+    #: most visible steps N (inclusive). Too many and the model can interpolate even OOD dynamics.
+    max_unmasked: int = 5
+    #: random candidate masks drawn per N; the error call runs S x (#N x this) snippets.
+    num_per_unmasked: int = 10
+    #: β in ε_adj = N**β · ε; > 0 makes masks with more visible steps earn their lower error.
+    pwr: float = 0.27
+    #: share of validation errors taken as lying in low-density regions, per detector.
+    detection_err_rate: float = 0.05
+    #: when set, ``detection_err_rate`` is not taken as given but calibrated: the largest rate of
+    #: :data:`oodd_logs.detect.fitting.CALIBRATION_RATES` whose M interval detectors TOGETHER flag at most this share of
+    #: held-out validation snippets (:func:`calibrate_rate`). A scan flags a snippet if any
+    #: detector does, so the per-detector rate alone understates the false alarms 2-5x
+    #: (docs/results/false_alarms.md).
+    false_alarm_rate: float | None = None
+    #: minimum width of a finite OOD interval; see ``min_error_dist_mode``. Thesis: 0.05 (absolute).
+    min_error_dist: float = 0.05
+    #: "relative": ``min_error_dist`` is a fraction of the validation errors' central 90% range
+    #: (scale-free across losses and models); "absolute": error units, as in the thesis.
+    min_error_dist_mode: str = "relative"
+    #: k of the mu + k*sigma baseline.
+    mean_std_k: float = 3.0
+    #: c of the c * max baseline.
+    max_c: float = 1.0
+    #: threshold method scan uses when not told otherwise: intervals, mean_std or max.
+    threshold: str = "intervals"
+    #: seeds the candidate masks (the only randomness of fit).
+    seed: int = 0
+    #: steps between validation snippet starts; None = the training config's ``val_stride``.
+    stride: int | None = None
+    #: (snippet, mask) pairs per forward pass of the candidate error call; bounds memory.
+    batch_size: int = 2048
+    #: "auto" (cuda when available), "cpu" or "cuda".
+    device: str = "auto"
+    #: torch intra-op threads for the fit (restored afterwards); None = leave torch's setting.
+    num_threads: int | None = None
+
+    def validate(self) -> FitConfig:
+        """Raise :class:`ConfigError` naming the first invalid field; returns self."""
+        checks = [
+            (self.num_inf_masks >= 1, "num_inf_masks must be >= 1"),
+            (0 <= self.min_unmasked <= self.max_unmasked, "need 0 <= min_unmasked <= max_unmasked"),
+            (self.num_per_unmasked >= 1, "num_per_unmasked must be >= 1"),
+            (self.pwr >= 0, "pwr must be >= 0"),
+            (0 < self.detection_err_rate < 1, "detection_err_rate must be in (0, 1)"),
+            (self.false_alarm_rate is None or 0 < self.false_alarm_rate < 1, "false_alarm_rate must be in (0, 1)"),
+            (self.min_error_dist >= 0, "min_error_dist must be >= 0"),
+            (self.min_error_dist_mode in ("relative", "absolute"), "min_error_dist_mode must be relative or absolute"),
+            (math.isfinite(self.mean_std_k), "mean_std_k must be finite"),
+            (self.max_c > 0, "max_c must be > 0"),
+            (self.threshold in METHODS, f"threshold must be one of {', '.join(METHODS)}"),
+            (self.stride is None or self.stride >= 1, "stride must be >= 1"),
+            (self.batch_size >= 1, "batch_size must be >= 1"),
+            (self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda"),
+            (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(f"invalid fit config: {msg}")
+        return self
+
+    @classmethod
+    def from_preset(cls, preset: str, observation_space: Any = None, **overrides: Any) -> FitConfig:
+        """The preset's fit defaults (:class:`oodd_logs.train.presets.FitDefaults`) with ``overrides``
+        (None values ignored) on top."""
+        from oodd_logs.train.presets import fit_defaults_for
+
+        names = {f.name for f in fields(cls)}
+        bad = set(overrides) - names
+        if bad:
+            raise ConfigError(f"unknown fit option(s): {', '.join(sorted(bad))}")
+        base = {k: v for k, v in asdict(fit_defaults_for(preset, observation_space)).items() if k in names}
+        base.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**base)
