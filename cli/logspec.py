@@ -3,7 +3,7 @@
 One decorator, :func:`logspec_options`, adds ``--spec FILE``, ``--state``, ``--action``, ``--rate``,
 ``--episode-gap``, ``--episode-topic`` and ``--ground-truth``, and hands the command ONE argument,
 ``log_spec``: the spec fields given (a dict; the spec file's keys overridden by each option), or
-None when none was given. ``oodd_logs.io.sources.resolve_spec`` turns it into a spec, filling the
+None when none was given. ``oodd_logs.io.logspec.resolve_spec`` turns it into a spec, filling the
 fields not given from a model's stored spec.
 """
 
@@ -25,7 +25,7 @@ class _Duration(click.ParamType):
 
     def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
         from oodd_logs.errors import ConfigError
-        from oodd_logs.io.sources import parse_duration
+        from oodd_logs.io.logspec import parse_duration
 
         if isinstance(value, float):
             return value
@@ -67,7 +67,7 @@ def logspec_options(command: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, spec_file: str | None, state: tuple[str, ...], action: tuple[str, ...],
                 rate: float | None, episode_gap: float | None, episode_topic: str | None,
                 ground_truth: str | None, **kwargs: Any) -> Any:
-        from oodd_logs.io.sources import spec_from_options
+        from oodd_logs.io.logspec import spec_from_options
 
         kwargs["log_spec"] = spec_from_options(
             spec_file=spec_file, state=state, action=action, rate=rate, episode_gap=episode_gap,

@@ -21,7 +21,8 @@ from oodd_logs.cli.main import main
 from oodd_logs.io.loginfo import describe_log
 from oodd_logs.io.reader import INTEGRITY_FIELDS, read_log
 from oodd_logs.model.snippets import snippet_starts
-from oodd_logs.io.sources import ForeignLog, LogSpec
+from oodd_logs.io.foreign import ForeignLog
+from oodd_logs.io.logspec import LogSpec
 
 EPISODES, STEPS = 3, 80  # 81 messages per episode, 243 in the file
 MESSAGES = EPISODES * (STEPS + 1)

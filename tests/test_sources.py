@@ -8,19 +8,11 @@ from _foreign_logs import MS, T0, TWIST_MSGDEF, protobuf_classes, write_json_log
 from click.testing import CliRunner
 
 from oodd_logs.errors import ConfigError, LogFormatError
+from oodd_logs.io.align import align_latest, split_episodes
+from oodd_logs.io.fields import FieldRef
+from oodd_logs.io.foreign import ForeignLog, open_log, read_any
+from oodd_logs.io.logspec import LogSpec, parse_duration, resolve_spec, spec_from_options
 from oodd_logs.io.reader import EpisodeLog
-from oodd_logs.io.sources import (
-    FieldRef,
-    ForeignLog,
-    LogSpec,
-    align_latest,
-    open_log,
-    parse_duration,
-    read_any,
-    resolve_spec,
-    spec_from_options,
-    split_episodes,
-)
 
 # ------------------------------------------------------------------------------------- spec
 

@@ -1,4 +1,4 @@
-"""Reading speed of foreign logs: JSON, protobuf and ROS 2 (CDR) through ``oodd_logs.io.sources``.
+"""Reading speed of foreign logs: JSON, protobuf and ROS 2 (CDR) through ``oodd_logs.io.foreign``.
 
 Writes one synthetic robot log per encoding (``/odom`` at 50 Hz with 6 numeric fields read out of
 13, ``/cmd_vel`` at 10 Hz with 1 read), then times, median of several repeats:
@@ -20,7 +20,9 @@ import tempfile
 import time
 
 from benchmarks.common import TWIST_MSGDEF, command_line, emit, odometry, protobuf_classes, write_json_log
-from oodd_logs.io.sources import ForeignLog, LogSpec, make_decoder
+from oodd_logs.io.decode import make_decoder
+from oodd_logs.io.foreign import ForeignLog
+from oodd_logs.io.logspec import LogSpec
 
 ODOM_MSGDEF = """geometry_msgs/Point position
 geometry_msgs/Point velocity

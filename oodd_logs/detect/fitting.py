@@ -561,11 +561,12 @@ def fit_from_files(
             unless given explicitly). Written atomically.
         overrides: :class:`FitConfig` fields over the preset's defaults (None values ignored).
         warn: receives warnings (damaged logs, other env id, perturbed validation steps).
-        spec: log-spec fields over the model's stored spec (``oodd_logs.io.sources``), for logs other
+        spec: log-spec fields over the model's stored spec (``oodd_logs.io.logspec``), for logs other
             tools recorded; None: the model's spec (None for models trained on oodd-logs' own logs).
     """
     from oodd_logs.model.artifact import Artifact
-    from oodd_logs.io.sources import read_any, resolve_spec
+    from oodd_logs.io.foreign import read_any
+    from oodd_logs.io.logspec import resolve_spec
 
     if not val_files:
         raise ConfigError("no validation logs given")

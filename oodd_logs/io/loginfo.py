@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from oodd_logs.io.sources import ForeignLog, open_log
+from oodd_logs.io.foreign import ForeignLog, open_log
 
 __all__ = ["describe_log"]
 
@@ -16,10 +16,10 @@ def describe_log(path: str | os.PathLike[str], spec: Any = None) -> dict[str, An
     """Summarise one episode log as a JSON-ready dict.
 
     Streams the file (one episode in memory at a time). ``spec`` (log-spec fields, see
-    :mod:`oodd_logs.io.sources`) describes a log another tool recorded as the spec reads it. Raises
+    :mod:`oodd_logs.io.foreign`) describes a log another tool recorded as the spec reads it. Raises
     :class:`~oodd_logs.errors.LogFormatError` for files that cannot be read at all.
     """
-    from oodd_logs.io.sources import resolve_spec
+    from oodd_logs.io.logspec import resolve_spec
 
     log = open_log(path, resolve_spec(spec))
     header = log.header

@@ -17,9 +17,12 @@ from typing import Any
 import numpy as np
 
 from oodd_logs.errors import LogFormatError
+from oodd_logs.io.decode import make_decoder
+from oodd_logs.io.fields import FieldInfo, numeric_fields
 from oodd_logs.io.logformat import LOG_METADATA
-from oodd_logs.io.reader import ReadReport
-from oodd_logs.io.sources import FieldInfo, check_mcap_file, iter_mcap_records, make_decoder, median_rate, numeric_fields
+from oodd_logs.io.logspec import median_rate
+from oodd_logs.io.mcapread import iter_mcap_records
+from oodd_logs.io.reader import ReadReport, check_mcap_file
 
 __all__ = ["TopicSummary", "TopicListing", "list_topics"]
 

@@ -15,7 +15,7 @@ The file is ``torch.save`` of a plain dict (strings, numbers, lists, dicts, tens
 ``summary``         training summary (epochs run, best validation loss, ...)
 ``inference``       what ``fit`` adds (masks, detectors), plain types and tensors; None before fit
 ``log_spec``        how the training logs were read when they were not oodd-logs' own (topics,
-                    fields, rate: ``oodd_logs.io.sources.LogSpec.to_dict()``); None for our logs
+                    fields, rate: ``oodd_logs.io.logspec.LogSpec.to_dict()``); None for our logs
 =================== ==========================================================================
 
 :meth:`Artifact.load` uses ``torch.load(weights_only=True)``, whose unpickler accepts only those
@@ -409,7 +409,7 @@ class Artifact:
         ):
             raise _Invalid("the header's spaces differ from the ones the encoder encodes")
         if doc.get("log_spec") is not None:
-            from oodd_logs.io.sources import LogSpec
+            from oodd_logs.io.logspec import LogSpec
 
             try:
                 LogSpec.from_dict(doc["log_spec"], source="log_spec")

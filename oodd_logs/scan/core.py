@@ -22,7 +22,8 @@ from oodd_logs.errors import ConfigError
 from oodd_logs.io.fileio import sha256_file
 from oodd_logs.io.reader import Episode
 from oodd_logs.scan.results import EpisodeScan, FileScan, Span
-from oodd_logs.io.sources import open_log, resolve_spec
+from oodd_logs.io.foreign import open_log
+from oodd_logs.io.logspec import resolve_spec
 
 __all__ = [
     "ScanConfig",
@@ -50,7 +51,7 @@ class ScanConfig:
             speed and error on this CPU).
         keep_arrays: keep every episode's per-snippet arrays and observations in the returned
             :class:`FileScan` (evaluation wants them; a scan of a huge log does not).
-        log_spec: log-spec fields over the artifact's stored spec (``oodd_logs.io.sources``); None =
+        log_spec: log-spec fields over the artifact's stored spec (``oodd_logs.io.logspec``); None =
             the artifact's spec, which is None for models trained on oodd-logs' own logs.
     """
 

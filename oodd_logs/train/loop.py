@@ -351,14 +351,14 @@ def read_training_logs(
 ) -> tuple[list[Episode], tuple[str, LogHeader]]:
     """Read logs and check that all have the same spaces as ``reference`` (the first file read).
 
-    ``spec`` (a :class:`~oodd_logs.io.sources.LogSpec`) reads logs other tools recorded; None reads
+    ``spec`` (a :class:`~oodd_logs.io.logspec.LogSpec`) reads logs other tools recorded; None reads
     oodd-logs' own format.
 
     Returns:
         the episodes of all files, and ``(file, header)`` of the reference.
     """
     from oodd_logs.model.artifact import spaces_compatible
-    from oodd_logs.io.sources import read_any
+    from oodd_logs.io.foreign import read_any
 
     episodes: list[Episode] = []
     for f in files:
@@ -407,12 +407,13 @@ def train_from_files(
         overrides: TrainConfig fields to set over the preset (None values ignored).
         progress: per-epoch callback.
         warn: receives reader warnings (damaged files, salvage), each naming its file.
-        spec: how to read logs other tools recorded (:class:`~oodd_logs.io.sources.LogSpec` or its
+        spec: how to read logs other tools recorded (:class:`~oodd_logs.io.logspec.LogSpec` or its
             dict form); its rate is fixed on the first training log and it is stored in the
             artifact, so fit and scan read logs the same way. None: oodd-logs' own logs.
     """
     from oodd_logs.train.presets import default_preset_for, get_preset
-    from oodd_logs.io.sources import resolve_rate, resolve_spec
+    from oodd_logs.io.foreign import resolve_rate
+    from oodd_logs.io.logspec import resolve_spec
 
     if not train_files:
         raise ConfigError("no training logs given")
