@@ -13,8 +13,7 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 
-MAGIC = b"\x89MCAP0\r\n"
-OP_FOOTER, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX, OP_DATA_END = 0x02, 0x05, 0x06, 0x07, 0x0F
+from oodd_logs.io.mcapread import MAGIC, OP_CHUNK, OP_DATA_END, OP_FOOTER, OP_MESSAGE, OP_MESSAGE_INDEX
 
 
 def _records(data: bytes, pos: int = 0) -> list[tuple[int, bytes]]:

@@ -20,10 +20,10 @@ import struct
 import zlib
 from typing import IO, Any
 
+from oodd_logs.io.mcapread import MAGIC, OP_CHUNK, OP_MESSAGE, OP_MESSAGE_INDEX
+
 __all__ = ["ChunkedWriter", "MAGIC"]
 
-MAGIC = b"\x89MCAP0\r\n"
-_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
 #: opcode, record length, channel id, sequence, log time, publish time (then the data)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 #: opcode, record length, start, end, uncompressed size, crc, compression length, "zstd", data length
@@ -116,7 +116,7 @@ class ChunkedWriter:
         if index is None:
             index = self._index[channel_id] = []
         index += (log_time, self._chunk_len)
-        self._parts += (_MESSAGE_HEAD.pack(_OP_MESSAGE, n + 22, channel_id, sequence, log_time, publish_time), data)
+        self._parts += (_MESSAGE_HEAD.pack(OP_MESSAGE, n + 22, channel_id, sequence, log_time, publish_time), data)
         self._chunk_len += _MESSAGE_HEAD.size + n
         if self._chunk_messages:
             if log_time < self._chunk_start:
@@ -167,7 +167,7 @@ class ChunkedWriter:
         offset = self._pos
         start, end = self._chunk_start, self._chunk_end
         head = _CHUNK_HEAD.pack(
-            _OP_CHUNK, _CHUNK_HEAD.size - 9 + len(packed), start, end, len(raw), zlib.crc32(raw), 4, b"zstd", len(packed)
+            OP_CHUNK, _CHUNK_HEAD.size - 9 + len(packed), start, end, len(raw), zlib.crc32(raw), 4, b"zstd", len(packed)
         )
         self._out(head)
         self._out(packed)
@@ -178,7 +178,7 @@ class ChunkedWriter:
         pos = index_start
         for ch, flat in self._index.items():
             k = len(flat) // 2
-            blob = struct.pack(f"<BQHI{2 * k}Q", _OP_MESSAGE_INDEX, 6 + 16 * k, ch, 16 * k, *flat)
+            blob = struct.pack(f"<BQHI{2 * k}Q", OP_MESSAGE_INDEX, 6 + 16 * k, ch, 16 * k, *flat)
             offsets[ch] = pos
             pos += len(blob)
             blobs.append(blob)

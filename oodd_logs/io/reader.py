@@ -21,9 +21,7 @@ Errors the reader cannot get past (empty file, not MCAP, no episode topic) raise
 from __future__ import annotations
 
 import json
-import mmap
 import os
-import struct
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -33,13 +31,9 @@ import numpy as np
 
 from oodd_logs.errors import LogFormatError
 from oodd_logs.io.logformat import EPISODE_METADATA, EPISODE_TOPIC, LOG_METADATA, STEP_SCHEMA_NAME, LogHeader
+from oodd_logs.io.mcapread import Damage, check_mcap_file, walk
 
 __all__ = ["Episode", "ReadReport", "INTEGRITY_FIELDS", "EpisodeLog", "LogData", "read_log", "iter_episodes"]
-
-_MAGIC = b"\x89MCAP0\r\n"
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
-_MSG_HEAD = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
-
 
 @dataclass
 class Episode:
@@ -96,7 +90,7 @@ class Episode:
 
 
 @dataclass
-class ReadReport:
+class ReadReport(Damage):
     """What happened while reading one file.
 
     The step counts are the integrity check of the episodes (in messages, one per observation):
@@ -105,13 +99,10 @@ class ReadReport:
     ``out_of_order_steps`` read after a later step of their episode and put back in order, and
     ``time_errors`` steps whose log time is not after the previous step's. ``orphan_messages``
     came before their channel's record, or on a channel never declared (a file out of shape).
+    The file's own damage (cut, corrupt chunks, damaged records) is counted by the walk, as in
+    :class:`~oodd_logs.io.mcapread.Damage`.
     """
 
-    path: str
-    warnings: list[str] = field(default_factory=list)
-    truncated: bool = False
-    corrupt_chunks: int = 0
-    bad_records: int = 0
     bad_steps: int = 0
     messages_read: int = 0
     cut_episodes: list[int] = field(default_factory=list)
@@ -141,9 +132,6 @@ class ReadReport:
     def integrity(self) -> dict[str, int]:
         """The step counts, as the JSON fields ``info`` and ``scan`` report."""
         return {k: getattr(self, k) for k in INTEGRITY_FIELDS}
-
-    def warn(self, text: str) -> None:
-        self.warnings.append(f"{self.path}: {text}")
 
     def summary(self) -> str:
         """One line on what was salvaged, or ``""`` for an undamaged file."""
@@ -245,166 +233,6 @@ class _Done:
 _MAX_STEP = 1 << 53
 
 
-def _records(data: bytes | memoryview, start: int = 0) -> Iterator[tuple[int, int, int]]:
-    """(opcode, body_start, body_end) of each record in a byte string of records."""
-    pos, end = start, len(data)
-    while pos + 9 <= end:
-        op = data[pos]
-        (length,) = struct.unpack_from("<Q", data, pos + 1)
-        body = pos + 9
-        if body + length > end:
-            raise EOFError("record runs past the end of its container")
-        yield op, body, body + length
-        pos = body + length
-
-
-class _BadRecord(ValueError):
-    """A record whose fields do not parse (cut strings, invalid UTF-8, out-of-range values)."""
-
-
-def _string(data: bytes, p: int, end: int) -> tuple[str, int]:
-    """The length-prefixed UTF-8 string at ``p`` and the position after it, inside ``[p, end)``."""
-    if p + 4 > end:
-        raise _BadRecord("string length past the end of the record")
-    (n,) = struct.unpack_from("<I", data, p)
-    if p + 4 + n > end:
-        raise _BadRecord(f"string of {n} bytes runs past the end of the record")
-    try:
-        return bytes(data[p + 4 : p + 4 + n]).decode(), p + 4 + n
-    except UnicodeDecodeError:
-        raise _BadRecord("a string is not valid UTF-8") from None
-
-
-def _parse_channel(data: bytes, body: int, end: int) -> tuple[int, int, str, str]:
-    """(channel_id, schema_id, topic, message_encoding) of a Channel record body."""
-    if body + 4 > end:
-        raise _BadRecord("channel record too short")
-    cid, sid = struct.unpack_from("<HH", data, body)
-    topic, p = _string(data, body + 4, end)
-    enc, _ = _string(data, p, end)
-    return cid, sid, topic, enc
-
-
-def _parse_schema_name(data: bytes, body: int, end: int) -> tuple[int, str]:
-    if body + 2 > end:
-        raise _BadRecord("schema record too short")
-    (sid,) = struct.unpack_from("<H", data, body)
-    name, _ = _string(data, body + 2, end)
-    return sid, name
-
-
-def _parse_metadata(data: bytes, body: int, end: int) -> tuple[str, dict[str, str]]:
-    name, p = _string(data, body, end)
-    if p + 4 > end:
-        raise _BadRecord("metadata record too short")
-    (maplen,) = struct.unpack_from("<I", data, p)
-    p += 4
-    stop = p + maplen
-    if stop > end:
-        raise _BadRecord("metadata map runs past the end of the record")
-    out: dict[str, str] = {}
-    while p < stop:
-        k, p = _string(data, p, stop)
-        out[k], p = _string(data, p, stop)
-    return name, out
-
-
-_MAX_TIME = (1 << 63) - 1  # log times are kept as int64 ns
-
-
-def _parse_message(data: bytes, body: int, end: int) -> tuple[int, int, Any]:
-    """(channel_id, log_time, payload) of a Message record body."""
-    if body + _MSG_HEAD.size > end:
-        raise _BadRecord("message record too short")
-    cid, _seq, log_time, _pub = _MSG_HEAD.unpack_from(data, body)
-    if log_time > _MAX_TIME:
-        raise _BadRecord(f"message log time {log_time} is out of range")
-    return cid, log_time, data[body + 22 : end]
-
-
-#: Largest chunk the reader decompresses (its declared size); far above any writer's chunk size.
-_MAX_CHUNK_BYTES = 1 << 34
-
-
-def _decompress_chunk(data: bytes, body: int, end: int) -> bytes:
-    """The records inside a Chunk record; raises ValueError on a corrupt chunk."""
-    if body + 32 > end:
-        raise ValueError("chunk record too short")
-    _start, _end, usize, crc = struct.unpack_from("<QQQI", data, body)
-    if usize > _MAX_CHUNK_BYTES:
-        raise ValueError(f"uncompressed size {usize} is impossible")
-    try:
-        compression, p = _string(data, body + 28, end)
-    except _BadRecord as exc:
-        raise ValueError(f"compression name: {exc}") from None
-    if p + 8 > end:
-        raise ValueError("chunk record too short")
-    (clen,) = struct.unpack_from("<Q", data, p)
-    if p + 8 + clen > end:
-        raise ValueError(f"compressed size {clen} runs past the end of the chunk")
-    payload = data[p + 8 : p + 8 + clen]
-    if compression == "zstd":
-        import zstandard
-
-        try:
-            declared = zstandard.frame_content_size(payload)
-            if declared >= 0 and declared != usize:
-                raise ValueError(f"zstd frame holds {declared} bytes, header says {usize}")
-            if declared >= 0:
-                raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
-            else:  # no size in the frame: stream, so that a wrong header allocates nothing
-                raw = zstandard.ZstdDecompressor().decompressobj().decompress(payload)
-        except zstandard.ZstdError as exc:
-            raise ValueError(f"zstd: {exc}") from None
-    elif compression == "lz4":
-        import lz4.frame
-
-        try:
-            raw = lz4.frame.decompress(payload)
-        except RuntimeError as exc:
-            raise ValueError(f"lz4: {exc}") from None
-    elif compression == "":
-        raw = bytes(payload)
-    else:
-        raise ValueError(f"unknown compression {compression!r}")
-    if len(raw) != usize:
-        raise ValueError(f"decompressed {len(raw)} bytes, header says {usize}")
-    if crc and zlib.crc32(raw) != crc:
-        raise ValueError("CRC mismatch")
-    return raw
-
-
-def check_mcap_file(path: str, what: str = "an MCAP file") -> None:
-    """Raise :class:`LogFormatError` unless ``path`` is a regular file that starts like an MCAP file.
-
-    The one check every command runs before reading a log or sidecar: a FIFO, a device or a
-    folder named ``*.mcap`` is refused at once (opening or reading one could block or never end).
-    """
-    import stat
-
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise LogFormatError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise LogFormatError(f"{path}: cannot read it ({exc.strerror})") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise LogFormatError(f"{path}: is a directory, not {what}")
-    if not stat.S_ISREG(st.st_mode):
-        kind = "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else (
-            "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
-        raise LogFormatError(f"{path}: is {kind}, not {what}; only regular files are read")
-    try:
-        with open(path, "rb") as f:
-            head = f.read(len(_MAGIC))
-    except OSError as exc:
-        raise LogFormatError(f"{path}: cannot read it ({exc.strerror})") from None
-    if not head:
-        raise LogFormatError(f"{path}: file is empty")
-    if head != _MAGIC:
-        raise LogFormatError(f"{path}: not an MCAP file (bad magic bytes)")
-
-
 _INT64 = 1 << 63
 _NUMBER_TYPES = {float, int}
 
@@ -496,64 +324,6 @@ class EpisodeLog:
         self._episode_md: dict[int, dict[str, str]] = {}
         check_mcap_file(self.path)
 
-    # ------------------------------------------------------------------ raw walk
-    def _walk(self, report: ReadReport) -> Iterator[tuple[str, Any]]:
-        """Yield ("channel", ...), ("schema", ...), ("metadata", ...), ("message", ...) events."""
-        with open(self.path, "rb") as f:
-            # A read-only map: the OS pages the file in as the walk goes, and drops what it passed.
-            data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        size = len(data)
-        pos = len(_MAGIC)
-        # Header record: opcode 0x01; the generic record walk below skips it.
-        saw_footer = False
-        chunk_no = 0
-        try:
-            for op, body, end in _records(data, pos):
-                pos = end
-                if op == 0x06:  # Chunk
-                    chunk_no += 1
-                    try:
-                        raw = _decompress_chunk(data, body, end)
-                        inner = list(_records(raw))
-                    except (ValueError, EOFError, struct.error) as exc:
-                        report.corrupt_chunks += 1
-                        report.warn(f"chunk {chunk_no} (byte {body - 9}) is corrupt ({exc}); skipped")
-                        continue
-                    for iop, ib, ie in inner:
-                        ev = self._event(raw, iop, ib, ie, report)
-                        if ev is not None:
-                            yield ev
-                elif op == 0x02:  # Footer
-                    saw_footer = True
-                    break
-                else:
-                    ev = self._event(data, op, body, end, report)
-                    if ev is not None:
-                        yield ev
-        except (EOFError, struct.error):
-            pass
-        if not saw_footer:
-            report.truncated = True
-            report.warn(f"file ends at byte {size} without an MCAP footer (cut, or writer never finished); read up to byte {pos}")
-
-    @staticmethod
-    def _event(data: bytes, op: int, body: int, end: int, report: ReadReport) -> tuple[str, Any] | None:
-        """One record as an event; a damaged record is counted in ``report``, named, and skipped (None)."""
-        try:
-            if op == _OP_MESSAGE:
-                return "message", _parse_message(data, body, end)
-            if op == _OP_CHANNEL:
-                return "channel", _parse_channel(data, body, end)
-            if op == _OP_SCHEMA:
-                return "schema", _parse_schema_name(data, body, end)
-            if op == 0x0C:  # Metadata
-                return "metadata", _parse_metadata(data, body, end)
-        except (_BadRecord, struct.error) as exc:
-            report.bad_records += 1
-            if report.bad_records <= 5:
-                report.warn(f"a damaged record (opcode 0x{op:02x}) was skipped: {exc}")
-        return None
-
     # ------------------------------------------------------------------ header
     @property
     def header(self) -> LogHeader:
@@ -565,11 +335,11 @@ class EpisodeLog:
         # Our writer puts the record right after the MCAP header, so this walk stops at once;
         # a file without it is walked to the end to list its topics in the error.
         topics: set[str] = set()
-        for kind, ev in self._walk(ReadReport(self.path)):
+        for kind, ev in walk(self.path, ReadReport(self.path)):
             if kind == "metadata" and ev[0] == LOG_METADATA:
                 return LogHeader.from_metadata(ev[1], source=self.path)
             if kind == "channel":
-                topics.add(ev[2])
+                topics.add(ev.topic)
         found = ", ".join(sorted(topics)) or "none"
         raise LogFormatError(
             f"{self.path}: not an oodd-logs episode log (no {LOG_METADATA!r} metadata record); topics in file: {found}"
@@ -653,7 +423,7 @@ class EpisodeLog:
         # messages on a channel whose record has not come yet (a damaged file may hold it only in
         # its summary): held until it comes, then read
         pending: dict[int, list[tuple[int, int, bytes]]] = {}
-        for kind, ev in self._walk(report):
+        for kind, ev in walk(self.path, report):
             if kind == "message":
                 cid = ev[0]
                 topic = channel_topics.get(cid)
@@ -666,7 +436,7 @@ class EpisodeLog:
                     if complete is not None:
                         yield from self._finish(*complete, report)
             elif kind == "channel":
-                cid, sid, topic, enc = ev
+                cid, sid, topic, enc = ev.id, ev.schema_id, ev.topic, ev.message_encoding
                 channel_topics[cid] = topic
                 report.topics.setdefault(topic, 0)
                 wanted = topic == (self.topic or EPISODE_TOPIC) or schemas.get(sid) == STEP_SCHEMA_NAME
@@ -686,7 +456,7 @@ class EpisodeLog:
                         if complete is not None:
                             yield from self._finish(*complete, report)
             elif kind == "schema":
-                schemas[ev[0]] = ev[1]
+                schemas[ev.id] = ev.name
             elif kind == "metadata" and ev[0] == EPISODE_METADATA:
                 try:
                     self._episode_md[int(ev[1]["episode_id"])] = ev[1]
