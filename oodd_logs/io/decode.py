@@ -37,7 +37,7 @@ def make_decoder(message_encoding: str, schema: Any, topic: str, path: str) -> C
         except ImportError:
             raise OoddError("reading protobuf topics needs the mcap-protobuf-support package") from None
         try:
-            decoder = ProtobufDecoders().decoder_for(PROTOBUF, schema)
+            decoder = ProtobufDecoders().decoder_for(PROTOBUF, _mcap_schema(schema))
         except Exception as exc:  # noqa: BLE001 - descriptor parsing raises protobuf's and mcap's errors
             raise LogFormatError(f"{path}: topic {topic!r}: protobuf schema {schema_name!r} does not load ({exc})") from None
         assert decoder is not None
@@ -53,7 +53,7 @@ def make_decoder(message_encoding: str, schema: Any, topic: str, path: str) -> C
         except ImportError:
             raise OoddError("reading ROS 2 topics needs the mcap-ros2-support package") from None
         try:
-            decoder = Ros2Decoders().decoder_for(CDR, schema)
+            decoder = Ros2Decoders().decoder_for(CDR, _mcap_schema(schema))
         except Exception as exc:  # noqa: BLE001 - msgdef parsing raises several types
             raise LogFormatError(f"{path}: topic {topic!r}: ROS 2 message definition {schema_name!r} does not parse ({exc})") from None
         assert decoder is not None
@@ -63,3 +63,13 @@ def make_decoder(message_encoding: str, schema: Any, topic: str, path: str) -> C
         + (f" (schema {schema_name!r})" if schema_name else "")
         + f", which oodd-logs cannot decode; it reads {', '.join(SUPPORTED_ENCODINGS)} (cdr = ROS 2)"
     )
+
+
+def _mcap_schema(schema: Any) -> Any:
+    """``schema`` (a walked :class:`~oodd_logs.io.mcapread.SchemaRecord`) as the
+    ``mcap.records.Schema`` the decoder factories take."""
+    from mcap.records import Schema
+
+    if isinstance(schema, Schema):
+        return schema
+    return Schema(id=schema.id, name=schema.name, encoding=schema.encoding, data=schema.data)

@@ -63,8 +63,8 @@ from oodd_logs.io.decode import make_decoder
 from oodd_logs.io.fields import _get, _is_number, _NotNumeric, _numbers, numeric_fields
 from oodd_logs.io.logformat import LogHeader
 from oodd_logs.io.logspec import GRID_STEPS_PER_MESSAGE, MIN_GRID_STEPS, LogSpec, _median_rate
-from oodd_logs.io.mcapread import TopicInfo, _topics_line, file_topics, iter_mcap_records
-from oodd_logs.io.reader import Episode, EpisodeLog, LogData, ReadReport, _ranges, check_mcap_file
+from oodd_logs.io.mcapread import SchemaRecord, TopicInfo, check_mcap_file, file_topics, read_summary, topics_line, walk
+from oodd_logs.io.reader import Episode, EpisodeLog, LogData, ReadReport, _ranges
 from oodd_logs.io.spaces import MAX_FEATURES, SpaceSpec
 
 __all__ = ["ForeignLog", "open_log", "read_any", "resolve_rate"]
@@ -87,12 +87,11 @@ def resolve_rate(spec: LogSpec | None, path: str | os.PathLike[str]) -> LogSpec 
     report = ReadReport(path)
     channels: dict[int, str] = {}
     times = array("q")
-    for rec in iter_mcap_records(path, report):
-        kind = type(rec).__name__
-        if kind == "Message":
-            if channels.get(rec.channel_id) == topic:
-                times.append(rec.log_time)
-        elif kind == "Channel":
+    for kind, rec in walk(path, report):
+        if kind == "message":
+            if channels.get(rec[0]) == topic:
+                times.append(rec[1])
+        elif kind == "channel":
             channels[rec.id] = rec.topic
     if topic not in channels.values():
         raise LogFormatError(f"{path}: topic {topic!r} (first state field) is not in the file")
@@ -123,7 +122,7 @@ class ForeignLog:
         self._header: LogHeader | None = None
         self._resolved: LogSpec | None = None
         self._read_warnings: list[str] = []
-        self._read_damage: tuple[bool, int, int] = (False, 0, 0)
+        self._read_damage: tuple[bool, int, int, int] = (False, 0, 0, 0)
         self._read_topics: dict[str, int] = {}
         self.state_names: list[str] = []
         self.action_names: list[str] = []
@@ -142,7 +141,7 @@ class ForeignLog:
         if spec.ground_truth_field is not None:
             gt = spec.ground_truth_field
             topics[gt.topic].columns.append(_Column(gt, "ground_truth"))
-        schemas: dict[int, Any] = {}
+        schemas: dict[int, SchemaRecord] = {}
         channels: dict[int, TopicInfo] = {}
         decoders: dict[int, Callable[[bytes], Any] | None] = {}
         counts: dict[int, int] = {}
@@ -166,16 +165,15 @@ class ForeignLog:
                 return
             self._add(topics[info.topic], log_time, msg)
 
-        for rec in iter_mcap_records(path, report):
-            kind = type(rec).__name__
-            if kind == "Message":
-                cid = rec.channel_id
+        for kind, rec in walk(path, report):
+            if kind == "message":
+                cid, log_time, data = rec
                 counts[cid] = counts.get(cid, 0) + 1
                 if cid not in channels:
-                    pending.setdefault(cid, []).append((rec.log_time, rec.data))
+                    pending.setdefault(cid, []).append((log_time, data))
                     continue
-                take(cid, rec.log_time, rec.data)
-            elif kind == "Channel":
+                take(cid, log_time, data)
+            elif kind == "channel":
                 schema = schemas.get(rec.schema_id)
                 channels[rec.id] = TopicInfo(
                     rec.topic, rec.message_encoding, getattr(schema, "name", ""), getattr(schema, "encoding", "")
@@ -186,14 +184,14 @@ class ForeignLog:
                     try:
                         decoders[rec.id] = make_decoder(rec.message_encoding, schema, rec.topic, path)
                     except LogFormatError as exc:
-                        raise LogFormatError(f"{exc}. Topics in file: {_topics_line(file_topics(path))}") from None
+                        raise LogFormatError(f"{exc}. Topics in file: {topics_line(file_topics(path))}") from None
                 held = pending.pop(rec.id, ())
                 report.orphan_messages += len(held)
                 if held and (rec.topic in topics or rec.id in marker_channels):
                     report.warn(f"{len(held)} message(s) on {rec.topic!r} came before its channel record; read them there")
                 for t, data in held:
                     take(rec.id, t, data)
-            elif kind == "Schema":
+            elif kind == "schema":
                 schemas[rec.id] = rec
         if pending:
             n = sum(map(len, pending.values()))
@@ -210,11 +208,11 @@ class ForeignLog:
                 raise LogFormatError(f"{path}: cut before its first complete chunk; nothing to salvage")
             raise LogFormatError(
                 f"{path}: topic(s) {', '.join(repr(t) for t in missing)} named in the log spec are not in the file; "
-                f"topics in file: {_topics_line(inventory)}"
+                f"topics in file: {topics_line(inventory)}"
             )
         if spec.episode_topic is not None and spec.episode_topic not in present:
             raise LogFormatError(
-                f"{path}: episode marker topic {spec.episode_topic!r} is not in the file; topics in file: {_topics_line(inventory)}"
+                f"{path}: episode marker topic {spec.episode_topic!r} is not in the file; topics in file: {topics_line(inventory)}"
             )
         for t in topics.values():
             if t.row_width is None and not t.skipped and all(c.role == "ground_truth" for c in t.columns):
@@ -239,7 +237,7 @@ class ForeignLog:
         self.state_names = [n for c in self._columns("state") for n in c.names()]
         self.action_names = [n for c in self._columns("action") for n in c.names()]
         self._read_warnings = list(report.warnings)
-        self._read_damage = (report.truncated, report.corrupt_chunks, report.orphan_messages)
+        self._read_damage = (report.truncated, report.corrupt_chunks, report.bad_records, report.orphan_messages)
         self._read_topics = dict(report.topics)
         self.report = report
         self._loaded = True
@@ -264,14 +262,11 @@ class ForeignLog:
 
     def _check_topics_early(self) -> None:
         """A spec topic missing from the file's summary fails before any message is decoded."""
-        from mcap.reader import make_reader
-
         try:
-            with open(self.path, "rb") as f:
-                summary = make_reader(f).get_summary()
-        except Exception:  # noqa: BLE001 - damaged footer: the full read finds out
+            summary = read_summary(self.path)
+        except (ValueError, OSError):  # no summary, or a damaged one: the full read finds out
             return
-        if summary is None or not summary.channels:
+        if not summary.channels:
             return
         present = {ch.topic for ch in summary.channels.values()}
         wanted = list(self.spec.topics) + ([self.spec.episode_topic] if self.spec.episode_topic else [])
@@ -279,7 +274,7 @@ class ForeignLog:
         if missing:
             raise LogFormatError(
                 f"{self.path}: topic(s) {', '.join(repr(t) for t in missing)} named in the log spec are not in the file; "
-                f"topics in file: {_topics_line(file_topics(self.path))}"
+                f"topics in file: {topics_line(file_topics(self.path))}"
             )
 
     @staticmethod
@@ -374,7 +369,7 @@ class ForeignLog:
         spec = self.resolved_spec
         report = self.report = ReadReport(self.path)
         report.warnings.extend(self._read_warnings)
-        report.truncated, report.corrupt_chunks, report.orphan_messages = self._read_damage
+        report.truncated, report.corrupt_chunks, report.bad_records, report.orphan_messages = self._read_damage
         report.topics = dict(self._read_topics)
         report.messages_read = sum(len(t.times) for t in self._topics.values())
         report.duplicate_steps = sum(len(t.dup_ns) for t in self._topics.values())

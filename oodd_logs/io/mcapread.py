@@ -34,6 +34,7 @@ __all__ = [
     "walk",
     "read_summary",
     "file_topics",
+    "topics_line",
 ]
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -471,64 +472,6 @@ def _parse_statistics(data: bytes, body: int, end: int) -> dict[int, int]:
     return {cid: n for cid, n in struct.iter_unpack("<HQ", data[p : p + maplen])}
 
 
-# ---------------------------------------------------------------------------------------- mcap's records
-_TIME_LIMIT = 1 << 63  # message times are kept as int64 ns
-
-
-def _bad_time(report: Damage, rec: Any) -> None:
-    report.bad_records += 1
-    if report.bad_records <= 5:
-        report.warn(f"a message with log time {rec.log_time} (out of range) was skipped")
-
-
-def iter_mcap_records(path: str, report: Damage) -> Iterator[Any]:
-    """Every Schema, Channel, Message and Metadata record of an MCAP file, in file order.
-
-    Chunks are opened one at a time (a corrupt one is skipped and named in ``report``); a file that
-    ends early (cut, or its writer never finished) yields every complete chunk, then stops with
-    ``report.truncated`` set. Records are mcap's own (``mcap.records``).
-    """
-    from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader, breakup_chunk
-
-    wanted = (Schema, Channel, Message, Metadata)
-    chunk_no = 0
-    saw_footer = False
-    with open(path, "rb") as f:
-        records = iter(StreamReader(f, emit_chunks=True, record_size_limit=1 << 32).records)
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                break
-            except Exception as exc:  # noqa: BLE001 - mcap raises EndOfFile, struct.error, zstd errors... on damage
-                report.warn(f"file is damaged after byte {f.tell()} ({type(exc).__name__}: {str(exc)[:120]}); read up to there")
-                break
-            if isinstance(rec, Chunk):
-                chunk_no += 1
-                try:
-                    inner = breakup_chunk(rec, validate_crc=True)
-                except Exception as exc:  # noqa: BLE001 - bad compression, CRC mismatch, cut records
-                    report.corrupt_chunks += 1
-                    report.warn(f"chunk {chunk_no} is corrupt ({type(exc).__name__}: {str(exc)[:120]}); skipped")
-                    continue
-                for r in inner:
-                    if isinstance(r, Message) and not 0 <= r.log_time < _TIME_LIMIT:
-                        _bad_time(report, r)
-                        continue
-                    yield r
-            elif isinstance(rec, Footer):
-                saw_footer = True
-            elif isinstance(rec, Message) and not 0 <= rec.log_time < _TIME_LIMIT:
-                _bad_time(report, rec)
-            elif isinstance(rec, wanted):
-                yield rec
-    if not saw_footer:
-        report.truncated = True
-        report.warn("file ends without an MCAP footer (cut, or its writer never finished); every complete chunk was read")
-
-
-
 # ---------------------------------------------------------------------------------------- topics
 @dataclass(frozen=True)
 class TopicInfo:
@@ -578,5 +521,3 @@ def topics_line(topics: Iterable[TopicInfo]) -> str:
     items = sorted(topics, key=lambda t: t.topic)
     return ", ".join(t.describe() for t in items) or "none"
 
-
-_topics_line = topics_line

@@ -21,8 +21,7 @@ from oodd_logs.io.decode import make_decoder
 from oodd_logs.io.fields import FieldInfo, numeric_fields
 from oodd_logs.io.logformat import LOG_METADATA
 from oodd_logs.io.logspec import median_rate
-from oodd_logs.io.mcapread import iter_mcap_records
-from oodd_logs.io.reader import ReadReport, check_mcap_file
+from oodd_logs.io.mcapread import Damage, SchemaRecord, check_mcap_file, walk
 
 __all__ = ["TopicSummary", "TopicListing", "list_topics"]
 
@@ -116,28 +115,27 @@ def list_topics(path: str | os.PathLike[str], sample: int = 10) -> TopicListing:
     """
     path = os.fspath(path)
     check_mcap_file(path)
-    report = ReadReport(path)
-    schemas: dict[int, Any] = {}
+    report = Damage(path)
+    schemas: dict[int, SchemaRecord] = {}
     channels: dict[int, _Channel] = {}
     episode_log = False
-    for rec in iter_mcap_records(path, report):
-        kind = type(rec).__name__
-        if kind == "Message":
-            ch = channels.get(rec.channel_id)
+    for kind, rec in walk(path, report):
+        if kind == "message":
+            ch = channels.get(rec[0])
             if ch is None:
                 continue
-            ch.times.append(rec.log_time)
+            ch.times.append(rec[1])
             s = ch.summary
             if ch.decoder is not None and s.sampled < sample:
                 s.sampled += 1
                 try:
-                    msg = ch.decoder(rec.data)
+                    msg = ch.decoder(rec[2])
                 except Exception as exc:  # noqa: BLE001 - decoders raise their own types on bad bytes
                     s.note = f"a message does not decode ({type(exc).__name__})"
                     continue
                 for f in numeric_fields(msg):
                     ch.found.setdefault(f.path, f)
-        elif kind == "Channel":
+        elif kind == "channel":
             schema = schemas.get(rec.schema_id)
             s = TopicSummary(rec.topic, rec.message_encoding, getattr(schema, "name", ""), getattr(schema, "encoding", ""))
             ch = _Channel(s)
@@ -148,9 +146,9 @@ def list_topics(path: str | os.PathLike[str], sample: int = 10) -> TopicListing:
             except Exception as exc:  # noqa: BLE001 - a missing optional decoder package
                 s.note = str(exc)
             channels.setdefault(rec.id, ch)
-        elif kind == "Schema":
+        elif kind == "schema":
             schemas[rec.id] = rec
-        elif kind == "Metadata" and rec.name == LOG_METADATA:
+        elif kind == "metadata" and rec[0] == LOG_METADATA:
             episode_log = True
     if not channels and report.damaged:
         raise LogFormatError(f"{path}: cut before its first complete chunk; nothing to list")

@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import struct
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -35,6 +34,7 @@ import numpy as np
 from oodd_logs.errors import ConfigError, LogFormatError
 from oodd_logs.io.fileio import temp_beside
 from oodd_logs.io.logformat import EPISODE_TOPIC
+from oodd_logs.io.mcapread import Damage
 from oodd_logs.scan.results import EpisodeScan, FileScan, Span
 
 __all__ = [
@@ -491,6 +491,7 @@ class SidecarData:
         topics: message count per topic.
         warnings: what was wrong with the file and what was salvaged.
         damaged: the file was cut or had a corrupt record.
+        damage: the file-level counts (cut, corrupt chunks, damaged records), as every reader reports them.
     """
 
     path: str
@@ -512,6 +513,7 @@ class SidecarData:
     topics: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     damaged: bool = False
+    damage: Damage | None = None
 
     @property
     def num_snippets(self) -> int:
@@ -615,71 +617,47 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
     was salvaged. Raises :class:`~oodd_logs.errors.LogFormatError` naming the file when it is
     missing, not MCAP, or not an oodd-logs sidecar.
     """
-    import zstandard
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
-
-    from oodd_logs.io.reader import check_mcap_file
+    from oodd_logs.io.mcapread import check_mcap_file, walk
 
     p = os.fspath(path)
     check_mcap_file(p, "a sidecar MCAP file")
-    size = os.path.getsize(p)
-
-    warnings: list[str] = []
+    damage = Damage(p)  # its warnings are the sidecar's: the walk's damage first, then the content's
     md: dict[str, str] | None = None
-    schemas: dict[int, str] = {}
     topic_of: dict[int, str] = {}
     topics: dict[str, int] = {}
     snippets: list[dict[str, Any]] = []
     span_msgs: list[dict[str, Any]] = []
     num_events = 0
-    saw_footer = False
-    damaged = False
-    # mcap raises more than McapError on damage (see ECOSYSTEM.md): cut records, bad zstd frames.
-    errors = (McapError, struct.error, ValueError, EOFError, OSError, OverflowError, zstandard.ZstdError)
-    with open(p, "rb") as f:
-        reader = StreamReader(f, validate_crcs=True, record_size_limit=size)
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Metadata) and rec.name == SIDECAR_METADATA:
-                    # the closing record (counts, unscanned, warnings) updates the opening one
-                    md = {**(md or {}), **rec.metadata}
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec.name
-                elif isinstance(rec, Channel):
-                    topic_of[rec.id] = rec.topic
-                    topics.setdefault(rec.topic, 0)
-                    if rec.topic.startswith("/oodd/") and rec.message_encoding != "json":
-                        raise LogFormatError(
-                            f"{p}: topic {rec.topic!r} has encoding {rec.message_encoding!r}, expected 'json'"
-                        )
-                elif isinstance(rec, Message):
-                    topic = topic_of.get(rec.channel_id)
-                    if topic is None:
-                        continue
-                    topics[topic] += 1
-                    if topic not in (SNIPPET_TOPIC, SPAN_TOPIC, EVENT_TOPIC):
-                        continue
-                    try:
-                        m = _loads(rec.data)
-                    except ValueError:
-                        warnings.append(f"{p}: a {topic} message at log time {rec.log_time} is not JSON; skipped")
-                        continue
-                    if topic == SNIPPET_TOPIC:
-                        snippets.append(m)
-                    elif topic == SPAN_TOPIC:
-                        span_msgs.append(m)
-                    else:
-                        num_events += 1
-                elif isinstance(rec, Footer):
-                    saw_footer = True
-        except errors as exc:
-            damaged = True
-            warnings.append(f"{p}: damaged ({type(exc).__name__}: {exc}); read what came before")
-    if not saw_footer and not damaged:
-        damaged = True
-        warnings.append(f"{p}: ends without an MCAP footer (cut, or writer never finished); read what came before")
+    for kind, rec in walk(p, damage):
+        if kind == "message":
+            cid, log_time, data = rec
+            topic = topic_of.get(cid)
+            if topic is None:
+                continue
+            topics[topic] += 1
+            if topic not in (SNIPPET_TOPIC, SPAN_TOPIC, EVENT_TOPIC):
+                continue
+            try:
+                m = _loads(data)
+            except ValueError:
+                damage.warn(f"a {topic} message at log time {log_time} is not JSON; skipped")
+                continue
+            if topic == SNIPPET_TOPIC:
+                snippets.append(m)
+            elif topic == SPAN_TOPIC:
+                span_msgs.append(m)
+            else:
+                num_events += 1
+        elif kind == "metadata" and rec[0] == SIDECAR_METADATA:
+            # the closing record (counts, unscanned, warnings) updates the opening one
+            md = {**(md or {}), **rec[1]}
+        elif kind == "channel":
+            topic_of[rec.id] = rec.topic
+            topics.setdefault(rec.topic, 0)
+            if rec.topic.startswith("/oodd/") and rec.message_encoding != "json":
+                raise LogFormatError(f"{p}: topic {rec.topic!r} has encoding {rec.message_encoding!r}, expected 'json'")
+    damaged = damage.damaged
+    warnings = damage.warnings
 
     if md is None:
         found = ", ".join(sorted(topics)) or "none"
@@ -758,6 +736,7 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
         topics=topics,
         warnings=warnings,
         damaged=damaged,
+        damage=damage,
     )
 
 
@@ -774,32 +753,21 @@ def read_sidecar_metadata(path: str | os.PathLike[str]) -> tuple[dict[str, str],
         LogFormatError: naming the file, when it is missing, not MCAP, has no readable summary
             (a cut or unfinished file) or no ``oodd`` record.
     """
-    import zstandard
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
-    from oodd_logs.io.reader import check_mcap_file
+    from oodd_logs.io.mcapread import check_mcap_file, read_summary
 
     p = os.fspath(path)
     check_mcap_file(p, "a sidecar MCAP file")
-    errors = (McapError, struct.error, ValueError, EOFError, OSError, OverflowError, zstandard.ZstdError)
     md: dict[str, str] | None = None
     counts: dict[str, int] = {}
     try:
-        with open(p, "rb") as f:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            if summary is None:
-                raise LogFormatError(f"{p}: no MCAP summary section (cut, or written without one)")
-            stats = summary.statistics
-            per_channel = stats.channel_message_counts if stats is not None else {}
-            for cid, ch in summary.channels.items():
-                counts[ch.topic] = counts.get(ch.topic, 0) + int(per_channel.get(cid, 0))
-            for rec in reader.iter_metadata():
-                if rec.name == SIDECAR_METADATA:
-                    md = {**(md or {}), **rec.metadata}
-    except errors as exc:
-        raise LogFormatError(f"{p}: cannot read the sidecar's summary ({type(exc).__name__}: {exc})") from None
+        summary = read_summary(p)
+        per_channel = summary.message_counts or {}
+        for cid, ch in summary.channels.items():
+            counts[ch.topic] = counts.get(ch.topic, 0) + int(per_channel.get(cid, 0))
+        for rec in summary.metadata(SIDECAR_METADATA):
+            md = {**(md or {}), **rec}
+    except (ValueError, OSError) as exc:
+        raise LogFormatError(f"{p}: cannot read the sidecar's summary: {exc}") from None
     if md is None:
         raise LogFormatError(f"{p}: not an oodd-logs sidecar (no {SIDECAR_METADATA!r} metadata record)")
     return md, counts
