@@ -64,8 +64,9 @@ from oodd_logs.io.fields import _get, _is_number, _NotNumeric, _numbers, numeric
 from oodd_logs.io.logformat import LogHeader
 from oodd_logs.io.logspec import GRID_STEPS_PER_MESSAGE, MIN_GRID_STEPS, LogSpec, _median_rate
 from oodd_logs.io.mcapread import SchemaRecord, TopicInfo, check_mcap_file, file_topics, read_summary, topics_line, walk
-from oodd_logs.io.reader import Episode, EpisodeLog, LogData, ReadReport, _ranges
+from oodd_logs.io.reader import Episode, EpisodeLog, LogData, ReadReport
 from oodd_logs.io.spaces import MAX_FEATURES, SpaceSpec
+from oodd_logs.io.steps import _ranges
 
 __all__ = ["ForeignLog", "open_log", "read_any", "resolve_rate"]
 
