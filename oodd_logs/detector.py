@@ -168,7 +168,7 @@ class Detector:
     Args:
         preset: starting settings (``auto``: ``cpu-grid`` for discrete observations, else
             ``cpu-classic``; ``tiny`` for quick tries), see :mod:`oodd_logs.train.presets`.
-        log_spec: how to read logs other tools recorded (:mod:`oodd_logs.io.sources`); None for
+        log_spec: how to read logs other tools recorded (:mod:`oodd_logs.io.logspec`); None for
             oodd-logs' own logs. Stored in the model, so later fits and scans read logs the same way.
         **overrides: training and fit options over the preset (:func:`split_overrides`), e.g.
             ``epochs=5, num_inf_masks=4, threshold="max"``.

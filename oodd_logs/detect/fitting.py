@@ -315,7 +315,8 @@ def read_validation_logs(
 ) -> tuple[list[Episode], list[str]]:
     """The episodes of validation logs, checked against the model's spaces, and the warnings
     (damaged logs, another env id, perturbed steps), each naming its file and also sent to ``warn``."""
-    from oodd_logs.io.sources import read_any, resolve_spec
+    from oodd_logs.io.foreign import read_any
+    from oodd_logs.io.logspec import resolve_spec
 
     notes: list[str] = []
 
@@ -359,7 +360,7 @@ def fit_logs(
         val_files: validation logs of normal operation.
         overrides: :class:`FitConfig` fields over the preset's defaults (None values ignored).
         warn: receives warnings (damaged logs, other env id, perturbed validation steps).
-        spec: log-spec fields over the model's stored spec (``oodd_logs.io.sources``), for logs other
+        spec: log-spec fields over the model's stored spec (``oodd_logs.io.logspec``), for logs other
             tools recorded; None: the model's spec (None for models trained on oodd-logs' own logs).
     """
     if not val_files:
