@@ -41,7 +41,7 @@ def _table(r: dict) -> None:
     )
     out.print(
         f"{r['episodes']} episodes, {r['snippets']} snippets (Δ={r['snippet_len']}, C={r['context_len']}), "
-        f"{r['flagged_snippets']} flagged, {len(r['spans'])} spans; "
+        f"{r['flagged_snippets']} flagged, {len(r['spans'])} alarms ({r['alarm_rule']}); "
         f"{len(r['detectors'])} detectors ({r['threshold_method']}): {dets}",
         highlight=False,
     )

@@ -19,14 +19,24 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--batch-size", default=512, show_default=True, type=click.IntRange(min=1), help="Snippets per forward pass.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--per-episode", is_flag=True, help="With --json: include one row per episode.")
+@click.option("--strict", is_flag=True,
+              help="A log without ground truth (perturbation labels) is an error instead of a warning.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of a table.")
-def evaluate(files, model, threshold, stride, batch_size, device, per_episode, as_json):
+def evaluate(files, model, threshold, stride, batch_size, device, per_episode, strict, as_json):
     """Score MODEL on labelled logs FILES (recorded with ground-truth perturbation labels).
 
     All files are pooled. Snippets are ID (no perturbed step), OOD (whole reconstruction window
     perturbed) or mixed; see docs/metrics.md for every metric.
     """
-    from oodd_logs.evaluation.evaluate import evaluate_files, report_rows
+    from oodd_logs.errors import ConfigError
+    from oodd_logs.evaluation.evaluate import (
+        evaluate_events,
+        event_rows,
+        files_without_truth,
+        report_rows,
+        scan_for_evaluation,
+    )
+    from oodd_logs.evaluation.metrics import evaluate_scans
 
     err = err_console()
     methods = _METHODS if threshold == "all" else [threshold]
@@ -36,16 +46,27 @@ def evaluate(files, model, threshold, stride, batch_size, device, per_episode, a
 
     with progress() as bar:
         task = bar.add_task("evaluating", total=len(files))
-        reports = evaluate_files(
+        scans = scan_for_evaluation(
             list(files), model, methods=methods, stride=stride, batch_size=batch_size, device=device,
             warn=warn, on_file=lambda _p: bar.update(task, advance=1),
         )
+    first_scans = next(iter(scans.values()))
+    if not any(fs.episodes for fs in first_scans):
+        raise ConfigError(f"{', '.join(files)}: no episode is long enough for a snippet; nothing to evaluate")
+    for path in files_without_truth(first_scans):
+        text = f"{path}: no ground truth (perturbation labels): every alarm in it counts as a false alarm"
+        if strict:
+            raise ConfigError(text + " (--strict)")
+        warn(text)
+    reports = {m: evaluate_scans(fs) for m, fs in scans.items()}
+    events = evaluate_events(scans, model, stride=stride)
     if as_json:
         print_json({
             "model": model,
             "files": list(files),
             "stride": stride,
             "methods": {m: r.to_dict(episodes=per_episode) for m, r in reports.items()},
+            "events": {m: {rule: e.to_dict(episodes=per_episode) for rule, e in by.items()} for m, by in events.items()},
         })
         return
     from rich.table import Table
@@ -67,5 +88,18 @@ def evaluate(files, model, threshold, stride, batch_size, device, per_episode, a
         f"{first.num_perturbed_episodes} perturbed episode(s) (+{first.num_unscorable_perturbed} with no snippet after "
         f"the onset), {first.num_unperturbed_episodes} unperturbed; delays in steps from the onset to the end of the "
         "first flagged snippet",
+        markup=False, highlight=False,
+    )
+    cols, rows = event_rows(events)
+    t = Table(title="alarms (events) per threshold method / alarm rule", title_justify="left")
+    t.add_column("metric")
+    for c in cols:
+        t.add_column(c, justify="right")
+    for label, values in rows:
+        t.add_row(label, *values)
+    out.print(t)
+    out.print(
+        "false alarms are alarms raised before the onset or in unperturbed episodes, per hour of that nominal "
+        "operation; a delay runs from the onset to the first alarm raised at or after it (its detected_at)",
         markup=False, highlight=False,
     )

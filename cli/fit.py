@@ -26,6 +26,19 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--false-alarm-rate", type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
               help="Calibrate the per-detector rate so that all detectors together flag at most this share of "
                    "held-out validation snippets (overrides --detection-err-rate).")
+@click.option("--alarms-per-hour", type=click.FloatRange(min=0, min_open=True),
+              help="False-alarm budget of the CUSUM alarm rule, per hour of nominal operation at the logs' step "
+                   "rate.  [default: 1]")
+@click.option("--calibrate", "calibrate_files", multiple=True, type=INPUT_FILE,
+              help="Nominal log that fits the alarm budget only (repeat for several). Default: the last "
+                   "quarter of the validation episodes is held out for it (--calibration-share).")
+@click.option("--calibration-share", type=click.FloatRange(min=0, max=1, max_open=True),
+              help="Share of validation episodes held out to fit the alarm budget when no --calibrate log "
+                   "is given (0: calibrate on the fitting episodes).  [default: 0.25]")
+@click.option("--alarm-rule", type=click.Choice(["cusum", "any-detector"]),
+              help="Default alarm rule for scan.  [default: cusum]")
+@click.option("--alarm-design-score", type=click.FloatRange(min=1, min_open=True),
+              help="Combined score (error / threshold) of the change the CUSUM rule catches fastest.  [default: 2]")
 @click.option("--min-error-dist", type=click.FloatRange(min=0), help="Narrowest finite OOD interval kept.")
 @click.option("--min-error-dist-mode", type=click.Choice(["relative", "absolute"]),
               help="relative: fraction of the errors' central 90% range; absolute: error units.  [default: relative]")
@@ -35,12 +48,12 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--stride", type=click.IntRange(min=1), help="Steps between validation snippet starts (default: the model's val_stride).")
 @click.option("--batch-size", type=click.IntRange(min=1), help="(snippet, mask) pairs per forward pass.  [default: 2048]")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to run (auto: cuda if available).")
-@click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default).  [default: 2]")
+@click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default, the default).")
 @logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
 @click.option("--force", is_flag=True,
               help="Write the output over an existing file that is not a model artifact (never over a validation log).")
-def fit(model, val_files, output, as_json, force, log_spec=None, **options) -> None:
+def fit(model, val_files, output, as_json, force, calibrate_files, log_spec=None, **options) -> None:
     """Fit inference masks and detectors of MODEL on VAL_FILES (logs of normal episodes).
 
     Unset options come from the preset MODEL was trained with. Writes a new artifact; MODEL is
@@ -54,7 +67,8 @@ def fit(model, val_files, output, as_json, force, log_spec=None, **options) -> N
     err = err_console()
     out_path = output if output is not None else default_output_path(model)
     # -o MODEL rewrites the model in place (documented); a validation log is never written over
-    check_output(out_path, MODEL, inputs=[model, *val_files], replaces=[model] if output else (), force=force)
+    check_output(out_path, MODEL, inputs=[model, *val_files, *calibrate_files], replaces=[model] if output else (),
+                 force=force)
     overrides = {k: v for k, v in options.items() if v is not None}
     if overrides.get("num_threads") == 0:
         overrides["num_threads"] = None  # CLI 0 = leave torch's default (None in FitConfig)
@@ -62,7 +76,8 @@ def fit(model, val_files, output, as_json, force, log_spec=None, **options) -> N
     def warn(text: str) -> None:
         err.print(f"warning: {text}", markup=False, highlight=False)
 
-    detector = Detector.load(model).refit(val_files, warn=warn, log_spec=log_spec, **overrides)
+    detector = Detector.load(model).refit(val_files, warn=warn, log_spec=log_spec,
+                                          calibrate=list(calibrate_files) or None, **overrides)
     result = detector.fit_result_
     result.output = detector.save(out_path)
     doc = result.to_dict()
@@ -118,6 +133,27 @@ def _print_tables(doc: dict) -> None:
             f"which flagged {row['combined']:.1%} of held-out validation snippets (first half fits, second judged)",
             markup=False, highlight=False,
         )
+    alarms = doc.get("alarms")
+    if alarms:
+        rule = alarms["cusum"][method]
+        hours = alarms["hours"]
+        expected = rule["expected_per_hour"]
+        how = (f"expected {expected:.2g} false alarm(s) per hour of nominal operation" if expected is not None
+               else "too few nominal excursions to model the tail, so h is half again above the largest seen")
+        out.print(
+            f"alarm rule ({alarms['rule']} by default): CUSUM on the combined score, k={rule['k']:.3g}, "
+            f"h={rule['h']:.3g}; {how} (budget {rule['alarms_per_hour']:g}/h); it raised "
+            f"{rule['calibration_alarms']} on the calibration data: {alarms['episodes']} episode(s), "
+            f"{hours:.3g} h, {alarms['source']}",
+            markup=False, highlight=False,
+        )
+        if hours * rule["alarms_per_hour"] < 3:
+            out.print(
+                f"note: {hours:.3g} h of calibration data cannot show a rate of {rule['alarms_per_hour']:g}/h "
+                "directly; the threshold extrapolates the tail of the nominal excursions (give more nominal "
+                "operation with --calibrate for a firmer figure)",
+                markup=False, highlight=False,
+            )
     if method == "intervals":
         out.print(
             f"(each interval detector flags at most {cfg['detection_err_rate']:.1%} of validation snippets; "

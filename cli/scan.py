@@ -37,6 +37,10 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
 @click.option("--stride", default=1, show_default=True, type=click.IntRange(min=1), help="Steps between snippet starts.")
 @click.option("--threshold", type=click.Choice(["intervals", "mean_std", "max"]), default=None,
               help="Detector family; default: the one the artifact was fitted with.")
+@click.option("--alarm-rule", type=click.Choice(["cusum", "any-detector"]), default=None,
+              help="What makes an alarm: cusum (sequential, fitted to the model's false-alarm budget) or "
+                   "any-detector (every flagged window, the thesis's rule). Default: the model's (cusum "
+                   "where fitted). Per-snippet verdicts are the same either way.")
 @click.option("--batch-size", default=512, show_default=True, type=click.IntRange(min=1), help="Snippets per forward pass (each runs every mask).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--no-steps", is_flag=True, help="Leave the per-step /oodd/steps topic out of the sidecar.")
@@ -57,7 +61,7 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
 @click.option("--fail-on-ood", is_flag=True, help=f"Exit {EXIT_OOD} when anything was flagged and no file failed (to gate a pipeline).")
 @logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
-def scan(files, model, out, out_dir, rerun, stride, threshold, batch_size, device, no_steps, precision, workers, threads,
+def scan(files, model, out, out_dir, rerun, stride, threshold, alarm_rule, batch_size, device, no_steps, precision, workers, threads,
          scheduler, force, fail_on_ood, as_json, log_spec=None):
     """Scan logs for out-of-distribution dynamics.
 
@@ -77,7 +81,7 @@ def scan(files, model, out, out_dir, rerun, stride, threshold, batch_size, devic
     job = ScanJob(
         model=model,
         config=ScanConfig(stride=stride, threshold=threshold, batch_size=batch_size, device=device, precision=precision,
-                          log_spec=log_spec),
+                          log_spec=log_spec, alarm_rule=alarm_rule),
         out=out,
         out_dir=out_dir,
         rerun=rerun,
@@ -171,7 +175,8 @@ def _tables(results) -> None:
         if r.outcome is None:
             continue
         o = r.outcome
-        t = Table(title=f"{r.path}  ({o.scan.threshold_method}, {len(o.scan.detector_names)} detectors)", title_justify="left")
+        t = Table(title=f"{r.path}  ({o.scan.threshold_method}, {len(o.scan.detector_names)} detectors, "
+                        f"{o.scan.alarm_rule} alarms)", title_justify="left")
         for col in ("episode", "steps", "snippets", "flagged", "first alarm", "longest span", "onset (truth)",
                     "alarm vs onset"):
             t.add_column(col, justify="right")
@@ -190,7 +195,7 @@ def _tables(results) -> None:
         share = o.flagged / o.snippets if o.snippets else 0.0
         out.print(
             f"{len(o.summaries)} episodes, {o.steps} steps, {o.snippets} snippets, {share:.1%} flagged, "
-            f"{sum(len(s.spans) for s in o.summaries)} spans; {o.timings.total:.1f} s",
+            f"{sum(len(s.spans) for s in o.summaries)} alarms ({o.scan.alarm_rule}); {o.timings.total:.1f} s",
             markup=False,
             highlight=False,
         )

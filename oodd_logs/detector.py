@@ -294,11 +294,13 @@ class Detector:
         actions: Any = None,
         dt: float | None = None,
         log_spec: Any = None,
+        calibrate: Any = None,
         warn: Callable[[str], None] | None = _python_warning,
         **fit_overrides: Any,
     ) -> Detector:
         """Choose the masks and fit the detectors again on ``val`` (log paths or arrays), keeping
-        the trained model: what ``oodd-logs fit`` does.
+        the trained model: what ``oodd-logs fit`` does. ``calibrate`` (log paths or arrays of
+        nominal episodes) fits the alarm budget; None holds out part of ``val`` for it.
 
         ``fit_overrides`` are :class:`~oodd_logs.detect.fitting.FitConfig` fields over the
         model's preset and this detector's own fit options; ``log_spec`` fields go over the
@@ -309,14 +311,19 @@ class Detector:
         artifact = self._artifact()
         overrides = {**self._fit_overrides, **fit_overrides}
         if _is_paths(val):
-            result = fit_logs(artifact, _paths(val), overrides=overrides, warn=warn, spec=log_spec)
+            if calibrate is not None and not _is_paths(calibrate):
+                raise ConfigError("give calibration episodes the way the validation ones are given: log paths")
+            result = fit_logs(artifact, _paths(val), overrides=overrides, warn=warn, spec=log_spec,
+                              calibrate_files=_paths(calibrate) if calibrate is not None else None)
         else:
             from oodd_logs.io.arrays import episodes_from_arrays
 
             config = FitConfig.from_preset(artifact.preset, artifact.header.observation_space, **overrides).validate()
             step = dt if dt is not None else artifact.header.dt_ns / 1e9
+            cal = episodes_from_arrays(calibrate, None, dt=step) if calibrate is not None else None
             result = fit_inference(artifact, episodes_from_arrays(val, actions, dt=step), config,
-                                   source="validation arrays")
+                                   source="validation arrays", calibration_episodes=cal,
+                                   calibration_source="calibration arrays" if cal is not None else None)
         self.fit_result_ = result
         return self
 

@@ -50,12 +50,12 @@ def scanned(tmp_path_factory, tiny_model):
     model = tiny_model.fitted
     log = str(root / "change.mcap")
     write_change_log(log)
-    outcome = scan_file(log, Artifact.load(model), ScanConfig(device="cpu", keep_arrays=True))
+    outcome = scan_file(log, Artifact.load(model), ScanConfig(device="cpu", keep_arrays=True, alarm_rule="any-detector"))
     runner = CliRunner()
-    res_json = runner.invoke(main, ["scan", log, "--model", model, "--rerun", "none", "--json"])
+    res_json = runner.invoke(main, ["scan", log, "--model", model, "--rerun", "none", "--json", "--alarm-rule", "any-detector"])
     assert res_json.exit_code == 0, res_json.output
     # wide enough that no cell wraps
-    res_table = runner.invoke(main, ["scan", log, "--model", model, "--rerun", "none", "--force"], env={"COLUMNS": "200"})
+    res_table = runner.invoke(main, ["scan", log, "--model", model, "--rerun", "none", "--force", "--alarm-rule", "any-detector"], env={"COLUMNS": "200"})
     assert res_table.exit_code == 0, res_table.output
     return log, outcome, json.loads(res_json.stdout), res_table.stdout
 

@@ -55,7 +55,9 @@ def test_fit_on_arrays(arrays_detector):
     assert state.num_masks == 3 and state.masks.shape == (3, det.snippet_len_)  # tiny: 3 masks, Δ = 8
     assert det.fit_result_.config.batch_size == 512  # fit_ prefix: the fit's batch size only
     assert det.artifact_.config.batch_size == 64  # the tiny preset's training batch size is left alone
-    assert det.fit_result_.num_snippets == 6 * (40 - 8 + 1)
+    # the last quarter of the 6 validation episodes (2) is held out to fit the alarm budget
+    assert det.fit_result_.num_snippets == 4 * (40 - 8 + 1)
+    assert det.fit_result_.alarms["episodes"] == 2 and state.default_rule == "cusum"
     assert det.artifact_.header.observation_space.shape == (2,) and det.artifact_.header.action_space is None
 
 

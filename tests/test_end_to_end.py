@@ -54,11 +54,14 @@ def test_sidecar_holds_every_snippet_and_span(pipeline):
     assert int(side.flagged.sum()) == f["flagged"]
     assert len(side.spans) == f["spans"]
     assert side.errors.shape == (f["snippets"], len(f["detectors"]))
-    # combined verdict is "any detector", and spans cover exactly the flagged windows
+    # the snippet verdict is "any detector"; the alarms are the fitted CUSUM rule's, each raised at
+    # the end of one of its windows and never before its evidence began
     np.testing.assert_array_equal(side.flagged, side.verdicts.any(axis=1))
+    assert side.metadata["alarm_rule"] == "cusum"
     for s in side.spans:
+        assert s.rule == "cusum" and s.evidence_start <= s.detected_at <= s.last_step
         inside = (side.episode_id == s.episode_id) & (side.first_step >= s.first_step) & (side.last_step <= s.last_step)
-        assert side.flagged[inside].sum() == s.num_snippets
+        assert s.detected_at in set(side.last_step[inside].tolist()) and inside.sum() == s.num_snippets
     assert side.metadata["input_file"] == "test.mcap"
 
 

@@ -62,7 +62,7 @@ def test_rejudge_reproduces_a_scan_under_another_method(toy):
     base = _scan(toy / "ood.mcap", toy / "m.fitted.pt", "intervals")
     for m in ("mean_std", "max"):
         dets = art.inference.detectors_for(m)
-        got = rejudge(base, m, dets)
+        got = rejudge(base, m, dets, cusum=art.inference.cusum_rule(m))
         want = _scan(toy / "ood.mcap", toy / "m.fitted.pt", m)
         assert got.threshold_method == m and got.thresholds == want.thresholds and got.intervals == want.intervals
         for a, b in zip(got.episodes, want.episodes, strict=True):

@@ -38,7 +38,7 @@ def trained(tmp_path_factory, tiny_model):
 
 def small_config(**kw) -> FitConfig:
     base = dict(num_inf_masks=4, min_unmasked=1, max_unmasked=3, num_per_unmasked=3, pwr=0.27,
-                detection_err_rate=0.05, min_error_dist=0.0, num_threads=1, device="cpu")
+                detection_err_rate=0.05, min_error_dist=0.0, num_threads=1, device="cpu", calibration_share=0.0)
     base.update(kw)
     return FitConfig(**base)
 

@@ -100,3 +100,11 @@ def test_info_and_topics_describe_the_foreign_log(robot):
     assert doc["time_range_ns"][0] == TEST_START + 40_000_000
     r = run_cli(["topics", str(d / "test.mcap")])
     assert "/odom:pose.pose.position.x" in r.stdout and "50 Hz" in r.stdout
+
+
+def test_evaluate_warns_on_a_log_without_ground_truth_and_strict_refuses(robot):
+    d, _train, _scan, _t = robot
+    r = run_cli(["evaluate", str(d / "test.mcap"), "-m", str(d / "m.fitted.pt")])
+    assert f"{d / 'test.mcap'}: no ground truth" in r.output and "alarms (events)" in r.output
+    r = run_cli(["evaluate", str(d / "test.mcap"), "-m", str(d / "m.fitted.pt"), "--strict"], code=1)
+    assert "no ground truth" in r.output and "Traceback" not in r.output

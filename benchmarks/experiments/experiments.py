@@ -261,7 +261,7 @@ def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], sp
     t0 = time.perf_counter()
     ood = scan_for_evaluation([ood_file], art, stride=spec.scan_stride, batch_size=args.batch_size)
     if calibrated is not None:
-        ood[CALIBRATED] = [rejudge(ood["intervals"][0], CALIBRATED, calibrated)]
+        ood[CALIBRATED] = [rejudge(ood["intervals"][0], CALIBRATED, calibrated, rule="any-detector")]
     seconds = time.perf_counter() - t0
     ours, fa = {}, {}
     for m, (ood_scan,) in ood.items():
@@ -368,7 +368,7 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
     cal_dets, cal_info = calibrated_detectors(art)
     model_info["calibration"] = cal_info
     log(f"validation calibration: per-detector rate {cal_info['rate']} (combined held-out target {cal_info['target']})")
-    id_scans[CALIBRATED] = [rejudge(id_scans["intervals"][0], CALIBRATED, cal_dets)]
+    id_scans[CALIBRATED] = [rejudge(id_scans["intervals"][0], CALIBRATED, cal_dets, rule="any-detector")]
     pedm_model = pedm_val = pedm_info = None
     for pert in todo:
         ood_file = record(os.path.join(gdir, f"test-{pert}.mcap"), spec, level, seed=SEED_TEST_OOD,

@@ -27,7 +27,10 @@ import numpy as np
 from oodd_logs.errors import ConfigError
 from oodd_logs.scan.results import Span
 
-__all__ = ["RULES", "alarm_groups", "events_any_detector", "onset_delay", "CusumRule", "cusum_path", "excursion_peaks"]
+__all__ = [
+    "RULES", "alarm_groups", "events_any_detector", "onset_delay", "CusumRule", "cusum_path", "excursion_peaks",
+    "nominal_hours", "fit_cusum_rules", "alarm_spans",
+]
 
 #: decision rules, in the order tables show them.
 RULES = ("cusum", "any-detector")
@@ -189,7 +192,8 @@ class CusumRule:
         stride_: stride of the calibration snippets (scans at another stride are re-weighted).
         calibration_hours_: hours of nominal operation the rule was fitted on.
         calibration_alarms_: alarms the fitted rule raises on those episodes.
-        expected_per_hour_: false alarms per hour the tail model predicts at ``h_``.
+        expected_per_hour_: false alarms per hour the tail model predicts at ``h_`` (NaN where the
+            calibration episodes had too few excursions to model the tail).
         predicted_delay_: snippets from the change to the alarm at ``design_score``.
     """
 
@@ -253,11 +257,11 @@ class CusumRule:
             delay = h / (top - k)
             if best is None or delay < best[2]:
                 best = (k, h, delay, expected)
-        if best is None:  # nominal scores almost never rise: the largest k that has any excursion
+        if best is None:  # too few excursions to model a tail: half again above the largest one seen
             k = float(np.quantile(x, 0.5))
             peaks = excursion_peaks(scores, k)
             h = float(peaks.max()) * 1.5 if len(peaks) else 1.0
-            best = (k, h, h / max(top - k, 1e-9), 0.0)
+            best = (k, h, h / max(top - k, 1e-9), math.nan)
         self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_ = (float(v) for v in best)
         self.stride_ = int(stride)
         self.calibration_hours_ = float(hours)
@@ -316,7 +320,8 @@ class CusumRule:
             "stride": self.stride_,
             "calibration_hours": self.calibration_hours_,
             "calibration_alarms": self.calibration_alarms_,
-            "expected_per_hour": self.expected_per_hour_,
+            # None where the tail was not modelled: stored artifacts hold no NaN
+            "expected_per_hour": None if math.isnan(self.expected_per_hour_) else self.expected_per_hour_,
             "predicted_delay": self.predicted_delay_,
         }
 
@@ -330,8 +335,61 @@ class CusumRule:
         rule.stride_ = int(d["stride"])
         rule.calibration_hours_ = float(d["calibration_hours"])
         rule.calibration_alarms_ = int(d["calibration_alarms"])
-        rule.expected_per_hour_ = float(d["expected_per_hour"])
+        rule.expected_per_hour_ = math.nan if d["expected_per_hour"] is None else float(d["expected_per_hour"])
         rule.predicted_delay_ = float(d["predicted_delay"])
         if not (math.isfinite(rule.k_) and math.isfinite(rule.h_) and rule.h_ > 0 and rule.stride_ >= 1):
             raise ValueError(f"CUSUM rule with k={rule.k_}, h={rule.h_}, stride={rule.stride_}")
         return rule
+
+
+def nominal_hours(log_times_ns: Sequence[np.ndarray]) -> float:
+    """Hours of operation the episodes cover: each episode's observations times its median step."""
+    total = 0.0
+    for t in log_times_ns:
+        t = np.asarray(t, dtype=np.int64)
+        if t.size > 1:
+            total += t.size * float(np.median(np.diff(t))) / 1e9
+    return total / 3600
+
+
+def fit_cusum_rules(
+    scores: dict[str, Sequence[np.ndarray]],
+    hours: float,
+    *,
+    alarms_per_hour: float,
+    design_score: float,
+    stride: int = 1,
+) -> dict[str, CusumRule]:
+    """One fitted :class:`CusumRule` per threshold method, from each method's combined scores of
+    the same nominal calibration episodes (``scores[method]``: one ``(S_i,)`` array per episode)."""
+    return {
+        method: CusumRule(alarms_per_hour=alarms_per_hour, design_score=design_score).fit(s, hours, stride)
+        for method, s in scores.items()
+    }
+
+
+def alarm_spans(
+    rule: str,
+    cusum: CusumRule | None,
+    episode_id: int,
+    snippet_start: np.ndarray,
+    flagged: np.ndarray,
+    score: np.ndarray,
+    snippet_len: int,
+    first_step: int,
+    log_times_ns: np.ndarray,
+    *,
+    stride: int = 1,
+    verdicts: np.ndarray | None = None,
+    detector_names: Sequence[str] = (),
+) -> list[Span]:
+    """The alarms of one judged episode under ``rule`` (``cusum`` needs its fitted ``cusum``)."""
+    if rule == "any-detector":
+        return events_any_detector(episode_id, snippet_start, flagged, score, snippet_len, first_step,
+                                   log_times_ns, verdicts, detector_names)
+    if rule != "cusum":
+        raise ConfigError(f"unknown alarm rule {rule!r}; use {' or '.join(RULES)}")
+    if cusum is None:
+        raise ConfigError("the model has no fitted CUSUM alarm rule; refit it or use --alarm-rule any-detector")
+    return cusum.events(episode_id, snippet_start, score, snippet_len, first_step, log_times_ns,
+                        stride=stride, verdicts=verdicts, detector_names=detector_names)

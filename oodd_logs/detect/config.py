@@ -48,6 +48,17 @@ class FitConfig:
     max_c: float = 1.0
     #: threshold method scan uses when not told otherwise: intervals, mean_std or max.
     threshold: str = "intervals"
+    #: alarm rule scan uses when not told otherwise: "cusum" (a sequential rule fitted to
+    #: ``alarms_per_hour``) or "any-detector" (the thesis: every flagged window is an alarm).
+    alarm_rule: str = "cusum"
+    #: false-alarm budget of the CUSUM rule, per hour of nominal operation at the log's step rate.
+    alarms_per_hour: float = 1.0
+    #: combined score (error / threshold) of the change the CUSUM rule is tuned to catch fastest.
+    alarm_design_score: float = 2.0
+    #: share of the validation episodes (the last ones, in file order) held out to fit the alarm
+    #: budget when no calibration episodes are given: the budget must be met on episodes that did
+    #: not choose the masks. 0 calibrates on the fitting episodes themselves (optimistic).
+    calibration_share: float = 0.25
     #: seeds the candidate masks (the only randomness of fit).
     seed: int = 0
     #: steps between validation snippet starts; None = the training config's ``val_stride``.
@@ -73,6 +84,10 @@ class FitConfig:
             (math.isfinite(self.mean_std_k), "mean_std_k must be finite"),
             (self.max_c > 0, "max_c must be > 0"),
             (self.threshold in METHODS, f"threshold must be one of {', '.join(METHODS)}"),
+            (self.alarm_rule in ("cusum", "any-detector"), "alarm_rule must be cusum or any-detector"),
+            (math.isfinite(self.alarms_per_hour) and self.alarms_per_hour > 0, "alarms_per_hour must be > 0"),
+            (math.isfinite(self.alarm_design_score) and self.alarm_design_score > 1, "alarm_design_score must be > 1"),
+            (0 <= self.calibration_share < 1, "calibration_share must be in [0, 1)"),
             (self.stride is None or self.stride >= 1, "stride must be >= 1"),
             (self.batch_size >= 1, "batch_size must be >= 1"),
             (self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda"),

@@ -81,6 +81,8 @@ class FitResult:
     error_seconds: float = 0.0
     output: str | None = None
     warnings: list[str] = field(default_factory=list)
+    #: the alarm budget's fit: rule parameters per method and which data calibrated them (or None)
+    alarms: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (what ``oodd-logs fit --json`` prints)."""
@@ -106,6 +108,7 @@ class FitResult:
             "default_method": self.config.threshold,
             "val_flag_share": {meth: self.val_flag_share[meth]["combined"] for meth in METHODS},
             "calibration": self.inference.calibration,
+            "alarms": self.alarms,
             "seconds": self.seconds,
             "error_seconds": self.error_seconds,
             "warnings": list(self.warnings),
@@ -186,14 +189,20 @@ def fit_inference(
     config: FitConfig | None = None,
     *,
     source: str = "validation episodes",
+    calibration_episodes: Sequence[Episode] | None = None,
+    calibration_source: str | None = None,
 ) -> FitResult:
-    """Choose the inference masks, fit every detector, and store them in ``artifact.inference``.
+    """Choose the inference masks, fit every detector and the alarm rule, and store them in
+    ``artifact.inference``.
 
     Args:
         artifact: a trained model (``inference`` is replaced).
         val_episodes: episodes of normal operation not used for training.
         config: the fit settings; default :class:`FitConfig`.
         source: names the validation data in error messages (e.g. the files).
+        calibration_episodes: nominal episodes that fit the alarm budget only; None holds out the
+            last ``config.calibration_share`` of ``val_episodes`` for it instead.
+        calibration_source: names the calibration data in the fit's report.
 
     Returns:
         :class:`FitResult`; ``artifact.inference`` then holds the new
@@ -214,6 +223,9 @@ def fit_inference(
     config = FitConfig(**{**asdict(config), "stride": stride})
     if not val_episodes:
         raise ConfigError(f"{source}: no validation episodes to fit on")
+    val_episodes, calibration_episodes, calibration_source = _calibration_split(
+        val_episodes, calibration_episodes, calibration_source, config.calibration_share, source
+    )
     val = build_snippets(val_episodes, artifact.encoder, D, stride)
     S = len(val)
     if S < 2:
@@ -268,6 +280,14 @@ def fit_inference(
             "combined": float(judged.flagged.mean()),
         }
 
+    torch.set_num_threads(config.num_threads or old_threads)
+    try:
+        rules, alarms = _fit_alarm_rules(artifact, np.asarray(selection.masks, dtype=bool), detectors,
+                                         calibration_episodes, calibration_source, config, device)
+    finally:
+        torch.set_num_threads(old_threads)
+    artifact.model.to("cpu")
+
     inference = InferenceState(
         version=INFERENCE_VERSION,
         context_len=C,
@@ -282,6 +302,7 @@ def fit_inference(
         num_val_snippets=S,
         val_errors=errors.astype(np.float32),  # (S, M), for refits and plots
         calibration=calibration,
+        rules=rules,
         source=artifact.path,
     )
     artifact.inference = inference
@@ -296,7 +317,72 @@ def fit_inference(
         inference=inference,
         seconds=time.perf_counter() - t_start,
         error_seconds=timing["errors"],
+        alarms=alarms,
     )
+
+
+def _calibration_split(
+    val_episodes: Sequence[Episode],
+    calibration_episodes: Sequence[Episode] | None,
+    calibration_source: str | None,
+    share: float,
+    source: str,
+) -> tuple[list[Episode], list[Episode], str]:
+    """``(episodes that fit masks and detectors, episodes that fit the alarm budget, their name)``.
+
+    Given calibration episodes are used as they are. Otherwise the last ``share`` of the
+    validation episodes (at least one, in file order) is held out, so the budget is met on episodes
+    that chose neither the masks nor the intervals; with a single validation episode, or
+    ``share`` 0, the fitting episodes calibrate too (the report says so).
+    """
+    val = list(val_episodes)
+    if calibration_episodes is not None:
+        if not calibration_episodes:
+            raise ConfigError(f"{calibration_source or 'calibration logs'}: no episodes to calibrate the alarms on")
+        return val, list(calibration_episodes), calibration_source or "calibration episodes"
+    n = len(val)
+    held = min(n - 1, max(1, round(share * n))) if share > 0 else 0
+    if held == 0:
+        return val, val, f"{source} (the fitting episodes themselves)"
+    return val[: n - held], val[n - held :], f"the last {held} of {n} episodes of {source}, held out"
+
+
+def _fit_alarm_rules(
+    artifact: Artifact,
+    masks: np.ndarray,
+    detectors: dict[str, list[Any]],
+    episodes: Sequence[Episode],
+    source: str,
+    config: FitConfig,
+    device: str,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Fit the CUSUM rule of every threshold method on the calibration episodes' combined scores
+    (snippets at stride 1, as a scan makes them), to the budget ``config.alarms_per_hour``."""
+    from oodd_logs.detect.alarms import fit_cusum_rules, nominal_hours
+    from oodd_logs.model.dynamics import snippet_errors
+    from oodd_logs.model.snippets import make_snippets
+
+    D = int(artifact.config.context_len + artifact.config.recon_len)
+    scores: dict[str, list[np.ndarray]] = {m: [] for m in detectors}
+    times = []
+    for ep in episodes:
+        if ep.num_observations < D:
+            continue
+        tokens = make_snippets(artifact.encoder.encode(ep), D, 1)
+        errors = snippet_errors(artifact.model, tokens, masks, batch_size=max(1, config.batch_size // len(masks)),
+                                device=device)
+        for method, dets in detectors.items():
+            scores[method].append(judge_errors(errors, dets).score)
+        times.append(ep.log_times_ns)
+    hours = nominal_hours(times)
+    if not times or hours <= 0:
+        raise ConfigError(f"{source}: no calibration episode is long enough for a snippet ({D} observations)")
+    rules = fit_cusum_rules(scores, hours, alarms_per_hour=config.alarms_per_hour,
+                            design_score=config.alarm_design_score, stride=1)
+    by_method = {m: r.to_dict() for m, r in rules.items()}
+    stored = {"cusum": {"by_method": by_method, "source": source, "episodes": len(times), "hours": hours}}
+    return stored, {"rule": config.alarm_rule, "source": source, "episodes": len(times), "hours": hours,
+                    "cusum": by_method}
 
 
 def default_output_path(model_path: str | os.PathLike[str]) -> str:
@@ -352,8 +438,10 @@ def fit_logs(
     overrides: dict[str, Any] | None = None,
     warn: Callable[[str], None] | None = None,
     spec: Any = None,
+    calibrate_files: Sequence[str | os.PathLike[str]] | None = None,
 ) -> FitResult:
-    """Read validation logs and fit ``artifact`` on them in memory (``artifact.inference`` is replaced).
+    """Read validation logs and fit ``artifact`` on them in memory (``artifact.inference`` is replaced);
+    ``calibrate_files`` (nominal logs) fit the alarm budget, else part of the validation episodes does.
 
     Args:
         artifact: a trained model.
@@ -369,7 +457,13 @@ def fit_logs(
     config.validate()
     episodes, notes = read_validation_logs(artifact, val_files, warn=warn, spec=spec)
     source = ", ".join(os.fspath(f) for f in val_files)
-    result = fit_inference(artifact, episodes, config, source=source)
+    cal_episodes, cal_source = None, None
+    if calibrate_files:
+        cal_episodes, cal_notes = read_validation_logs(artifact, calibrate_files, warn=warn, spec=spec)
+        notes += cal_notes
+        cal_source = ", ".join(os.fspath(f) for f in calibrate_files)
+    result = fit_inference(artifact, episodes, config, source=source, calibration_episodes=cal_episodes,
+                           calibration_source=cal_source)
     result.warnings = notes
     return result
 

@@ -130,6 +130,25 @@ class InferenceState:
         """The M fitted detectors of a threshold method (None = the default one)."""
         return self.detectors[self.resolve_method(method)]
 
+    @property
+    def default_rule(self) -> str:
+        """The alarm rule scan uses when not told otherwise: the fit's choice where the model has
+        a fitted CUSUM rule, else the thesis's any-detector rule."""
+        chosen = (self.fit_config or {}).get("alarm_rule", "cusum")
+        return chosen if chosen != "cusum" or (self.rules or {}).get("cusum") else "any-detector"
+
+    def cusum_rule(self, method: str | None = None) -> Any:
+        """The fitted :class:`~oodd_logs.detect.alarms.CusumRule` of a threshold method, or None."""
+        from oodd_logs.detect.alarms import CusumRule
+
+        stored = ((self.rules or {}).get("cusum") or {}).get("by_method", {}).get(self.resolve_method(method))
+        if stored is None:
+            return None
+        try:
+            return CusumRule.from_dict(stored)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ArtifactError(f"{self.source or 'the model'}: damaged CUSUM alarm rule ({exc}); refit it") from None
+
     def judge(self, errors: Any, method: str | None = None) -> Judgement:
         """Judge ``(S, M)`` errors of this state's masks with one method's detectors."""
         return judge_errors(errors, self.detectors_for(method))
@@ -345,3 +364,15 @@ def _check(inference: Any, context_len: int, snippet_len: int) -> None:
     if rules is not None and (not isinstance(rules, dict)
                               or not all(isinstance(k, str) and isinstance(v, dict) for k, v in rules.items())):
         raise ValueError("inference rules must map rule names to dicts")
+    cusum = (rules or {}).get("cusum")
+    if cusum is not None:
+        from oodd_logs.detect.alarms import CusumRule
+
+        by = cusum.get("by_method")
+        if not isinstance(by, dict) or not set(by) <= set(saved):
+            raise ValueError("inference rules cusum by_method must map threshold methods to rules")
+        for method, rule in by.items():
+            try:
+                CusumRule.from_dict(rule)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"inference CUSUM rule of {method}: {exc}") from None

@@ -19,13 +19,15 @@ import numpy as np
 
 from oodd_logs.detect.detectors import METHODS
 from oodd_logs.errors import ConfigError
+from oodd_logs.evaluation.events import EventReport
 from oodd_logs.evaluation.metrics import EvalReport, evaluate_scans
 from oodd_logs.scan.results import EpisodeScan, FileScan
 
 if TYPE_CHECKING:
     from oodd_logs.model.artifact import Artifact
 
-__all__ = ["rejudge", "scan_for_evaluation", "evaluate_files", "report_rows"]
+__all__ = ["rejudge", "scan_for_evaluation", "evaluate_files", "evaluate_events", "files_without_truth",
+           "report_rows", "event_rows"]
 
 
 def _check_methods(methods: Sequence[str]) -> list[str]:
@@ -38,37 +40,45 @@ def _check_methods(methods: Sequence[str]) -> list[str]:
     return out
 
 
-def rejudge(scan: FileScan, method: str, detectors: Sequence[Any]) -> FileScan:
-    """The same scan judged by other detectors (fitted on the same masks).
+def rejudge(
+    scan: FileScan, method: str, detectors: Sequence[Any], *, rule: str | None = None, cusum: Any = None,
+    stride: int = 1,
+) -> FileScan:
+    """The same scan judged by other detectors (fitted on the same masks), its alarms made by
+    ``rule`` (default: the scan's own).
 
     Args:
         scan: a scan made with ``keep_arrays=True`` (per-snippet errors present).
         method: name of the detectors' threshold method, stored in the result.
         detectors: one fitted detector per mask of ``scan``, detector ``m`` judging column ``m``
             of every episode's ``errors``.
+        rule: ``cusum`` or ``any-detector``; ``cusum`` needs that method's fitted ``cusum`` rule.
+        stride: steps between the scan's snippet starts.
 
     Returns:
         A new :class:`FileScan` sharing the errors and observations (not copied) with new
         verdicts ``(S, M)``, scores ``(S, M)``, combined verdict / score ``(S,)``, spans,
         intervals and thresholds. ``scan`` is not modified.
     """
+    from oodd_logs.detect.alarms import alarm_spans
     from oodd_logs.detect.inference import judge_errors
-    from oodd_logs.scan.core import merge_spans
 
     if len(detectors) != len(scan.detector_names):
         raise ConfigError(
             f"{scan.path}: {len(detectors)} {method} detectors for {len(scan.detector_names)} masks; "
             "they must come from the same fit"
         )
+    rule = rule or scan.alarm_rule
     episodes: list[EpisodeScan] = []
     for es in scan.episodes:
         # a scan without kept arrays has empty observations (every scanned episode has >= Δ of them)
         if len(es.observations) == 0 or es.errors.shape[0] != es.num_snippets:
             raise ConfigError(f"{scan.path}: episode {es.episode_id} was scanned without its arrays (keep_arrays=True)")
         judged = judge_errors(es.errors, detectors)  # errors (S, M)
-        spans = merge_spans(
-            es.episode_id, es.snippet_start, judged.flagged, judged.score, scan.snippet_len, es.steps, es.log_times_ns,
-            judged.verdicts, scan.detector_names,
+        spans = alarm_spans(
+            rule, cusum, es.episode_id, es.snippet_start, judged.flagged, judged.score, scan.snippet_len,
+            es.first_step, es.log_times_ns, stride=stride, verdicts=judged.verdicts,
+            detector_names=scan.detector_names,
         )
         episodes.append(
             replace(
@@ -83,11 +93,13 @@ def rejudge(scan: FileScan, method: str, detectors: Sequence[Any]) -> FileScan:
     return replace(
         scan,
         threshold_method=method,
+        alarm_rule=rule,
         intervals=[[(float(a), float(b)) for a, b in d.intervals_] for d in detectors],
         thresholds=[float(d.threshold_) for d in detectors],
         episodes=episodes,
         unscanned=list(scan.unscanned),
         warnings=list(scan.warnings),
+        has_ground_truth=scan.has_ground_truth,
     )
 
 
@@ -150,7 +162,8 @@ def scan_for_evaluation(
                      f"({scan.snippet_len} observations) were not scanned")
         out[methods[0]].append(scan)
         for m in methods[1:]:
-            out[m].append(rejudge(scan, m, judges[m]))
+            out[m].append(rejudge(scan, m, judges[m], cusum=state.cusum_rule(m) if scan.alarm_rule == "cusum" else None,
+                                  stride=stride))
         if on_file is not None:
             on_file(os.fspath(path))
     return out
@@ -191,6 +204,76 @@ def evaluate_files(
                 f"({files[0].snippet_len} observations); nothing to evaluate"
             )
     return {m: evaluate_scans(files) for m, files in scans.items()}
+
+
+def files_without_truth(scans: Sequence[FileScan]) -> list[str]:
+    """The files whose episodes carry no ground truth: every alarm there would count as false."""
+    return [fs.path for fs in scans if not fs.has_ground_truth]
+
+
+def evaluate_events(
+    scans: dict[str, list[FileScan]],
+    artifact: Artifact | str | os.PathLike[str],
+    *,
+    stride: int = 1,
+) -> dict[str, dict[str, EventReport]]:
+    """Event metrics (false alarms per hour, detected share, delay) of every threshold method under
+    every alarm rule the model has, from the scans :func:`scan_for_evaluation` made.
+
+    Returns:
+        method -> rule -> :class:`~oodd_logs.evaluation.events.EventReport` (``cusum`` first when
+        the model has a fitted CUSUM rule, then ``any-detector``).
+    """
+    from oodd_logs.detect.alarms import alarm_spans
+    from oodd_logs.detect.inference import fitted_state
+    from oodd_logs.evaluation.events import event_report
+
+    state = fitted_state(_load(artifact))
+    out: dict[str, dict[str, EventReport]] = {}
+    for method, files in scans.items():
+        cusum = state.cusum_rule(method)
+        rules = (["cusum"] if cusum is not None else []) + ["any-detector"]
+        out[method] = {}
+        for rule in rules:
+            episodes = [es for fs in files for es in fs.episodes]
+            names = files[0].detector_names if files else []
+            length = files[0].snippet_len if files else 0
+
+            def spans_of(es: EpisodeScan, rule: str = rule, cusum: Any = cusum, names: list = names,
+                         length: int = length) -> list:
+                return alarm_spans(rule, cusum, es.episode_id, es.snippet_start, es.flagged, es.score, length,
+                                   es.first_step, es.log_times_ns, stride=stride, verdicts=es.verdicts,
+                                   detector_names=names)
+
+            out[method][rule] = event_report(episodes, length, rule, spans_of)
+    return out
+
+
+#: (label, getter, format) of the event metrics, in table order.
+_EVENT_ROWS: list[tuple[str, Callable[[EventReport], Any], str]] = [
+    ("false alarms / hour", lambda r: r.false_alarms_per_hour, "f2"),
+    ("false alarms", lambda r: (r.false_alarms, r.nominal_hours), "fa"),
+    ("nominal episodes alarmed", lambda r: (r.nominal_episodes_alarmed, r.num_nominal_episodes), "frac"),
+    ("perturbed detected", lambda r: (r.num_detected, r.num_perturbed_episodes), "frac"),
+    ("pre-onset alarms", lambda r: r.pre_onset_alarm_share, "f3"),
+    ("delay median, steps", lambda r: r.delay_steps_median, "f1"),
+    ("delay p90, steps", lambda r: r.delay_steps_p90, "f1"),
+    ("delay median, s", lambda r: r.delay_s_median, "f2"),
+    ("delay p90, s", lambda r: r.delay_s_p90, "f2"),
+]
+
+
+def event_rows(events: dict[str, dict[str, EventReport]]) -> tuple[list[str], list[tuple[str, list[str]]]]:
+    """The event metrics as printable rows: ``(column names "method/rule", [(label, values)])``."""
+    cols = [(m, r) for m, by in events.items() for r in by]
+    rows = []
+    for label, get, kind in _EVENT_ROWS:
+        vals = []
+        for m, r in cols:
+            v = get(events[m][r])
+            vals.append(f"{v[0]} in {v[1]:.3g} h" if kind == "fa" else _fmt(v, kind))
+        rows.append((label, vals))
+    return [f"{m}/{r}" for m, r in cols], rows
 
 
 #: (label, getter, format) of the headline metrics, in table order; shared by the CLI and the

@@ -115,6 +115,8 @@ class ForeignLog:
     def __init__(self, path: str | os.PathLike[str], spec: LogSpec | Mapping[str, Any]) -> None:
         self.path = os.fspath(path)
         self.spec = spec if isinstance(spec, LogSpec) else LogSpec.from_dict(spec)
+        #: whether the episodes carry ground truth (the spec names a ground-truth field)
+        self.has_ground_truth = self.spec.ground_truth is not None
         check_mcap_file(self.path)
         self.report = ReadReport(self.path)
         self._loaded = False

@@ -180,6 +180,8 @@ class EpisodeLog:
     """
 
     def __init__(self, path: str | os.PathLike[str], topic: str | None = None) -> None:
+        #: the format's step messages always carry the perturbation label
+        self.has_ground_truth = True
         self.path = os.fspath(path)
         self.topic = topic
         self.report = ReadReport(self.path)

@@ -18,6 +18,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from oodd_logs.detect.alarms import alarm_spans
 from oodd_logs.errors import ConfigError
 from oodd_logs.io.fileio import sha256_file
 from oodd_logs.io.foreign import open_log
@@ -53,6 +54,9 @@ class ScanConfig:
             :class:`FileScan` (evaluation wants them; a scan of a huge log does not).
         log_spec: log-spec fields over the artifact's stored spec (``oodd_logs.io.logspec``); None =
             the artifact's spec, which is None for models trained on oodd-logs' own logs.
+        alarm_rule: ``cusum`` or ``any-detector``: which rule turns judged snippets into the
+            spans (alarms); None = the model's (``cusum`` where it has a fitted one). The
+            per-snippet verdicts are the thesis's any-detector ones either way.
     """
 
     stride: int = 1
@@ -62,6 +66,7 @@ class ScanConfig:
     keep_arrays: bool = False
     precision: str = "auto"
     log_spec: dict[str, Any] | None = None
+    alarm_rule: str | None = None
 
     def __post_init__(self) -> None:
         if self.precision not in ("auto", "fp32", "bf16"):
@@ -70,6 +75,8 @@ class ScanConfig:
             raise ConfigError(f"stride must be >= 1, got {self.stride}")
         if self.batch_size < 1:
             raise ConfigError(f"batch size must be >= 1, got {self.batch_size}")
+        if self.alarm_rule not in (None, "cusum", "any-detector"):
+            raise ConfigError(f"alarm rule must be cusum or any-detector, got {self.alarm_rule!r}")
 
 
 class ScanSink(Protocol):
@@ -237,6 +244,13 @@ class _Scanner:
         self.method = self.state.resolve_method(config.threshold)
         self.masks = self.state.masks
         self.detectors = self.state.detectors_for(self.method)
+        self.rule = config.alarm_rule or self.state.default_rule
+        self.cusum = self.state.cusum_rule(self.method) if self.rule == "cusum" else None
+        if self.rule == "cusum" and self.cusum is None:
+            raise ConfigError(
+                f"{self.state.source or 'the model'}: no fitted CUSUM alarm rule; refit it "
+                "(`oodd-logs fit`) or scan with --alarm-rule any-detector"
+            )
         self.device = _device(config.device)
         # bf16 by default only on CUDA, where it is the usual inference mode; on CPU only when asked
         # (its speed and error cost there: benchmarks/results/scan_speed.md)
@@ -275,8 +289,14 @@ class _Scanner:
         flagged, score = judged.flagged, judged.score
         n_obs = ep.num_observations
         steps = np.arange(ep.first_step, ep.first_step + n_obs)
-        spans = merge_spans(ep.episode_id, starts, flagged, score, self.snippet_len, steps, ep.log_times_ns,
-                            judged.verdicts, [f"mask{m}" for m in range(len(self.detectors))])
+        names = [f"mask{m}" for m in range(len(self.detectors))]
+        if self.rule == "any-detector":
+            spans = merge_spans(ep.episode_id, starts, flagged, score, self.snippet_len, steps, ep.log_times_ns,
+                                judged.verdicts, names)
+        else:
+            spans = alarm_spans(self.rule, self.cusum, ep.episode_id, starts, flagged, score, self.snippet_len,
+                                ep.first_step, ep.log_times_ns, stride=self.config.stride,
+                                verdicts=judged.verdicts, detector_names=names)
         acts = None if ep.actions is None else ep.actions.reshape(len(ep.actions), -1).astype(np.float64)
         return EpisodeScan(
             episode_id=ep.episode_id,
@@ -375,6 +395,8 @@ def scan_file(
         intervals=[[(float(a), float(b)) for a, b in d.intervals_] for d in dets],
         thresholds=[float(d.threshold_) for d in dets],
         threshold_method=scanner.method,
+        alarm_rule=scanner.rule,
+        has_ground_truth=bool(getattr(log, "has_ground_truth", True)),
         observation_names=_feature_names(header.observation_space, "obs", header.metadata.get("observation_names")),
         action_names=_feature_names(header.action_space, "action", header.metadata.get("action_names")),
         artifact_sha256=artifact_sha256,

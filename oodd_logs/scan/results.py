@@ -138,6 +138,7 @@ class FileScan:
         intervals: per detector, its OOD intervals on the error axis as ``(lo, hi)`` (``hi`` may be inf).
         thresholds: per detector, the error where its final (+inf) interval starts.
         threshold_method: ``"intervals"``, ``"mean_std"`` or ``"max"``.
+        alarm_rule: the rule that made the spans: ``"cusum"`` or ``"any-detector"``.
         episodes: scanned episodes.
         unscanned: ``(episode_id, num_observations)`` of runs shorter than Δ.
         warnings: reader warnings (damage, salvage), each naming the file.
@@ -166,6 +167,9 @@ class FileScan:
     artifact_sha256: str = ""
     input_sha256: str = ""
     damaged: bool = False
+    alarm_rule: str = "any-detector"
+    #: the log carries ground truth (perturbation labels); without it every alarm reads as false
+    has_ground_truth: bool = True
     integrity: dict[str, int] = field(default_factory=dict)
 
     @property
