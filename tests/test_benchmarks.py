@@ -60,6 +60,7 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
                                d / "fig.png")
     then["policy_quality"] = (["benchmarks.experiments.policy_quality", "--smoke", "--out", str(d / "policy.md")],
                               d / "policy.md")
+    then["onestep"] = (["benchmarks.experiments.onestep", "--smoke", "--out", str(d / "onestep.md")], d / "onestep.md")
     done: dict[str, tuple[subprocess.CompletedProcess, Path]] = {}
     with ThreadPoolExecutor(max_workers=2) as pool:
         for stage in (first, then):
@@ -227,3 +228,9 @@ def test_detector_figure(runs):
 def test_policy_quality(runs):
     t = _table(runs, "policy_quality", ["mean return", "mean length", "success", "perturbed episodes"], rows=16)
     assert {r["scenario"] for r in t} == {"cartpole", "mountaincar", "gridworld"}
+
+
+def test_onestep(runs):
+    t = _table(runs, "onestep", ["columns", "step AUROC", "snippet-end AUROC", "OOD F1"], rows=3)
+    assert [r["features"] for r in t] == ["poly", "linear", "cartpole10"]
+    assert all(_num(r["step AUROC"]) > 0.9 for r in t)  # masspole x5 is plain in every map
