@@ -62,6 +62,7 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
                               d / "policy.md")
     then["fuzz_inputs"] = (["benchmarks.robustness.fuzz_inputs", "--smoke", "--out", str(d / "fuzz.md")],
                            d / "fuzz.md")
+    then["onestep"] = (["benchmarks.experiments.onestep", "--smoke", "--out", str(d / "onestep.md")], d / "onestep.md")
     done: dict[str, tuple[subprocess.CompletedProcess, Path]] = {}
     with ThreadPoolExecutor(max_workers=2) as pool:
         for stage in (first, then):
@@ -242,3 +243,9 @@ def test_fuzz_inputs(runs):
     text = _output(runs, "fuzz_inputs").read_text()
     for cmd in ("info", "topics", "scan", "evaluate", "train", "fit", "annotations"):
         assert re.search(rf"\b{cmd} [1-9]", text), f"{cmd} never ran"
+
+
+def test_onestep(runs):
+    t = _table(runs, "onestep", ["columns", "step AUROC", "snippet-end AUROC", "OOD F1"], rows=3)
+    assert [r["features"] for r in t] == ["poly", "linear", "cartpole10"]
+    assert all(_num(r["step AUROC"]) > 0.9 for r in t)  # masspole x5 is plain in every map
