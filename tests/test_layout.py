@@ -14,10 +14,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = {"oodd_logs": "oodd_logs", "cli": "oodd_logs.cli", "recorders": "oodd_logs.recorders"}
 #: function-level imports that close a cycle and are owned elsewhere: (importer, imported). Each is
 #: lazy on purpose and runs only after both modules are loaded; remove an entry once it is untangled.
-LAZY_CYCLE_EDGES = {
-    # the output policy recognises a sidecar by reading its metadata
-    ("oodd_logs.io.fileio", "oodd_logs.view.sidecar"),
-}
+#: lazy (function-level) imports allowed to close a cycle; none today, and any entry must still exist
+LAZY_CYCLE_EDGES: set[tuple[str, str]] = set()
 
 
 def _modules() -> dict[str, Path]:

@@ -30,6 +30,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 from oodd_logs.errors import ConfigError
+from oodd_logs.io.mcapread import MAGIC
 
 try:
     import fcntl
@@ -66,7 +67,6 @@ STALE_AFTER_S = 60.0
 #: removed once untouched this long (s).
 _UNLOCKED_STALE_AFTER_S = 600.0
 
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
 _ZIP_MAGIC = b"PK\x03\x04"
 _RRD_MAGIC = b"RRF"
 _ARTIFACT_MARKER = b"oodd-logs/artifact"
@@ -164,23 +164,26 @@ def _sidecar_record(path: str) -> dict[str, str] | None:
     """The ``oodd`` record of an MCAP: from its summary, else from the records before the first
     message (a sidecar writes its first ``oodd`` record right after the header); None if absent."""
     from oodd_logs.errors import LogFormatError
-    from oodd_logs.view.sidecar import SIDECAR_METADATA, read_sidecar_metadata
+    from oodd_logs.io.logformat import SIDECAR_METADATA
+    from oodd_logs.io.mcapread import Damage, check_mcap_file, read_summary, walk
 
     try:
-        return read_sidecar_metadata(path)[0]
+        check_mcap_file(path, "an MCAP file")
     except LogFormatError:
+        return None
+    try:
+        found = read_summary(path).metadata(SIDECAR_METADATA)
+        if found:
+            return {k: v for rec in found for k, v in rec.items()}
+    except (ValueError, OSError, LogFormatError):
         pass
     try:
-        from mcap.records import Chunk, DataEnd, Footer, Message, Metadata
-        from mcap.stream_reader import StreamReader
-
-        with open(path, "rb") as f:
-            for i, rec in enumerate(StreamReader(f, emit_chunks=True).records):
-                if isinstance(rec, Metadata) and rec.name == SIDECAR_METADATA:
-                    return dict(rec.metadata)
-                if isinstance(rec, (Chunk, Message, DataEnd, Footer)) or i > 64:
-                    return None
-    except Exception:  # a damaged MCAP: whatever it is, it is not a readable sidecar
+        for i, (kind, value) in enumerate(walk(path, Damage(path))):
+            if kind == "metadata" and value[0] == SIDECAR_METADATA:
+                return dict(value[1])
+            if kind == "message" or i > 64:
+                return None
+    except (LogFormatError, OSError, ValueError):  # a damaged MCAP: whatever it is, not a readable sidecar
         return None
     return None
 
@@ -211,7 +214,7 @@ def identify_file(path: str) -> FoundFile:
         return FoundFile("other")
     if not head:
         return FoundFile("empty")
-    if head.startswith(_MCAP_MAGIC):
+    if head.startswith(MAGIC):
         md = _sidecar_record(path)
         if md is None:
             return FoundFile("log")

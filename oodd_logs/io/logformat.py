@@ -46,6 +46,8 @@ STEP_SCHEMA_NAME = "oodd_logs.EpisodeStep"
 #: Metadata record names: one ``oodd.log`` record per file, one ``oodd.episode`` per episode.
 LOG_METADATA = "oodd.log"
 EPISODE_METADATA = "oodd.episode"
+#: Metadata record of a scan's sidecar (which log and model it annotates, the format version).
+SIDECAR_METADATA = "oodd"
 #: Synthetic logs start their clock here (2026-01-01T00:00:00Z) unless told otherwise, so
 #: viewers show plausible wall-clock times instead of 1970.
 DEFAULT_START_NS = 1_767_225_600_000_000_000

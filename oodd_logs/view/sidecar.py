@@ -35,7 +35,7 @@ import numpy as np
 
 from oodd_logs.errors import ConfigError, LogFormatError
 from oodd_logs.io.fileio import temp_beside
-from oodd_logs.io.logformat import EPISODE_TOPIC
+from oodd_logs.io.logformat import EPISODE_TOPIC, SIDECAR_METADATA
 from oodd_logs.io.mcapread import Damage
 from oodd_logs.scan.results import EpisodeScan, FileScan, Span
 
@@ -66,7 +66,6 @@ __all__ = [
 ]
 
 SIDECAR_FORMAT_VERSION = "2"
-SIDECAR_METADATA = "oodd"
 SNIPPET_TOPIC = "/oodd/snippets"
 SPAN_TOPIC = "/oodd/spans"
 EVENT_TOPIC = "/oodd/events"
