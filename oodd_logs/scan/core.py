@@ -48,8 +48,8 @@ class ScanConfig:
         batch_size: snippets per forward pass (each pass runs all masks, so B x M sequences).
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         precision: ``auto`` (bf16 autocast on CUDA, float32 on CPU), ``fp32`` or ``bf16``
-            (bf16 autocast on any device; see ``benchmarks/results/scan_speed.md`` for its
-            speed and error on this CPU).
+            (bf16 autocast on any device; its measured speed and error are in
+            ``benchmarks/results/scan_speed.md``).
         keep_arrays: keep every episode's per-snippet arrays and observations in the returned
             :class:`FileScan` (evaluation wants them; a scan of a huge log does not).
         log_spec: log-spec fields over the artifact's stored spec (``oodd_logs.io.logspec``); None =
