@@ -14,9 +14,14 @@ __all__ = ["console", "err_console", "print_json", "progress", "each_file", "pri
 
 
 def console():
+    """Results on stdout. A pipe or a file has no width: tables there are laid out 200 columns wide
+    (or ``$COLUMNS``) instead of rich's 80, so file names and cells are not cut or wrapped."""
+    import os
+
     from rich.console import Console
 
-    return Console(soft_wrap=True)
+    width = None if sys.stdout.isatty() or os.environ.get("COLUMNS") else 200
+    return Console(soft_wrap=True, width=width)
 
 
 def err_console():

@@ -217,8 +217,8 @@ def _first_alarm(s) -> str:
 
 
 def _versus_onset(s) -> str:
-    """The first alarm against the labelled onset; a pre-onset alarm says so, with the delay
-    ``evaluate`` counts (the first flagged window ending at or after the onset) where there is one."""
+    """The first alarm against the labelled onset; a pre-onset alarm says so, with the first alarm
+    raised at or after the onset where there is one (what ``evaluate`` counts as the detection)."""
     if s.onset_step is None:
         return "-"
     off = s.first_alarm_offset
@@ -227,5 +227,5 @@ def _versus_onset(s) -> str:
     if off >= 0:
         return f"+{off} after onset"
     text = f"{-off} before onset: pre-onset alarm"
-    d = s.onset_delay
-    return text + (f"; flagged +{d} after" if d is not None else "; nothing flagged after onset")
+    after = [sp.detected_at for sp in s.spans if sp.detected_at >= s.onset_step]
+    return text + (f"; next alarm +{after[0] - s.onset_step} after" if after else "; no alarm after onset")

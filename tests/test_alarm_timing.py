@@ -152,10 +152,10 @@ def test_table_says_when_an_alarm_came_before_the_onset():
 
     early = summary([span(5, 12), span(40, 47)], onset=24, delay=23)
     assert _first_alarm(early) == "alarm at step 12 (t+0.00 s)"
-    assert _versus_onset(early) == "12 before onset: pre-onset alarm; flagged +23 after"
+    assert _versus_onset(early) == "12 before onset: pre-onset alarm; next alarm +23 after"
     assert early.first_alarm_offset == -12 and early.to_dict()["onset_delay"] == 23
     assert _versus_onset(summary([span(5, 12)], onset=24, delay=None)) == (
-        "12 before onset: pre-onset alarm; nothing flagged after onset"
+        "12 before onset: pre-onset alarm; no alarm after onset"
     )
     assert _versus_onset(summary([span(20, 28)], onset=24, delay=4)) == "+4 after onset"
     assert _versus_onset(summary([], 24, None)) == "no alarm" and _versus_onset(summary([], None, None)) == "-"
