@@ -59,7 +59,7 @@ def test_the_sample_model_round_trips_to_the_same_stored_dict(stored):
     assert state.mask_strings == stored["inference"]["mask_strings"]
     assert state.visible_counts == stored["inference"]["visible_counts"]
     assert set(state.detectors) == set(METHODS) and state.default_method == "intervals"
-    assert state.val_errors.dtype == np.float32 and state.rules is None
+    assert state.val_errors.dtype == np.float32 and set(state.rules["cusum"]["by_method"]) == set(METHODS)
     _same_layout(state.to_dict(), stored["inference"])
     assert _state(stored, state.to_dict()) == state
     # a changed threshold is a different state
@@ -131,5 +131,6 @@ def test_the_sample_model_scans_as_before(sample):
     outcome = scan_file(LENGTH_LOG, sample, ScanConfig(device="cpu", keep_arrays=True))  # the default method
     assert outcome.snippets == 2820 and outcome.flagged == FLAGGED_BEFORE["intervals"]
     for method in ("mean_std", "max"):  # the model runs once; the other methods judge its errors
-        scan = rejudge(outcome.scan, method, sample.inference.detectors_for(method))
+        scan = rejudge(outcome.scan, method, sample.inference.detectors_for(method),
+                       cusum=sample.inference.cusum_rule(method))
         assert sum(int(e.flagged.sum()) for e in scan.episodes) == FLAGGED_BEFORE[method], method
