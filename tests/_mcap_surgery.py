@@ -10,10 +10,10 @@ the data section and must not trust it.
 from __future__ import annotations
 
 import struct
-import zlib
 from dataclasses import dataclass, field
 
 from oodd_logs.io.mcapread import MAGIC, OP_CHUNK, OP_DATA_END, OP_FOOTER, OP_MESSAGE, OP_MESSAGE_INDEX
+from oodd_logs.testing.mutations import close_chunk, open_chunk, record
 
 
 def _records(data: bytes, pos: int = 0) -> list[tuple[int, bytes]]:
@@ -27,39 +27,6 @@ def _records(data: bytes, pos: int = 0) -> list[tuple[int, bytes]]:
         if op == OP_FOOTER:
             break
     return out
-
-
-def _record(op: int, body: bytes) -> bytes:
-    return bytes([op]) + struct.pack("<Q", len(body)) + body
-
-
-def chunk_records(body: bytes) -> list[tuple[int, bytes]]:
-    """The records inside a Chunk record's body (decompressed)."""
-    _s, _e, usize, _crc = struct.unpack_from("<QQQI", body, 0)
-    p = 28
-    (n,) = struct.unpack_from("<I", body, p)
-    compression = body[p + 4 : p + 4 + n].decode()
-    p += 4 + n
-    (clen,) = struct.unpack_from("<Q", body, p)
-    payload = body[p + 8 : p + 8 + clen]
-    if compression == "zstd":
-        import zstandard
-
-        raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
-    elif compression == "":
-        raw = payload
-    else:
-        raise ValueError(compression)
-    return _records(raw)
-
-
-def build_chunk(records: list[tuple[int, bytes]]) -> bytes:
-    """A Chunk record body holding ``records``, uncompressed, with its time range and CRC."""
-    raw = b"".join(_record(op, b) for op, b in records)
-    times = [struct.unpack_from("<Q", b, 6)[0] for op, b in records if op == OP_MESSAGE]
-    start, end = (min(times), max(times)) if times else (0, 0)
-    head = struct.pack("<QQQI", start, end, len(raw), zlib.crc32(raw))
-    return head + struct.pack("<I", 0) + struct.pack("<Q", len(raw)) + raw
 
 
 @dataclass
@@ -93,11 +60,11 @@ class McapParts:
     def write(self, path, *, summary: bool = True) -> None:
         """Write the file; ``summary=False`` ends it right after the data (a cut footer)."""
         out = [MAGIC]
-        out += [_record(op, b) for op, b in self.head]
+        out += [record(op, b) for op, b in self.head]
         for group in self.chunks:
-            out += [_record(op, b) for op, b in group]
+            out += [record(op, b) for op, b in group]
         if summary:
-            out += [_record(op, b) for op, b in self.tail]
+            out += [record(op, b) for op, b in self.tail]
             out.append(MAGIC)
         with open(path, "wb") as f:
             f.write(b"".join(out))
@@ -110,7 +77,7 @@ class McapParts:
     def chunk_inner(self, i: int) -> list[tuple[int, bytes]]:
         """The records inside chunk ``i`` (none once it was removed)."""
         body = next((b for op, b in self.chunks[i] if op == OP_CHUNK), None)
-        return [] if body is None else chunk_records(body)
+        return [] if body is None else open_chunk(body)
 
     def message_count(self) -> int:
         return sum(len(self.chunk_messages(i)) for i in range(len(self.chunks)))
@@ -137,7 +104,7 @@ class McapParts:
         """Replace chunk ``i``'s inner records by ``edit(records)``; its MessageIndexes are dropped."""
         inner = edit(self.chunk_inner(i))
         rest = [r for r in self.chunks[i][1:] if r[0] != OP_MESSAGE_INDEX]
-        self.chunks[i] = [(OP_CHUNK, build_chunk(inner))] + rest
+        self.chunks[i] = [(OP_CHUNK, close_chunk(inner))] + rest
 
 
 def message_fields(body: bytes) -> tuple[int, int, int, int, bytes]:

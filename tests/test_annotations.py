@@ -8,7 +8,6 @@ import os
 
 import numpy as np
 import pytest
-from _synthetic_scan import make_scan
 from click.testing import CliRunner
 
 import oodd_logs.view.sidecar as ann  # not "from oodd_logs import annotations": __future__ shadows it
@@ -17,6 +16,7 @@ from oodd_logs.errors import ConfigError, LogFormatError
 from oodd_logs.io.logformat import EpisodeWriter, LogHeader
 from oodd_logs.io.spaces import SpaceSpec
 from oodd_logs.scan.results import EpisodeScan
+from oodd_logs.testing.scans import make_scan
 
 
 def _messages(path: str) -> dict[str, list[tuple[int, int, dict]]]:

@@ -12,8 +12,9 @@ import json
 
 import numpy as np
 import pytest
-from _foreign_logs import T0, odometry, write_json_log
 from conftest import run_cli
+
+from oodd_logs.testing.foreign import T0, odometry, write_json_log
 
 SECOND = 10**9
 TEST_START = T0 + 200 * SECOND

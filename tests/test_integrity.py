@@ -12,7 +12,6 @@ import json
 
 import numpy as np
 import pytest
-from _foreign_logs import MS, T0, write_json_log
 from _mcap_surgery import OP_MESSAGE, McapParts, message_body, message_fields
 from click.testing import CliRunner
 from conftest import write_toy_log
@@ -23,6 +22,7 @@ from oodd_logs.io.loginfo import describe_log
 from oodd_logs.io.logspec import LogSpec
 from oodd_logs.io.reader import INTEGRITY_FIELDS, read_log
 from oodd_logs.model.snippets import snippet_starts
+from oodd_logs.testing.foreign import MS, T0, write_json_log
 
 EPISODES, STEPS = 3, 80  # 81 messages per episode, 243 in the file
 MESSAGES = EPISODES * (STEPS + 1)

@@ -38,7 +38,7 @@ def test_merge_spans_unions_touching_windows():
 
 def test_merge_spans_matches_the_fixture_oracle():
     """The library's spans equal the independent merge of the synthetic fixture, field by field."""
-    from _synthetic_scan import make_scan
+    from oodd_logs.testing.scans import make_scan
 
     scan = make_scan()
     for ep in scan.episodes:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _foreign_logs import MS, T0, TWIST_MSGDEF, protobuf_classes, write_json_log
 from click.testing import CliRunner
 
 from oodd_logs.errors import ConfigError, LogFormatError
@@ -13,6 +12,7 @@ from oodd_logs.io.fields import FieldRef
 from oodd_logs.io.foreign import ForeignLog, open_log, read_any
 from oodd_logs.io.logspec import LogSpec, parse_duration, resolve_spec, spec_from_options
 from oodd_logs.io.reader import EpisodeLog
+from oodd_logs.testing.foreign import MS, T0, TWIST_MSGDEF, protobuf_classes, write_json_log
 
 # ------------------------------------------------------------------------------------- spec
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 
 import pytest
-from _foreign_logs import MS, T0, TWIST_MSGDEF, odometry, protobuf_classes, write_json_log
 from click.testing import CliRunner
 
 from oodd_logs.cli.main import main
 from oodd_logs.errors import LogFormatError
 from oodd_logs.io.topics import list_topics
+from oodd_logs.testing.foreign import MS, T0, TWIST_MSGDEF, odometry, protobuf_classes, write_json_log
 
 
 @pytest.fixture

@@ -10,10 +10,10 @@ import sys
 
 import numpy as np
 import pytest
-from _synthetic_scan import START_NS, make_episode, make_scan
 
 from oodd_logs.errors import ConfigError
 from oodd_logs.scan.results import EpisodeScan
+from oodd_logs.testing.scans import START_NS, make_episode, make_scan
 from oodd_logs.view import viewer
 
 pytest.importorskip("rerun")

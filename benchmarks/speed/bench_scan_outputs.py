@@ -17,7 +17,8 @@ import time
 
 import numpy as np
 
-from benchmarks.common import DT_NS, START_NS, command_line, emit, make_episode, make_scan
+from benchmarks.common import command_line, emit
+from oodd_logs.testing.scans import DT_NS, START_NS, make_episode, scan_frame
 from oodd_logs.view import viewer
 from oodd_logs.view.sidecar import read_sidecar, write_sidecar
 
@@ -35,7 +36,7 @@ def main() -> None:
         args.episodes, args.steps = 4, 60
     rng = np.random.default_rng(0)
     thr = tuple(float(t) for t in rng.uniform(0.5, 2.0, args.detectors))
-    scan = make_scan(thr, snippet_len=args.snippet_len)
+    scan = scan_frame(thr, snippet_len=args.snippet_len)
     scan.episodes = [
         make_episode(
             rng,

@@ -31,8 +31,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from benchmarks.common import REPO, START_NS, emit, make_episode, make_scan, module_command
+from benchmarks.common import REPO, emit, module_command
 from benchmarks.common import load_avg as _load
+from oodd_logs.testing.scans import START_NS, make_episode, scan_frame
 
 
 def _child(episodes: int, cap: int | None, perturbed: int, steps: int, detectors: int) -> dict:
@@ -43,7 +44,7 @@ def _child(episodes: int, cap: int | None, perturbed: int, steps: int, detectors
 
     rng = np.random.default_rng(0)
     thr = tuple((1.0, 2.0, 1.5)[j % 3] for j in range(detectors))
-    scan = make_scan(thr)
+    scan = scan_frame(thr)
     normal = make_episode(rng, 0, steps + 1, thresholds=thr)
     # onset in the middle: its late snippets' errors are 3x, so most of them are flagged
     odd = make_episode(rng, 0, steps + 1, thresholds=thr, onset=steps // 2)

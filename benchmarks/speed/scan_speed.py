@@ -33,8 +33,9 @@ import time
 
 import numpy as np
 
-from benchmarks.common import REPO, emit, make_episode, make_scan, module_command, smoke_artifacts, synth_log
+from benchmarks.common import REPO, emit, module_command, smoke_artifacts, synth_log
 from benchmarks.common import load_avg as _load
+from oodd_logs.testing.scans import make_episode, scan_frame
 
 
 # ------------------------------------------------------------------------------- (a) one file
@@ -268,7 +269,7 @@ def _rerun_memory_child(episodes: int, steps: int, flush: bool, footer: bool, de
 
     rng = np.random.default_rng(0)
     thr = tuple((1.0, 2.0, 1.5)[j % 3] for j in range(detectors))
-    scan = make_scan(thr, snippet_len=8)
+    scan = scan_frame(thr, snippet_len=8)
     path = os.path.join(tempfile.mkdtemp(prefix="rerun_memory_"), "m.rrd")
     rec = rr.RecordingStream("oodd-logs")
     rec.set_log_time_enabled(False)

@@ -19,10 +19,11 @@ import statistics
 import tempfile
 import time
 
-from benchmarks.common import TWIST_MSGDEF, command_line, emit, odometry, protobuf_classes, write_json_log
+from benchmarks.common import command_line, emit
 from oodd_logs.io.decode import make_decoder
 from oodd_logs.io.foreign import ForeignLog
 from oodd_logs.io.logspec import LogSpec
+from oodd_logs.testing.foreign import TWIST_MSGDEF, odometry, protobuf_classes, write_json_log
 
 ODOM_MSGDEF = """geometry_msgs/Point position
 geometry_msgs/Point velocity

@@ -18,7 +18,7 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-__all__ = ["Mutant", "CLASSES", "mutate", "mutants", "McapRecords"]
+__all__ = ["Mutant", "CLASSES", "mutate", "mutants", "McapRecords", "record", "open_chunk", "close_chunk"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_FOOTER, _OP_MESSAGE, _OP_CHUNK, _OP_METADATA = 0x02, 0x05, 0x06, 0x0C
@@ -52,7 +52,8 @@ def _split(data: bytes, start: int) -> tuple[list[tuple[int, bytes]], bytes]:
     return out, data[pos:]
 
 
-def _record(op: int, body: bytes) -> bytes:
+def record(op: int, body: bytes) -> bytes:
+    """One MCAP record: opcode, little-endian body length, body."""
     return bytes([op]) + struct.pack("<Q", len(body)) + body
 
 
@@ -76,7 +77,7 @@ class McapRecords:
         self.records: list[list] = []
         for op, body in recs:
             if op == _OP_CHUNK:
-                self.records.append([op, _open_chunk(body)])
+                self.records.append([op, open_chunk(body)])
             else:
                 self.records.append([op, body])
 
@@ -94,12 +95,13 @@ class McapRecords:
     def to_bytes(self) -> bytes:
         out = [_MAGIC]
         for op, body in self.records:
-            out.append(_record(op, _close_chunk(body) if op == _OP_CHUNK else body))
+            out.append(record(op, close_chunk(body) if op == _OP_CHUNK else body))
         out.append(self.tail)
         return b"".join(out)
 
 
-def _open_chunk(body: bytes) -> list[tuple[int, bytes]]:
+def open_chunk(body: bytes) -> list[tuple[int, bytes]]:
+    """The (opcode, body) records inside a Chunk record's body, decompressed."""
     start, end, usize, _crc = struct.unpack_from("<QQQI", body, 0)
     p = 28
     (n,) = struct.unpack_from("<I", body, p)
@@ -121,8 +123,9 @@ def _open_chunk(body: bytes) -> list[tuple[int, bytes]]:
     return [(op, b) for op, b in recs]
 
 
-def _close_chunk(inner: list[tuple[int, bytes]]) -> bytes:
-    raw = b"".join(_record(op, b) for op, b in inner)
+def close_chunk(inner: list[tuple[int, bytes]]) -> bytes:
+    """A Chunk record body holding ``inner``, uncompressed, with its time range, size and CRC."""
+    raw = b"".join(record(op, b) for op, b in inner)
     times = [struct.unpack_from("<Q", b, 6)[0] for op, b in inner if op == _OP_MESSAGE]
     start, end = (min(times), max(times)) if times else (0, 0)
     return struct.pack("<QQQI", start, end, len(raw), zlib.crc32(raw)) + _string(b"") + struct.pack("<Q", len(raw)) + raw

@@ -1,4 +1,5 @@
-"""A small hand-built FileScan for the annotation and viewer tests (no model, no scan run)."""
+"""Hand-built scan results (no model, no scan run) for the annotation and viewer tests and the
+write-speed benchmarks: synthetic episodes with seeded errors and the spans a scan would report."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import numpy as np
 
 from oodd_logs.scan.results import EpisodeScan, FileScan, Span
 
+#: first log time of a synthetic scan, and its step period (50 Hz)
 START_NS = 1_767_225_600_000_000_000
 DT_NS = 20_000_000
 
@@ -60,6 +62,8 @@ def make_episode(
     t0_ns: int = START_NS,
     with_actions: bool = True,
 ) -> EpisodeScan:
+    """One scanned episode: 3 observation columns, optionally one action, random errors below the
+    thresholds, three times larger for snippets that reach past ``onset``."""
     steps = np.arange(first_step, first_step + n_obs)
     obs = np.stack([np.sin(steps / 5.0), np.cos(steps / 7.0), steps * 0.01], axis=1)
     acts = rng.integers(0, 3, size=(n_obs - 1, 1)).astype(np.float64) if with_actions else None
@@ -118,4 +122,20 @@ def make_scan(path: str = "run.mcap", seed: int = 0) -> FileScan:
         action_names=["action"],
         artifact_sha256="a" * 64,
         input_sha256="b" * 64,
+    )
+
+
+def scan_frame(thresholds: tuple[float, ...], *, snippet_len: int = 8, path: str = "bench.mcap",
+               seed: int = 0) -> FileScan:
+    """A :class:`FileScan` of one detector per threshold (random masks, one high-side interval each)
+    and no episodes yet: the frame for :func:`make_episode`'s."""
+    rng = np.random.default_rng(seed)
+    return FileScan(
+        path=path, snippet_len=snippet_len, context_len=3,
+        detector_names=[f"mask{j}" for j in range(len(thresholds))],
+        masks=rng.random((len(thresholds), snippet_len)) < 0.5,
+        intervals=[[(float(t), float("inf"))] for t in thresholds], thresholds=[float(t) for t in thresholds],
+        threshold_method="intervals", episodes=[], unscanned=[], warnings=[],
+        observation_names=["obs/x", "obs/v", "obs/t"], action_names=["action"],
+        artifact_sha256="a" * 64, input_sha256="b" * 64,
     )

@@ -1,4 +1,5 @@
-"""Logs that other tools could have written: plain-mcap JSON, protobuf and ROS 2, for the sources tests."""
+"""Logs that other tools could have written (plain-mcap JSON, protobuf, ROS 2 definitions), for the
+sources tests and the foreign-log benchmarks; built with the plain mcap writer, not oodd-logs' own."""
 
 from __future__ import annotations
 
@@ -23,23 +24,23 @@ def write_json_log(path, messages: Iterable[tuple[str, int, object]], *, schema:
     from mcap.writer import Writer
 
     encodings = encodings or {}
-    f = open(path, "wb")
-    w = Writer(f, chunk_size=chunk_size)
-    w.start(profile="", library="some-robot-logger 2.1")
-    channels: dict[str, int] = {}
-    for seq, (topic, t, msg) in enumerate(messages):
-        if topic not in channels:
-            enc = encodings.get(topic, "json")
-            sid = 0
-            if schema and enc == "json":
-                sid = w.register_schema(name=f"robot.{topic.strip('/')}", encoding="jsonschema", data=b'{"type":"object"}')
-            elif enc != "json":
-                sid = w.register_schema(name="robot.Blob", encoding="", data=b"")
-            channels[topic] = w.register_channel(topic=topic, message_encoding=enc, schema_id=sid)
-        data = msg if isinstance(msg, bytes) else json.dumps(msg).encode()
-        w.add_message(channel_id=channels[topic], log_time=int(t), data=data, publish_time=int(t), sequence=seq)
-    w.finish()
-    f.close()
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=chunk_size)
+        w.start(profile="", library="some-robot-logger 2.1")
+        channels: dict[str, int] = {}
+        for seq, (topic, t, msg) in enumerate(messages):
+            if topic not in channels:
+                enc = encodings.get(topic, "json")
+                sid = 0
+                if schema and enc == "json":
+                    sid = w.register_schema(name=f"robot.{topic.strip('/')}", encoding="jsonschema",
+                                            data=b'{"type":"object"}')
+                elif enc != "json":
+                    sid = w.register_schema(name="robot.Blob", encoding="", data=b"")
+                channels[topic] = w.register_channel(topic=topic, message_encoding=enc, schema_id=sid)
+            data = msg if isinstance(msg, bytes) else json.dumps(msg).encode()
+            w.add_message(channel_id=channels[topic], log_time=int(t), data=data, publish_time=int(t), sequence=seq)
+        w.finish()
 
 
 def protobuf_classes():
