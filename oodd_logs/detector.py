@@ -351,6 +351,7 @@ class Detector:
         *,
         stride: int = 1,
         threshold: str | None = None,
+        alarm_rule: str | None = None,
         batch_size: int = 512,
         device: str = "auto",
         precision: str = "auto",
@@ -367,8 +368,8 @@ class Detector:
 
         Args:
             log: the log file.
-            stride, threshold, batch_size, device, precision, log_spec: as ``oodd-logs scan``
-                (:class:`~oodd_logs.scan.core.ScanConfig`).
+            stride, threshold, alarm_rule, batch_size, device, precision, log_spec: as
+                ``oodd-logs scan`` (:class:`~oodd_logs.scan.core.ScanConfig`).
             keep_arrays: keep each episode's per-snippet arrays in the result.
             write: also write the sidecar MCAP (beside the log, or ``out`` / in ``out_dir``)
                 and the Rerun output ``rerun`` (``none``, ``save``, ``save:PATH.rrd``, ...), as
@@ -379,7 +380,7 @@ class Detector:
 
         artifact = self._artifact()
         config = ScanConfig(stride=stride, threshold=threshold, batch_size=batch_size, device=device,
-                            keep_arrays=keep_arrays, precision=precision, log_spec=log_spec)
+                            keep_arrays=keep_arrays, precision=precision, log_spec=log_spec, alarm_rule=alarm_rule)
         if not (write or out is not None or out_dir is not None):
             self.inference_  # noqa: B018 - an unfitted model is one clear error before the log is read
             return ScanResult(scan_file(log, artifact, config))

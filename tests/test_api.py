@@ -178,3 +178,17 @@ def test_the_docs_example_runs(tmp_path, monkeypatch):
     for block in blocks:
         exec(compile(block, "docs/python-api.md", "exec"), {"__name__": "docs_example"})
     assert (tmp_path / "oscillator.oodd.pt").exists()
+
+
+def test_scan_takes_the_alarm_rule():
+    from pathlib import Path
+
+    from oodd_logs import Detector
+
+    samples = Path(__file__).resolve().parents[1] / "samples"
+    det = Detector.load(samples / "cartpole.oodd.pt")
+    cusum = det.scan(samples / "cartpole-test-nominal.mcap", stride=4)
+    thesis = det.scan(samples / "cartpole-test-nominal.mcap", stride=4, alarm_rule="any-detector")
+    assert all(s.rule == "cusum" for s in cusum.spans) and all(s.rule == "any-detector" for s in thesis.spans)
+    assert thesis.flagged == cusum.flagged  # the snippet verdicts do not depend on the rule
+    assert len(cusum.spans) < len(thesis.spans)  # the fitted rule raises fewer alarms on nominal data
