@@ -1,4 +1,4 @@
-"""The thesis's 10x10 grid world (SPEC section 7), registered as ``oodd/GridWorld-v0``.
+"""The thesis's 10x10 grid world, registered as ``oodd/GridWorld-v0``.
 
 The agent starts in the top-left cell and must reach the bottom-right one. Cells are numbered
 row-major, ``cell = row * size + col`` (so start 0, goal ``size**2 - 1``); the observation is the

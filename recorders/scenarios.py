@@ -1,7 +1,7 @@
 """The thesis's three experiments as scenarios, and :func:`record_scenario`, behind ``oodd-logs record``.
 
 A scenario is an environment, its observation noise, its perturbable parameters, a default onset
-range and a default policy (SPEC section 7):
+range and a default policy:
 
 * ``cartpole``: CartPole-v1; ``--noise`` is a Gaussian std on all 4 components; perturbations
   ``gravity``, ``length``, ``masspole``, ``force_mag`` (multipliers); onset 150:250; LQR policy.

@@ -144,7 +144,7 @@ def find_intervals(sorted_errors: np.ndarray, ood_index: np.ndarray, min_dist: f
     Runs of consecutive sorted indices ``a..b`` among the OOD errors become intervals:
 
     * a run reaching the largest error (``b = n - 1``) becomes ``[e_a, +inf)``;
-    * a run starting at index 0 becomes ``(-inf, e_{b+1})``. SPEC writes ``(-inf, e_b]``; both flag
+    * a run starting at index 0 becomes ``(-inf, e_{b+1})``. Closing it at ``e_b`` would flag the same; both flag
       exactly ``e_0..e_b`` among the fitting errors, and ending at the next in-distribution error
       treats the empty gap after the run the same way a middle run's interval does;
     * any other run of two or more becomes ``[e_a, e_{b+1})``, reaching up to the next

@@ -1,4 +1,4 @@
-"""Every evaluation metric of oodd-logs, computed from arrays (SPEC section 6, thesis chapter 4).
+"""Every evaluation metric of oodd-logs, computed from arrays (thesis chapter 4).
 
 Ground truth comes per observation: ``observation_perturbed[t]`` says observation ``t`` was
 produced by perturbed dynamics. A snippet starting at step ``s`` covers observations
