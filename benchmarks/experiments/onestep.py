@@ -57,15 +57,15 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import emit
+from benchmarks.experiments.peers import AGGREGATES, StepScorePeer, evaluate_peer, one_hot
 from oodd_logs.errors import ConfigError
-from oodd_logs.evaluation.metrics import EvalReport, auroc, evaluate_arrays
+from oodd_logs.evaluation.metrics import EvalReport
 from oodd_logs.io.reader import Episode
-from oodd_logs.io.spaces import BOX, DISCRETE, SpaceSpec
+from oodd_logs.io.spaces import BOX, SpaceSpec
 
 __all__ = ["OneStepConfig", "OneStep", "FEATURE_MAPS", "evaluate_onestep", "main"]
 
 FEATURE_MAPS = ("poly", "linear", "cartpole10")
-_AGGREGATES = {"mean": np.mean, "median": np.median, "max": np.max}
 _MAX_PAIR_BASE = 48  # products of the base are left out above this many base columns
 _REL_CONSTANT = 1e-9  # a feature whose std is below this share of its mean is a constant
 _MIN_RESID_STD = 1e-3  # standardised-Δ units; keeps a component that never varied from dividing by ~0
@@ -108,7 +108,7 @@ class OneStepConfig:
             raise ConfigError(
                 f"one-step snippet: need 0 <= context_len < snippet_len, got C={self.context_len}, Δ={self.snippet_len}"
             )
-        if self.snippet_aggregate not in _AGGREGATES:
+        if self.snippet_aggregate not in AGGREGATES:
             raise ConfigError(f"one-step snippet_aggregate {self.snippet_aggregate!r}: expected mean, median or max")
         if self.threshold not in ("quantile", "mean_std", "max"):
             raise ConfigError(f"one-step threshold {self.threshold!r}: expected quantile, mean_std or max")
@@ -117,29 +117,6 @@ class OneStepConfig:
 
 
 # --------------------------------------------------------------------------- encodings
-def _cells(values: np.ndarray, space: SpaceSpec) -> np.ndarray:
-    """``(n, ...)`` integer values -> ``(n, G)`` int64 zero-based index per one-hot group."""
-    flat = np.asarray(values).reshape(len(values), -1).astype(np.int64)
-    if space.kind == DISCRETE:
-        flat = flat - space.start
-    sizes = np.asarray(space.group_sizes)
-    if ((flat < 0) | (flat >= sizes)).any():
-        raise ConfigError(f"one-step: a value is outside {space.describe()}")
-    return flat
-
-
-def _one_hot(values: np.ndarray, space: SpaceSpec, *, drop_first: bool = False) -> np.ndarray:
-    """One-hot columns of every group; ``drop_first`` leaves out each group's first value."""
-    cells = _cells(values, space)
-    sizes = np.asarray(space.group_sizes)
-    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    out = np.zeros((len(cells), int(sizes.sum())))
-    out[np.arange(len(cells))[:, None], offsets + cells] = 1.0
-    if drop_first:
-        out = np.delete(out, offsets, axis=1)
-    return out
-
-
 def _pairs(b: np.ndarray) -> np.ndarray:
     """Every product ``b_i b_j``, ``i <= j``: ``(n, k) -> (n, k (k + 1) / 2)``."""
     i, j = np.triu_indices(b.shape[1])
@@ -175,7 +152,7 @@ def _features(kind: str, s: np.ndarray, u: np.ndarray, obs_box: bool) -> np.ndar
 
 
 # --------------------------------------------------------------------------- estimator
-class OneStep:
+class OneStep(StepScorePeer):
     """Least-squares one-step dynamics model used as an OOD detector, sklearn-style.
 
     Learned state after :meth:`fit`: ``coef_`` (standardised features -> standardised Δ),
@@ -193,7 +170,7 @@ class OneStep:
     def _state(self, obs: np.ndarray) -> np.ndarray:
         if self.obs_space_.kind == BOX:
             return obs.astype(np.float64)
-        return _one_hot(obs, self.obs_space_)
+        return one_hot(obs, self.obs_space_, "one-step")
 
     def _encode(self, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
         """One episode's transitions: raw features ``(n, F)`` and Δ targets ``(n, D)``."""
@@ -209,7 +186,7 @@ class OneStep:
             u = (
                 act.astype(np.float64)
                 if self.act_space_.kind == BOX
-                else _one_hot(act, self.act_space_, drop_first=True)
+                else one_hot(act, self.act_space_, "one-step", drop_first=True)
             )
         else:
             u = np.zeros((n, 0))
@@ -345,72 +322,13 @@ class OneStep:
         r = self._residuals(*self._encode(episode)) / self.resid_std_
         return (r * r).sum(axis=1)
 
-    def snippet_scores(self, episode: Episode, snippet_start: np.ndarray | None = None) -> np.ndarray:
-        """Each snippet's score: the aggregate (default mean) of its reconstruction window's step scores.
-
-        Args:
-            episode: the episode.
-            snippet_start: ``(S,)`` recorded-episode step of each snippet's first observation;
-                default every start (stride 1), as a scan produces.
-
-        Returns:
-            ``(S,)`` float64. The window is observations ``s + C .. s + Δ - 1``, scored by the
-            transitions into them (with C = 0 the snippet's first observation is left out).
-        """
-        cfg = self.config
-        starts = self.default_starts(episode) if snippet_start is None else np.asarray(snippet_start, dtype=np.int64)
-        if starts.size == 0:
-            return np.zeros(0)
-        step = self.step_scores(episode)
-        rel = starts - episode.first_step
-        if rel.min() < 0 or rel.max() + cfg.snippet_len > episode.num_observations:
-            raise ValueError(
-                f"episode {episode.episode_id}: snippets do not fit in its {episode.num_observations} observations"
-            )
-        # Observation j is judged by transition j - 1: window observations a..b -> transitions a-1..b-1.
-        first = max(cfg.context_len, 1)
-        windows = np.lib.stride_tricks.sliding_window_view(step, cfg.snippet_len - first)
-        return _AGGREGATES[cfg.snippet_aggregate](windows[rel + first - 1], axis=1)
-
-    def default_starts(self, episode: Episode) -> np.ndarray:
-        """Every snippet start of an episode (stride 1), recorded-episode steps: ``(S,)`` int64."""
-        S = episode.num_observations - self.config.snippet_len + 1
-        return episode.first_step + np.arange(max(S, 0), dtype=np.int64)
-
-    def decision_function(self, episode: Episode) -> np.ndarray:
-        """Alias of :meth:`snippet_scores` with every start (PyOD naming)."""
-        return self.snippet_scores(episode)
-
-    def snippet_arrays(self, episodes: Sequence[Episode]) -> dict[str, list]:
-        """Per-snippet arrays of many episodes, keyed as :func:`oodd_logs.evaluation.metrics.evaluate_arrays` takes them."""
-        if self.threshold_ is None:
+    def _check_fitted(self) -> None:
+        if self.coef_ is None or self.threshold_ is None:
             raise RuntimeError("OneStep used before fit()")
-        out: dict[str, list] = {
-            k: [] for k in ("snippet_start", "flagged", "score", "observation_perturbed", "first_step", "episode_id")
-        }
-        for ep in episodes:
-            starts = self.default_starts(ep)
-            sc = self.snippet_scores(ep, starts)
-            out["snippet_start"].append(starts)
-            out["score"].append(sc)
-            out["flagged"].append(sc > self.threshold_)
-            out["observation_perturbed"].append(ep.observation_perturbed)
-            out["first_step"].append(ep.first_step)
-            out["episode_id"].append(ep.episode_id)
-        return out
-
-    def native_step_auroc(self, episodes: Sequence[Episode]) -> float:
-        """The per-transition AUROC: each transition's score against its ``perturbed`` label."""
-        scores = [self.step_scores(e) for e in episodes]
-        labels = [np.asarray(e.perturbed, dtype=bool) for e in episodes]
-        return auroc(np.concatenate(scores), np.concatenate(labels)) if scores else math.nan
 
 
-def evaluate_onestep(model: OneStep, episodes: Sequence[Episode]) -> tuple[EvalReport, float]:
-    """The metrics report of a fitted one-step model on labelled episodes, and its per-transition AUROC."""
-    cfg = model.config
-    report = evaluate_arrays(**model.snippet_arrays(episodes), snippet_len=cfg.snippet_len, context_len=cfg.context_len)
-    return report, model.native_step_auroc(episodes)
+#: the metrics report of a fitted one-step model on labelled episodes, and its per-transition AUROC
+evaluate_onestep = evaluate_peer
 
 
 # --------------------------------------------------------------------------- the CartPole family
@@ -792,7 +710,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--ridge", type=float, default=OneStepConfig.ridge)
     p.add_argument("--snippet-len", type=int, default=OneStepConfig.snippet_len)
     p.add_argument("--context-len", type=int, default=OneStepConfig.context_len)
-    p.add_argument("--aggregate", choices=sorted(_AGGREGATES), default=OneStepConfig.snippet_aggregate)
+    p.add_argument("--aggregate", choices=sorted(AGGREGATES), default=OneStepConfig.snippet_aggregate)
     p.add_argument("--threshold-q", type=float, default=OneStepConfig.threshold_q)
     p.add_argument("--no-actions", action="store_true", help="do not feed actions to the model")
     p.add_argument("--out", help="write the markdown table to this file")

@@ -66,15 +66,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from benchmarks.common import emit
+from benchmarks.experiments.peers import AGGREGATES, StepScorePeer, cells, evaluate_peer, one_hot
 from oodd_logs.errors import ConfigError
-from oodd_logs.evaluation.metrics import EvalReport, auroc, evaluate_arrays
 from oodd_logs.io.reader import Episode
-from oodd_logs.io.spaces import BOX, DISCRETE, SpaceSpec
+from oodd_logs.io.spaces import BOX, SpaceSpec
 
 __all__ = ["PEDMConfig", "PEDM", "evaluate_pedm", "main"]
 
 _MIN_STD = 1e-6
-_AGGREGATES = {"mean": np.mean, "median": np.median, "max": np.max}
 
 
 @dataclass(frozen=True)
@@ -128,7 +127,7 @@ class PEDMConfig:
             raise ConfigError(
                 f"PEDM snippet: need 0 <= context_len < snippet_len, got C={self.context_len}, Δ={self.snippet_len}"
             )
-        if self.snippet_aggregate not in _AGGREGATES:
+        if self.snippet_aggregate not in AGGREGATES:
             raise ConfigError(f"PEDM snippet_aggregate {self.snippet_aggregate!r}: expected mean, median or max")
         if self.threshold not in ("quantile", "mean_std", "max"):
             raise ConfigError(f"PEDM threshold {self.threshold!r}: expected quantile, mean_std or max")
@@ -221,7 +220,7 @@ class _PEDMNet(nn.Module):
 
 
 # --------------------------------------------------------------------------- estimator
-class PEDM:
+class PEDM(StepScorePeer):
     """Probabilistic ensemble dynamics model OOD detector, sklearn-style.
 
     Learned state after :meth:`fit`: ``net_`` (the ensemble), ``in_mean_``/``in_std_`` (input
@@ -244,20 +243,20 @@ class PEDM:
         if self.obs_space_.kind == BOX:
             parts.append(obs[:-1].astype(np.float64))
         else:
-            parts.append(_one_hot(obs[:-1], self.obs_space_))
+            parts.append(one_hot(obs[:-1], self.obs_space_, "PEDM"))
         if self.use_actions_:
             if ep.actions is None:
                 raise ConfigError(f"episode {ep.episode_id} has no actions, but PEDM was trained with actions")
             act = np.asarray(ep.actions).reshape(n, -1)
-            parts.append(act.astype(np.float64) if self.act_space_.kind == BOX else _one_hot(act, self.act_space_))
+            parts.append(act.astype(np.float64) if self.act_space_.kind == BOX else one_hot(act, self.act_space_, "PEDM"))
         x = np.concatenate(parts, axis=1)
         if self.obs_space_.kind == BOX:
             delta = (obs[1:] - obs[:-1]).astype(np.float64)
-            cells = np.zeros((n, 0), dtype=np.int64)
+            nxt = np.zeros((n, 0), dtype=np.int64)
         else:
             delta = np.zeros((n, 0))
-            cells = _cells(obs[1:], self.obs_space_)
-        return x, delta, cells
+            nxt = cells(obs[1:], self.obs_space_, "PEDM")
+        return x, delta, nxt
 
     def _stack(self, episodes: Sequence[Episode]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         enc = [self._encode(e) for e in episodes if e.num_steps > 0]
@@ -438,71 +437,6 @@ class PEDM:
         err = err / width  # mean over features
         return err.min(dim=0).values.numpy().astype(np.float64)
 
-    def snippet_scores(self, episode: Episode, snippet_start: np.ndarray | None = None) -> np.ndarray:
-        """Each snippet's score: the aggregate (default mean) of its reconstruction window's step scores.
-
-        Args:
-            episode: the episode.
-            snippet_start: ``(S,)`` recorded-episode step of each snippet's first observation;
-                default every start (stride 1), as a scan produces.
-
-        Returns:
-            ``(S,)`` float64. The window is observations ``s + C .. s + Δ - 1``, scored by the
-            transitions into them (with C = 0 the snippet's first observation has no transition
-            inside the snippet and is left out).
-        """
-        cfg = self.config
-        starts = self.default_starts(episode) if snippet_start is None else np.asarray(snippet_start, dtype=np.int64)
-        if starts.size == 0:
-            return np.zeros(0)
-        step = self.step_scores(episode)
-        rel = starts - episode.first_step
-        if rel.min() < 0 or rel.max() + cfg.snippet_len > episode.num_observations:
-            raise ValueError(
-                f"episode {episode.episode_id}: snippets do not fit in its {episode.num_observations} observations"
-            )
-        # Observation j is judged by transition j - 1: window observations a..b -> transitions a-1..b-1.
-        first = max(cfg.context_len, 1)
-        windows = np.lib.stride_tricks.sliding_window_view(step, cfg.snippet_len - first)  # (n - L + 1, L)
-        return _AGGREGATES[cfg.snippet_aggregate](windows[rel + first - 1], axis=1)
-
-    def default_starts(self, episode: Episode) -> np.ndarray:
-        """Every snippet start of an episode (stride 1), recorded-episode steps: ``(S,)`` int64."""
-        S = episode.num_observations - self.config.snippet_len + 1
-        return episode.first_step + np.arange(max(S, 0), dtype=np.int64)
-
-    def decision_function(self, episode: Episode) -> np.ndarray:
-        """Alias of :meth:`snippet_scores` with every start (PyOD naming)."""
-        return self.snippet_scores(episode)
-
-    def snippet_arrays(self, episodes: Sequence[Episode]) -> dict[str, list]:
-        """Per-snippet arrays of many episodes, keyed as :func:`oodd_logs.evaluation.metrics.evaluate_arrays` takes them.
-
-        ``evaluate_arrays(**model.snippet_arrays(eps), snippet_len=Δ, context_len=C)`` gives PEDM's
-        snippet metrics and per-step AUROC on the same footing as a scan's.
-        """
-        self._check_fitted()
-        out: dict[str, list] = {
-            k: [] for k in ("snippet_start", "flagged", "score", "observation_perturbed", "first_step", "episode_id")
-        }
-        for ep in episodes:
-            starts = self.default_starts(ep)
-            sc = self.snippet_scores(ep, starts)
-            out["snippet_start"].append(starts)
-            out["score"].append(sc)
-            out["flagged"].append(sc > self.threshold_)
-            out["observation_perturbed"].append(ep.observation_perturbed)
-            out["first_step"].append(ep.first_step)
-            out["episode_id"].append(ep.episode_id)
-        return out
-
-    def native_step_auroc(self, episodes: Sequence[Episode]) -> float:
-        """PEDM's own per-step AUROC: each transition's score against its ``perturbed`` label."""
-        scores = [self.step_scores(e) for e in episodes]
-        labels = [np.asarray(e.perturbed, dtype=bool) for e in episodes]
-        return auroc(np.concatenate(scores), np.concatenate(labels)) if scores else math.nan
-
-
 def _threshold(scores: np.ndarray, cfg: PEDMConfig) -> float:
     if cfg.threshold == "quantile":
         return float(np.quantile(scores, cfg.threshold_q))
@@ -511,31 +445,8 @@ def _threshold(scores: np.ndarray, cfg: PEDMConfig) -> float:
     return float(scores.max())
 
 
-def _cells(values: np.ndarray, space: SpaceSpec) -> np.ndarray:
-    """``(n, k)`` integer values -> ``(n, G)`` int64 zero-based index per one-hot group."""
-    flat = np.asarray(values).reshape(len(values), -1).astype(np.int64)
-    if space.kind == DISCRETE:
-        flat = flat - space.start
-    sizes = np.asarray(space.group_sizes)
-    if ((flat < 0) | (flat >= sizes)).any():
-        raise ConfigError(f"PEDM: a value is outside {space.describe()}")
-    return flat
-
-
-def _one_hot(values: np.ndarray, space: SpaceSpec) -> np.ndarray:
-    cells = _cells(values, space)
-    sizes = np.asarray(space.group_sizes)
-    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    out = np.zeros((len(cells), int(sizes.sum())))
-    out[np.arange(len(cells))[:, None], offsets + cells] = 1.0
-    return out
-
-
-def evaluate_pedm(model: PEDM, episodes: Sequence[Episode]) -> tuple[EvalReport, float]:
-    """The metrics report of a fitted PEDM on labelled episodes, and its native per-step AUROC."""
-    cfg = model.config
-    report = evaluate_arrays(**model.snippet_arrays(episodes), snippet_len=cfg.snippet_len, context_len=cfg.context_len)
-    return report, model.native_step_auroc(episodes)
+#: the metrics report of a fitted PEDM on labelled episodes, and its native per-step AUROC
+evaluate_pedm = evaluate_peer
 
 
 # --------------------------------------------------------------------------- benchmark
@@ -565,7 +476,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--hidden", type=int, default=PEDMConfig.hidden)
     p.add_argument("--epochs", type=int, default=PEDMConfig.epochs)
     p.add_argument("--particles", type=int, default=PEDMConfig.particles)
-    p.add_argument("--aggregate", nargs="+", choices=sorted(_AGGREGATES), default=[PEDMConfig.snippet_aggregate])
+    p.add_argument("--aggregate", nargs="+", choices=sorted(AGGREGATES), default=[PEDMConfig.snippet_aggregate])
     p.add_argument("--threshold", nargs="+", choices=["quantile", "mean_std", "max"], default=[PEDMConfig.threshold])
     p.add_argument("--threshold-q", type=float, default=PEDMConfig.threshold_q)
     p.add_argument("--no-actions", action="store_true", help="do not feed actions to the model")
