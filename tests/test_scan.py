@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from conftest import write_toy_log
 
+from oodd_logs.detect.alarms import events_any_detector
 from oodd_logs.model.artifact import Artifact
-from oodd_logs.scan.core import ScanConfig, merge_spans, scan_file
+from oodd_logs.scan.core import ScanConfig, scan_file
 
 
 @pytest.fixture(scope="module")
@@ -15,14 +16,14 @@ def fitted(tiny_model):
     return tiny_model.dir, Artifact.load(tiny_model.fitted)
 
 
-def test_merge_spans_unions_touching_windows():
+def test_thesis_spans_union_touching_windows():
     starts = np.arange(10, 30)
     flagged = np.zeros(20, dtype=bool)
     flagged[[0, 1, 2, 10, 19]] = True  # windows 10-17,11-18,12-19 ; 20-27 touches 12-19 -> one span; 29-36 separate
     score = np.linspace(0, 1, 20)
     steps = np.arange(0, 40)
     times = steps * 10
-    spans = merge_spans(7, starts, flagged, score, 8, steps, times)
+    spans = events_any_detector(7, starts, flagged, score, 8, int(steps[0]), times)
     assert [(s.first_step, s.last_step, s.num_snippets) for s in spans] == [(10, 27, 4), (29, 36, 1)]
     assert spans[0].start_ns == 100 and spans[1].end_ns == 360
     assert spans[1].peak_score == pytest.approx(1.0)
@@ -32,18 +33,18 @@ def test_merge_spans_unions_touching_windows():
     verdicts = np.zeros((20, 3), dtype=bool)
     verdicts[[0, 10], 2] = True
     verdicts[[1, 2, 19], 0] = True
-    named = merge_spans(7, starts, flagged, score, 8, steps, times, verdicts, ["a", "b", "c"])
+    named = events_any_detector(7, starts, flagged, score, 8, int(steps[0]), times, verdicts, ["a", "b", "c"])
     assert [s.detectors for s in named] == [("a", "c"), ("a",)]
 
 
-def test_merge_spans_matches_the_fixture_oracle():
+def test_thesis_spans_match_the_fixture_oracle():
     """The library's spans equal the independent merge of the synthetic fixture, field by field."""
     from oodd_logs.testing.scans import make_scan
 
     scan = make_scan()
     for ep in scan.episodes:
-        got = merge_spans(ep.episode_id, ep.snippet_start, ep.flagged, ep.score, scan.snippet_len, ep.steps,
-                          ep.log_times_ns, ep.verdicts, scan.detector_names)
+        got = events_any_detector(ep.episode_id, ep.snippet_start, ep.flagged, ep.score, scan.snippet_len,
+                                  ep.first_step, ep.log_times_ns, ep.verdicts, scan.detector_names)
         assert got == ep.spans
     assert scan.spans
 

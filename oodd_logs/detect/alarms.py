@@ -143,14 +143,10 @@ def cusum_path(score: np.ndarray, k: float, weight: float = 1.0) -> np.ndarray:
     every fourth step adds four steps' worth of evidence per snippet.
     """
     x = weight * (_log_score(score) - k)
-    out = np.empty(x.shape, dtype=np.float64)
-    s = 0.0
-    for i, xi in enumerate(x.tolist()):
-        s = s + xi
-        if s < 0.0:
-            s = 0.0
-        out[i] = s
-    return out
+    # Lindley's recursion in closed form: S_t = C_t - min(0, min_{j <= t} C_j), C the running sum;
+    # S_t is exactly 0 wherever C_t is a new minimum
+    c = np.cumsum(x)
+    return c - np.minimum(np.minimum.accumulate(c), 0.0) if c.size else c
 
 
 def _excursions(path: np.ndarray) -> list[tuple[int, int]]:

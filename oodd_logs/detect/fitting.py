@@ -18,10 +18,11 @@ model and writes the fitted one.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -208,7 +209,6 @@ def fit_inference(
         :class:`FitResult`; ``artifact.inference`` then holds the new
         :class:`~oodd_logs.detect.inference.InferenceState`.
     """
-    import torch
 
     from oodd_logs.model.dynamics import snippet_errors
     from oodd_logs.model.snippets import build_snippets
@@ -238,9 +238,6 @@ def fit_inference(
     rng = np.random.default_rng(config.seed)
     candidates = candidate_masks(C, R, config.min_unmasked, config.max_unmasked, config.num_per_unmasked, rng)
     device = resolve_device(config.device)
-    old_threads = torch.get_num_threads()
-    if config.num_threads is not None:
-        torch.set_num_threads(config.num_threads)
     timing = {"errors": 0.0}
 
     def errors_fn(masks: np.ndarray) -> np.ndarray:
@@ -254,11 +251,8 @@ def fit_inference(
             raise ArtifactError(f"{where}: the model gives non-finite errors on {source}; retrain it")
         return errs
 
-    try:
+    with _torch_threads(config.num_threads):
         selection = select_masks(candidates, errors_fn, config.num_inf_masks, config.pwr, C)
-    finally:
-        torch.set_num_threads(old_threads)
-    artifact.model.to("cpu")  # the artifact is saved from CPU tensors; leave it where load puts it
 
     errors = selection.errors  # (S, M)
     calibration = None
@@ -280,13 +274,10 @@ def fit_inference(
             "combined": float(judged.flagged.mean()),
         }
 
-    torch.set_num_threads(config.num_threads or old_threads)
-    try:
+    with _torch_threads(config.num_threads):
         rules, alarms = _fit_alarm_rules(artifact, np.asarray(selection.masks, dtype=bool), detectors,
                                          calibration_episodes, calibration_source, config, device)
-    finally:
-        torch.set_num_threads(old_threads)
-    artifact.model.to("cpu")
+    artifact.model.to("cpu")  # the artifact is saved from CPU tensors; leave it where load puts it
 
     inference = InferenceState(
         version=INFERENCE_VERSION,
@@ -319,6 +310,20 @@ def fit_inference(
         error_seconds=timing["errors"],
         alarms=alarms,
     )
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` (None: left alone) for the block, restored after it."""
+    import torch
+
+    old = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def _calibration_split(

@@ -240,7 +240,9 @@ def evaluate_events(
             length = files[0].snippet_len if files else 0
 
             def spans_of(es: EpisodeScan, rule: str = rule, cusum: Any = cusum, names: list = names,
-                         length: int = length) -> list:
+                         length: int = length, scanned: bool = bool(files) and files[0].alarm_rule == rule) -> list:
+                if scanned:  # the scan made these alarms already
+                    return es.spans
                 return alarm_spans(rule, cusum, es.episode_id, es.snippet_start, es.flagged, es.score, length,
                                    es.first_step, es.log_times_ns, stride=stride, verdicts=es.verdicts,
                                    detector_names=names)

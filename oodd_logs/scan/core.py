@@ -12,7 +12,7 @@ import json
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -33,7 +33,6 @@ __all__ = [
     "ScanTimings",
     "scan_file",
     "scan_episode",
-    "merge_spans",
     "file_sha256",
 ]
 
@@ -200,36 +199,6 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
     return sha256_file(path)
 
 
-def merge_spans(
-    episode_id: int,
-    snippet_start: np.ndarray,
-    flagged: np.ndarray,
-    score: np.ndarray,
-    snippet_len: int,
-    steps: np.ndarray,
-    log_times_ns: np.ndarray,
-    verdicts: np.ndarray | None = None,
-    detector_names: Sequence[str] = (),
-) -> list[Span]:
-    """Merge flagged snippets whose windows overlap or touch into spans (the thesis's
-    any-detector rule, :func:`oodd_logs.detect.alarms.events_any_detector`).
-
-    Args:
-        snippet_start: ``(S,)`` first step of each snippet (recorded-episode index).
-        flagged: ``(S,)`` bool combined verdicts.
-        score: ``(S,)`` combined scores.
-        snippet_len: Δ.
-        steps: ``(n+1,)`` step index of each observation; ``log_times_ns`` their times.
-        verdicts: ``(S, M)`` per-detector verdicts and ``detector_names`` their names, so each
-            span names the detectors that fired in it.
-    """
-    from oodd_logs.detect.alarms import events_any_detector
-
-    return events_any_detector(
-        episode_id, snippet_start, flagged, score, snippet_len, int(steps[0]), log_times_ns, verdicts, detector_names
-    )
-
-
 class _Scanner:
     """The artifact's model, masks and detectors, ready to judge episodes."""
 
@@ -288,15 +257,9 @@ class _Scanner:
         judged = self.state.judge(errors, self.method)
         flagged, score = judged.flagged, judged.score
         n_obs = ep.num_observations
-        steps = np.arange(ep.first_step, ep.first_step + n_obs)
-        names = [f"mask{m}" for m in range(len(self.detectors))]
-        if self.rule == "any-detector":
-            spans = merge_spans(ep.episode_id, starts, flagged, score, self.snippet_len, steps, ep.log_times_ns,
-                                judged.verdicts, names)
-        else:
-            spans = alarm_spans(self.rule, self.cusum, ep.episode_id, starts, flagged, score, self.snippet_len,
-                                ep.first_step, ep.log_times_ns, stride=self.config.stride,
-                                verdicts=judged.verdicts, detector_names=names)
+        spans = alarm_spans(self.rule, self.cusum, ep.episode_id, starts, flagged, score, self.snippet_len,
+                            ep.first_step, ep.log_times_ns, stride=self.config.stride, verdicts=judged.verdicts,
+                            detector_names=[f"mask{m}" for m in range(len(self.detectors))])
         acts = None if ep.actions is None else ep.actions.reshape(len(ep.actions), -1).astype(np.float64)
         return EpisodeScan(
             episode_id=ep.episode_id,
