@@ -29,7 +29,7 @@ from oodd_logs.scan.results import Span
 
 __all__ = [
     "RULES", "alarm_groups", "events_any_detector", "onset_delay", "CusumRule", "cusum_path", "excursion_peaks",
-    "nominal_hours", "fit_cusum_rules", "alarm_spans",
+    "step_seconds", "nominal_hours", "fit_cusum_rules", "alarm_spans",
 ]
 
 #: decision rules, in the order tables show them.
@@ -338,14 +338,15 @@ class CusumRule:
         return rule
 
 
+def step_seconds(log_times_ns: np.ndarray) -> float:
+    """An episode's median step time, s (0 for a single observation)."""
+    t = np.asarray(log_times_ns, dtype=np.int64)
+    return float(np.median(np.diff(t))) / 1e9 if t.size > 1 else 0.0
+
+
 def nominal_hours(log_times_ns: Sequence[np.ndarray]) -> float:
     """Hours of operation the episodes cover: each episode's observations times its median step."""
-    total = 0.0
-    for t in log_times_ns:
-        t = np.asarray(t, dtype=np.int64)
-        if t.size > 1:
-            total += t.size * float(np.median(np.diff(t))) / 1e9
-    return total / 3600
+    return sum(len(t) * step_seconds(t) for t in log_times_ns) / 3600
 
 
 def fit_cusum_rules(

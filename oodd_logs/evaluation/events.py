@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from oodd_logs.detect.alarms import step_seconds
 from oodd_logs.scan.results import EpisodeScan, Span
 
 __all__ = ["EpisodeEvents", "EventReport", "episode_events", "event_report"]
@@ -44,16 +45,10 @@ class EpisodeEvents:
     delay_s: float | None
 
 
-def _step_seconds(times_ns: np.ndarray) -> float:
-    """Median step time, s (0 for a single observation)."""
-    t = np.asarray(times_ns, dtype=np.int64)
-    return float(np.median(np.diff(t))) / 1e9 if t.size > 1 else 0.0
-
-
 def episode_events(es: EpisodeScan, spans: Sequence[Span], snippet_len: int) -> EpisodeEvents:
     """Judge one episode's alarms ``spans`` against its ground truth (``observation_perturbed``)."""
     n_obs = len(es.log_times_ns)
-    dt = _step_seconds(es.log_times_ns)
+    dt = step_seconds(es.log_times_ns)
     pert = es.observation_perturbed
     hit = np.flatnonzero(pert) if pert is not None else np.zeros(0, dtype=np.int64)
     onset = int(hit[0]) + es.first_step if hit.size else None
