@@ -27,11 +27,11 @@ def _box_model(seed: int = 0) -> tuple[MaskedDynamics, torch.Tensor]:
     return model.eval(), torch.from_numpy(build_snippets(eps, enc, D).snippets[:20])
 
 
-def _grid_model() -> tuple[MaskedDynamics, torch.Tensor]:
+def _grid_model(mask_actions: bool = True) -> tuple[MaskedDynamics, torch.Tensor]:
     eps = grid_episodes(4, 20, seed=0)
     enc = FeatureEncoder(SpaceSpec.discrete(16), SpaceSpec.discrete(4), use_actions=True).fit(eps)
     model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32,
-                           generator=torch.Generator().manual_seed(0))
+                           mask_actions=mask_actions, generator=torch.Generator().manual_seed(0))
     return model.eval(), torch.from_numpy(build_snippets(eps, enc, D).snippets[:12])
 
 
@@ -112,9 +112,26 @@ def _loop_errors(model, x, masks):
     return out
 
 
-@pytest.mark.parametrize("which", ["box", "grid"])
+def test_visible_actions_stay_inputs_under_a_mask():
+    """With actions kept visible, a masked step hides its state but not its action."""
+    model, x = _grid_model(mask_actions=False)
+    mask = torch.zeros(len(x), D, dtype=torch.bool)
+    mask[:, [4, 6]] = True
+    state = slice(0, model.layout.state_width)
+    new_state = x.clone()
+    new_state[:, [4, 6], state] = torch.randn(len(x), 2, model.layout.state_width) * 100
+    new_action = x.clone()
+    new_action[:, [4, 6], model.layout.action_slice] = torch.roll(x[:, [4, 6], model.layout.action_slice], 1, dims=-1)
+    with torch.no_grad():
+        torch.testing.assert_close(model(new_state, mask), model(x, mask), rtol=0, atol=0)
+        assert not torch.allclose(model(new_action, mask), model(x, mask))
+        hiding, _ = _grid_model(mask_actions=True)
+        torch.testing.assert_close(hiding(new_action, mask), hiding(x, mask), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("which", ["box", "grid", "grid-visible-actions"])
 def test_masked_errors_match_a_per_mask_loop_and_chunking(which):
-    model, x = _box_model() if which == "box" else _grid_model()
+    model, x = _box_model() if which == "box" else _grid_model(mask_actions=which == "grid")
     masks = torch.from_numpy(training_masks(5, C, R, (0.3, 0.6, 0.9), np.random.default_rng(2)))
     with torch.no_grad():
         batched = model.masked_errors(x, masks)

@@ -102,6 +102,8 @@ class MaskedDynamics(nn.Module):
         context_len: ``C``, always-visible leading positions.
         recon_len: ``R``.
         n_blocks, d_model, d_ffn: the gMLP's size (see :class:`~oodd_logs.model.gmlp.GMLP`).
+        mask_actions: a masked step hides its action columns too; False hides only state columns,
+            so actions stay visible inputs at every step.
         generator: seeds the initial weights.
     """
 
@@ -115,6 +117,7 @@ class MaskedDynamics(nn.Module):
             n_blocks=config.n_blocks,
             d_model=config.d_model,
             d_ffn=config.d_ffn,
+            mask_actions=getattr(config, "mask_actions", True),
             generator=generator,
         )
 
@@ -127,6 +130,7 @@ class MaskedDynamics(nn.Module):
         n_blocks: int,
         d_model: int,
         d_ffn: int,
+        mask_actions: bool = True,
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -139,6 +143,12 @@ class MaskedDynamics(nn.Module):
         self.snippet_len = self.context_len + self.recon_len
         self.arch = {"n_blocks": int(n_blocks), "d_model": int(d_model), "d_ffn": int(d_ffn)}
         lay = self.layout
+        self.mask_actions = bool(mask_actions) or lay.action_width == 0
+        # per token column: 1 where a mask hides it (state columns, and action columns when masked)
+        hidden = torch.ones(lay.token_width)
+        if not self.mask_actions:
+            hidden[lay.action_slice] = 0.0
+        self.register_buffer("_hidden_cols", hidden, persistent=False)
         self.net = GMLP(
             d_in=lay.token_width + 1,
             d_out=lay.output_width,
@@ -166,8 +176,13 @@ class MaskedDynamics(nn.Module):
             mask: ``(B, Δ)`` bool, ``True`` = masked (its token is hidden from the network).
         """
         m = mask.to(tokens.dtype).unsqueeze(-1)  # (B, Δ, 1)
-        x = torch.cat([tokens * (1.0 - m), m], dim=-1)  # (B, Δ, F + 1): masked tokens are zero but the last channel
+        keep = 1.0 - m if self.mask_actions else 1.0 - m * self._hidden_cols.to(tokens.dtype)  # (B, Δ, 1 or F)
+        x = torch.cat([tokens * keep, m], dim=-1)  # (B, Δ, F + 1): hidden columns are zero, the last channel is the mask bit
         return self.net(x).float()  # (B, Δ, O); float so losses stay float32 under autocast
+
+    def _visible_cols(self) -> int:
+        """Trailing token columns that masks never hide (the action columns when actions stay visible)."""
+        return 0 if self.mask_actions else self.layout.action_width
 
     def position_losses(self, pred: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """Per-position loss ``(B, Δ)``: MSE over continuous state features (mean) + CE over
@@ -220,7 +235,7 @@ class MaskedDynamics(nn.Module):
             b = t.shape[0]
             x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F): the targets
             if fast:  # the encoder and block 1's per-token half once per snippet, not per mask
-                pred = self.net.forward_masked(t, masks).float()  # (b·M, Δ, O)
+                pred = self.net.forward_masked(t, masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
             else:
                 pred = self(x, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
             pos = self.position_losses(pred, x).view(b, M, D)  # (b, M, Δ)

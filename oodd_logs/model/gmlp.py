@@ -171,17 +171,19 @@ class GMLP(nn.Module):
             h = block(h)  # (Δ, B, d)
         return self.decoder(self.norm(h)).transpose(0, 1)  # (B, Δ, d_out)
 
-    def forward_masked(self, tokens: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    def forward_masked(self, tokens: torch.Tensor, masks: torch.Tensor, *, visible_cols: int = 0) -> torch.Tensor:
         """Predictions for every (snippet, mask) pair, inference only: ``tokens (b, Δ, F)`` and
         ``masks (M, Δ)`` bool -> ``(b·M, Δ, d_out)``, row ``i·M + j`` for snippet ``i`` under mask
-        ``j``; the same map as :meth:`forward` on the masked inputs ``[token·(1-m), m]``.
+        ``j``; the same map as :meth:`forward` on the masked inputs ``[token·keep, m]``, where a
+        mask hides every column but the last ``visible_cols`` (actions that stay visible).
 
         The encoder and the first block's per-token half see each snippet's tokens once instead
-        of once per mask: a visible token's input does not depend on the mask, and every masked
-        token's input is the same ``[0, ..., 0, 1]``. Only after the first spatial mixing do the
-        M passes differ. That saves about (M-1)/M of the first block's work and as many
-        allocations (benchmarks/results/inference_levers.md); results agree with :meth:`forward`
-        to float32 rounding (tests/test_model.py).
+        of once per mask: a visible token's input does not depend on the mask, and a masked
+        token's input is ``[0, ..., 0, 1]`` (or only its visible columns and the mask bit), also
+        the same under every mask. Only after the first spatial mixing do the M passes differ.
+        That saves about (M-1)/M of the first block's work and as many allocations
+        (benchmarks/results/inference_levers.md); results agree with :meth:`forward` to float32
+        rounding (tests/test_model.py).
         """
         b, D, Fw = tokens.shape
         M = masks.shape[0]
@@ -190,17 +192,24 @@ class GMLP(nn.Module):
                              f"got {tuple(tokens.shape)} and {tuple(masks.shape)}")
         enc = self.encoder
         d = enc.out_features
-        rows = torch.empty(D * b + 1, d, dtype=tokens.dtype, device=tokens.device)  # every visible token, then the masked one
-        torch.addmm(enc.bias, tokens.transpose(0, 1).reshape(D * b, Fw), enc.weight[:, :Fw].t(), out=rows[:-1])
-        torch.add(enc.bias, enc.weight[:, Fw], out=rows[-1])  # encoder([0, ..., 0, 1])
+        flat = tokens.transpose(0, 1).reshape(D * b, Fw)  # (Δ·b, F), position-major
+        n_hidden = D * b if visible_cols else 1  # masked-token rows: one per token, or one shared
+        rows = torch.empty(D * b + n_hidden, d, dtype=tokens.dtype, device=tokens.device)  # visible tokens, then masked
+        torch.addmm(enc.bias, flat, enc.weight[:, :Fw].t(), out=rows[: D * b])
+        if visible_cols:  # encoder([0, ..., 0, a, 1]) per token
+            torch.addmm(enc.bias + enc.weight[:, Fw], flat[:, Fw - visible_cols :],
+                        enc.weight[:, Fw - visible_cols : Fw].t(), out=rows[D * b :])
+        else:
+            torch.add(enc.bias, enc.weight[:, Fw], out=rows[D * b :].view(d))  # encoder([0, ..., 0, 1])
         first = self.blocks[0]
-        z1, z2 = first._tokenwise(rows)  # (D·b + 1, f/2) each
+        z1, z2 = first._tokenwise(rows)  # (D·b + n_hidden, f/2) each
         # Row of ``rows`` that position p of snippet i under mask j reads, in (Δ, b, M) order:
-        # its visible token p·b + i, or the masked token D·b (a gather is much faster than ``where``).
+        # its visible token p·b + i, or its masked row (a gather is much faster than ``where``).
         visible = torch.arange(D * b, device=tokens.device).view(D, b, 1)
-        index = torch.where(masks.t().reshape(D, 1, M), D * b, visible).reshape(-1)  # (Δ·b·M,)
+        hidden = visible + D * b if visible_cols else torch.full_like(visible, D * b)
+        index = torch.where(masks.t().reshape(D, 1, M), hidden, visible).reshape(-1)  # (Δ·b·M,)
 
-        def spread(u: torch.Tensor) -> torch.Tensor:  # (D·b + 1, c) -> (Δ, b·M, c)
+        def spread(u: torch.Tensor) -> torch.Tensor:  # (D·b + n_hidden, c) -> (Δ, b·M, c)
             return u.index_select(0, index).view(D, b * M, u.shape[-1])
 
         h = first._mix(spread(rows), spread(z1), spread(z2))  # (Δ, b·M, d)

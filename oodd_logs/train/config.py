@@ -52,6 +52,10 @@ class TrainConfig:
     max_epoch_snippets: int | None = None
     #: append actions to the tokens as inputs (the thesis did for grid world, not classic control).
     use_actions: bool = False
+    #: hide a masked step's action together with its state (the thesis's masking). False keeps
+    #: actions visible everywhere, so the model reconstructs each hidden state knowing the pushes
+    #: that produced it; only state columns are ever hidden.
+    mask_actions: bool = True
     #: seeds the weights, the shuffling and the training / validation masks.
     seed: int = 0
     #: "auto" (cuda when available), "cpu" or "cuda".
