@@ -63,6 +63,8 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
     then["fuzz_inputs"] = (["benchmarks.robustness.fuzz_inputs", "--smoke", "--out", str(d / "fuzz.md")],
                            d / "fuzz.md")
     then["onestep"] = (["benchmarks.experiments.onestep", "--smoke", "--out", str(d / "onestep.md")], d / "onestep.md")
+    then["episode_starts"] = (["benchmarks.experiments.episode_starts", "--smoke", "--out", str(d / "starts.md")],
+                              d / "starts.md")
     done: dict[str, tuple[subprocess.CompletedProcess, Path]] = {}
     with ThreadPoolExecutor(max_workers=2) as pool:
         for stage in (first, then):
@@ -192,6 +194,11 @@ def test_experiments_cell_end_to_end(runs):
     for method in ("intervals", "intervals_cal", "mean_std", "max"):
         assert 0.0 <= cell["ours"][method]["ood"]["f1"] <= 1.0
     assert set(cell["pedm"]["rules"]) == {"mean/quantile", "median/quantile"}
+    events = cell["events"]["intervals"]
+    assert list(events) == ["cusum", "any-detector"]  # the fitted rule first, then the thesis's
+    for rep in events.values():
+        assert rep["num_perturbed_episodes"] == 3 and 0 <= rep["num_detected"] <= 3
+        assert rep["false_alarms_per_hour"] == pytest.approx(rep["false_alarms"] / rep["nominal_hours"])
     tables = _tables(md.read_text())
     assert tables[0][0]["perturbation"] == "rotation=90"
     assert (md.parent / "gridworld.png").stat().st_size > 0
@@ -206,8 +213,15 @@ def test_experiments_analysis(runs):
 
 
 def test_experiments_summary(runs):
-    t = _table(runs, "experiments_summary", ["ID FA (intervals)"], rows=1)
-    assert (t[0]["experiment"], t[0]["level"], t[0]["perturbation"]) == ("GridWorld", "p=0.1", "rotation=90")
+    tables = _tables(_output(runs, "experiments_summary").read_text())
+    assert len(tables) == 2
+    f1, alarms = tables
+    assert (f1[0]["experiment"], f1[0]["level"], f1[0]["perturbation"]) == ("GridWorld", "p=0.1", "rotation=90")
+    assert _num(f1[0]["ID FA (intervals)"]) >= 0
+    # every rule's events: "FA/h · detected/perturbed · median delay", the cell's 3 perturbed episodes
+    for col in ("ours, CUSUM", "ours, thesis rule", "PEDM, thesis rule"):
+        fa_h, detected, _delay = alarms[0][col].split(" · ")
+        assert float(fa_h) >= 0 and detected.endswith("/3"), col
 
 
 def test_model_quality(runs):
@@ -243,6 +257,14 @@ def test_fuzz_inputs(runs):
     text = _output(runs, "fuzz_inputs").read_text()
     for cmd in ("info", "topics", "scan", "evaluate", "train", "fit", "annotations"):
         assert re.search(rf"\b{cmd} [1-9]", text), f"{cmd} never ran"
+
+
+def test_episode_starts(runs):
+    t = _table(runs, "episode_starts", ["snippets", "flagged", "median score", "rel. error", "alarms"], rows=4)
+    assert [r["first step"] for r in t] == ["0-4", "5-9", "10-19", "20+"]
+    # two episodes longer than 20 + Δ steps, stride 1: each gives every start of the closed bins once
+    assert [_num(r["snippets"]) for r in t[:3]] == [10, 10, 20] and _num(t[3]["snippets"]) > 0
+    assert all(0 <= _num(r["flagged"]) <= 100 for r in t)
 
 
 def test_onestep(runs):

@@ -253,7 +253,7 @@ def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], sp
 
     ``calibrated``: detectors from :func:`calibrated_detectors`, judged as one more method.
     """
-    from oodd_logs.evaluation.evaluate import rejudge, scan_for_evaluation
+    from oodd_logs.evaluation.evaluate import evaluate_events, rejudge, scan_for_evaluation
     from oodd_logs.evaluation.metrics import evaluate_scans
     from oodd_logs.model.artifact import Artifact
 
@@ -278,7 +278,11 @@ def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], sp
         val_errors = art.inference.val_errors.astype(np.float64)
     first = next(iter(ood))
     diag = _error_diagnostics(ood[first][0], id_scans[first], val_errors)
-    return {"ours": ours, "false_alarms": fa, "diagnostics": diag, "scan_seconds": seconds}
+    # alarms a person reads: every rule the model has (its fitted CUSUM rule, the thesis's any-detector)
+    pooled = {m: [scan, *id_scans[m]] for m, (scan,) in ood.items() if m != CALIBRATED}
+    events = {m: {rule: rep.to_dict() for rule, rep in by_rule.items()}
+              for m, by_rule in evaluate_events(pooled, art, stride=spec.scan_stride).items()}
+    return {"ours": ours, "false_alarms": fa, "events": events, "diagnostics": diag, "scan_seconds": seconds}
 
 
 # --------------------------------------------------------------------------- PEDM
@@ -308,6 +312,7 @@ def fit_pedm(gdir: str, spec: EnvSpec, snippet_len: int, context_len: int, args:
 
 def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, spec: EnvSpec, info: dict) -> dict[str, Any]:
     from benchmarks.experiments.pedm import evaluate_pedm
+    from benchmarks.experiments.peers import peer_events
     from oodd_logs.io.reader import read_log
 
     ood_eps = read_log(ood_file).episodes
@@ -330,6 +335,7 @@ def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, sp
                 "episode_rate": _nan_none(clean.episode_false_alarm_rate),
                 "snippet_rate": _nan_none(clean.snippet_false_alarm_rate),
             },
+            "events": peer_events(model, ood_eps + id_eps).to_dict(),
         }
     model.config = cfg
     return {**info, "native_step_auroc": native, "rules": rules}

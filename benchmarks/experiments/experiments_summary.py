@@ -25,8 +25,8 @@ def _f(x: float | None, nd: int = 2) -> str:
     return "n/a" if x is None else f"{x:.{nd}f}"
 
 
-def rows(results_dir: str) -> list[str]:
-    out = []
+def _cells(results_dir: str):
+    """(env, cell) of every cell in the results, experiments in table order, levels ascending."""
     for env in ("gridworld", "mountaincar", "cartpole"):
         path = os.path.join(results_dir, f"{env}.json")
         if not os.path.exists(path):
@@ -34,27 +34,52 @@ def rows(results_dir: str) -> list[str]:
         with open(path) as f:
             doc = json.load(f)
         spec = ENVS[env]
-        cells = sorted(doc["cells"].values(), key=lambda c: (c["level"], spec.perturbations.index(c["perturbation"])))
-        for c in cells:
-            ours = c["ours"]
-            f1 = " / ".join(_f(ours[m]["ood"]["f1"]) if m in ours else "n/a" for m in METHODS)
-            thesis = c.get("thesis", {}).get("ood_f1", {}).get("text", "-")
-            pedm = c.get("pedm") or {}
-            rules = pedm.get("rules", {})
-            pf1 = " / ".join(_f(rules[k]["metrics"]["ood"]["f1"]) for k in ("mean/quantile", "median/quantile") if k in rules)
-            ts = c["model"].get("train_summary", {})
-            cal = (c["model"].get("calibration") or {}).get("rate")
-            # CartPole keeps its unperturbed episodes out of the snippet metrics: their false
-            # alarms are stored beside them
-            fa = ours["intervals"].get("snippet_false_alarm_rate")
-            if fa is None:
-                fa = (c.get("false_alarms") or {}).get("intervals", {}).get("snippet_rate")
-            out.append(
-                f"| {TITLES[env]} | {level_label(env, c['level'])} | {c['perturbation']} | {thesis} | {f1} | "
-                f"{_f(ours['intervals']['step_auroc'])} / {_f(pedm.get('native_step_auroc'))} | "
-                f"{pf1 or 'n/a'} | {_f(fa)} | "
-                f"{ts.get('best_epoch', '?')}/{ts.get('epochs_run', '?')} | {cal if cal is not None else 'n/a'} |"
-            )
+        for c in sorted(doc["cells"].values(), key=lambda c: (c["level"], spec.perturbations.index(c["perturbation"]))):
+            yield env, c
+
+
+def _event(ev: dict | None) -> str:
+    """``FA/h · detected · median delay`` of one rule's event report."""
+    if not ev:
+        return "n/a"
+    det = f"{ev['num_detected']}/{ev['num_perturbed_episodes']}"
+    return f"{_f(ev.get('false_alarms_per_hour'), 1)} · {det} · {_f(ev.get('delay_steps_median'), 0)}"
+
+
+def event_rows(results_dir: str) -> list[str]:
+    """One row per cell: the alarms of our fitted CUSUM rule, of the thesis's rule, and of PEDM's."""
+    out = []
+    for env, c in _cells(results_dir):
+        ev = (c.get("events") or {}).get("intervals", {})
+        pedm = ((c.get("pedm") or {}).get("rules") or {}).get("mean/quantile", {})
+        f1 = c["ours"]["intervals"]["ood"]["f1"]
+        out.append(f"| {TITLES[env]} | {level_label(env, c['level'])} | {c['perturbation']} | {_f(f1)} | "
+                   f"{_event(ev.get('cusum'))} | {_event(ev.get('any-detector'))} | {_event(pedm.get('events'))} |")
+    return out
+
+
+def rows(results_dir: str) -> list[str]:
+    out = []
+    for env, c in _cells(results_dir):
+        ours = c["ours"]
+        f1 = " / ".join(_f(ours[m]["ood"]["f1"]) if m in ours else "n/a" for m in METHODS)
+        thesis = c.get("thesis", {}).get("ood_f1", {}).get("text", "-")
+        pedm = c.get("pedm") or {}
+        rules = pedm.get("rules", {})
+        pf1 = " / ".join(_f(rules[k]["metrics"]["ood"]["f1"]) for k in ("mean/quantile", "median/quantile") if k in rules)
+        ts = c["model"].get("train_summary", {})
+        cal = (c["model"].get("calibration") or {}).get("rate")
+        # CartPole keeps its unperturbed episodes out of the snippet metrics: their false
+        # alarms are stored beside them
+        fa = ours["intervals"].get("snippet_false_alarm_rate")
+        if fa is None:
+            fa = (c.get("false_alarms") or {}).get("intervals", {}).get("snippet_rate")
+        out.append(
+            f"| {TITLES[env]} | {level_label(env, c['level'])} | {c['perturbation']} | {thesis} | {f1} | "
+            f"{_f(ours['intervals']['step_auroc'])} / {_f(pedm.get('native_step_auroc'))} | "
+            f"{pf1 or 'n/a'} | {_f(fa)} | "
+            f"{ts.get('best_epoch', '?')}/{ts.get('epochs_run', '?')} | {cal if cal is not None else 'n/a'} |"
+        )
     return out
 
 
@@ -82,6 +107,19 @@ def main() -> None:
         "| per-step AUROC ours / PEDM | PEDM OOD F1 mean / median | ID FA (intervals) | epochs | cal. rate |",
         "|---|---|---|---|---|---|---|---|---|---|",
         *rows(args.results),
+        "",
+        "## Alarms: false alarms per hour · perturbed episodes detected · median delay (steps)",
+        "",
+        "The events a person reads, over the cell's perturbed and unperturbed test episodes: false",
+        "alarms per hour of nominal operation (before the onset, and whole unperturbed episodes), the",
+        "perturbed episodes with an alarm at or after the onset, and the median steps from the onset",
+        "to that alarm. CUSUM: the model's fitted alarm rule (`fit --alarms-per-hour`, default 1);",
+        "thesis rule: every run of snippets flagged by any `intervals` detector is one alarm; PEDM:",
+        "the same rule on its mean/quantile snippet verdicts. n/a: the cell ran before event metrics.",
+        "",
+        "| experiment | level | perturbation | OOD F1 (intervals) | ours, CUSUM | ours, thesis rule | PEDM, thesis rule |",
+        "|---|---|---|---|---|---|---|",
+        *event_rows(args.results),
         "",
     ]
     text = "\n".join(lines)

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from oodd_logs.errors import ConfigError
+from oodd_logs.evaluation.events import EventReport, event_report
 from oodd_logs.evaluation.metrics import EvalReport, auroc, evaluate_arrays
 from oodd_logs.io.reader import Episode
 from oodd_logs.io.spaces import DISCRETE, SpaceSpec
@@ -119,3 +120,26 @@ def evaluate_peer(model: StepScorePeer, episodes: Sequence[Episode]) -> tuple[Ev
     cfg = model.config
     report = evaluate_arrays(**model.snippet_arrays(episodes), snippet_len=cfg.snippet_len, context_len=cfg.context_len)
     return report, model.native_step_auroc(episodes)
+
+
+def peer_events(model: StepScorePeer, episodes: Sequence[Episode]) -> EventReport:
+    """Event metrics of a fitted peer on labelled episodes under the thesis's rule: every run of
+    flagged snippets is one alarm, raised at the last step of its first flagged window."""
+    from oodd_logs.detect.alarms import alarm_spans
+    from oodd_logs.scan.results import EpisodeScan
+
+    cfg = model.config
+    arrays = model.snippet_arrays(episodes)
+    scans = []
+    for k, ep in enumerate(episodes):
+        starts, flagged, score = arrays["snippet_start"][k], arrays["flagged"][k], arrays["score"][k]
+        empty = np.zeros((len(starts), 0))
+        es = EpisodeScan(
+            episode_id=ep.episode_id, first_step=ep.first_step, observations=ep.observations, actions=ep.actions,
+            log_times_ns=ep.log_times_ns, snippet_start=starts, errors=empty, verdicts=empty.astype(bool),
+            scores=empty, flagged=flagged, score=score, observation_perturbed=ep.observation_perturbed,
+        )
+        es.spans = alarm_spans("any-detector", None, ep.episode_id, starts, flagged, score, cfg.snippet_len,
+                               ep.first_step, ep.log_times_ns)
+        scans.append(es)
+    return event_report(scans, cfg.snippet_len, "any-detector")
