@@ -34,6 +34,12 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
 @click.option("--out-dir", default=None, type=click.Path(file_okay=False), help="Write sidecars (and .rrd files) into this folder.")
 @click.option("--rerun", "rerun", default="auto", show_default=True,
               help="Where the Rerun stream goes: auto (a running viewer, else save an .rrd beside the sidecar), save:PATH.rrd, spawn, connect[:URL], none.")
+@click.option("--recording-id", default=None, metavar="ID",
+              help="Rerun recording id. Default: one derived from the log's bytes (printed), so `rerun mcap convert "
+                   "LOG --application-id oodd-logs --recording-id ID` merges the log with the scan in one recording.")
+@click.option("--rerun-source-topics", is_flag=True,
+              help="Also send the log's own numeric topics into the Rerun recording (on its message_log_time "
+                   "timeline), so one viewer shows the physics beside the detections.")
 @click.option("--stride", default=1, show_default=True, type=click.IntRange(min=1), help="Steps between snippet starts.")
 @click.option("--threshold", type=click.Choice(["intervals", "mean_std", "max"]), default=None,
               help="Detector family; default: the one the artifact was fitted with.")
@@ -44,6 +50,7 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
 @click.option("--batch-size", default=512, show_default=True, type=click.IntRange(min=1), help="Snippets per forward pass (each runs every mask).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--no-steps", is_flag=True, help="Leave the per-step /oodd/steps topic out of the sidecar.")
+@click.option("--no-layout", is_flag=True, help="Do not write the Foxglove layout RUN.oodd.layout.json beside the sidecar.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CUDA, float32 on CPU.")
 @click.option("--workers", "-j", default="auto", show_default=True, callback=_workers_option, metavar="auto|N",
@@ -61,12 +68,13 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
 @click.option("--fail-on-ood", is_flag=True, help=f"Exit {EXIT_OOD} when anything was flagged and no file failed (to gate a pipeline).")
 @logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
-def scan(files, model, out, out_dir, rerun, stride, threshold, alarm_rule, batch_size, device, no_steps, precision, workers, threads,
-         scheduler, force, fail_on_ood, as_json, log_spec=None):
+def scan(files, model, out, out_dir, rerun, recording_id, rerun_source_topics, stride, threshold, alarm_rule, batch_size,
+         device, no_steps, no_layout, precision, workers, threads, scheduler, force, fail_on_ood, as_json, log_spec=None):
     """Scan logs for out-of-distribution dynamics.
 
-    Writes RUN.oodd.mcap (per-snippet annotations; open it with the log in Foxglove) and a Rerun
-    recording (RUN.oodd.rrd unless a viewer is running; open it with `rerun RUN.oodd.rrd`).
+    Writes RUN.oodd.mcap (per-snippet annotations; open it with the log in Foxglove, with the
+    layout RUN.oodd.layout.json) and a Rerun recording (RUN.oodd.rrd unless a viewer is running;
+    open it with `rerun RUN.oodd.rrd`).
 
     LOG_DIR_OR_GLOB: log files, folders (every *.mcap below, sidecars excepted) or quoted globs.
     A sidecar already up to date is skipped unless --force. Exit 1 when any file failed (the
@@ -91,6 +99,9 @@ def scan(files, model, out, out_dir, rerun, stride, threshold, alarm_rule, batch
         scheduler=scheduler,
         force=force,
         overwrite=force,
+        layout=not no_layout,
+        recording_id=recording_id or None,
+        rerun_source_topics=rerun_source_topics,
     )
     err = err_console()
     with progress() as bar:
@@ -205,7 +216,13 @@ def _tables(results) -> None:
             out.print(f"rerun:       {path}   (open with: rerun {path})", markup=False, highlight=False)
         elif r.rerun:
             out.print(f"rerun:       sent to {r.rerun}", markup=False, highlight=False)
-        out.print("foxglove:    open the log and its sidecar together to see /oodd/* beside the log's topics", markup=False, highlight=False)
+        if r.recording_id:
+            out.print(f"recording:   {r.recording_id}   (import the log into it: rerun mcap convert {r.path} "
+                      f"--application-id oodd-logs --recording-id {r.recording_id})", markup=False, highlight=False)
+        out.print("foxglove:    open the log and its sidecar together; /oodd/steps.score is the score aligned with the log",
+                  markup=False, highlight=False)
+        if r.layout:
+            out.print(f"layout:      {r.layout}   (Foxglove: Layouts > Import from file)", markup=False, highlight=False)
 
 
 def _first_alarm(s) -> str:

@@ -51,7 +51,10 @@ def test_schemas_channels_and_metadata_are_what_foxglove_reads(sidecar, scan):
     with open(sidecar, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        md = {m.name: m.metadata for m in reader.iter_metadata()}
+        records = [(m.name, m.metadata) for m in reader.iter_metadata()]
+    # one record, so generic tools (the mcap CLI, Foxglove's metadata view) show one
+    assert [name for name, _ in records] == [ann.SIDECAR_METADATA]
+    md = dict(records)
     topics = {c.topic: (c.message_encoding, summary.schemas[c.schema_id]) for c in summary.channels.values()}
     assert set(topics) == {ann.SNIPPET_TOPIC, ann.SPAN_TOPIC, ann.EVENT_TOPIC, ann.STEP_TOPIC}
     for enc, schema in topics.values():
@@ -70,6 +73,40 @@ def test_schemas_channels_and_metadata_are_what_foxglove_reads(sidecar, scan):
     assert json.loads(rec["intervals"]) == [[[0.5, 0.6], [1.0, None]], [[None, 0.01], [2.0, None]]]
     assert json.loads(rec["masks"])[0] == "00010111"
     assert json.loads(rec["unscanned"]) == [{"episode_id": 1, "num_observations": 5}]
+    assert rec["complete"] == "true" and rec["num_snippets"] == str(sum(e.num_snippets for e in scan.episodes))
+    # the snippet channel repeats what identifies the scan (a cut file has only that)
+    snip = next(c for c in summary.channels.values() if c.topic == ann.SNIPPET_TOPIC)
+    assert snip.metadata == {k: rec[k] for k in ann.CHANNEL_METADATA_KEYS}
+
+
+def test_events_follow_foxglove_log_schema(sidecar):
+    """Every /oodd/events message has exactly the published foxglove.Log fields, with Foxglove's
+    JSON encodings: a time as {sec, nsec}, the level as the enum's integer."""
+    schema = ann.LOG_SCHEMA
+    assert schema["title"] == "foxglove.Log"
+    assert set(schema["properties"]) == {"timestamp", "level", "message", "name", "file", "line"}
+    levels = {c["title"]: c["const"] for c in schema["properties"]["level"]["oneOf"]}
+    assert levels == {"UNKNOWN": 0, "DEBUG": 1, "INFO": 2, "WARNING": 3, "ERROR": 4, "FATAL": 5}
+    assert levels["WARNING"] == ann.LOG_LEVEL_WARNING
+    events = _messages(sidecar)[ann.EVENT_TOPIC]
+    assert events
+    for _t, _p, ev in events:
+        assert set(ev) == set(schema["required"])
+        assert set(ev["timestamp"]) == {"sec", "nsec"} and 0 <= ev["timestamp"]["nsec"] <= 999_999_999
+        assert type(ev["level"]) is int and ev["level"] in levels.values()
+        assert isinstance(ev["message"], str) and type(ev["line"]) is int and ev["line"] >= 0
+
+
+def test_every_schema_field_is_described(sidecar):
+    from mcap.reader import make_reader
+
+    with open(sidecar, "rb") as f:
+        summary = make_reader(f).get_summary()
+    for schema in summary.schemas.values():
+        doc = json.loads(schema.data)
+        assert doc.get("description"), schema.name
+        for name, prop in doc["properties"].items():
+            assert prop.get("description"), (schema.name, name)
 
 
 def test_messages_are_time_ordered_and_placed_at_the_right_times(sidecar, scan):
@@ -208,8 +245,12 @@ def test_truncated_sidecar_salvages_what_came_before(scan, tmp_path):
     cut.write_bytes(data[: len(data) // 2])
     sc = ann.read_sidecar(str(cut))
     assert sc.damaged and any("salvaged" in w for w in sc.warnings)
-    # the opening record survives the cut: the file still says what it is
+    # the record is written at the end and lost; the snippet channel still says what the file is
     assert sc.metadata["complete"] == "false" and sc.detector_names == scan.detector_names
+    assert sc.metadata["input_sha256"] == scan.input_sha256 and "num_snippets" not in sc.metadata
+    from oodd_logs.io.fileio import identify_file
+
+    assert identify_file(str(cut)).kind == "sidecar"
     full = ann.read_sidecar(p)
     assert 0 < sc.num_snippets < full.num_snippets
     k = sc.num_snippets

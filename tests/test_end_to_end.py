@@ -90,7 +90,7 @@ def test_rrd_holds_the_error_timelines(pipeline):
         paths.add(c.entity_path)
         b = c.to_record_batch()
         assert any(pa.types.is_integer(b.column(n).type) or pa.types.is_timestamp(b.column(n).type)
-                   for n in b.schema.names if n in ("step", "log_time")) or c.is_static
+                   for n in b.schema.names if n in ("step", "message_log_time")) or c.is_static
     assert any("error" in p for p in paths), sorted(paths)[:20]
     assert any("obs" in p for p in paths), sorted(paths)[:20]
 

@@ -87,8 +87,8 @@ def test_sidecar_and_rerun_carry_the_logs_own_times(robot):
     stamps = []
     for c in RrdReader(rrd).stream().filter(content="/oodd/**").to_chunks():
         b = c.to_record_batch()
-        if "log_time" in b.schema.names and pa.types.is_timestamp(b.schema.field("log_time").type):
-            stamps.append(b.column("log_time").cast(pa.int64()).to_numpy())
+        if "message_log_time" in b.schema.names and pa.types.is_timestamp(b.schema.field("message_log_time").type):
+            stamps.append(b.column("message_log_time").cast(pa.int64()).to_numpy())
     stamps = np.concatenate(stamps)
     assert stamps.size and np.isin(stamps, odom_times).all()
 

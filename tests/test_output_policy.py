@@ -331,7 +331,7 @@ def test_two_scans_racing_on_one_sidecar_leave_a_valid_file(files):
     side = files["run"].replace(".mcap", ".oodd.mcap")
     assert read_sidecar(side).num_snippets > 0 and read_sidecar_metadata(side)[0]["complete"] == "true"
     assert sorted(os.listdir(os.path.dirname(side))) == sorted(
-        os.path.basename(p) for p in (*files.values(), side)
+        os.path.basename(p) for p in (*files.values(), side, side.replace(".mcap", ".layout.json"))
     )
 
 

@@ -110,7 +110,7 @@ def test_a_pool_of_two_writes_the_same_sidecars_as_one_process(setup, tmp_path):
         _same_sidecars(f["sidecar"], s.sidecar)
         assert f["rerun"] == f"save:{f['sidecar'][: -len('.mcap')]}.rrd"
     # each worker saved its own file's .rrd; nothing temporary is left in the output folder
-    assert sorted(os.listdir(tmp_path)) == sorted(f"{n}.oodd.{ext}" for n in "abc" for ext in ("mcap", "rrd"))
+    assert sorted(os.listdir(tmp_path)) == sorted(f"{n}.oodd.{ext}" for n in "abc" for ext in ("mcap", "rrd", "layout.json"))
     job = ScanJob(model=model, config=ScanConfig(device="cpu"), out_dir=str(tmp_path), rerun="save", workers=2)
     seen = []
     again = run_scan([str(logs)], job, on_file=seen.append)
@@ -165,4 +165,4 @@ def test_one_file_with_workers_splits_its_snippets_and_writes_the_same_sidecar(s
     assert f["status"] == SCANNED and {k: f[k] for k in serial.files[1].counts} == serial.files[1].counts
     _same_sidecars(f["sidecar"], serial.files[1].sidecar)
     # --out-dir did not exist: the scan made it; the .rrd was saved beside the sidecar
-    assert sorted(os.listdir(tmp_path / "new")) == ["b.oodd.mcap", "b.oodd.rrd"]
+    assert sorted(os.listdir(tmp_path / "new")) == ["b.oodd.layout.json", "b.oodd.mcap", "b.oodd.rrd"]

@@ -97,7 +97,8 @@ def test_a_bad_file_is_reported_and_the_others_are_scanned(tmp_path, model):
     assert a.counts == {"episodes": 2, "steps": 60, "snippets": 2 * (31 - 8 + 1), "flagged": 0, "spans": 0}
     assert rep.files[3].flagged == rep.files[3].counts["snippets"] > 0  # 100x the training scale: all OOD
     # nothing half-written anywhere: only the two finished sidecars were added
-    assert sorted(os.listdir(tmp_path)) == ["a.mcap", "a.oodd.mcap", "b.mcap", "c.mcap", "d.mcap", "d.oodd.mcap"]
+    assert sorted(os.listdir(tmp_path)) == ["a.mcap", "a.oodd.layout.json", "a.oodd.mcap", "b.mcap", "c.mcap", "d.mcap",
+                                           "d.oodd.layout.json", "d.oodd.mcap"]
 
 
 def test_one_named_file_that_fails_is_a_one_line_error(tmp_path, model):
@@ -184,7 +185,7 @@ def test_a_rerun_after_an_interruption_picks_up_where_it_stopped(tmp_path, model
     with pytest.raises(KeyboardInterrupt):
         run_scan([str(tmp_path)], _job(model), on_episode=stop_in_b)
     # a is done, b left nothing behind (sidecars are atomic), c never started
-    assert sorted(os.listdir(tmp_path)) == ["a.mcap", "a.oodd.mcap", "b.mcap", "c.mcap"]
+    assert sorted(os.listdir(tmp_path)) == ["a.mcap", "a.oodd.layout.json", "a.oodd.mcap", "b.mcap", "c.mcap"]
     rep = run_scan([str(tmp_path)], _job(model))
     assert [r.status for r in rep.files] == [SKIPPED, SCANNED, SCANNED]
     assert rep.totals()["scanned"] == 2 and rep.totals()["skipped"] == 1

@@ -122,7 +122,7 @@ def test_snippet_values_sit_at_the_last_step_on_both_timelines(chunks, scan):
     times = ep.log_times_ns[last - ep.first_step]
     d = _temporal(chunks, f"{e}/errors")
     np.testing.assert_array_equal(d["step"], last)
-    np.testing.assert_array_equal(d["log_time"], times)  # ns survive exactly
+    np.testing.assert_array_equal(d[viewer.LOG_TIME_TIMELINE], times)  # ns survive exactly
     errors = np.array(d["Scalars:scalars"])
     assert errors.shape == (ep.num_snippets, len(scan.detector_names))
     for j in range(len(scan.detector_names)):
@@ -195,7 +195,7 @@ def test_alarm_text_at_detected_at_and_lane_over_the_evidence(chunks, scan):
     # the alarm sits where the first flagged window ends, on both timelines
     first = int(np.flatnonzero(ep.flagged)[0])
     assert d["step"][0] == ep.snippet_start[first] + scan.snippet_len - 1
-    assert d["log_time"] == [s.detected_at_ns for s in ep.spans]
+    assert d[viewer.LOG_TIME_TIMELINE] == [s.detected_at_ns for s in ep.spans]
     assert all(lvl == ["WARN"] for lvl in d["TextLog:level"])
     s0 = ep.spans[0]
     assert f"alarm at step {s0.detected_at}" in d["TextLog:text"][0][0]
@@ -260,11 +260,14 @@ def test_blueprint_and_recording_id(rrd, scan):
     (store,) = r.recordings()
     assert store.application_id == "oodd-logs" and store.recording_id == viewer.recording_id_for(scan)
     assert len(r.blueprints()) == 1
-    # the id is a function of the input and the artifact, nothing else
-    other = make_scan(scan.path, seed=5)
-    assert viewer.recording_id_for(other) == viewer.recording_id_for(scan)
+    # the id is a function of the log's bytes, nothing else: not its path, not the model
+    other = make_scan("elsewhere/copy.mcap", seed=5)
     other.artifact_sha256 = "c" * 64
+    assert viewer.recording_id_for(other) == viewer.recording_id_for(scan)
+    other.input_sha256 = "d" * 64
     assert viewer.recording_id_for(other) != viewer.recording_id_for(scan)
+    # the timeline of log times is named as Rerun's MCAP importer names it
+    assert viewer.LOG_TIME_TIMELINE == "message_log_time"
 
 
 def test_default_blueprint_lays_out_each_episode(rrd, scan):
@@ -399,7 +402,7 @@ def test_budget_summary_and_warnings_say_what_was_left_out(budget_rrd):
     # one TextLog where each rule first leaves an episode out: episode 4 (unflagged), episode 8 (full)
     rows = [d for static, d in got[f"{viewer.file_entity(scan)}/recording_budget"] if not static]
     assert sorted(r["step"][0] for r in rows) == [0, 0]
-    by_time = sorted((r["log_time"][0], r["TextLog:text"][0][0], r["TextLog:level"][0][0]) for r in rows)
+    by_time = sorted((r[viewer.LOG_TIME_TIMELINE][0], r["TextLog:text"][0][0], r["TextLog:level"][0][0]) for r in rows)
     assert [t for t, _, _ in by_time] == [scan.episodes[4].log_times_ns[0], scan.episodes[8].log_times_ns[0]]
     assert by_time[0][1].startswith("episode 4: 4 episodes logged in full; from here on only")
     assert by_time[1][1].startswith("episode 8: the recording holds max_detailed_episodes = 6")

@@ -16,7 +16,7 @@ import numpy as np
 
 from oodd_logs.errors import ConfigError
 
-__all__ = ["FieldRef", "FieldInfo", "numeric_fields"]
+__all__ = ["FieldRef", "FieldInfo", "numeric_fields", "field_values"]
 
 _TOKEN = re.compile(r"\[(-?\d+)\]|\.?([^.\[\]]+)")
 
@@ -218,3 +218,12 @@ def _numbers(value: Any) -> list[float]:
                 raise _NotNumeric(f"an array of {type(x).__name__}")
         return out
     raise _NotNumeric(f"a {type(value).__name__}" if not (_is_message(value) or _is_ros2(value) or isinstance(value, Mapping)) else "a message")
+
+
+def field_values(message: Any, tokens: tuple[str | int, ...]) -> list[float] | None:
+    """The numbers at a parsed path (:attr:`FieldRef.tokens`) of one decoded message, one per
+    element of an array; None where the message lacks the field or it is not numeric."""
+    try:
+        return _numbers(_get(message, tokens))
+    except (KeyError, AttributeError, IndexError, TypeError, _NotNumeric):
+        return None

@@ -8,7 +8,7 @@ Every command that writes calls :func:`check_output` for each output before writ
   device/inode, so symlinks and hardlinks count; ``force`` does not lift this;
 * never over an existing file of another kind than the output (told by content, not by name:
   MCAP magic and the sidecar's ``oodd`` record, PyTorch's zip archive with the artifact marker,
-  Rerun's ``RRF`` magic) unless ``force``; re-writing the command's own kind of output (a
+  Rerun's ``RRF`` magic, a Foxglove layout's JSON) unless ``force``; re-writing the command's own kind of output (a
   model over a model, the sidecar of the same log, an ``.rrd`` over an ``.rrd``) is allowed;
 * the output's folder must accept the temporary file (a probe file is made and removed), else
   one ``PATH: cannot write: REASON`` error.
@@ -49,16 +49,18 @@ __all__ = [
     "MODEL",
     "SIDECAR",
     "RRD",
+    "LAYOUT",
     "STALE_AFTER_S",
 ]
 
 #: Output kinds a writer declares to :func:`check_output`.
-LOG, MODEL, SIDECAR, RRD = "log", "model", "sidecar", "rrd"
+LOG, MODEL, SIDECAR, RRD, LAYOUT = "log", "model", "sidecar", "rrd", "layout"
 _WHAT = {
     LOG: "an episode log",
     MODEL: "a model artifact",
     SIDECAR: "a sidecar",
     RRD: "a Rerun recording",
+    LAYOUT: "a Foxglove layout",
 }
 #: A temporary file of ours is removed by a later run once it is this old (s, since its last
 #: write) and no process holds its lock.
@@ -137,7 +139,7 @@ class FoundFile:
     Attributes:
         kind: ``folder``, ``empty``, ``log`` (an MCAP that is not a sidecar), ``sidecar``,
             ``model`` (an oodd-logs artifact), ``torch`` (another PyTorch file), ``zip``,
-            ``pickle``, ``rrd`` or ``other``.
+            ``pickle``, ``rrd``, ``layout`` (a Foxglove layout file) or ``other``.
         input_path, input_file: for a sidecar, the log it annotates (as its ``oodd`` record says).
     """
 
@@ -157,12 +159,13 @@ class FoundFile:
             "zip": "a zip archive",
             "pickle": "a pickle file",
             "rrd": "a Rerun recording",
+            "layout": "a Foxglove layout",
         }.get(self.kind, "a file oodd-logs did not write")
 
 
 def _sidecar_record(path: str) -> dict[str, str] | None:
-    """The ``oodd`` record of an MCAP: from its summary, else from the records before the first
-    message (a sidecar writes its first ``oodd`` record right after the header); None if absent."""
+    """The ``oodd`` record of an MCAP: from its summary, else (a cut sidecar) what its
+    ``/oodd/snippets`` channel record says of the scan, read before the first message; None if absent."""
     from oodd_logs.errors import LogFormatError
     from oodd_logs.io.logformat import SIDECAR_METADATA
     from oodd_logs.io.mcapread import Damage, check_mcap_file, read_summary, walk
@@ -181,6 +184,8 @@ def _sidecar_record(path: str) -> dict[str, str] | None:
         for i, (kind, value) in enumerate(walk(path, Damage(path))):
             if kind == "metadata" and value[0] == SIDECAR_METADATA:
                 return dict(value[1])
+            if kind == "channel" and value.topic.startswith("/oodd/") and "sidecar_format_version" in value.metadata:
+                return dict(value.metadata)
             if kind == "message" or i > 64:
                 return None
     except (LogFormatError, OSError, ValueError):  # a damaged MCAP: whatever it is, not a readable sidecar
@@ -225,7 +230,23 @@ def identify_file(path: str) -> FoundFile:
         return FoundFile("pickle")
     if head.startswith(_RRD_MAGIC):
         return FoundFile("rrd")
+    if head.lstrip()[:1] == b"{" and _is_layout(path):
+        return FoundFile("layout")
     return FoundFile("other")
+
+
+def _is_layout(path: str) -> bool:
+    """Whether ``path`` is a Foxglove layout file: a JSON object with its panels and their tree."""
+    import json
+
+    try:
+        if os.path.getsize(path) > 16 << 20:
+            return False
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(doc, dict) and "configById" in doc and "layout" in doc
 
 
 def _same_file(a: str, b: str) -> bool:

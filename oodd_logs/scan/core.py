@@ -329,13 +329,14 @@ def scan_file(
     artifact_sha256: str = "",
     error_workers: int = 1,
     error_threads: int = 1,
+    input_sha256: str | None = None,
 ) -> ScanOutcome:
     """Scan one log with a fitted artifact, streaming each episode to the sinks.
 
     ``error_workers > 1`` computes the model's errors on that many processes (``error_threads``
     torch threads each, :class:`~oodd_logs.scan.errorpool.ErrorPool`) while this process reads, judges and writes:
     how one large log uses several cores. The result is the same as with one (CPU only; on
-    CUDA the model runs here).
+    CUDA the model runs here). ``input_sha256``: the log's hash when the caller has it already.
 
     Raises:
         LogFormatError: the file cannot be read at all.
@@ -363,7 +364,7 @@ def scan_file(
         observation_names=_feature_names(header.observation_space, "obs", header.metadata.get("observation_names")),
         action_names=_feature_names(header.action_space, "action", header.metadata.get("action_names")),
         artifact_sha256=artifact_sha256,
-        input_sha256=file_sha256(log.path),
+        input_sha256=input_sha256 or file_sha256(log.path),
     )
     sinks = list(sinks)
     outcome = ScanOutcome(scan, timings=timings)

@@ -35,6 +35,7 @@ from oodd_logs.scan.onefile import (
     sidecar_up_to_date,
     viewer_running,
 )
+from oodd_logs.view.foxglove_layout import layout_path
 
 __all__ = [
     "ScanJob",
@@ -195,7 +196,7 @@ def _check_job(files: Sequence[str], job: ScanJob) -> None:
         sidecar, rrd = output_paths(f, job.out, job.out_dir)
         saved = (arg or rrd) if kind == "save" else None
         check_outputs(f, job, sidecar, saved, writing=False)
-        for out in (sidecar, saved):
+        for out in (sidecar, saved, layout_path(sidecar) if job.layout else None):
             if out is None:
                 continue
             keys = [os.path.realpath(out)]

@@ -74,6 +74,12 @@ class ScanJob:
         overwrite: write over an existing file of another kind than the output (a log, a model,
             another log's sidecar); an input of the run is never written over
             (:func:`oodd_logs.io.fileio.check_output`). The CLI's ``--force`` sets both.
+        layout: also write the Foxglove layout beside each sidecar (``RUN.oodd.layout.json``,
+            :mod:`oodd_logs.view.foxglove_layout`).
+        recording_id: the Rerun recording id; None = :func:`oodd_logs.view.viewer.recording_id`
+            of the log's bytes.
+        rerun_source_topics: also send the log's own numeric fields into the recording
+            (:func:`oodd_logs.view.viewer.log_source_topics`); such a scan always rewrites its outputs.
     """
 
     model: str
@@ -87,6 +93,9 @@ class ScanJob:
     scheduler: str | None = None
     force: bool = False
     overwrite: bool = False
+    layout: bool = True
+    recording_id: str | None = None
+    rerun_source_topics: bool = False
 
     @property
     def distributed(self) -> bool:
@@ -105,6 +114,8 @@ class FileResult:
             came from another process).
         sidecar: the sidecar written (or found up to date).
         rerun: where the Rerun stream went (``save:PATH``, ``connect``, ...), None for none.
+        recording_id: the Rerun recording's id (None without a Rerun output).
+        layout: the Foxglove layout written beside the sidecar (or found there), None for none.
         error: one line naming the file and what went wrong (failed files only).
         counts: ``episodes``, ``steps``, ``snippets``, ``flagged``, ``spans`` (steps is None for a
             skipped sidecar written without ``/oodd/steps``).
@@ -117,6 +128,8 @@ class FileResult:
     outcome: ScanOutcome | None = None
     sidecar: str | None = None
     rerun: str | None = None
+    recording_id: str | None = None
+    layout: str | None = None
     error: str | None = None
     counts: dict[str, int | None] = field(default_factory=dict)
     seconds: float = 0.0
@@ -146,6 +159,8 @@ class FileResult:
             status=self.status,
             sidecar=self.sidecar,
             rerun=self.rerun,
+            recording_id=self.recording_id,
+            layout=self.layout,
             error=self.error,
             seconds=self.seconds,
             worker=self.worker,
@@ -258,25 +273,36 @@ def sidecar_up_to_date(
     return counts
 
 
-def already_done(path: str, job: ScanJob, artifact_sha256: str) -> FileResult | None:
-    """A :data:`SKIPPED` result if ``path``'s sidecar is up to date (and its ``.rrd`` exists when
-    the job saves one), else None. Reads the input once to hash it and the sidecar's summary."""
+def already_done(
+    path: str, job: ScanJob, artifact_sha256: str, input_sha256: str | None = None
+) -> FileResult | None:
+    """A :data:`SKIPPED` result if ``path``'s sidecar is up to date (and its ``.rrd`` and layout
+    exist when the job writes them), else None. Reads the input once to hash it (unless
+    ``input_sha256`` is given) and the sidecar's summary."""
+    from oodd_logs.view.foxglove_layout import layout_path
+
     t0 = time.perf_counter()
-    if not os.path.isfile(path):
-        return None
+    if not os.path.isfile(path) or job.rerun_source_topics:
+        return None  # the recording asked for holds what no sidecar records: write it again
     sidecar, rrd = output_paths(path, job.out, job.out_dir)
     target = resolve_rerun_target(job.rerun, rrd, several_processes=job.distributed)
-    counts = sidecar_up_to_date(sidecar, file_sha256(path), artifact_sha256, output_options(job, _autocast_for(job.config)))
+    input_sha256 = input_sha256 or file_sha256(path)
+    counts = sidecar_up_to_date(sidecar, input_sha256, artifact_sha256, output_options(job, _autocast_for(job.config)))
     if counts is None:
         return None
     saved = saved_rrd(target)
     if saved is not None and not os.path.exists(saved):
         return None  # the annotations are there but the recording asked for is not: redo both
+    layout = layout_path(sidecar) if job.layout else None
+    if layout is not None and not os.path.exists(layout):
+        return None
     return FileResult(
         path,
         status=SKIPPED,
         sidecar=sidecar,
         rerun=target if target != "none" else None,
+        recording_id=(job.recording_id or recording_id(input_sha256)) if target != "none" else None,
+        layout=layout,
         counts=counts,
         seconds=time.perf_counter() - t0,
         worker=worker_name(),
@@ -331,8 +357,15 @@ def scan_one(
             a failed result. Errors that are not :class:`OoddError` are returned as failed
             results too unless ``raise_errors``: one bad file must not stop a fleet scan.
     """
+    from oodd_logs.view.foxglove_layout import layout_for_scan, layout_path, write_layout
     from oodd_logs.view.sidecar import SidecarWriter
-    from oodd_logs.view.viewer import RerunSink, discard_recording, finish_recording, open_recording
+    from oodd_logs.view.viewer import (
+        RerunSink,
+        discard_recording,
+        finish_recording,
+        log_source_topics,
+        open_recording,
+    )
 
     t_start = time.perf_counter()
     sidecar, rrd = output_paths(path, job.out, job.out_dir)
@@ -344,17 +377,22 @@ def scan_one(
         saved = saved_rrd(target)
         check_outputs(path, job, sidecar, saved, writing=False)
         options = output_options(job, _autocast_for(job.config))
+        input_sha256 = file_sha256(path) if os.path.isfile(path) else None
         if not job.force:
-            done = already_done(path, job, artifact_sha256)
+            done = already_done(path, job, artifact_sha256, input_sha256)
             if done is not None:
                 return done
         notes: list[str] = []
         check_outputs(path, job, sidecar, saved, writing=True, warn=notes.append)
-        # one stable id per (log, model): re-scanning replaces, not piles up, in the viewer
-        rec = open_recording(target, recording_id=recording_id(path, artifact_sha256))
+        # one stable id per log: re-scanning replaces, not piles up, in the viewer, and Rerun's own
+        # import of the log given this id lands in the same recording
+        rid = job.recording_id or (recording_id(input_sha256) if input_sha256 else None)
+        rec = open_recording(target, recording_id=rid)
+        result.recording_id = rid if rec is not None else None
+        source_roots = log_source_topics(rec, path) if rec is not None and job.rerun_source_topics else []
         metadata = {"model": os.path.basename(job.model), "scan_options": options_json(options)}
         sinks: list[Any] = [SidecarWriter(sidecar, metadata=metadata, steps=job.sidecar_steps)]
-        rerun_sink = RerunSink(rec, sidecar=sidecar) if rec is not None else None
+        rerun_sink = RerunSink(rec, sidecar=sidecar, source_topics=source_roots) if rec is not None else None
         if rerun_sink is not None:
             sinks.append(rerun_sink)
 
@@ -364,8 +402,10 @@ def scan_one(
 
         outcome = scan_file(
             path, artifact, job.config, sinks=sinks, on_episode=episode_cb, artifact_sha256=artifact_sha256,
-            error_workers=error_workers, error_threads=error_threads,
+            error_workers=error_workers, error_threads=error_threads, input_sha256=input_sha256,
         )
+        if job.layout:
+            result.layout = write_layout(layout_for_scan(outcome.scan, steps=job.sidecar_steps), layout_path(sidecar))
         if rec is not None:
             finish_recording(rec, target)
             rec = None
@@ -393,7 +433,7 @@ def scan_one(
         if rec is not None:  # failed mid-file: close the stream, drop a partial .rrd
             discard_recording(rec)
     if result.status == FAILED:
-        result.sidecar = result.rerun = None
+        result.sidecar = result.rerun = result.recording_id = result.layout = None
     result.seconds = time.perf_counter() - t_start
     return result
 
@@ -408,13 +448,19 @@ def check_outputs(
     warn: Callable[[str], None] | None = None,
 ) -> None:
     """The output policy (:func:`oodd_logs.io.fileio.check_output`) for one log's sidecar and,
-    when the job saves one, its ``.rrd``: neither over the log, the model or each other."""
-    from oodd_logs.io.fileio import RRD, SIDECAR, check_output
+    when the job writes them, its ``.rrd`` and Foxglove layout: none over the log, the model or
+    each other."""
+    from oodd_logs.io.fileio import LAYOUT, RRD, SIDECAR, check_output
+    from oodd_logs.view.foxglove_layout import layout_path
 
     inputs = [path, job.model]
-    check_output(sidecar, SIDECAR, inputs=inputs, outputs=[rrd], source=path, force=job.overwrite,
+    layout = layout_path(sidecar) if job.layout else None
+    check_output(sidecar, SIDECAR, inputs=inputs, outputs=[rrd, layout], source=path, force=job.overwrite,
                  writing=writing, warn=warn)
     if rrd is not None:
-        check_output(rrd, RRD, inputs=inputs, outputs=[sidecar], force=job.overwrite, writing=writing, warn=warn)
+        check_output(rrd, RRD, inputs=inputs, outputs=[sidecar, layout], force=job.overwrite, writing=writing, warn=warn)
+    if layout is not None:
+        check_output(layout, LAYOUT, inputs=inputs, outputs=[sidecar, rrd], force=job.overwrite, writing=writing,
+                     warn=warn)
 
 

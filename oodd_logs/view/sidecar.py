@@ -3,8 +3,10 @@
 The sidecar never repeats the log's data; it holds only ``/oodd/...`` channels on the log's own
 clock, so a viewer that opens both files at once (Foxglove does) shows them on one timeline. All
 messages are JSON with a ``jsonschema`` schema, so Foxglove's Plot panel can plot any field
-(``/oodd/snippets.score``, ``/oodd/snippets.errors[0]``); detections also go out as Foxglove's
-well-known ``foxglove.Log`` so its Log panel lists them. ``docs/annotations.md`` is the reference.
+(``/oodd/steps.score`` is the combined score at the step where its window ends, aligned with the
+log; ``/oodd/snippets`` messages sit at their window's first step); detections also go out as
+Foxglove's well-known ``foxglove.Log`` so its Log panel lists them. ``docs/annotations.md`` is the
+reference, :mod:`oodd_logs.view.foxglove_layout` the Foxglove layout that shows them.
 
 Channels (all times integer ns, ``publish_time = log_time``, messages of every topic in
 ``log_time`` order):
@@ -18,8 +20,10 @@ Channels (all times integer ns, ``publish_time = log_time``, messages of every t
   that *ends* there (what an online detector would know at that step) and whether the step lies
   in a flagged span. It makes a step-aligned trace for plots and state panels.
 
-The run's parameters go in one metadata record named :data:`SIDECAR_METADATA` (string values;
-structured ones as JSON, ``null`` standing for an infinite interval bound).
+The run's parameters go in one metadata record named :data:`SIDECAR_METADATA`, written when the
+file is finished (string values; structured ones as JSON, ``null`` standing for an infinite
+interval bound). The ``/oodd/snippets`` channel's own metadata repeats what identifies the scan
+(:data:`CHANNEL_METADATA_KEYS`), which a file cut before its end still holds.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ __all__ = [
     "STEP_SCHEMA",
     "LOG_SCHEMA",
     "LOG_LEVEL_WARNING",
+    "CHANNEL_METADATA_KEYS",
     "SidecarData",
     "SidecarWriter",
     "sidecar_path",
@@ -110,7 +115,7 @@ SPAN_SCHEMA: dict[str, Any] = {
     "windows), stamped at detected_at, the last step of its first flagged window (when the data first showed it).",
     "type": "object",
     "properties": {
-        "episode_id": _INT,
+        "episode_id": {**_INT, "description": "episode id within the scanned log"},
         "rule": {"type": "string", "description": "the decision rule that raised the alarm"},
         "detected_at": {**_INT, "description": "last step of the first flagged window: the earliest moment"},
         "detected_at_ns": {**_INT, "description": "log time of detected_at, ns"},
@@ -136,15 +141,16 @@ STEP_SCHEMA: dict[str, Any] = {
     "(null before the first snippet ends); in_span tells whether the step lies in a flagged span.",
     "type": "object",
     "properties": {
-        "episode_id": _INT,
-        "step": _INT,
+        "episode_id": {**_INT, "description": "episode id within the scanned log"},
+        "step": {**_INT, "description": "step index within the recorded episode"},
         "score": {**_NUM, "description": "max combined score of snippets ending here"},
         "flagged": {"type": ["boolean", "null"], "description": "a snippet ending here is flagged"},
         "in_span": {"type": "boolean", "description": "the step lies inside a merged flagged span"},
     },
     "required": ["episode_id", "step", "score", "flagged", "in_span"],
 }
-#: The six required fields of Foxglove's ``foxglove.Log`` JSON schema.
+#: Foxglove's published ``foxglove.Log`` JSON schema (the six fields of foxglove-sdk 0.30's
+#: ``Log``). Foxglove's JSON encoding writes a time as ``{sec, nsec}`` and an enum as its integer.
 LOG_SCHEMA: dict[str, Any] = {
     "title": LOG_SCHEMA_NAME,
     "description": "A log message",
@@ -157,15 +163,33 @@ LOG_SCHEMA: dict[str, Any] = {
                 "sec": {"type": "integer", "minimum": 0},
                 "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
             },
+            "description": "Timestamp of log message",
         },
-        "level": {"title": "foxglove.LogLevel", "type": "integer", "minimum": 0, "maximum": 5},
-        "message": {"type": "string"},
-        "name": {"type": "string"},
-        "file": {"type": "string"},
-        "line": {"type": "integer", "minimum": 0},
+        "level": {
+            "title": "foxglove.LogLevel",
+            "description": "Log level",
+            "oneOf": [
+                {"title": "UNKNOWN", "const": 0, "description": "Unknown log level"},
+                {"title": "DEBUG", "const": 1, "description": "Debug log level"},
+                {"title": "INFO", "const": 2, "description": "Info log level"},
+                {"title": "WARNING", "const": 3, "description": "Warning log level"},
+                {"title": "ERROR", "const": 4, "description": "Error log level"},
+                {"title": "FATAL", "const": 5, "description": "Fatal log level"},
+            ],
+        },
+        "message": {"type": "string", "description": "Log message"},
+        "name": {"type": "string", "description": "Process or node name"},
+        "file": {"type": "string", "description": "Filename"},
+        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
     },
     "required": ["timestamp", "level", "message", "name", "file", "line"],
 }
+#: What the ``/oodd/snippets`` channel's metadata repeats of the ``oodd`` record, so that a
+#: sidecar cut before its end (no record, no summary) still says what it is and what it scanned.
+CHANNEL_METADATA_KEYS = (
+    "sidecar_format_version", "software_version", "input_file", "input_path", "input_sha256",
+    "artifact_sha256", "snippet_len", "context_len", "detectors",
+)
 
 
 # ---------------------------------------------------------------------------------------- write
@@ -298,7 +322,8 @@ def _episode_records(scan: FileScan, ep: EpisodeScan, with_steps: bool) -> list[
 
 
 def _metadata(scan: FileScan, extra: Mapping[str, Any] | None, counts: Mapping[str, int] | None) -> dict[str, str]:
-    """The ``oodd`` record. Without ``counts`` only what is known before the first episode."""
+    """The ``oodd`` record. Without ``counts`` only what is known before the first episode
+    (``complete`` is then ``"false"``)."""
     from oodd_logs import __version__
 
     masks = np.asarray(scan.masks, dtype=bool).reshape(len(scan.detector_names), -1)
@@ -338,12 +363,11 @@ def _metadata(scan: FileScan, extra: Mapping[str, Any] | None, counts: Mapping[s
 class SidecarWriter:
     """Writes a sidecar as a scan streams; a :class:`oodd_logs.scan.core.ScanSink`.
 
-    Lifecycle: ``begin_file(scan)`` (opens a temporary file next to ``path`` and writes the
-    first ``oodd`` record: what is being scanned), ``add_episode(scan, episode)`` per scanned
-    episode (its messages, in log-time order), ``finish_file(scan)`` (the second ``oodd``
-    record with the counts, unscanned episodes and warnings; then footer and rename), or
-    ``abort()`` (close and remove the temporary file). Readers merge the two records, the later
-    one winning; the first one lets a cut sidecar still say what it is.
+    Lifecycle: ``begin_file(scan)`` (opens a temporary file next to ``path``; the channels, the
+    ``/oodd/snippets`` one carrying what is being scanned in its metadata),
+    ``add_episode(scan, episode)`` per scanned episode (its messages, in log-time order),
+    ``finish_file(scan)`` (the one ``oodd`` record with the counts, unscanned episodes and
+    warnings; then footer and rename), or ``abort()`` (close and remove the temporary file).
 
     Args:
         path: output file, conventionally :func:`sidecar_path` of the log. Must not be the log.
@@ -387,14 +411,16 @@ class SidecarWriter:
         fd, self._tmp = temp_beside(out, hidden=True)
         self._stream = os.fdopen(fd, "wb")
         w = self._writer = ChunkedWriter(self._stream, chunk_size=self.chunk_size, library=f"oodd-logs {__version__}")
-        # Written before any message, outside chunks: a cut sidecar still says what it is.
-        w.add_metadata(SIDECAR_METADATA, _metadata(scan, self.metadata, None))
+        # The one `oodd` record is written at the end; the first channel's metadata says what is
+        # scanned, so a sidecar cut before its end still tells what it is.
+        opening = _metadata(scan, self.metadata, None)
         topics = [(SNIPPET_TOPIC, SNIPPET_SCHEMA), (SPAN_TOPIC, SPAN_SCHEMA), (EVENT_TOPIC, LOG_SCHEMA)]
         if self.steps:
             topics.append((STEP_TOPIC, STEP_SCHEMA))
         for topic, schema in topics:
             sid = w.register_schema(name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode())
-            self._channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            md = {k: opening[k] for k in CHANNEL_METADATA_KEYS} if topic == SNIPPET_TOPIC else None
+            self._channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid, metadata=md)
         self._seq = dict.fromkeys(self._channels, 0)
 
     def add_episode(self, scan: FileScan, episode: EpisodeScan) -> None:
@@ -417,7 +443,7 @@ class SidecarWriter:
         c["num_spans"] += len(episode.spans)
 
     def finish_file(self, scan: FileScan) -> str:
-        """Write the closing record and footer, rename into place; returns the path."""
+        """Write the ``oodd`` record and the footer, rename into place; returns the path."""
         if self._writer is None or self._tmp is None:
             raise RuntimeError("finish_file() before begin_file()")
         try:
@@ -631,6 +657,7 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
     snippets: list[dict[str, Any]] = []
     span_msgs: list[dict[str, Any]] = []
     num_events = 0
+    opening: dict[str, str] | None = None  # what the snippet channel says; stands in for a missing record
     for kind, rec in walk(p, damage):
         if kind == "message":
             cid, log_time, data = rec
@@ -652,16 +679,20 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
             else:
                 num_events += 1
         elif kind == "metadata" and rec[0] == SIDECAR_METADATA:
-            # the closing record (counts, unscanned, warnings) updates the opening one
             md = {**(md or {}), **rec[1]}
         elif kind == "channel":
             topic_of[rec.id] = rec.topic
             topics.setdefault(rec.topic, 0)
+            if rec.topic == SNIPPET_TOPIC and "sidecar_format_version" in rec.metadata:
+                opening = dict(rec.metadata)
             if rec.topic.startswith("/oodd/") and rec.message_encoding != "json":
                 raise LogFormatError(f"{p}: topic {rec.topic!r} has encoding {rec.message_encoding!r}, expected 'json'")
     damaged = damage.damaged
     warnings = damage.warnings
 
+    if md is None and opening is not None:
+        # cut before its end: the record is missing, the channel still says what was scanned
+        md = {**opening, "complete": "false"}
     if md is None:
         found = ", ".join(sorted(topics)) or "none"
         hint = ""
@@ -756,8 +787,8 @@ def read_sidecar_metadata(path: str | os.PathLike[str]) -> tuple[dict[str, str],
     is up to date, in milliseconds however large the sidecar.
 
     Returns:
-        ``(metadata, topic_counts)``: the ``oodd`` records merged in file order (the closing one
-        wins), and messages per topic from the summary statistics.
+        ``(metadata, topic_counts)``: the ``oodd`` record, and messages per topic from the
+        summary statistics.
 
     Raises:
         LogFormatError: naming the file, when it is missing, not MCAP, has no readable summary

@@ -5,11 +5,16 @@ This is the only module that imports ``rerun``. Library code takes an explicit
 viewer) is the caller's choice, parsed from one string by :func:`open_recording`. Every timeline
 goes out in one ``send_columns`` call per entity.
 
-Two timelines: ``step`` (the recorded-episode step index, a sequence) and ``log_time`` (the log's
-MCAP log time, a timestamp), so the views line up with the log in either unit. Rerun's own
-automatic ``log_time`` (the wall clock of the logging call) is switched off on the streams
-:func:`open_recording` makes, so it cannot collide with the log's; :func:`log_scan` only sends
-columns and static data, so it never adds wall-clock times either.
+Two timelines: ``step`` (the recorded-episode step index, a sequence) and ``message_log_time``
+(the log's MCAP log time, a timestamp), so the views line up with the log in either unit. The
+second is named as Rerun's own MCAP importer names it (``rerun run.mcap``, ``rerun mcap
+convert``), so the log imported by Rerun and this recording share one time axis; the recording
+id (:func:`recording_id`) is a function of the log's bytes, so an import given the same id and
+application id (``rerun mcap convert run.mcap --application-id oodd-logs --recording-id ID``)
+merges with this recording in the viewer. :func:`log_source_topics` sends the log's own numeric
+fields into the recording itself, at ``<topic>/<field>`` on the log-time timeline. Rerun's
+automatic wall-clock ``log_time`` and ``log_tick`` are switched off on the streams
+:func:`open_recording` makes; :func:`log_scan` only sends columns and static data.
 
 **Snippet-level values (errors, scores, verdicts) sit at the snippet's last step**: that is the
 first moment an online detector could have known them. So does each span's alarm: its text entry
@@ -35,6 +40,7 @@ Entity layout (``<log>`` is the log's file name without ``.mcap``, made path-saf
     /oodd/<log>/episode_<id>/verdict/alarm    StateChange: none / evidence (not yet known) / raised,
                                               over each span, raised from its detected_at
     /oodd/<log>/episode_<id>/detections       TextLog at each span's detected_at
+    <topic>/<field>                           with log_source_topics: the log's numeric fields
 
 **An episode costs the same few chunks whatever M is** (at most 19: a static style chunk and
 one data chunk per entity, none of a detector's own): the ``.rrd`` footer keeps a manifest row
@@ -74,6 +80,7 @@ __all__ = [
     "ROOT",
     "STEP_TIMELINE",
     "LOG_TIME_TIMELINE",
+    "log_source_topics",
     "open_recording",
     "finish_recording",
     "discard_recording",
@@ -94,7 +101,10 @@ __all__ = [
 APPLICATION_ID = "oodd-logs"
 ROOT = "/oodd"
 STEP_TIMELINE = "step"
-LOG_TIME_TIMELINE = "log_time"
+#: Rerun's MCAP importer's name for a message's log time; the log's clock in this recording too.
+LOG_TIME_TIMELINE = "message_log_time"
+#: Numeric arrays wider than this are left out of :func:`log_source_topics` (images, point clouds).
+MAX_SOURCE_VALUES = 64
 #: Episodes laid out as their own tab in the default blueprint (flagged ones first); the rest
 #: are in the recording and one click away in the streams panel. A tab per episode of a
 #: thousand-episode file would make the viewer crawl.
@@ -256,16 +266,17 @@ def recording(
     finish_recording(rec, target)
 
 
-def recording_id(path: str | os.PathLike[str], artifact_sha256: str) -> str:
-    """The recording id of a scan of the log at ``path`` with an artifact (UUID5 of the absolute
-    path and the artifact's hash): rescanning a log, changed or not, replaces its recording in a
-    running viewer instead of adding one."""
-    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"oodd-logs:{os.path.abspath(path)}:{artifact_sha256}"))
+def recording_id(input_sha256: str) -> str:
+    """The recording id of a log with these bytes (a UUID5 of their SHA-256): every scan of the
+    log, and Rerun's own import of it given this id, go into one recording, wherever the file lies."""
+    if not input_sha256:
+        raise ConfigError("a recording id needs the log's SHA-256")
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"oodd-logs:log:{input_sha256}"))
 
 
 def recording_id_for(scan: FileScan) -> str:
     """:func:`recording_id` of a scanned file."""
-    return recording_id(scan.path, scan.artifact_sha256)
+    return recording_id(scan.input_sha256)
 
 
 # -------------------------------------------------------------------------------- entity paths
@@ -706,6 +717,7 @@ class RerunSink:
         max_detailed_episodes: episodes one file may log; None = no limit (the file may then be
             unreadable past some 4,000 episodes).
         sidecar: the sidecar's path, named in the summary as where the left-out episodes are.
+        source_topics: entity roots :func:`log_source_topics` sent, shown in a blueprint tab.
 
     Attributes:
         warnings: one line per file whose episodes did not all fit, naming the file.
@@ -719,6 +731,7 @@ class RerunSink:
         max_episode_tabs: int = MAX_EPISODE_TABS,
         max_detailed_episodes: int | None = MAX_DETAILED_EPISODES,
         sidecar: str | None = None,
+        source_topics: Sequence[str] = (),
     ):
         if max_detailed_episodes is not None and max_detailed_episodes < 0:
             raise ConfigError(f"max_detailed_episodes must be >= 0 or None, got {max_detailed_episodes}")
@@ -727,6 +740,7 @@ class RerunSink:
         self.max_episode_tabs = max_episode_tabs
         self.max_detailed_episodes = max_detailed_episodes
         self.sidecar = sidecar
+        self.source_topics = list(source_topics)
         self.warnings: list[str] = []
         self._scans: list[FileScan] = []
         self._file: tuple[FileScan, _FileStyle, _Budget] | None = None
@@ -770,7 +784,9 @@ class RerunSink:
         self._scans.append(shown)
         self._file = None
         if self.blueprint:
-            self.rec.send_blueprint(scan_blueprint(self._scans, max_episode_tabs=self.max_episode_tabs))
+            self.rec.send_blueprint(
+                scan_blueprint(self._scans, max_episode_tabs=self.max_episode_tabs, source_topics=self.source_topics)
+            )
 
     def abort(self) -> None:
         pass
@@ -802,6 +818,104 @@ def log_scan(
         sink.add_episode(scan, ep)
     sink.finish_file(scan)
     return sink.warnings
+
+
+# ---------------------------------------------------------------------------- the log's own topics
+def _entity_of(topic: str, path: str) -> str:
+    """``/odom`` + ``pose.position.x`` -> ``/odom/pose/position/x``; each part made path-safe."""
+    parts = [p for p in topic.split("/") if p]
+    parts += [p for p in re.split(r"[.\[\]]+", path) if p]
+    return "/" + "/".join(_safe(p) for p in parts) if parts else "/_"
+
+
+class _SourceField:
+    """One numeric field of one topic, gathered message by message."""
+
+    __slots__ = ("path", "tokens", "width", "times", "values")
+
+    def __init__(self, path: str, tokens: tuple[str | int, ...], width: int) -> None:
+        self.path, self.tokens, self.width = path, tokens, width
+        self.times: list[int] = []
+        self.values: list[list[float]] = []
+
+
+def _source_fields(path: str, max_values: int) -> dict[str, list[_SourceField]]:
+    """Per topic of the log (the sidecar's ``/oodd/...`` excepted), its numeric fields as the
+    first decodable message shows them, with every message's values and log time."""
+    from oodd_logs.io.decode import make_decoder
+    from oodd_logs.io.fields import FieldRef, field_values, numeric_fields
+    from oodd_logs.io.mcapread import Damage, check_mcap_file, walk
+
+    check_mcap_file(path)
+    schemas: dict[int, object] = {}
+    decoders: dict[int, object] = {}
+    topic_of: dict[int, str] = {}
+    fields: dict[str, list[_SourceField] | None] = {}
+    for kind, rec in walk(path, Damage(path)):
+        if kind == "message":
+            cid, log_time, data = rec
+            decode = decoders.get(cid)
+            if decode is None:
+                continue
+            topic = topic_of[cid]
+            try:
+                msg = decode(data)
+            except Exception:  # noqa: BLE001 - decoders raise their own types on bad bytes
+                continue
+            found = fields.get(topic)
+            if found is None:
+                found = fields[topic] = [
+                    _SourceField(f.path, FieldRef.parse(f"{topic}:{f.path}").tokens, f.length)
+                    for f in numeric_fields(msg)
+                    if f.length <= max_values
+                ]
+            for fld in found:
+                vals = field_values(msg, fld.tokens) or []
+                if len(vals) != fld.width:
+                    vals = (vals + [math.nan] * fld.width)[: fld.width]
+                fld.times.append(log_time)
+                fld.values.append(vals)
+        elif kind == "schema":
+            schemas[rec.id] = rec
+        elif kind == "channel" and rec.id not in topic_of:
+            topic_of[rec.id] = rec.topic
+            if rec.topic == ROOT or rec.topic.startswith(ROOT + "/"):
+                continue
+            try:
+                decoders[rec.id] = make_decoder(rec.message_encoding, schemas.get(rec.schema_id), rec.topic, path)
+            except Exception:  # noqa: BLE001 - an encoding oodd-logs cannot decode: not plotted
+                continue
+    return {t: f for t, f in fields.items() if f}
+
+
+def log_source_topics(
+    rec: rr.RecordingStream, path: str | os.PathLike[str], *, max_values: int = MAX_SOURCE_VALUES
+) -> list[str]:
+    """Send the log's own numeric fields into ``rec``: each field of each topic as scalar series
+    at ``<topic>/<field>`` (``/episode/observation``, ``/odom/pose/pose/position/x``) on the
+    :data:`LOG_TIME_TIMELINE` timeline at each message's log time, so one view shows the
+    physics beside the detections. Booleans are 0/1; arrays wider than ``max_values`` are left
+    out. Returns the topics' entity roots, for the blueprint."""
+    import rerun as rr
+
+    p = os.fspath(path)
+    roots: list[str] = []
+    for topic, found in _source_fields(p, max_values).items():
+        for fld in found:
+            if not fld.times:
+                continue
+            e = _entity_of(topic, fld.path)
+            names = [fld.path or topic] if fld.width == 1 else [f"{fld.path}[{i}]" for i in range(fld.width)]
+            rec.log(e, rr.SeriesLines(names=names), static=True)
+            times = np.asarray(fld.times, dtype=np.int64)
+            values = np.asarray(fld.values, dtype=np.float64).reshape(len(times), fld.width)
+            rec.send_columns(
+                e,
+                indexes=[rr.TimeColumn(LOG_TIME_TIMELINE, timestamp=times.astype("datetime64[ns]"))],
+                columns=rr.Scalars.columns(scalars=values),
+            )
+        roots.append(_entity_of(topic, ""))
+    return roots
 
 
 # ------------------------------------------------------------------------------------- blueprint
@@ -850,13 +964,21 @@ def _episode_layout(scan: FileScan, ep: EpisodeScan) -> rrb.Container:
     return rrb.Vertical(*rows, row_shares=shares, name=title)
 
 
-def scan_blueprint(scans: Sequence[FileScan], *, max_episode_tabs: int = MAX_EPISODE_TABS) -> rrb.Blueprint:
+def scan_blueprint(
+    scans: Sequence[FileScan], *, max_episode_tabs: int = MAX_EPISODE_TABS, source_topics: Sequence[str] = ()
+) -> rrb.Blueprint:
     """The default layout: per file an overview tab (every episode's combined score, all
     detections, the scan parameters), then a tab per episode (flagged episodes first, at most
-    ``max_episode_tabs`` per file) with error timelines above the observations."""
+    ``max_episode_tabs`` per file) with error timelines above the observations; with
+    ``source_topics`` (from :func:`log_source_topics`) a tab of the log's own topics and the scores."""
     import rerun.blueprint as rrb
 
     tabs: list[rrb.Container] = []
+    if source_topics:
+        scores = [f"{episode_entity(scan, e.episode_id)}/score" for scan in scans for e in scan.episodes]
+        views = [rrb.TimeSeriesView(origin="/", contents=scores, name="combined OOD score (every episode)")]
+        views += [rrb.TimeSeriesView(origin=t, name=f"log topic {t}") for t in source_topics]
+        tabs.append(rrb.Vertical(*views, name=f"log topics (timeline {LOG_TIME_TIMELINE})"))
     for scan in scans:
         base, stem = file_entity(scan), _stem(scan)
         tabs.append(
@@ -881,5 +1003,6 @@ def scan_blueprint(scans: Sequence[FileScan], *, max_episode_tabs: int = MAX_EPI
         # the plots need the width more than the blueprint / selection panels do; both reopen
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline=STEP_TIMELINE, state="collapsed"),
+        # the log's own topics have no step: with them, open on the log's clock
+        rrb.TimePanel(timeline=LOG_TIME_TIMELINE if source_topics else STEP_TIMELINE, state="collapsed"),
     )
