@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from oodd_logs.errors import OoddError
+from oodd_logs.io.logspec import resolve_spec
 from oodd_logs.io.reader import INTEGRITY_FIELDS
 from oodd_logs.scan.core import EpisodeSummary, ScanConfig, ScanOutcome, file_sha256, scan_file
 from oodd_logs.view.viewer import parse_target, recording_id
@@ -353,6 +354,9 @@ def scan_one(
         # one stable id per (log, model): re-scanning replaces, not piles up, in the viewer
         rec = open_recording(target, recording_id=recording_id(path, artifact_sha256))
         metadata = {"model": os.path.basename(job.model), "scan_options": options_json(options)}
+        spec = resolve_spec(job.config.log_spec, getattr(artifact, "log_spec", None))
+        if spec is not None:  # how to read the log again (oodd-logs report), whoever recorded it
+            metadata["log_spec"] = json.dumps(spec.to_dict(), sort_keys=True)
         sinks: list[Any] = [SidecarWriter(sidecar, metadata=metadata, steps=job.sidecar_steps)]
         rerun_sink = RerunSink(rec, sidecar=sidecar) if rec is not None else None
         if rerun_sink is not None:
