@@ -24,6 +24,7 @@ _COMMANDS = {
     "fit": "oodd_logs.cli.fit:fit",
     "scan": "oodd_logs.cli.scan:scan",
     "annotations": "oodd_logs.cli.annotations:annotations",
+    "report": "oodd_logs.cli.report:report",
     "evaluate": "oodd_logs.cli.evaluate:evaluate",
     "topics": "oodd_logs.cli.topics:topics",
 }

@@ -109,3 +109,21 @@ def test_evaluate_warns_on_a_log_without_ground_truth_and_strict_refuses(robot):
     assert f"{d / 'test.mcap'}: no ground truth" in r.output and "alarms (events)" in r.output
     r = run_cli(["evaluate", str(d / "test.mcap"), "-m", str(d / "m.fitted.pt"), "--strict"], code=1)
     assert "no ground truth" in r.output and "Traceback" not in r.output
+
+
+def test_report_reads_the_foreign_log_through_the_spec_the_scan_recorded(robot, tmp_path):
+    from test_report import _images, _parse
+
+    from oodd_logs.view.sidecar import read_sidecar
+
+    d, _train, _scan, _t = robot
+    side = read_sidecar(d / "test.oodd.mcap")
+    spec = json.loads(side.metadata["log_spec"])
+    assert spec["state"] == ["/odom:pose.pose.position.x", "/odom:twist.twist.linear.x"]
+    assert side.spans, "the change raises an alarm"
+    out = tmp_path / "robot.html"
+    run_cli(["report", str(d / "test.oodd.mcap"), "-o", str(out), "--max-alarms", "1"])  # no spec options
+    page = _parse(out)
+    kv = {row[0]: row[1] for row in page.table("kv")}
+    assert kv["source log"].startswith("read ") and "state /odom:pose.pose.position.x" in kv["read as"]
+    assert [alt for alt, _img in _images(page) if alt.startswith("State of episode")]

@@ -44,7 +44,7 @@ def test_help_does_not_import_torch_or_rerun():
     code = (
         "import sys; from click.testing import CliRunner; from oodd_logs.cli.main import main;"
         "r = CliRunner().invoke(main, ['--help']); assert r.exit_code == 0, r.output;"
-        "bad = [m for m in ('torch', 'rerun') if m in sys.modules]; assert not bad, bad"
+        "bad = [m for m in ('torch', 'rerun', 'matplotlib') if m in sys.modules]; assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 

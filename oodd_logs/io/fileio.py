@@ -8,7 +8,7 @@ Every command that writes calls :func:`check_output` for each output before writ
   device/inode, so symlinks and hardlinks count; ``force`` does not lift this;
 * never over an existing file of another kind than the output (told by content, not by name:
   MCAP magic and the sidecar's ``oodd`` record, PyTorch's zip archive with the artifact marker,
-  Rerun's ``RRF`` magic) unless ``force``; re-writing the command's own kind of output (a
+  Rerun's ``RRF`` magic, the report marker) unless ``force``; re-writing the command's own kind of output (a
   model over a model, the sidecar of the same log, an ``.rrd`` over an ``.rrd``) is allowed;
 * the output's folder must accept the temporary file (a probe file is made and removed), else
   one ``PATH: cannot write: REASON`` error.
@@ -49,17 +49,26 @@ __all__ = [
     "MODEL",
     "SIDECAR",
     "RRD",
+    "REPORT",
+    "REPORT_MARKER",
     "STALE_AFTER_S",
 ]
 
 #: Output kinds a writer declares to :func:`check_output`.
-LOG, MODEL, SIDECAR, RRD = "log", "model", "sidecar", "rrd"
+LOG, MODEL, SIDECAR, RRD, REPORT = "log", "model", "sidecar", "rrd", "report"
 _WHAT = {
     LOG: "an episode log",
     MODEL: "a model artifact",
     SIDECAR: "a sidecar",
     RRD: "a Rerun recording",
+    REPORT: "a report",
 }
+#: Every file ``oodd-logs report`` writes holds this text in its first kilobyte: in an opening
+#: HTML / Markdown comment, or as a PNG's ``Software`` text, so a later report may replace it and
+#: a document that merely mentions the command is not mistaken for one.
+REPORT_MARKER = b"oodd-logs report"
+_REPORT_TAGS = (b"<!-- " + REPORT_MARKER, b"tEXtSoftware\x00" + REPORT_MARKER)
+_REPORT_HEAD = 1024
 #: A temporary file of ours is removed by a later run once it is this old (s, since its last
 #: write) and no process holds its lock.
 STALE_AFTER_S = 60.0
@@ -137,7 +146,7 @@ class FoundFile:
     Attributes:
         kind: ``folder``, ``empty``, ``log`` (an MCAP that is not a sidecar), ``sidecar``,
             ``model`` (an oodd-logs artifact), ``torch`` (another PyTorch file), ``zip``,
-            ``pickle``, ``rrd`` or ``other``.
+            ``pickle``, ``rrd``, ``report`` (a file ``oodd-logs report`` wrote) or ``other``.
         input_path, input_file: for a sidecar, the log it annotates (as its ``oodd`` record says).
     """
 
@@ -157,6 +166,7 @@ class FoundFile:
             "zip": "a zip archive",
             "pickle": "a pickle file",
             "rrd": "a Rerun recording",
+            "report": "an oodd-logs report",
         }.get(self.kind, "a file oodd-logs did not write")
 
 
@@ -209,7 +219,7 @@ def identify_file(path: str) -> FoundFile:
         return FoundFile("folder")
     try:
         with open(path, "rb") as f:
-            head = f.read(8)
+            head = f.read(_REPORT_HEAD)
     except OSError:
         return FoundFile("other")
     if not head:
@@ -225,6 +235,8 @@ def identify_file(path: str) -> FoundFile:
         return FoundFile("pickle")
     if head.startswith(_RRD_MAGIC):
         return FoundFile("rrd")
+    if any(tag in head for tag in _REPORT_TAGS):
+        return FoundFile("report")
     return FoundFile("other")
 
 
