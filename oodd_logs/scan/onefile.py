@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from oodd_logs.errors import OoddError
+from oodd_logs.io.logspec import resolve_spec
 from oodd_logs.io.reader import INTEGRITY_FIELDS
 from oodd_logs.scan.core import EpisodeSummary, ScanConfig, ScanOutcome, file_sha256, scan_file
 from oodd_logs.view.viewer import parse_target, recording_id
@@ -391,6 +392,9 @@ def scan_one(
         result.recording_id = rid if rec is not None else None
         source_roots = log_source_topics(rec, path) if rec is not None and job.rerun_source_topics else []
         metadata = {"model": os.path.basename(job.model), "scan_options": options_json(options)}
+        spec = resolve_spec(job.config.log_spec, getattr(artifact, "log_spec", None))
+        if spec is not None:  # how to read the log again (oodd-logs report), whoever recorded it
+            metadata["log_spec"] = json.dumps(spec.to_dict(), sort_keys=True)
         sinks: list[Any] = [SidecarWriter(sidecar, metadata=metadata, steps=job.sidecar_steps)]
         rerun_sink = RerunSink(rec, sidecar=sidecar, source_topics=source_roots) if rec is not None else None
         if rerun_sink is not None:
