@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from oodd_logs.cli.logspec import INPUT_FILE
+from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
 from oodd_logs.cli.output import console, err_console, print_json, progress
 
 _METHODS = ["intervals", "mean_std", "max"]
@@ -21,12 +21,15 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--per-episode", is_flag=True, help="With --json: include one row per episode.")
 @click.option("--strict", is_flag=True,
               help="A log without ground truth (perturbation labels) is an error instead of a warning.")
+@logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of a table.")
-def evaluate(files, model, threshold, stride, batch_size, device, per_episode, strict, as_json):
+def evaluate(files, model, threshold, stride, batch_size, device, per_episode, strict, as_json, log_spec=None):
     """Score MODEL on labelled logs FILES (recorded with ground-truth perturbation labels).
 
     All files are pooled. Snippets are ID (no perturbed step), OOD (whole reconstruction window
-    perturbed) or mixed; see docs/metrics.md for every metric.
+    perturbed) or mixed; see docs/metrics.md for every metric. Logs another tool recorded are read
+    with the log spec stored in MODEL (the spec options override its keys; --ground-truth names
+    their labels).
     """
     from oodd_logs.errors import ConfigError
     from oodd_logs.evaluation.evaluate import (
@@ -48,7 +51,7 @@ def evaluate(files, model, threshold, stride, batch_size, device, per_episode, s
         task = bar.add_task("evaluating", total=len(files))
         scans = scan_for_evaluation(
             list(files), model, methods=methods, stride=stride, batch_size=batch_size, device=device,
-            warn=warn, on_file=lambda _p: bar.update(task, advance=1),
+            warn=warn, on_file=lambda _p: bar.update(task, advance=1), log_spec=log_spec,
         )
     first_scans = next(iter(scans.values()))
     if not any(fs.episodes for fs in first_scans):

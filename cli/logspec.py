@@ -1,4 +1,4 @@
-"""The log-spec options every command that reads logs shares (``train``, ``fit``, ``scan``, ``info``).
+"""The log-spec options every command that reads logs shares (``train``, ``fit``, ``scan``, ``evaluate``, ``info``).
 
 One decorator, :func:`logspec_options`, adds ``--spec FILE``, ``--state``, ``--action``, ``--rate``,
 ``--episode-gap``, ``--episode-topic`` and ``--ground-truth``, and hands the command ONE argument,

@@ -89,7 +89,7 @@ def _inputs(ctx: click.Context) -> str:
     protected = getattr(ctx, "_protected_args", None)  # click >= 8.2 (protected_args is deprecated there)
     if protected is None:
         protected = ctx.protected_args
-    args = list(dict.fromkeys(a for a in [*protected, *ctx.args][1:] if a.endswith(".mcap") and os.path.isfile(a)))
+    args = list(dict.fromkeys(a for a in [*protected, *ctx.args][1:] if a.endswith((".mcap", ".bag", ".db3")) and os.path.isfile(a)))
     if not args:
         return ctx.invoked_subcommand or "oodd-logs"
     return args[0] if len(args) == 1 else f"{args[0]} (and {len(args) - 1} more)"

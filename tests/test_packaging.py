@@ -40,11 +40,12 @@ def test_mapped_packages_import_from_their_folders():
     assert Path(oodd_logs.recorders.__file__).parent == ROOT / "recorders"
 
 
-def test_help_does_not_import_torch_or_rerun():
+def test_help_does_not_import_torch_rerun_or_rosbags():
     code = (
-        "import sys; from click.testing import CliRunner; from oodd_logs.cli.main import main;"
+        "import sys; import oodd_logs, oodd_logs.io.foreign, oodd_logs.io.topics; from click.testing import CliRunner;"
+        "from oodd_logs.cli.main import main;"
         "r = CliRunner().invoke(main, ['--help']); assert r.exit_code == 0, r.output;"
-        "bad = [m for m in ('torch', 'rerun') if m in sys.modules]; assert not bad, bad"
+        "bad = [m for m in ('torch', 'rerun', 'rosbags') if m in sys.modules]; assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -47,9 +47,9 @@ def test_globs_expand_and_a_file_named_twice_is_scanned_once(tmp_path):
 
 def test_a_folder_or_glob_naming_no_log_is_an_error(tmp_path):
     (tmp_path / "only.oodd.mcap").write_bytes(b"x")
-    with pytest.raises(ConfigError, match="no .mcap logs"):
+    with pytest.raises(ConfigError, match=r"no logs \(.mcap, .bag, ROS 2 bag folders\) in this folder"):
         expand_inputs([str(tmp_path)])
-    with pytest.raises(ConfigError, match="matches no .mcap log"):
+    with pytest.raises(ConfigError, match="matches no log"):
         expand_inputs([str(tmp_path / "*.bag")])
     # a plain missing file is kept: the scan fails on it, naming it
     assert expand_inputs([str(tmp_path / "gone.mcap")]) == [str(tmp_path / "gone.mcap")]

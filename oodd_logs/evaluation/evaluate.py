@@ -121,6 +121,7 @@ def scan_for_evaluation(
     device: str = "auto",
     warn: Callable[[str], None] | None = None,
     on_file: Callable[[str], None] | None = None,
+    log_spec: Any = None,
 ) -> dict[str, list[FileScan]]:
     """Scan each labelled log once and judge it with every threshold method.
 
@@ -134,6 +135,7 @@ def scan_for_evaluation(
         warn: receives reader / compatibility warnings and notes on unscanned short runs,
             each naming its file.
         on_file: called with each file's path after it is scanned.
+        log_spec: log-spec fields overriding the spec stored in the artifact (logs another tool recorded).
 
     Returns:
         method -> one :class:`FileScan` per file (in ``test_files`` order), with arrays.
@@ -149,7 +151,8 @@ def scan_for_evaluation(
     judges = {m: state.detectors_for(m) for m in methods}  # one fit: every method judges the same masks
     out: dict[str, list[FileScan]] = {m: [] for m in methods}
     # The model runs once, under the first method; the others only re-judge its errors.
-    config = ScanConfig(stride=stride, threshold=methods[0], batch_size=batch_size, device=device, keep_arrays=True)
+    config = ScanConfig(stride=stride, threshold=methods[0], batch_size=batch_size, device=device, keep_arrays=True,
+                        log_spec=log_spec)
     sha = art.sha256() if art.path else ""
     for path in test_files:
         outcome = scan_file(path, art, config, artifact_sha256=sha)
@@ -179,6 +182,7 @@ def evaluate_files(
     device: str = "auto",
     warn: Callable[[str], None] | None = None,
     on_file: Callable[[str], None] | None = None,
+    log_spec: Any = None,
 ) -> dict[str, EvalReport]:
     """Score a fitted artifact on labelled logs, for each threshold method.
 
@@ -195,7 +199,7 @@ def evaluate_files(
     """
     scans = scan_for_evaluation(
         test_files, artifact, methods=methods, stride=stride, batch_size=batch_size, device=device,
-        warn=warn, on_file=on_file,
+        warn=warn, on_file=on_file, log_spec=log_spec,
     )
     for files in scans.values():
         if not any(fs.episodes for fs in files):

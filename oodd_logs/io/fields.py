@@ -1,7 +1,7 @@
 """Field paths into decoded messages: ``TOPIC:PATH`` references, following them, listing numeric fields.
 
 A path is dotted field names with optional ``[i]`` indices (``pose.pose.position.x``, ``data[2]``);
-it works the same on JSON values, protobuf messages and ROS 2 messages.
+it works the same on JSON values, protobuf messages and ROS messages (from MCAP or bags).
 """
 
 from __future__ import annotations
@@ -92,12 +92,17 @@ def _is_message(v: Any) -> bool:
 
 
 def _is_ros2(v: Any) -> bool:
-    return hasattr(type(v), "__slots__") and hasattr(v, "_type")
+    """A ROS message: mcap-ros2-support's objects (slots and ``_type``) or rosbags' dataclasses (``__msgtype__``)."""
+    return (hasattr(type(v), "__slots__") and hasattr(v, "_type")) or hasattr(type(v), "__msgtype__")
 
 
 def _message_fields(v: Any) -> list[tuple[str, Any]]:
     if _is_message(v):
         return [(f.name, getattr(v, f.name)) for f in v.DESCRIPTOR.fields]
+    if hasattr(type(v), "__msgtype__"):  # rosbags: a dataclass whose fields include __msgtype__
+        import dataclasses
+
+        return [(f.name, getattr(v, f.name)) for f in dataclasses.fields(v) if not f.name.startswith("__")]
     return [(s, getattr(v, s, None)) for s in type(v).__slots__]
 
 

@@ -59,12 +59,12 @@ from oodd_logs.io.align import (
     split_episodes,
     step_grid,
 )
-from oodd_logs.io.decode import make_decoder
 from oodd_logs.io.fields import _get, _is_number, _NotNumeric, _numbers, numeric_fields
 from oodd_logs.io.logformat import LogHeader
 from oodd_logs.io.logspec import GRID_STEPS_PER_MESSAGE, MIN_GRID_STEPS, LogSpec, _median_rate
-from oodd_logs.io.mcapread import SchemaRecord, TopicInfo, check_mcap_file, file_topics, read_summary, topics_line, walk
+from oodd_logs.io.mcapread import SchemaRecord, TopicInfo, topics_line
 from oodd_logs.io.reader import Episode, EpisodeLog, LogData, ReadReport
+from oodd_logs.io.sources import MCAP, log_kind, open_source
 from oodd_logs.io.spaces import MAX_FEATURES, SpaceSpec
 from oodd_logs.io.steps import _ranges
 
@@ -82,13 +82,13 @@ def resolve_rate(spec: LogSpec | None, path: str | os.PathLike[str]) -> LogSpec 
     """
     if spec is None or spec.rate_hz is not None:
         return spec
-    path = os.fspath(path)
-    check_mcap_file(path)
+    source = open_source(path)
+    path = source.path
     topic = spec.grid_topic
     report = ReadReport(path)
     channels: dict[int, str] = {}
     times = array("q")
-    for kind, rec in walk(path, report):
+    for kind, rec in source.records(report):
         if kind == "message":
             if channels.get(rec[0]) == topic:
                 times.append(rec[1])
@@ -108,16 +108,16 @@ class ForeignLog:
     ``perturbed`` from the spec's ground-truth field (all False without one).
 
     Args:
-        path: the MCAP file.
+        path: the MCAP file or ROS bag (:func:`~oodd_logs.io.sources.open_source`).
         spec: where the fields are (a LogSpec or its dict form).
     """
 
     def __init__(self, path: str | os.PathLike[str], spec: LogSpec | Mapping[str, Any]) -> None:
-        self.path = os.fspath(path)
         self.spec = spec if isinstance(spec, LogSpec) else LogSpec.from_dict(spec)
         #: whether the episodes carry ground truth (the spec names a ground-truth field)
         self.has_ground_truth = self.spec.ground_truth is not None
-        check_mcap_file(self.path)
+        self._source = open_source(path)
+        self.path = self._source.path
         self.report = ReadReport(self.path)
         self._loaded = False
         self._topics: dict[str, _Topic] = {}
@@ -168,7 +168,7 @@ class ForeignLog:
                 return
             self._add(topics[info.topic], log_time, msg)
 
-        for kind, rec in walk(path, report):
+        for kind, rec in self._source.records(report):
             if kind == "message":
                 cid, log_time, data = rec
                 counts[cid] = counts.get(cid, 0) + 1
@@ -185,9 +185,9 @@ class ForeignLog:
                     marker_channels.add(rec.id)
                 if rec.topic in topics and rec.id not in decoders:
                     try:
-                        decoders[rec.id] = make_decoder(rec.message_encoding, schema, rec.topic, path)
+                        decoders[rec.id] = self._source.decoder(rec, schema)
                     except LogFormatError as exc:
-                        raise LogFormatError(f"{exc}. Topics in file: {topics_line(file_topics(path))}") from None
+                        raise LogFormatError(f"{exc}. Topics in file: {topics_line(self._source.topics())}") from None
                 held = pending.pop(rec.id, ())
                 report.orphan_messages += len(held)
                 if held and (rec.topic in topics or rec.id in marker_channels):
@@ -265,19 +265,15 @@ class ForeignLog:
 
     def _check_topics_early(self) -> None:
         """A spec topic missing from the file's summary fails before any message is decoded."""
-        try:
-            summary = read_summary(self.path)
-        except (ValueError, OSError):  # no summary, or a damaged one: the full read finds out
+        present = self._source.declared_topics()
+        if present is None:  # no summary, or a damaged one: the full read finds out
             return
-        if not summary.channels:
-            return
-        present = {ch.topic for ch in summary.channels.values()}
         wanted = list(self.spec.topics) + ([self.spec.episode_topic] if self.spec.episode_topic else [])
         missing = [t for t in wanted if t not in present]
         if missing:
             raise LogFormatError(
                 f"{self.path}: topic(s) {', '.join(repr(t) for t in missing)} named in the log spec are not in the file; "
-                f"topics in file: {topics_line(file_topics(self.path))}"
+                f"topics in file: {topics_line(self._source.topics())}"
             )
 
     @staticmethod
@@ -357,7 +353,7 @@ class ForeignLog:
             act = SpaceSpec.box([-math.inf] * n_act, inf * n_act, spec.dtype) if n_act else None
             assert spec.rate_hz is not None
             md = {
-                "source": "mcap",
+                "source": self._source.kind,
                 "log_spec": json.dumps(spec.to_dict(), separators=(",", ":")),
                 "observation_names": json.dumps(self.state_names),
                 "action_names": json.dumps(self.action_names),
@@ -477,27 +473,35 @@ class ForeignLog:
 
 
 # ---------------------------------------------------------------------------------------- entry points
+_NAME_FIELDS = (
+    "To read another tool's log, name its fields: --state TOPIC:FIELD (repeat), optionally "
+    "--action TOPIC:FIELD, --rate HZ, --episode-gap 2s, or --spec FILE"
+)
+
+
 def open_log(path: str | os.PathLike[str], spec: LogSpec | Mapping[str, Any] | None = None) -> EpisodeLog | ForeignLog:
     """Open a log: oodd-logs' own format when ``spec`` is None, else a :class:`ForeignLog` through ``spec``.
 
     Raises:
-        LogFormatError: the file is not MCAP; or no spec was given and the file is not an
-            oodd-logs episode log (the message lists its topics and says how to name fields).
+        LogFormatError: the file is neither MCAP nor a ROS bag; or no spec was given and it is not
+            an oodd-logs episode log (the message lists its topics and says how to name fields).
     """
     path = os.fspath(path)
     if spec is not None:
         return ForeignLog(path, spec)
+    kind = log_kind(path)
+    if kind != MCAP:
+        what = "a ROS 1 bag" if kind == "ros1" else "a ROS 2 bag"
+        raise LogFormatError(
+            f"{path}: is {what}, not an oodd-logs episode log. {_NAME_FIELDS} (list the fields with `oodd-logs topics {path}`)"
+        )
     log = EpisodeLog(path)
     try:
         log.header  # noqa: B018 - read now, so a foreign file fails here with the hint below
     except LogFormatError as exc:
         if "not an oodd-logs episode log" not in str(exc):
             raise
-        raise LogFormatError(
-            f"{exc}. To read another tool's log, name its fields: --state TOPIC:FIELD (repeat), "
-            f"optionally --action TOPIC:FIELD, --rate HZ, --episode-gap 2s, or --spec FILE "
-            f"(list the fields with `oodd-logs topics {path}`)"
-        ) from None
+        raise LogFormatError(f"{exc}. {_NAME_FIELDS} (list the fields with `oodd-logs topics {path}`)") from None
     return log
 
 

@@ -64,7 +64,7 @@ def describe_log(path: str | os.PathLike[str], spec: Any = None) -> dict[str, An
         "damage": rep.summary() or None,
         "warnings": rep.warnings,
         "topics": rep.topics,
-        "source": "mcap" if isinstance(log, ForeignLog) else "oodd-logs",
+        "source": header.metadata.get("source", "mcap") if isinstance(log, ForeignLog) else "oodd-logs",
         "log_spec": log.resolved_spec.to_dict() if isinstance(log, ForeignLog) else None,
         "fields": {"state": log.state_names, "action": log.action_names} if isinstance(log, ForeignLog) else None,
     }

@@ -38,6 +38,11 @@ __all__ = [
 ]
 
 MAGIC = b"\x89MCAP0\r\n"
+#: The log formats oodd-logs reads, as error messages name them (see :mod:`oodd_logs.io.sources`).
+READABLE_LOGS = (
+    "oodd-logs reads MCAP files (.mcap), ROS 1 bags (.bag) and ROS 2 bags "
+    "(a bag folder with metadata.yaml, or its .db3 or .mcap file)"
+)
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x07, 0x08, 0x09, 0x0A
 OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 0x0B, 0x0C, 0x0D, 0x0E, 0x0F
@@ -122,6 +127,8 @@ def check_mcap_file(path: str, what: str = "an MCAP file") -> None:
     if not head:
         raise LogFormatError(f"{path}: file is empty")
     if head != MAGIC:
+        if what == "an MCAP file":  # a log: say which formats are read
+            raise LogFormatError(f"{path}: not an MCAP file (bad magic bytes); {READABLE_LOGS}")
         raise LogFormatError(f"{path}: not an MCAP file (bad magic bytes)")
 
 

@@ -1,4 +1,4 @@
-"""What an MCAP log holds, topic by topic, for writing a log spec (``oodd-logs topics FILE``).
+"""What a log (MCAP or ROS bag) holds, topic by topic, for writing a log spec (``oodd-logs topics FILE``).
 
 For every channel: its topic, message and schema encodings, schema name, message count, time
 range, median message rate (the rate a step grid on that topic would get), and the numeric field
@@ -17,11 +17,11 @@ from typing import Any
 import numpy as np
 
 from oodd_logs.errors import LogFormatError
-from oodd_logs.io.decode import make_decoder
 from oodd_logs.io.fields import FieldInfo, numeric_fields
 from oodd_logs.io.logformat import LOG_METADATA
 from oodd_logs.io.logspec import median_rate
-from oodd_logs.io.mcapread import Damage, SchemaRecord, check_mcap_file, walk
+from oodd_logs.io.mcapread import Damage, SchemaRecord
+from oodd_logs.io.sources import open_source
 
 __all__ = ["TopicSummary", "TopicListing", "list_topics"]
 
@@ -103,7 +103,7 @@ class _Channel:
 
 
 def list_topics(path: str | os.PathLike[str], sample: int = 10) -> TopicListing:
-    """List the channels of an MCAP file with their numeric fields.
+    """List the channels of an MCAP file or ROS bag with their numeric fields.
 
     Args:
         path: the file.
@@ -111,15 +111,15 @@ def list_topics(path: str | os.PathLike[str], sample: int = 10) -> TopicListing:
             some messages carry are found if one of them is in the sample).
 
     Raises:
-        LogFormatError: not an MCAP file, or cut before its first complete chunk.
+        LogFormatError: neither MCAP nor a ROS bag, or cut before its first complete chunk.
     """
-    path = os.fspath(path)
-    check_mcap_file(path)
+    source = open_source(path)
+    path = source.path
     report = Damage(path)
     schemas: dict[int, SchemaRecord] = {}
     channels: dict[int, _Channel] = {}
     episode_log = False
-    for kind, rec in walk(path, report):
+    for kind, rec in source.records(report):
         if kind == "message":
             ch = channels.get(rec[0])
             if ch is None:
@@ -140,7 +140,7 @@ def list_topics(path: str | os.PathLike[str], sample: int = 10) -> TopicListing:
             s = TopicSummary(rec.topic, rec.message_encoding, getattr(schema, "name", ""), getattr(schema, "encoding", ""))
             ch = _Channel(s)
             try:
-                ch.decoder = make_decoder(rec.message_encoding, schema, rec.topic, path)
+                ch.decoder = source.decoder(rec, schema)
             except LogFormatError as exc:
                 s.note = str(exc).split(": ", 1)[-1]
             except Exception as exc:  # noqa: BLE001 - a missing optional decoder package

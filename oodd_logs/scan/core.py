@@ -20,7 +20,6 @@ import numpy as np
 
 from oodd_logs.detect.alarms import alarm_spans
 from oodd_logs.errors import ConfigError
-from oodd_logs.io.fileio import sha256_file
 from oodd_logs.io.foreign import open_log
 from oodd_logs.io.logspec import resolve_spec
 from oodd_logs.io.reader import Episode
@@ -195,8 +194,10 @@ class ScanOutcome:
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of a file (the input log's identity in the sidecar)."""
-    return sha256_file(path)
+    """Hex SHA-256 of a log file or ROS 2 bag folder (the input log's identity in the sidecar)."""
+    from oodd_logs.io.bags import bag_sha256
+
+    return bag_sha256(path)
 
 
 class _Scanner:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from oodd_logs.errors import ConfigError
+from oodd_logs.io.bags import bag_folder
 from oodd_logs.scan import parallel
 from oodd_logs.scan.core import EpisodeSummary
 from oodd_logs.scan.onefile import (
@@ -186,11 +187,15 @@ def _check_job(files: Sequence[str], job: ScanJob) -> None:
         owner[side] = f
     # no output over an input of the run or over a file of another kind: refused before any work
     names: dict[str, str] = {}
+    bags: dict[str, str] = {}  # ROS 2 bag folders read: nothing is written inside one
     for f in files:  # every input by resolved path and by device/inode (symlinks, hardlinks)
         names[os.path.realpath(f)] = f
         if os.path.exists(f):
             st = os.stat(f)
             names[f"{st.st_dev}:{st.st_ino}"] = f
+        folder = bag_folder(f) if os.path.exists(f) else None
+        if folder is not None:
+            bags[os.path.realpath(folder)] = f
     for f in files:
         sidecar, rrd = output_paths(f, job.out, job.out_dir)
         saved = (arg or rrd) if kind == "save" else None
@@ -205,6 +210,10 @@ def _check_job(files: Sequence[str], job: ScanJob) -> None:
             hit = next((names[k] for k in keys if k in names), None)
             if hit is not None:
                 raise ConfigError(f"{out}: is the log {hit} this run reads; refusing to write over it")
+            inside = next((b for b in bags if os.path.realpath(out).startswith(b + os.sep)), None)
+            if inside is not None:
+                raise ConfigError(f"{out}: is inside the ROS 2 bag {bags[inside]} this run reads; "
+                                  "write the sidecar beside the bag (the default) or elsewhere")
 
 
 def run_scan(

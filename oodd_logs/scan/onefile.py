@@ -165,14 +165,17 @@ def viewer_running(host: str = "127.0.0.1", port: int = DEFAULT_VIEWER_PORT, tim
 
 def output_paths(log_path: str, out: str | None, out_dir: str | None) -> tuple[str, str]:
     """(sidecar, rrd) paths for one log: beside it, in ``out_dir``, or at ``out``."""
+    from oodd_logs.io.bags import bag_sidecar_base
     from oodd_logs.view.sidecar import sidecar_path
 
+    bag = bag_sidecar_base(log_path)  # a bag's beside it (a ROS 2 bag folder's beside the folder)
+    beside = sidecar_path(log_path) if bag is None else bag + ".oodd.mcap"
     if out is not None:
         sidecar = out
     elif out_dir is not None:
-        sidecar = os.path.join(out_dir, os.path.basename(sidecar_path(log_path)))
+        sidecar = os.path.join(out_dir, os.path.basename(beside))
     else:
-        sidecar = sidecar_path(log_path)
+        sidecar = beside
     base = sidecar[: -len(".mcap")] if sidecar.endswith(".mcap") else sidecar
     return sidecar, base + ".rrd"
 
@@ -262,7 +265,7 @@ def already_done(path: str, job: ScanJob, artifact_sha256: str) -> FileResult | 
     """A :data:`SKIPPED` result if ``path``'s sidecar is up to date (and its ``.rrd`` exists when
     the job saves one), else None. Reads the input once to hash it and the sidecar's summary."""
     t0 = time.perf_counter()
-    if not os.path.isfile(path):
+    if not (os.path.isfile(path) or os.path.isdir(path)):  # a folder: a ROS 2 bag
         return None
     sidecar, rrd = output_paths(path, job.out, job.out_dir)
     target = resolve_rerun_target(job.rerun, rrd, several_processes=job.distributed)

@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from oodd_logs.errors import ArtifactError, ConfigError, OoddError
+from oodd_logs.io.bags import bag_folder
 from oodd_logs.scan.onefile import FAILED, FileResult, ScanJob, scan_one, worker_name
 
 __all__ = [
@@ -45,28 +46,36 @@ _init_error: str | None = None
 
 # --------------------------------------------------------------------------------------- inputs
 def is_pattern(arg: str) -> bool:
-    """True for a glob pattern (``*``, ``?``, ``[``) or a folder, i.e. an input that stands for files."""
-    return any(c in arg for c in "*?[") or os.path.isdir(arg)
+    """True for a glob pattern (``*``, ``?``, ``[``) or a folder that is not a ROS 2 bag, i.e. an
+    input that stands for files."""
+    return any(c in arg for c in "*?[") or (os.path.isdir(arg) and bag_folder(arg) is None)
 
 
 def _is_log(name: str) -> bool:
     # sidecars are outputs, and dot-files are other writers' temporary files in progress
-    return name.endswith(".mcap") and not name.endswith(_SIDECAR_SUFFIX) and not os.path.basename(name).startswith(".")
+    if os.path.basename(name).startswith(".") or name.endswith(_SIDECAR_SUFFIX):
+        return False
+    return name.endswith((".mcap", ".bag"))
 
 
 def _walk(folder: str) -> list[str]:
+    if bag_folder(folder) is not None and os.path.isdir(folder):
+        return [folder]  # a ROS 2 bag: one log, its files are not logs of their own
     found = []
     for root, dirs, names in os.walk(folder):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        found.extend(os.path.join(root, n) for n in sorted(names) if _is_log(n))
+        bags = sorted(d for d in dirs if not d.startswith(".") and bag_folder(os.path.join(root, d)) is not None)
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in bags)
+        entries = sorted([*(n for n in names if _is_log(n)), *bags])
+        found.extend(os.path.join(root, n) for n in entries)
     return found
 
 
 def expand_inputs(inputs: Sequence[str]) -> list[str]:
     """The log files named by ``inputs``, in order, each once.
 
-    * a folder: every ``*.mcap`` under it (recursively, sorted), except ``*.oodd.mcap`` sidecars
-      and dot-files (temporary files of writers in progress);
+    * a folder: every ``*.mcap`` and ``*.bag`` under it and every ROS 2 bag folder (recursively,
+      sorted), except ``*.oodd.mcap`` sidecars and dot-files (temporary files of writers in
+      progress); a ROS 2 bag folder itself is one log;
     * a glob (``logs/*/run*.mcap``, ``**`` recursive): the same filter over its matches;
     * anything else: taken as one file, as given (a missing file fails in the scan, naming it).
 
@@ -79,13 +88,13 @@ def expand_inputs(inputs: Sequence[str]) -> list[str]:
         if os.path.isdir(arg):
             found = _walk(arg)
             if not found:
-                raise ConfigError(f"{arg}: no .mcap logs in this folder (sidecars *.oodd.mcap are not inputs)")
+                raise ConfigError(f"{arg}: no logs (.mcap, .bag, ROS 2 bag folders) in this folder (sidecars *.oodd.mcap are not inputs)")
         elif is_pattern(arg):
             found = []
             for m in sorted(glob.glob(arg, recursive=True)):
                 found.extend(_walk(m) if os.path.isdir(m) else [m] if _is_log(m) else [])
             if not found:
-                raise ConfigError(f"{arg}: the pattern matches no .mcap log")
+                raise ConfigError(f"{arg}: the pattern matches no log (.mcap, .bag, ROS 2 bag folder)")
         else:
             found = [arg]
         files.extend(found)
