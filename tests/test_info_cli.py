@@ -59,3 +59,55 @@ def test_info_several_files_one_bad(tmp_path, toy_log):
     assert r.exit_code == 1
     doc = json.loads(r.stdout)
     assert len(doc["files"]) == 1 and "file is empty" in doc["failed"][0]["error"]
+
+
+# ------------------------------------------------------------------------------------- models
+def test_info_on_the_bundled_model_shows_its_training_detectors_and_alarm_budget():
+    import hashlib
+    from pathlib import Path
+
+    from oodd_logs.model.artifact import Artifact
+
+    path = Path(__file__).resolve().parents[1] / "samples" / "cartpole.oodd.pt"
+    art = Artifact.load(path)
+    r = CliRunner().invoke(main, ["info", str(path), "--json"])
+    assert r.exit_code == 0, r.output
+    (doc,) = json.loads(r.stdout)["files"]
+    assert doc["kind"] == "model" and doc["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert doc["preset"] == art.preset and doc["config"] == art.config.to_dict()
+    s = doc["training"]["summary"]
+    assert s == art.summary and doc["training"]["epochs"]["best"]["epoch"] == s["best_epoch"]
+    assert doc["training"]["epochs"]["best"]["val_loss"] == s["best_val_loss"]
+    assert doc["data"]["env_id"] == art.header.env_id and doc["log_spec"] == art.log_spec
+    inf = doc["inference"]
+    assert inf["masks"] and [m["mask"] for m in inf["masks"]] == art.inference.mask_strings
+    for m, row in enumerate(inf["masks"]):
+        det = art.inference.detectors["intervals"][m]
+        assert row["threshold"]["intervals"] == det.threshold_
+        assert row["intervals"]["intervals"][-1][1] == "inf"  # JSON has no infinity
+    rule = art.inference.cusum_rule("intervals")
+    stored = inf["alarms"]["cusum"]["intervals"]
+    assert (stored["k"], stored["h"], stored["alarms_per_hour"]) == (rule.k_, rule.h_, rule.alarms_per_hour)
+    assert inf["alarms"]["calibration_hours"] > 0 and inf["alarms"]["rule"] == art.inference.default_rule
+    t = CliRunner().invoke(main, ["info", str(path)])
+    assert t.exit_code == 0 and "(an oodd-logs model)" in t.stdout and doc["sha256"] in t.stdout
+    assert f"CUSUM k={rule.k_:.3g}, h={rule.h_:.3g}" in t.stdout and art.inference.mask_strings[0] in t.stdout
+
+
+def test_info_on_an_unfitted_model_and_a_log_together(tiny_model):
+    r = CliRunner().invoke(main, ["info", tiny_model.model, tiny_model.val, "--json"])
+    assert r.exit_code == 0, r.output
+    model, log = json.loads(r.stdout)["files"]
+    assert model["kind"] == "model" and model["inference"] is None and model["preset"] == "tiny"
+    assert log["episodes"] == 3
+    t = CliRunner().invoke(main, ["info", tiny_model.model])
+    assert "not fitted yet" in t.stdout
+
+
+def test_info_on_a_sidecar_points_at_annotations(tiny_model, tmp_path):
+    out = tmp_path / "val.oodd.mcap"
+    r = CliRunner().invoke(main, ["scan", tiny_model.val, "-m", tiny_model.fitted, "-o", str(out), "--rerun", "none"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["info", str(out)])
+    assert r.exit_code == 1 and r.stderr.count("\n") == 1
+    assert f"oodd-logs annotations {out}" in r.stderr and "--state" not in r.stderr
