@@ -69,7 +69,7 @@ def _table(r: dict) -> None:
         ("detectors", "left"),
     ]:
         # Only the detector list may wrap; numbers and times stay whole.
-        t.add_column(col, justify=just, no_wrap=col != "detectors")
+        t.add_column(col, justify=just, no_wrap=col != "detectors", overflow="fold" if col == "detectors" else "ellipsis")
     for s, at in zip(r["spans"], alarms, strict=True):
         ms = (s["detected_at_ns"] % 1_000_000_000) // 1_000_000
         peak = "-" if s["peak_score"] is None else f"{s['peak_score']:.4g}"

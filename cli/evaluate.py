@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
-from oodd_logs.cli.output import console, err_console, print_json, progress
+from oodd_logs.cli.output import console, err_console, print_json, progress, snippet_progress
 
 _METHODS = ["intervals", "mean_std", "max"]
 
@@ -17,7 +17,8 @@ _METHODS = ["intervals", "mean_std", "max"]
               help="Threshold method to score; all = every method (the model runs once either way).")
 @click.option("--stride", default=1, show_default=True, type=click.IntRange(min=1), help="Steps between snippet starts.")
 @click.option("--batch-size", default=512, show_default=True, type=click.IntRange(min=1), help="Snippets per forward pass.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+              help="Where the model runs (auto: cuda if available).")
 @click.option("--per-episode", is_flag=True, help="With --json: include one row per episode.")
 @click.option("--strict", is_flag=True,
               help="A log without ground truth (perturbation labels) is an error instead of a warning.")
@@ -52,6 +53,7 @@ def evaluate(files, model, threshold, stride, batch_size, device, per_episode, s
         scans = scan_for_evaluation(
             list(files), model, methods=methods, stride=stride, batch_size=batch_size, device=device,
             warn=warn, on_file=lambda _p: bar.update(task, advance=1), log_spec=log_spec,
+            on_snippets=snippet_progress(bar) if bar.live.is_started else None,
         )
     first_scans = next(iter(scans.values()))
     if not any(fs.episodes for fs in first_scans):

@@ -10,17 +10,23 @@ from typing import Any
 
 import click
 
-__all__ = ["console", "err_console", "print_json", "progress", "each_file", "print_lines", "numeric_warnings"]
+__all__ = ["console", "err_console", "print_json", "progress", "snippet_progress", "each_file", "print_lines",
+           "numeric_warnings"]
+
+
+#: The width tables are laid out in where stdout is a pipe or a file (which have no width): wide
+#: enough that no table is squeezed, so each row stays one line; a table is only as wide as its cells.
+PIPE_WIDTH = 4096
 
 
 def console():
-    """Results on stdout. A pipe or a file has no width: tables there are laid out 200 columns wide
-    (or ``$COLUMNS``) instead of rich's 80, so file names and cells are not cut or wrapped."""
+    """Results on stdout: a terminal's width (or ``$COLUMNS``), else :data:`PIPE_WIDTH`, so file
+    names and cells are never cut or wrapped in a pipe or a file."""
     import os
 
     from rich.console import Console
 
-    width = None if sys.stdout.isatty() or os.environ.get("COLUMNS") else 200
+    width = None if sys.stdout.isatty() or os.environ.get("COLUMNS") else PIPE_WIDTH
     return Console(soft_wrap=True, width=width)
 
 
@@ -60,6 +66,24 @@ def progress():
         transient=True,
         disable=not sys.stderr.isatty(),
     )
+
+
+def snippet_progress(bar):
+    """A callback ``(path, episode_id, done, total)`` that shows the episode being scored on its own
+    line of ``bar`` (a :func:`progress`): snippets done of its total, and the time remaining."""
+    state: dict[str, object] = {}
+
+    def update(path: str, episode_id: int, done: int, total: int) -> None:
+        key = (path, episode_id)
+        text = f"{path} episode {episode_id}: snippets"
+        if "task" not in state:
+            state["task"] = bar.add_task(text, total=total)
+        elif state.get("key") != key:  # a new episode: its own count and rate
+            bar.reset(state["task"], total=total, description=text)
+        state["key"] = key
+        bar.update(state["task"], completed=done, total=total)
+
+    return update
 
 
 def each_file(files, describe) -> tuple[list[Any], list[dict[str, str]]]:

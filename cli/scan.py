@@ -7,7 +7,7 @@ import sys
 import click
 
 from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
-from oodd_logs.cli.output import console, err_console, print_json, progress
+from oodd_logs.cli.output import console, err_console, print_json, progress, snippet_progress
 
 EXIT_OOD = 3
 
@@ -42,7 +42,8 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
                    "any-detector (every flagged window, the thesis's rule). Default: the model's (cusum "
                    "where fitted). Per-snippet verdicts are the same either way.")
 @click.option("--batch-size", default=512, show_default=True, type=click.IntRange(min=1), help="Snippets per forward pass (each runs every mask).")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+              help="Where the model runs (auto: cuda if available).")
 @click.option("--no-steps", is_flag=True, help="Leave the per-step /oodd/steps topic out of the sidecar.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
               help="auto: bf16 autocast on CUDA, float32 on CPU.")
@@ -78,6 +79,8 @@ def scan(files, model, out, out_dir, rerun, stride, threshold, alarm_rule, batch
     from oodd_logs.scan.core import ScanConfig
     from oodd_logs.scan.job import ScanJob, run_scan
 
+    if out is not None and out_dir is not None:
+        raise click.UsageError("-o/--out and --out-dir exclude each other: -o names one sidecar, --out-dir a folder for them")
     job = ScanJob(
         model=model,
         config=ScanConfig(stride=stride, threshold=threshold, batch_size=batch_size, device=device, precision=precision,
@@ -105,7 +108,8 @@ def scan(files, model, out, out_dir, rerun, stride, threshold, alarm_rule, batch
         def on_file(result):
             bar.update(task, advance=1, description=f"{result.path}: {result.status}")
 
-        report = run_scan(list(files), job, on_start=on_start, on_episode=on_episode, on_file=on_file)
+        report = run_scan(list(files), job, on_start=on_start, on_episode=on_episode, on_file=on_file,
+                          on_snippets=snippet_progress(bar) if bar.live.is_started else None)
     results = report.files
     for r in results:
         if r.error:
@@ -136,7 +140,8 @@ def _summary_table(report) -> None:
     out = console()
     t = Table(title=f"{len(report.files)} file(s), {report.backend}, {report.workers} worker(s)", title_justify="left")
     for col in ("file", "episodes", "steps", "flagged", "spans", "status"):
-        t.add_column(col, justify="left" if col in ("file", "status") else "right")
+        # a path folds onto more lines in a narrow terminal; it is never cut short
+        t.add_column(col, justify="left" if col in ("file", "status") else "right", overflow="fold" if col == "file" else "ellipsis")
     for r in report.files:
         c = r.counts
 

@@ -37,7 +37,7 @@ def _print(listing) -> None:
     t = Table(title=listing.path + ("  (an oodd-logs episode log)" if listing.episode_log else ""), title_justify="left")
     for col, justify in (("topic", "left"), ("encoding", "left"), ("schema", "left"), ("messages", "right"),
                          ("rate", "right"), ("numeric fields", "right")):
-        t.add_column(col, justify=justify)
+        t.add_column(col, justify=justify, overflow="fold")  # topic and type names are never cut
     for s in listing.topics:
         rate = f"{s.rate_hz:.4g} Hz" if s.rate_hz else "-"
         fields = str(len(s.fields)) if not s.note else "-"

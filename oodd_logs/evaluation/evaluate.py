@@ -122,6 +122,7 @@ def scan_for_evaluation(
     warn: Callable[[str], None] | None = None,
     on_file: Callable[[str], None] | None = None,
     log_spec: Any = None,
+    on_snippets: Callable[[str, int, int, int], None] | None = None,
 ) -> dict[str, list[FileScan]]:
     """Scan each labelled log once and judge it with every threshold method.
 
@@ -136,6 +137,7 @@ def scan_for_evaluation(
             each naming its file.
         on_file: called with each file's path after it is scanned.
         log_spec: log-spec fields overriding the spec stored in the artifact (logs another tool recorded).
+        on_snippets: called with ``(path, episode_id, done, total)`` as an episode's snippets are scored.
 
     Returns:
         method -> one :class:`FileScan` per file (in ``test_files`` order), with arrays.
@@ -155,7 +157,10 @@ def scan_for_evaluation(
                         log_spec=log_spec)
     sha = art.sha256() if art.path else ""
     for path in test_files:
-        outcome = scan_file(path, art, config, artifact_sha256=sha)
+        name = os.fspath(path)
+        progress = None if on_snippets is None else (
+            lambda eid, done, total, _p=name: on_snippets(_p, eid, done, total))
+        outcome = scan_file(path, art, config, artifact_sha256=sha, on_snippets=progress)
         scan = outcome.scan
         if warn is not None:
             for w in scan.warnings:

@@ -18,7 +18,7 @@ Shapes: ``B`` snippets, ``M`` masks, ``Δ`` snippet length, ``F`` token width, `
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -256,6 +256,7 @@ def snippet_errors(
     batch_size: int = 512,
     device: str | torch.device | None = None,
     autocast: bool = False,
+    progress: Callable[[int], None] | None = None,
 ) -> np.ndarray:
     """Error of every snippet under every mask (masked positions only): ``(S, M)`` float64.
 
@@ -267,6 +268,7 @@ def snippet_errors(
             into chunks of efficient size (see :meth:`MaskedDynamics.masked_errors`).
         device: where to run; default the model's device.
         autocast: bf16 autocast (see ``benchmarks/results/model_speed.md`` for its effect).
+        progress: called with the number of snippets done after each batch (for progress displays).
     """
     snippets = np.asarray(snippets, dtype=np.float32)
     masks_np = np.asarray(masks, dtype=bool)
@@ -286,4 +288,6 @@ def snippet_errors(
         for i in range(0, len(snippets), batch_size):
             t = torch.from_numpy(snippets[i : i + batch_size]).to(dev)
             out[i : i + len(t)] = model.masked_errors(t, m).double().cpu().numpy()
+            if progress is not None:
+                progress(i + len(t))
     return out

@@ -234,8 +234,9 @@ class _Scanner:
 
         return make_snippets(self.artifact.encoder.encode(ep), self.snippet_len, self.config.stride)
 
-    def errors(self, snippets: np.ndarray) -> np.ndarray:
-        """``(S, M)`` errors of the snippets under every mask, in this process."""
+    def errors(self, snippets: np.ndarray, progress: Callable[[int], None] | None = None) -> np.ndarray:
+        """``(S, M)`` errors of the snippets under every mask, in this process; ``progress`` gets
+        the number of snippets done after each batch."""
         from oodd_logs.model.dynamics import snippet_errors
 
         return snippet_errors(
@@ -245,16 +246,21 @@ class _Scanner:
             batch_size=self.config.batch_size,
             device=self.device,
             autocast=self.autocast,
+            progress=progress,
         )
 
-    def judge(self, ep: Episode, errors: np.ndarray | None = None) -> EpisodeScan:
+    def judge(self, ep: Episode, errors: np.ndarray | None = None,
+              progress: Callable[[int, int], None] | None = None) -> EpisodeScan:
         """Score and judge one episode; ``errors`` (``(S, M)``, from :meth:`errors` of
-        :meth:`snippets`) if they were computed elsewhere (an :class:`~oodd_logs.scan.errorpool.ErrorPool`)."""
+        :meth:`snippets`) if they were computed elsewhere (an :class:`~oodd_logs.scan.errorpool.ErrorPool`);
+        ``progress(done, total)`` follows the snippets computed here."""
         from oodd_logs.model.snippets import snippet_starts
 
         starts = snippet_starts(ep.num_observations, self.snippet_len, self.config.stride) + ep.first_step
         if errors is None:
-            errors = self.errors(self.snippets(ep))  # (S, M)
+            snips = self.snippets(ep)
+            total = len(snips)
+            errors = self.errors(snips, None if progress is None else (lambda done: progress(done, total)))  # (S, M)
         judged = self.state.judge(errors, self.method)
         flagged, score = judged.flagged, judged.score
         n_obs = ep.num_observations
@@ -327,6 +333,7 @@ def scan_file(
     *,
     sinks: Iterable[ScanSink] = (),
     on_episode: Callable[[EpisodeSummary], None] | None = None,
+    on_snippets: Callable[[int, int, int], None] | None = None,
     artifact_sha256: str = "",
     error_workers: int = 1,
     error_threads: int = 1,
@@ -336,7 +343,8 @@ def scan_file(
     ``error_workers > 1`` computes the model's errors on that many processes (``error_threads``
     torch threads each, :class:`~oodd_logs.scan.errorpool.ErrorPool`) while this process reads, judges and writes:
     how one large log uses several cores. The result is the same as with one (CPU only; on
-    CUDA the model runs here).
+    CUDA the model runs here). ``on_snippets(episode_id, done, total)`` follows each episode's
+    snippets as the model gets through them (once per batch; once per episode from a pool).
 
     Raises:
         LogFormatError: the file cannot be read at all.
@@ -381,7 +389,10 @@ def scan_file(
 
     def finish(ep: Episode, errors: np.ndarray | None) -> None:
         t0 = time.perf_counter()
-        es = scanner.judge(ep, errors)
+        progress = None if on_snippets is None else (lambda done, total: on_snippets(ep.episode_id, done, total))
+        es = scanner.judge(ep, errors, progress)
+        if errors is not None and on_snippets is not None:  # computed by the pool, all at once
+            on_snippets(ep.episode_id, len(errors), len(errors))
         timings.inference += time.perf_counter() - t0
         t0 = time.perf_counter()
         for s in sinks:

@@ -160,6 +160,8 @@ def _check_job(files: Sequence[str], job: ScanJob) -> None:
         raise ConfigError(f"--workers must be >= 1, got {job.workers}")
     if job.threads is not None and job.threads < 1:
         raise ConfigError(f"--threads must be >= 1, got {job.threads}")
+    if job.out is not None and job.out_dir is not None:
+        raise ConfigError("-o/--out and --out-dir exclude each other: -o names one sidecar, --out-dir a folder for them")
     if job.out is not None and len(files) != 1:
         raise ConfigError("-o/--out names one sidecar; with several input files use --out-dir")
     if job.out_dir is not None and os.path.exists(job.out_dir) and not os.path.isdir(job.out_dir):
@@ -197,6 +199,8 @@ def _check_job(files: Sequence[str], job: ScanJob) -> None:
         if folder is not None:
             bags[os.path.realpath(folder)] = f
     for f in files:
+        if not os.path.exists(f):
+            continue  # a missing input fails in its scan, named as missing (not as an output folder)
         sidecar, rrd = output_paths(f, job.out, job.out_dir)
         saved = (arg or rrd) if kind == "save" else None
         check_outputs(f, job, sidecar, saved, writing=False)
@@ -222,6 +226,7 @@ def run_scan(
     *,
     on_start: Callable[[list[str]], None] | None = None,
     on_episode: Callable[[str, EpisodeSummary], None] | None = None,
+    on_snippets: Callable[[str, int, int, int], None] | None = None,
     on_file: Callable[[FileResult], None] | None = None,
 ) -> ScanReport:
     """Scan every log named by ``inputs`` (files, folders, globs; see
@@ -237,6 +242,8 @@ def run_scan(
     Args:
         on_start: called once with the expanded file list, before any scanning.
         on_episode: called after each scanned episode (in-process scans only).
+        on_snippets: ``(path, episode_id, done, total)`` as an episode's snippets are scored
+            (in-process scans only).
         on_file: called with each file's result as it completes (completion order).
     """
     from oodd_logs.model.artifact import Artifact
@@ -286,7 +293,7 @@ def run_scan(
             backend = "pool"
         else:  # one file left: its snippets, not files, go to the workers
             fresh = [
-                scan_one(files[i], replace(fresh_job, workers=1), artifact, artifact_hash, on_episode=on_episode,
+                scan_one(files[i], replace(fresh_job, workers=1), artifact, artifact_hash, on_episode=on_episode, on_snippets=on_snippets,
                          error_workers=job.workers, error_threads=job.threads or 1)
                 for i in todo
             ]
@@ -299,7 +306,7 @@ def run_scan(
         results = [r for r in slots if r is not None]
     elif job.workers > 1:  # one file: its snippets go to a pool of processes, this one writes
         results, backend, workers = [], "snippet-pool", job.workers
-        r = scan_one(files[0], replace(job, workers=1), artifact, artifact_hash, on_episode=on_episode,
+        r = scan_one(files[0], replace(job, workers=1), artifact, artifact_hash, on_episode=on_episode, on_snippets=on_snippets,
                      raise_errors=single, error_workers=job.workers, error_threads=job.threads or 1)
         results.append(r)
         if on_file is not None:
@@ -308,7 +315,7 @@ def run_scan(
         results, backend, workers = [], "serial", 1
         with parallel.torch_threads(job.threads):
             for path in files:
-                r = scan_one(path, job, artifact, artifact_hash, on_episode=on_episode, raise_errors=single)
+                r = scan_one(path, job, artifact, artifact_hash, on_episode=on_episode, on_snippets=on_snippets, raise_errors=single)
                 results.append(r)
                 if on_file is not None:
                     on_file(r)

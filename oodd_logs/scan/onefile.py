@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from oodd_logs.errors import OoddError
+from oodd_logs.errors import LogFormatError, OoddError
 from oodd_logs.io.reader import INTEGRITY_FIELDS
 from oodd_logs.scan.core import EpisodeSummary, ScanConfig, ScanOutcome, file_sha256, scan_file
 from oodd_logs.view.viewer import parse_target, recording_id
@@ -316,6 +316,7 @@ def scan_one(
     artifact_sha256: str,
     *,
     on_episode: Callable[[str, EpisodeSummary], None] | None = None,
+    on_snippets: Callable[[str, int, int, int], None] | None = None,
     raise_errors: bool = False,
     error_workers: int = 1,
     error_threads: int = 1,
@@ -328,6 +329,7 @@ def scan_one(
         artifact: the loaded :class:`~oodd_logs.model.artifact.Artifact`.
         artifact_sha256: its file's hash (stored in the sidecar; decides "up to date").
         on_episode: called with ``(path, summary)`` after each scanned episode.
+        on_snippets: called with ``(path, episode_id, done, total)`` as an episode's snippets are scored.
         error_workers, error_threads: processes (and torch threads each) computing the model's
             errors for this one file (:class:`~oodd_logs.scan.errorpool.ErrorPool`); 1 = here.
         raise_errors: let an :class:`OoddError` propagate (one-file scans) instead of returning
@@ -342,6 +344,8 @@ def scan_one(
     result = FileResult(path, sidecar=sidecar, worker=worker_name())
     rec = target = None
     try:
+        if not os.path.exists(path):  # said as such, before any output path is checked
+            raise LogFormatError(f"{path}: no such file or folder")
         target = resolve_rerun_target(job.rerun, rrd, several_processes=job.distributed)
         result.rerun = target if target != "none" else None
         saved = saved_rrd(target)
@@ -365,8 +369,10 @@ def scan_one(
             if on_episode is not None:
                 on_episode(path, s)
 
+        snippets_cb = None if on_snippets is None else (lambda eid, done, total: on_snippets(path, eid, done, total))
         outcome = scan_file(
-            path, artifact, job.config, sinks=sinks, on_episode=episode_cb, artifact_sha256=artifact_sha256,
+            path, artifact, job.config, sinks=sinks, on_episode=episode_cb, on_snippets=snippets_cb,
+            artifact_sha256=artifact_sha256,
             error_workers=error_workers, error_threads=error_threads,
         )
         if rec is not None:
