@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from oodd_logs.errors import OoddError
+from oodd_logs.errors import LogFormatError, OoddError
 from oodd_logs.io.logspec import resolve_spec
 from oodd_logs.io.reader import INTEGRITY_FIELDS
 from oodd_logs.scan.core import EpisodeSummary, ScanConfig, ScanOutcome, file_sha256, scan_file
@@ -181,14 +181,17 @@ def viewer_running(host: str = "127.0.0.1", port: int = DEFAULT_VIEWER_PORT, tim
 
 def output_paths(log_path: str, out: str | None, out_dir: str | None) -> tuple[str, str]:
     """(sidecar, rrd) paths for one log: beside it, in ``out_dir``, or at ``out``."""
+    from oodd_logs.io.bags import bag_sidecar_base
     from oodd_logs.view.sidecar import sidecar_path
 
+    bag = bag_sidecar_base(log_path)  # a bag's beside it (a ROS 2 bag folder's beside the folder)
+    beside = sidecar_path(log_path) if bag is None else bag + ".oodd.mcap"
     if out is not None:
         sidecar = out
     elif out_dir is not None:
-        sidecar = os.path.join(out_dir, os.path.basename(sidecar_path(log_path)))
+        sidecar = os.path.join(out_dir, os.path.basename(beside))
     else:
-        sidecar = sidecar_path(log_path)
+        sidecar = beside
     base = sidecar[: -len(".mcap")] if sidecar.endswith(".mcap") else sidecar
     return sidecar, base + ".rrd"
 
@@ -283,7 +286,9 @@ def already_done(
     from oodd_logs.view.foxglove_layout import layout_path
 
     t0 = time.perf_counter()
-    if not os.path.isfile(path) or job.rerun_source_topics:
+    if not (os.path.isfile(path) or os.path.isdir(path)):  # a folder: a ROS 2 bag
+        return None
+    if job.rerun_source_topics:
         return None  # the recording asked for holds what no sidecar records: write it again
     sidecar, rrd = output_paths(path, job.out, job.out_dir)
     target = resolve_rerun_target(job.rerun, rrd, several_processes=job.distributed)
@@ -340,6 +345,7 @@ def scan_one(
     artifact_sha256: str,
     *,
     on_episode: Callable[[str, EpisodeSummary], None] | None = None,
+    on_snippets: Callable[[str, int, int, int], None] | None = None,
     raise_errors: bool = False,
     error_workers: int = 1,
     error_threads: int = 1,
@@ -352,6 +358,7 @@ def scan_one(
         artifact: the loaded :class:`~oodd_logs.model.artifact.Artifact`.
         artifact_sha256: its file's hash (stored in the sidecar; decides "up to date").
         on_episode: called with ``(path, summary)`` after each scanned episode.
+        on_snippets: called with ``(path, episode_id, done, total)`` as an episode's snippets are scored.
         error_workers, error_threads: processes (and torch threads each) computing the model's
             errors for this one file (:class:`~oodd_logs.scan.errorpool.ErrorPool`); 1 = here.
         raise_errors: let an :class:`OoddError` propagate (one-file scans) instead of returning
@@ -373,12 +380,14 @@ def scan_one(
     result = FileResult(path, sidecar=sidecar, worker=worker_name())
     rec = target = None
     try:
+        if not os.path.exists(path):  # said as such, before any output path is checked
+            raise LogFormatError(f"{path}: no such file or folder")
         target = resolve_rerun_target(job.rerun, rrd, several_processes=job.distributed)
         result.rerun = target if target != "none" else None
         saved = saved_rrd(target)
         check_outputs(path, job, sidecar, saved, writing=False)
         options = output_options(job, _autocast_for(job.config))
-        input_sha256 = file_sha256(path) if os.path.isfile(path) else None
+        input_sha256 = file_sha256(path) if os.path.exists(path) else None
         if not job.force:
             done = already_done(path, job, artifact_sha256, input_sha256)
             if done is not None:
@@ -404,9 +413,11 @@ def scan_one(
             if on_episode is not None:
                 on_episode(path, s)
 
+        snippets_cb = None if on_snippets is None else (lambda eid, done, total: on_snippets(path, eid, done, total))
         outcome = scan_file(
-            path, artifact, job.config, sinks=sinks, on_episode=episode_cb, artifact_sha256=artifact_sha256,
-            error_workers=error_workers, error_threads=error_threads, input_sha256=input_sha256,
+            path, artifact, job.config, sinks=sinks, on_episode=episode_cb, on_snippets=snippets_cb,
+            artifact_sha256=artifact_sha256, error_workers=error_workers, error_threads=error_threads,
+            input_sha256=input_sha256,
         )
         if job.layout:
             result.layout = write_layout(layout_for_scan(outcome.scan, steps=job.sidecar_steps), layout_path(sidecar))
