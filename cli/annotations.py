@@ -67,9 +67,10 @@ def _table(r: dict) -> None:
         ("snippets", "right"),
         ("peak", "right"),
         ("detectors", "left"),
+        ("driven by", "left"),
     ]:
-        # Only the detector list may wrap; numbers and times stay whole.
-        t.add_column(col, justify=just, no_wrap=col != "detectors")
+        # Only the detector and feature lists may wrap; numbers and times stay whole.
+        t.add_column(col, justify=just, no_wrap=col not in ("detectors", "driven by"))
     for s, at in zip(r["spans"], alarms, strict=True):
         ms = (s["detected_at_ns"] % 1_000_000_000) // 1_000_000
         peak = "-" if s["peak_score"] is None else f"{s['peak_score']:.4g}"
@@ -81,5 +82,6 @@ def _table(r: dict) -> None:
             str(s["num_snippets"]),
             peak,
             ", ".join(s["detectors"]),
+            ", ".join(f"{a['name']} {a['share']:.0%}" for a in s.get("attribution", [])[:2]) or "-",
         )
     out.print(t)

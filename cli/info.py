@@ -44,6 +44,9 @@ def _table(r: dict) -> None:
     if r.get("fields"):
         t.add_row("state fields", ", ".join(r["fields"]["state"]))
         t.add_row("action fields", ", ".join(r["fields"]["action"]) or "none")
+    elif r.get("names"):
+        t.add_row("observation names", ", ".join(r["names"]["observation"]))
+        t.add_row("action names", ", ".join(r["names"]["action"]) or "none")
     t.add_row("action space", _space(r["action_space"]) if r["action_space"] else "none")
     t.add_row("time step", f"{r['dt_ns'] / 1e6:g} ms")
     t.add_row("episodes", f"{r['episodes']}" + (f" ({r['segments']} runs)" if r["segments"] != r["episodes"] else ""))

@@ -177,20 +177,24 @@ def _tables(results) -> None:
         o = r.outcome
         t = Table(title=f"{r.path}  ({o.scan.threshold_method}, {len(o.scan.detector_names)} detectors, "
                         f"{o.scan.alarm_rule} alarms)", title_justify="left")
-        for col in ("episode", "steps", "snippets", "flagged", "first alarm", "longest span", "onset (truth)",
-                    "alarm vs onset"):
-            t.add_column(col, justify="right")
+        # no ground-truth columns for a log without ground truth: a "-" there would read as "none"
+        truth = o.scan.has_ground_truth
+        cols = ["episode", "steps", "snippets", "flagged", "first alarm", "driven by", "longest span"]
+        for col in cols + (["onset (truth)", "alarm vs onset"] if truth else []):
+            t.add_column(col, justify="left" if col == "driven by" else "right")
         for s in o.summaries:
-            t.add_row(
+            row = [
                 str(s.episode_id) + (f" @{s.first_step}" if s.first_step else ""),
                 str(s.steps),
                 str(s.snippets),
                 f"{s.flagged_share:.1%}",
                 _first_alarm(s),
+                _driven_by(s),
                 f"{s.longest_span} steps" if s.longest_span else "-",
-                "-" if s.onset_step is None else f"step {s.onset_step}",
-                _versus_onset(s),
-            )
+            ]
+            if truth:
+                row += ["-" if s.onset_step is None else f"step {s.onset_step}", _versus_onset(s)]
+            t.add_row(*row)
         out.print(t)
         share = o.flagged / o.snippets if o.snippets else 0.0
         out.print(
@@ -214,6 +218,12 @@ def _first_alarm(s) -> str:
     if s.first_detection_step is None:
         return "-"
     return f"alarm at step {s.first_detection_step} (t+{(s.first_detection_ns - s.start_ns) / 1e9:.2f} s)"
+
+
+def _driven_by(s) -> str:
+    """The features that drove the first alarm, with their shares of its normalised error."""
+    first = min(s.spans, key=lambda sp: sp.detected_at, default=None)
+    return first.driven_by(2) if first is not None and first.attribution else "-"
 
 
 def _versus_onset(s) -> str:

@@ -55,6 +55,9 @@ class GridWorldEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["ansi"], "render_fps": 4}
+    #: What the recorder names the observation (the row-major cell index) and the action.
+    observation_names = ("cell",)
+    action_names = ("move",)
     #: Parameters a perturbation sets to a value instead of multiplying (a nominal 0 cannot scale).
     oodd_absolute_parameters = frozenset({"rotation"})
 

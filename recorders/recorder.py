@@ -28,11 +28,12 @@ import numpy as np
 import oodd_logs
 from oodd_logs.errors import ConfigError, LogFormatError
 from oodd_logs.io.logformat import DEFAULT_START_NS, EpisodeWriter, LogHeader
+from oodd_logs.io.names import default_names, given_names, known_names, names_metadata
 from oodd_logs.io.spaces import SpaceSpec
 
 from .wrappers import EPISODE_INFO_KEY, PERTURBED_INFO_KEY
 
-__all__ = ["McapRecorder", "make_header", "env_dt_ns", "env_id_of", "DEFAULT_DT_NS"]
+__all__ = ["McapRecorder", "make_header", "env_names", "env_dt_ns", "env_id_of", "DEFAULT_DT_NS"]
 
 #: Step time when the env states none: 1/50 s.
 DEFAULT_DT_NS = 20_000_000
@@ -68,13 +69,30 @@ def make_header(env: gym.Env, metadata: dict[str, Any] | None = None, dt_ns: int
     md.setdefault("created_by", "oodd_logs.recorders.McapRecorder")
     env_id = md.get("env_id") or env_id_of(env)
     md["env_id"] = env_id
+    obs_space, act_space = SpaceSpec.from_gym(env.observation_space), SpaceSpec.from_gym(env.action_space)
+    for key, value in names_metadata(*env_names(env, env_id, obs_space, act_space)).items():
+        md.setdefault(key, value)
     return LogHeader(
         env_id=env_id,
-        observation_space=SpaceSpec.from_gym(env.observation_space),
-        action_space=SpaceSpec.from_gym(env.action_space),
+        observation_space=obs_space,
+        action_space=act_space,
         dt_ns=int(dt_ns) if dt_ns is not None else env_dt_ns(env),
         metadata=md,
     )
+
+
+def env_names(env: gym.Env, env_id: str, obs_space: SpaceSpec, act_space: SpaceSpec) -> tuple[list[str], list[str]]:
+    """Component names of an env's observation and action: the env's own ``observation_names`` /
+    ``action_names`` attributes where it has them, else :data:`oodd_logs.io.names.KNOWN_NAMES`,
+    else ``obs[i]`` / ``action[i]``."""
+    base = env.unwrapped
+    out = []
+    for attr, space, role, prefix in (("observation_names", obs_space, "observation", "obs"),
+                                      ("action_names", act_space, "action", "action")):
+        own = getattr(base, attr, None)
+        names = given_names(list(own), space) if isinstance(own, (list, tuple)) else None
+        out.append(names or known_names(env_id, space, role) or default_names(space, prefix))
+    return out[0], out[1]
 
 
 class _State:

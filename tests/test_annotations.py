@@ -138,7 +138,12 @@ def test_round_trip_is_exact(sidecar, scan):
     np.testing.assert_array_equal(sc.flagged, cat["flagged"])
     np.testing.assert_array_equal(sc.score, cat["score"])
     np.testing.assert_array_equal(sc.first_step, np.concatenate([e.snippet_start for e in scan.episodes]))
-    assert sc.spans == scan.spans
+    assert sc.spans == scan.spans  # attribution included
+    assert sc.spans[0].attribution and sc.spans[0].attribution[0][0] == "v"
+    assert sc.feature_names == scan.feature_names == ["x", "v", "t", "action"]
+    feats = np.concatenate([e.feature_errors for e in scan.episodes])
+    np.testing.assert_array_equal(sc.feature_errors, feats)  # NaN (the action) reads back as NaN
+    assert np.isnan(sc.feature_errors[:, 3]).all() and np.isfinite(sc.feature_errors[:, :3]).all()
     assert sc.span_detectors[0] == ["mask0", "mask1"]
     assert sc.num_events == len(scan.spans)
     assert sc.intervals == scan.intervals and sc.thresholds == scan.thresholds
@@ -272,6 +277,7 @@ def test_cli_lists_spans_as_table_and_json(sidecar, scan, tmp_path):
 
     row = next(line for line in res.stdout.splitlines() if f"{s.first_step}-{s.last_step}" in line)
     assert f"{s.detected_at} at {clock(s.detected_at_ns)}" in row and clock(s.start_ns) not in row
+    assert s.driven_by(1) in row  # the feature that leads the span's attribution, with its share
 
     bad = tmp_path / "bad.oodd.mcap"
     bad.write_bytes(b"garbage")
@@ -293,11 +299,11 @@ def test_payloads_are_canonical_json_with_the_documented_key_order(scan, tmp_pat
     p = ann.write_sidecar(scan, str(tmp_path / "c.oodd.mcap"))
     keys = {
         ann.SNIPPET_TOPIC: ["episode_id", "first_step", "last_step", "first_log_time_ns", "last_log_time_ns",
-                            "errors", "verdicts", "scores", "flagged", "score"],
+                            "errors", "verdicts", "scores", "flagged", "score", "feature_errors"],
         ann.STEP_TOPIC: ["episode_id", "step", "score", "flagged", "in_span"],
         ann.SPAN_TOPIC: ["episode_id", "rule", "detected_at", "detected_at_ns", "evidence_start", "first_step",
                          "last_step", "start_ns", "end_ns", "length", "duration_s", "num_snippets", "peak_score",
-                         "detectors"],
+                         "detectors", "attribution"],
     }
     seen = dict.fromkeys(keys, 0)
     with open(p, "rb") as f:

@@ -43,6 +43,23 @@ def test_pool_errors_equal_in_process_errors_in_submission_order(model_and_masks
     np.testing.assert_array_equal(got, ref)
 
 
+def test_pool_per_variable_errors_equal_in_process_ones(model_and_masks):
+    model, snippets, masks = model_and_masks
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        ref, ref_var = snippet_errors(model, snippets, masks, per_variable=True)
+    finally:
+        torch.set_num_threads(threads)
+    with ErrorPool(model, masks, workers=2, block=7, per_variable=True) as pool:
+        pending = pool.submit(snippets)
+        errors, per_var = pending.results()
+        assert pool.submit(snippets[:0]).results()[1].shape == (0, 2)
+        np.testing.assert_array_equal(pending.get(), errors)
+    np.testing.assert_array_equal(errors, ref)
+    np.testing.assert_array_equal(per_var, ref_var)
+
+
 def test_a_failing_task_raises_in_the_caller(model_and_masks):
     model, snippets, masks = model_and_masks
     with pytest.raises(Exception, match="snippets must have shape"), ErrorPool(model, masks, workers=1) as pool:

@@ -109,3 +109,36 @@ def test_evaluate_warns_on_a_log_without_ground_truth_and_strict_refuses(robot):
     assert f"{d / 'test.mcap'}: no ground truth" in r.output and "alarms (events)" in r.output
     r = run_cli(["evaluate", str(d / "test.mcap"), "-m", str(d / "m.fitted.pt"), "--strict"], code=1)
     assert "no ground truth" in r.output and "Traceback" not in r.output
+
+
+def test_field_paths_name_the_features_and_there_is_no_ground_truth_lane(robot):
+    """The spec's field paths, as written, name the features in the model, the sidecar, the spans
+    and the Rerun series; a log without ground truth gets no ground-truth lane or column."""
+    from rerun.chunk import RrdReader
+
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.view.sidecar import read_sidecar
+
+    d, _train, scan, _t = robot
+    state, action = SPEC[1:4:2], [SPEC[5]]
+    assert Artifact.load(d / "m.fitted.pt").feature_names == state + action
+    side = read_sidecar(d / "test.oodd.mcap")
+    assert side.feature_names == state + action
+    assert np.isnan(side.feature_errors[:, 2]).all() and np.isfinite(side.feature_errors[:, :2]).all()
+    spans = [sp for ep in scan["files"][0]["per_episode"] for sp in ep["spans"]]
+    assert spans and all({a["name"] for a in sp["attribution"]} == set(state + action) for sp in spans)
+    assert all(a["share"] == 0.0 for sp in spans for a in sp["attribution"] if a["name"] in action)
+    rrd = scan["files"][0]["rerun"][len("save:"):]
+    names, paths = {}, set()
+    for c in RrdReader(rrd).stream().filter(content="/oodd/**").to_chunks():
+        paths.add(c.entity_path)
+        b = c.to_record_batch()
+        for col in b.schema.names:
+            if col.endswith("SeriesLines:names"):
+                names[c.entity_path.rsplit("/", 1)[-1]] = b.column(col).to_pylist()[0]
+    assert names["observations"] == state and names["actions"] == action
+    assert names["feature_errors"] == [f"{n} (error / nominal)" for n in state]
+    assert not any("ground_truth" in p for p in paths)
+    table = run_cli(["scan", str(d / "test.mcap"), "--model", str(d / "m.fitted.pt"), "--out-dir", str(d / "again"),
+                     "--rerun", "none"]).stdout
+    assert "driven by" in table and "/odom:" in table and "onset" not in table

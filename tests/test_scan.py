@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import write_toy_log
@@ -45,7 +47,8 @@ def test_thesis_spans_match_the_fixture_oracle():
     for ep in scan.episodes:
         got = events_any_detector(ep.episode_id, ep.snippet_start, ep.flagged, ep.score, scan.snippet_len,
                                   ep.first_step, ep.log_times_ns, ep.verdicts, scan.detector_names)
-        assert got == ep.spans
+        # the fixture's spans also carry an attribution, which the alarm rule does not make
+        assert got == [replace(sp, attribution=()) for sp in ep.spans]
     assert scan.spans
 
 

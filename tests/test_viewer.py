@@ -248,9 +248,9 @@ def test_chunks_per_episode_do_not_grow_with_the_number_of_detectors(tmp_path):
         d = _temporal(_read(path), f"{viewer.episode_entity(scan, 1)}/errors")
         np.testing.assert_array_equal(np.array(d["Scalars:scalars"]), scan.episodes[1].errors)  # (S, M)
     assert per_episode[2] == per_episode[6]
-    # 7 entities x (style + data), plus ground truth (2), the alarm lane (2) and the detections (1)
-    # when perturbed
-    assert per_episode[2] == [14, 19, 14]
+    # 7 entities x (style + data), plus ground truth (2), the alarm lane (2), the detections (1)
+    # and the per-variable errors (2) when perturbed
+    assert per_episode[2] == [14, 21, 14]
 
 
 def test_blueprint_and_recording_id(rrd, scan):

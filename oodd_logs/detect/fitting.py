@@ -275,8 +275,8 @@ def fit_inference(
         }
 
     with _torch_threads(config.num_threads):
-        rules, alarms = _fit_alarm_rules(artifact, np.asarray(selection.masks, dtype=bool), detectors,
-                                         calibration_episodes, calibration_source, config, device)
+        rules, alarms, feature_scale = _fit_alarm_rules(artifact, np.asarray(selection.masks, dtype=bool), detectors,
+                                                        calibration_episodes, calibration_source, config, device)
     artifact.model.to("cpu")  # the artifact is saved from CPU tensors; leave it where load puts it
 
     inference = InferenceState(
@@ -294,6 +294,7 @@ def fit_inference(
         val_errors=errors.astype(np.float32),  # (S, M), for refits and plots
         calibration=calibration,
         rules=rules,
+        feature_scale=feature_scale,
         source=artifact.path,
     )
     artifact.inference = inference
@@ -360,9 +361,13 @@ def _fit_alarm_rules(
     source: str,
     config: FitConfig,
     device: str,
-) -> tuple[dict[str, Any], dict[str, Any]]:
+) -> tuple[dict[str, Any], dict[str, Any], list[float]]:
     """Fit the CUSUM rule of every threshold method on the calibration episodes' combined scores
-    (snippets at stride 1, as a scan makes them), to the budget ``config.alarms_per_hour``."""
+    (snippets at stride 1, as a scan makes them), to the budget ``config.alarms_per_hour``.
+
+    The same forward passes give each state variable's mean error on these nominal snippets,
+    the scale that attribution divides by (:attr:`InferenceState.feature_scale`); returned third.
+    """
     from oodd_logs.detect.alarms import fit_cusum_rules, nominal_hours
     from oodd_logs.model.dynamics import snippet_errors
     from oodd_logs.model.snippets import make_snippets
@@ -370,12 +375,16 @@ def _fit_alarm_rules(
     D = int(artifact.config.context_len + artifact.config.recon_len)
     scores: dict[str, list[np.ndarray]] = {m: [] for m in detectors}
     times = []
+    var_sum = np.zeros(artifact.model.num_state_variables, dtype=np.float64)
+    var_count = 0
     for ep in episodes:
         if ep.num_observations < D:
             continue
         tokens = make_snippets(artifact.encoder.encode(ep), D, 1)
-        errors = snippet_errors(artifact.model, tokens, masks, batch_size=max(1, config.batch_size // len(masks)),
-                                device=device)
+        errors, per_var = snippet_errors(artifact.model, tokens, masks, batch_size=max(1, config.batch_size // len(masks)),
+                                         device=device, per_variable=True)
+        var_sum += per_var.sum(axis=0)
+        var_count += len(per_var)
         for method, dets in detectors.items():
             scores[method].append(judge_errors(errors, dets).score)
         times.append(ep.log_times_ns)
@@ -386,8 +395,12 @@ def _fit_alarm_rules(
                             design_score=config.alarm_design_score, stride=1)
     by_method = {m: r.to_dict() for m, r in rules.items()}
     stored = {"cusum": {"by_method": by_method, "source": source, "episodes": len(times), "hours": hours}}
+    scale = var_sum / max(var_count, 1)
+    if not np.all(np.isfinite(scale)):
+        where = artifact.path or "the model"
+        raise ArtifactError(f"{where}: the model gives non-finite errors on {source}; retrain it")
     return stored, {"rule": config.alarm_rule, "source": source, "episodes": len(times), "hours": hours,
-                    "cusum": by_method}
+                    "cusum": by_method}, [float(x) for x in scale]
 
 
 def default_output_path(model_path: str | os.PathLike[str]) -> str:

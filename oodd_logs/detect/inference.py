@@ -77,6 +77,10 @@ class InferenceState:
         val_errors: ``(S, M)`` float32 validation errors of the masks (for refits and plots).
         calibration: ``{"target", "rate", "sweep"}`` when the rate was calibrated, else None.
         rules: alarm rules by name, plain types only; stored as given and passed through.
+        feature_scale: per state variable, its mean error (masked positions, averaged over the
+            masks) on nominal snippets; a variable's error divided by it is its level against
+            normal, which makes attribution shares comparable across variables. None in models
+            fitted before it was stored: every variable then has scale 1.
         version: :data:`INFERENCE_VERSION`.
         source: the model file, which error messages start with (not stored).
     """
@@ -94,6 +98,7 @@ class InferenceState:
     val_errors: np.ndarray | None = None
     calibration: dict[str, Any] | None = None
     rules: dict[str, dict[str, Any]] | None = None
+    feature_scale: list[float] | None = None
     version: int = INFERENCE_VERSION
     source: str | None = field(default=None, compare=False)
 
@@ -186,7 +191,19 @@ class InferenceState:
         d["calibration"] = self.calibration
         if self.rules is not None:
             d["rules"] = self.rules
+        if self.feature_scale is not None:
+            d["feature_scale"] = [float(x) for x in self.feature_scale]
         return d
+
+    def scale_for(self, num_variables: int) -> np.ndarray:
+        """``(V,)`` float64 :attr:`feature_scale`, or ones when the model has none."""
+        if self.feature_scale is None:
+            return np.ones(num_variables, dtype=np.float64)
+        scale = np.asarray(self.feature_scale, dtype=np.float64)
+        if scale.shape != (num_variables,):
+            raise ArtifactError(f"{self.source or 'the model'}: feature_scale has {scale.size} value(s) for "
+                                f"{num_variables} state variable(s); refit it")
+        return scale
 
     @classmethod
     def from_dict(
@@ -217,6 +234,7 @@ class InferenceState:
                 val_errors=None if errors is None else errors.detach().cpu().float().numpy(),
                 calibration=d.get("calibration"),
                 rules=d.get("rules"),
+                feature_scale=None if d.get("feature_scale") is None else [float(x) for x in d["feature_scale"]],
                 version=d["version"],
                 source=source,
             )
@@ -364,6 +382,11 @@ def _check(inference: Any, context_len: int, snippet_len: int) -> None:
     if rules is not None and (not isinstance(rules, dict)
                               or not all(isinstance(k, str) and isinstance(v, dict) for k, v in rules.items())):
         raise ValueError("inference rules must map rule names to dicts")
+    scale = inference.get("feature_scale")
+    if scale is not None:
+        if not isinstance(scale, (list, tuple)) or not scale:
+            raise ValueError("inference feature_scale must be a non-empty list of numbers")
+        _finite_list(scale, len(scale), "inference feature_scale", low=0.0)
     cusum = (rules or {}).get("cusum")
     if cusum is not None:
         from oodd_logs.detect.alarms import CusumRule

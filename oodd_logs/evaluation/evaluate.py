@@ -62,6 +62,7 @@ def rejudge(
     """
     from oodd_logs.detect.alarms import alarm_spans
     from oodd_logs.detect.inference import judge_errors
+    from oodd_logs.scan.results import span_attribution
 
     if len(detectors) != len(scan.detector_names):
         raise ConfigError(
@@ -80,6 +81,9 @@ def rejudge(
             es.first_step, es.log_times_ns, stride=stride, verdicts=judged.verdicts,
             detector_names=scan.detector_names,
         )
+        if es.feature_errors is not None:  # the attribution follows the new spans
+            spans = [replace(sp, attribution=span_attribution(scan.feature_names, es.feature_errors, es.snippet_start,
+                                                              judged.flagged, sp, scan.snippet_len)) for sp in spans]
         episodes.append(
             replace(
                 es,

@@ -196,6 +196,15 @@ class LogHeader:
     dt_ns: int
     metadata: dict[str, str]
 
+    @property
+    def component_names(self) -> tuple[list[str], list[str]]:
+        """``(observation names, action names)``, one per component: the log's own where it
+        records them, else its environment's known ones, else ``obs[i]`` / ``action[i]``
+        (:func:`oodd_logs.io.names.component_names`)."""
+        from oodd_logs.io.names import component_names
+
+        return component_names(self.metadata, self.env_id, self.observation_space, self.action_space)
+
     def to_metadata(self) -> dict[str, str]:
         md = dict(self.metadata)
         md.update(

@@ -67,4 +67,5 @@ def describe_log(path: str | os.PathLike[str], spec: Any = None) -> dict[str, An
         "source": "mcap" if isinstance(log, ForeignLog) else "oodd-logs",
         "log_spec": log.resolved_spec.to_dict() if isinstance(log, ForeignLog) else None,
         "fields": {"state": log.state_names, "action": log.action_names} if isinstance(log, ForeignLog) else None,
+        "names": dict(zip(("observation", "action"), header.component_names, strict=True)),
     }

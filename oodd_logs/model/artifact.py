@@ -238,6 +238,19 @@ class Artifact:
     def snippet_len(self) -> int:
         return self.model.snippet_len
 
+    @property
+    def feature_names(self) -> list[str]:
+        """The model's input features by name, in order: the state variables, then the action
+        components when actions are inputs (the training logs' names, see
+        :attr:`oodd_logs.io.logformat.LogHeader.component_names`)."""
+        obs, act = self.header.component_names
+        return obs + (act if self.encoder.use_actions else [])
+
+    @property
+    def num_state_variables(self) -> int:
+        """The state variables among :attr:`feature_names` (the reconstructed ones, first)."""
+        return self.model.num_state_variables
+
     # ----------------------------------------------------------------- save / load
     def to_dict(self) -> dict[str, Any]:
         inference = None if self.inference is None else self.inference.to_dict()
@@ -407,6 +420,10 @@ class Artifact:
             inference = InferenceState.from_dict(
                 inference, context_len=config.context_len, snippet_len=config.snippet_len, source=path
             )
+            scale = inference.feature_scale
+            if scale is not None and len(scale) != model.num_state_variables:
+                raise _Invalid(f"inference feature_scale has {len(scale)} value(s); the model has "
+                               f"{model.num_state_variables} state variable(s)")
         model.to(device).eval()
         return cls(
             config=config,

@@ -169,29 +169,53 @@ class MaskedDynamics(nn.Module):
         x = torch.cat([tokens * (1.0 - m), m], dim=-1)  # (B, Δ, F + 1): masked tokens are zero but the last channel
         return self.net(x).float()  # (B, Δ, O); float so losses stay float32 under autocast
 
+    @property
+    def num_state_variables(self) -> int:
+        """State variables the model reconstructs: one per continuous feature, one per discrete group."""
+        return self._n_cont + len(self._groups)
+
     def position_losses(self, pred: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """Per-position loss ``(B, Δ)``: MSE over continuous state features (mean) + CE over
         discrete state groups (mean); targets are the state columns of ``tokens``."""
+        return self._position_terms(pred, tokens, False)[0]
+
+    def _position_terms(
+        self, pred: torch.Tensor, tokens: torch.Tensor, per_variable: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The per-position loss ``(B, Δ)`` and, when ``per_variable``, each state variable's own
+        term ``(B, Δ, V)`` (squared error or cross-entropy), taken from the same tensors so the
+        loss itself is computed exactly as without them."""
         B, D = tokens.shape[:2]
         total = torch.zeros(B, D, device=tokens.device, dtype=torch.float32)
+        parts: list[torch.Tensor] = []
         c = self._n_cont
         if c:
-            total = total + (pred[..., :c] - tokens[..., :c].float()).pow(2).mean(dim=-1)  # (B, Δ)
+            sq = (pred[..., :c] - tokens[..., :c].float()).pow(2)  # (B, Δ, c)
+            total = total + sq.mean(dim=-1)  # (B, Δ)
+            if per_variable:
+                parts.append(sq)
         if self._groups:
             ce = torch.zeros_like(total)
             for (tcol, size), (ocol, _) in self._groups:
                 logits = pred[..., ocol : ocol + size].reshape(-1, size)  # (B·Δ, size)
                 target = tokens[..., tcol : tcol + size].argmax(dim=-1).reshape(-1)  # (B·Δ,)
-                ce = ce + F.cross_entropy(logits, target, reduction="none").view(B, D)
+                term = F.cross_entropy(logits, target, reduction="none").view(B, D)
+                ce = ce + term
+                if per_variable:
+                    parts.append(term.unsqueeze(-1))
             total = total + ce / len(self._groups)
-        return total
+        if not per_variable:
+            return total, None
+        return total, parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
     def loss(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Training loss: the per-position loss averaged over the WHOLE snippet (visible positions
         included, as the thesis does) and the batch. Scalar."""
         return self.position_losses(self(tokens, mask), tokens).mean()
 
-    def masked_errors(self, tokens: torch.Tensor, masks: torch.Tensor, *, chunk_rows: int | None = None) -> torch.Tensor:
+    def masked_errors(
+        self, tokens: torch.Tensor, masks: torch.Tensor, *, chunk_rows: int | None = None, per_variable: bool = False
+    ) -> Any:
         """Each snippet's error under each mask, on MASKED positions only: ``(B, M)`` float32.
 
         The same loss as training, averaged over the masked positions of each mask. All ``B·M``
@@ -199,6 +223,10 @@ class MaskedDynamics(nn.Module):
         chunks of at most ``chunk_rows`` rows. Default on CPU: :func:`cpu_chunk_rows` (chunks whose
         activations stay in a core's cache), on a GPU
         :data:`GPU_CHUNK_ROWS`. Grad mode is the caller's.
+
+        With ``per_variable`` it returns ``(errors, variable_errors)``: the same errors, bit for
+        bit, and each state variable's term averaged over the masked positions and then over the
+        masks, ``(B, V)`` float32 (:attr:`num_state_variables`), from the same forward pass.
 
         Args:
             tokens: ``(B, Δ, F)``.
@@ -215,6 +243,9 @@ class MaskedDynamics(nn.Module):
         counts = masks.sum(dim=1).to(torch.float32)  # (M,)
         fast = not torch.is_grad_enabled() and not torch.is_autocast_enabled(tokens.device.type)
         out = []
+        var_out = []
+        # (M·Δ,): each mask's mean over its masked steps, then the mean over the masks, as one weighted sum
+        weights = (masks.to(torch.float32) / counts[:, None] / M).reshape(-1)
         for i in range(0, B, per):
             t = tokens[i : i + per]  # (b, Δ, F)
             b = t.shape[0]
@@ -223,10 +254,22 @@ class MaskedDynamics(nn.Module):
                 pred = self.net.forward_masked(t, masks).float()  # (b·M, Δ, O)
             else:
                 pred = self(x, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
-            pos = self.position_losses(pred, x).view(b, M, D)  # (b, M, Δ)
+            pos, parts = self._position_terms(pred, x, per_variable)
+            pos = pos.view(b, M, D)  # (b, M, Δ)
             out.append((pos * masks).sum(dim=-1) / counts)  # (b, M)
+            if parts is not None:
+                # (b·M, Δ, V) -> (b, V, M·Δ) -> (b, V): one reduction over the innermost axis, so a
+                # snippet's value does not depend on the other snippets of its chunk (a pool's blocks
+                # give a serial scan's values bit for bit); elementwise, so autocast leaves it in float32
+                rows = parts.view(b, M, D, -1).permute(0, 3, 1, 2).reshape(b, -1, M * D)
+                var_out.append((rows * weights).sum(dim=-1))
         if not out:
-            return torch.zeros(0, M, device=tokens.device)
+            errors = torch.zeros(0, M, device=tokens.device)
+            if per_variable:
+                return errors, torch.zeros(0, self.num_state_variables, device=tokens.device)
+            return errors
+        if per_variable:
+            return torch.cat(out), torch.cat(var_out)
         return torch.cat(out)
 
     def reconstruct(self, tokens: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
@@ -256,8 +299,13 @@ def snippet_errors(
     batch_size: int = 512,
     device: str | torch.device | None = None,
     autocast: bool = False,
-) -> np.ndarray:
+    per_variable: bool = False,
+) -> Any:
     """Error of every snippet under every mask (masked positions only): ``(S, M)`` float64.
+
+    With ``per_variable`` it returns ``(errors, variable_errors)``, the second ``(S, V)`` float64:
+    each state variable's error, averaged over masked positions and masks, from the same forward
+    passes (:meth:`MaskedDynamics.masked_errors`); the errors are the same bit for bit.
 
     Args:
         model: the dynamics model (put in eval mode here).
@@ -281,9 +329,15 @@ def snippet_errors(
     model.eval()
     M = masks_np.shape[0]
     out = np.zeros((len(snippets), M), dtype=np.float64)
+    var_out = np.zeros((len(snippets), model.num_state_variables), dtype=np.float64) if per_variable else None
     m = torch.from_numpy(masks_np).to(dev)
     with torch.inference_mode(), autocast_context(dev, autocast):
         for i in range(0, len(snippets), batch_size):
             t = torch.from_numpy(snippets[i : i + batch_size]).to(dev)
-            out[i : i + len(t)] = model.masked_errors(t, m).double().cpu().numpy()
-    return out
+            if var_out is None:
+                out[i : i + len(t)] = model.masked_errors(t, m).double().cpu().numpy()
+            else:
+                e, v = model.masked_errors(t, m, per_variable=True)
+                out[i : i + len(t)] = e.double().cpu().numpy()
+                var_out[i : i + len(t)] = v.double().cpu().numpy()
+    return out if var_out is None else (out, var_out)

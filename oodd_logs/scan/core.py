@@ -8,12 +8,11 @@ unless the caller asked to keep the arrays. Memory is bounded by one episode plu
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -186,6 +185,8 @@ class ScanOutcome:
             "spans": sum(len(s.spans) for s in self.summaries),
             "threshold_method": sc.threshold_method,
             "detectors": sc.detector_names,
+            "feature_names": sc.feature_names,
+            "has_ground_truth": sc.has_ground_truth,
             "unscanned": [{"episode_id": e, "observations": n} for e, n in sc.unscanned],
             "damaged": sc.damaged,
             "warnings": sc.warnings,
@@ -226,6 +227,8 @@ class _Scanner:
         self.autocast = config.precision == "bf16" or (config.precision == "auto" and self.device == "cuda")
         artifact.model.to(self.device)
         artifact.model.eval()
+        self.feature_names = list(artifact.feature_names)
+        self.scale = self.state.scale_for(artifact.model.num_state_variables)  # (V,)
 
     def snippets(self, ep: Episode) -> np.ndarray:
         """The episode's snippets at the scan's stride: ``(S, Δ, F)`` float32 tokens."""
@@ -233,8 +236,9 @@ class _Scanner:
 
         return make_snippets(self.artifact.encoder.encode(ep), self.snippet_len, self.config.stride)
 
-    def errors(self, snippets: np.ndarray) -> np.ndarray:
-        """``(S, M)`` errors of the snippets under every mask, in this process."""
+    def errors(self, snippets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(S, M)`` errors of the snippets under every mask and ``(S, V)`` errors of each state
+        variable, from one set of forward passes in this process."""
         from oodd_logs.model.dynamics import snippet_errors
 
         return snippet_errors(
@@ -244,22 +248,32 @@ class _Scanner:
             batch_size=self.config.batch_size,
             device=self.device,
             autocast=self.autocast,
+            per_variable=True,
         )
 
-    def judge(self, ep: Episode, errors: np.ndarray | None = None) -> EpisodeScan:
-        """Score and judge one episode; ``errors`` (``(S, M)``, from :meth:`errors` of
-        :meth:`snippets`) if they were computed elsewhere (an :class:`~oodd_logs.scan.errorpool.ErrorPool`)."""
+    def judge(
+        self, ep: Episode, errors: np.ndarray | None = None, variable_errors: np.ndarray | None = None
+    ) -> EpisodeScan:
+        """Score and judge one episode; ``errors`` (``(S, M)``) and ``variable_errors`` (``(S, V)``),
+        from :meth:`errors` of :meth:`snippets`, if they were computed elsewhere (an
+        :class:`~oodd_logs.scan.errorpool.ErrorPool`)."""
         from oodd_logs.model.snippets import snippet_starts
+        from oodd_logs.scan.results import normalised_feature_errors, span_attribution
 
         starts = snippet_starts(ep.num_observations, self.snippet_len, self.config.stride) + ep.first_step
         if errors is None:
-            errors = self.errors(self.snippets(ep))  # (S, M)
+            errors, variable_errors = self.errors(self.snippets(ep))  # (S, M), (S, V)
         judged = self.state.judge(errors, self.method)
         flagged, score = judged.flagged, judged.score
         n_obs = ep.num_observations
         spans = alarm_spans(self.rule, self.cusum, ep.episode_id, starts, flagged, score, self.snippet_len,
                             ep.first_step, ep.log_times_ns, stride=self.config.stride, verdicts=judged.verdicts,
                             detector_names=[f"mask{m}" for m in range(len(self.detectors))])
+        features = None
+        if variable_errors is not None:
+            features = normalised_feature_errors(variable_errors, self.scale, len(self.feature_names))
+            spans = [replace(sp, attribution=span_attribution(self.feature_names, features, starts, flagged, sp,
+                                                              self.snippet_len)) for sp in spans]
         acts = None if ep.actions is None else ep.actions.reshape(len(ep.actions), -1).astype(np.float64)
         return EpisodeScan(
             episode_id=ep.episode_id,
@@ -275,6 +289,7 @@ class _Scanner:
             score=score.astype(np.float64),
             spans=spans,
             observation_perturbed=ep.observation_perturbed,
+            feature_errors=features,
         )
 
 
@@ -290,21 +305,28 @@ def _device(name: str) -> str:
     return name
 
 
-def _feature_names(space: Any, prefix: str, given: str | None = None) -> list[str]:
-    """Viewer names of a space's features: the log's own (a foreign log's field paths) if it
-    names them, else ``prefix/i``."""
-    if space is None:
-        return []
-    if given:
-        try:
-            names = json.loads(given)
-        except ValueError:
-            names = None
-        if isinstance(names, list) and len(names) == space.flat_size:
-            return [f"{prefix}/{n}" for n in map(str, names)]
-    if space.kind == "discrete":
-        return [prefix]
-    return [f"{prefix}/{i}" for i in range(space.flat_size)]
+def _component_names(header: Any, artifact: Any) -> tuple[list[str], list[str]]:
+    """Observation and action names of a scanned log: the ones it records (a foreign log's field
+    paths), else the ones the model's training logs recorded, else the known names of the log's
+    environment, else the model's, else ``obs[i]`` / ``action[i]``."""
+    from oodd_logs.io.names import ACTION_NAMES_KEY, OBSERVATION_NAMES_KEY, given_names, known_names
+
+    model = artifact.header
+    out = []
+    for key, space, m_space, role, own, theirs in (
+        (OBSERVATION_NAMES_KEY, header.observation_space, model.observation_space, "observation",
+         header.component_names[0], model.component_names[0]),
+        (ACTION_NAMES_KEY, header.action_space, model.action_space, "action",
+         header.component_names[1], model.component_names[1]),
+    ):
+        fits = len(theirs) == len(own)
+        if given_names(header.metadata.get(key), space) or not fits:
+            out.append(own)
+        elif given_names(model.metadata.get(key), m_space) or not known_names(header.env_id, space, role):
+            out.append(theirs)
+        else:
+            out.append(own)
+    return out[0], out[1]
 
 
 def scan_episode(artifact: Any, episode: Episode, config: ScanConfig | None = None) -> EpisodeScan:
@@ -349,6 +371,8 @@ def scan_file(
     compat_warnings = artifact.check_compatible(header, source=log.path)
     scanner = _Scanner(artifact, config)
     dets = scanner.detectors
+    obs_names, act_names = _component_names(header, artifact)
+    scanner.feature_names = obs_names + (act_names if artifact.encoder.use_actions else [])
     scan = FileScan(
         path=log.path,
         snippet_len=scanner.snippet_len,
@@ -360,8 +384,9 @@ def scan_file(
         threshold_method=scanner.method,
         alarm_rule=scanner.rule,
         has_ground_truth=bool(getattr(log, "has_ground_truth", True)),
-        observation_names=_feature_names(header.observation_space, "obs", header.metadata.get("observation_names")),
-        action_names=_feature_names(header.action_space, "action", header.metadata.get("action_names")),
+        observation_names=obs_names,
+        action_names=act_names,
+        feature_names=list(scanner.feature_names),
         artifact_sha256=artifact_sha256,
         input_sha256=file_sha256(log.path),
     )
@@ -373,14 +398,14 @@ def scan_file(
 
         pool = ErrorPool(
             artifact.model, scanner.masks, workers=error_workers, threads=error_threads,
-            batch_size=config.batch_size, autocast=scanner.autocast,
+            batch_size=config.batch_size, autocast=scanner.autocast, per_variable=True,
         )
     # episodes whose errors the pool is computing, oldest first: (episode, pending errors)
     waiting: deque[tuple[Episode, Any]] = deque()
 
-    def finish(ep: Episode, errors: np.ndarray | None) -> None:
+    def finish(ep: Episode, errors: tuple[np.ndarray, np.ndarray] | None) -> None:
         t0 = time.perf_counter()
-        es = scanner.judge(ep, errors)
+        es = scanner.judge(ep, *(errors or (None, None)))
         timings.inference += time.perf_counter() - t0
         t0 = time.perf_counter()
         for s in sinks:
@@ -398,7 +423,7 @@ def scan_file(
     def finish_oldest() -> None:
         ep, pending = waiting.popleft()
         t0 = time.perf_counter()
-        errors = pending.get()
+        errors = pending.results()
         timings.inference += time.perf_counter() - t0
         finish(ep, errors)
 

@@ -46,11 +46,12 @@ def _result(part: Future) -> np.ndarray:
             "a worker process computing snippet errors died (killed for memory?); scan with fewer --workers"
         ) from None
 
-# Per-worker state, set once by _init: (model, masks, batch_size, autocast)
-_state: tuple[Any, np.ndarray, int, bool] | None = None
+# Per-worker state, set once by _init: (model, masks, batch_size, autocast, per_variable)
+_state: tuple[Any, np.ndarray, int, bool, bool] | None = None
 
 
-def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int, autocast: bool) -> None:
+def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int, autocast: bool,
+          per_variable: bool = False) -> None:
     global _state
     from oodd_logs.runtime.allocator import tune_allocator
     from oodd_logs.runtime.termination import die_with_parent
@@ -62,28 +63,42 @@ def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int,
     torch.set_num_threads(threads)
     model = pickle.loads(model_pickle)
     model.eval()
-    _state = (model, masks, batch_size, autocast)
+    _state = (model, masks, batch_size, autocast, per_variable)
 
 
-def _errors(snippets: np.ndarray) -> np.ndarray:
+def _errors(snippets: np.ndarray) -> Any:
     from oodd_logs.model.dynamics import snippet_errors
 
     assert _state is not None, "worker not initialised"
-    model, masks, batch_size, autocast = _state
-    return snippet_errors(model, snippets, masks, batch_size=batch_size, device="cpu", autocast=autocast)
+    model, masks, batch_size, autocast, per_variable = _state
+    return snippet_errors(model, snippets, masks, batch_size=batch_size, device="cpu", autocast=autocast,
+                          per_variable=per_variable)
 
 
 class PendingErrors:
-    """The errors of one submitted snippet array, on their way: ``(S, M)`` once gathered."""
+    """The errors of one submitted snippet array, on their way: ``(S, M)`` once gathered (and
+    ``(S, V)`` per state variable when the pool computes them)."""
 
-    def __init__(self, parts: Sequence[Future], num_masks: int) -> None:
+    def __init__(self, parts: Sequence[Future], num_masks: int, num_variables: int | None = None) -> None:
         self._parts = list(parts)
         self._num_masks = num_masks
+        self._num_variables = num_variables
 
     def get(self) -> np.ndarray:
+        """The ``(S, M)`` errors."""
+        errors = self.results()
+        return errors[0] if isinstance(errors, tuple) else errors
+
+    def results(self) -> Any:
+        """The ``(S, M)`` errors, or ``(errors, variable_errors)`` from a pool made with ``per_variable``."""
+        if self._num_variables is None:
+            if not self._parts:
+                return np.zeros((0, self._num_masks), dtype=np.float64)
+            return np.concatenate([_result(p) for p in self._parts])
         if not self._parts:
-            return np.zeros((0, self._num_masks), dtype=np.float64)
-        return np.concatenate([_result(p) for p in self._parts])
+            return np.zeros((0, self._num_masks)), np.zeros((0, self._num_variables))
+        done = [_result(p) for p in self._parts]
+        return np.concatenate([d[0] for d in done]), np.concatenate([d[1] for d in done])
 
 
 class ErrorPool:
@@ -98,6 +113,7 @@ class ErrorPool:
         autocast: bf16 autocast in the workers.
         block: snippets per task; a 500-step episode at stride 1 is two tasks of ~235.
         max_pending: blocks in flight before :meth:`submit` waits (default ``4 x workers``).
+        per_variable: also compute each state variable's errors (:meth:`PendingErrors.results`).
 
     Use as a context manager; leaving it on an exception terminates the workers at once.
     """
@@ -113,6 +129,7 @@ class ErrorPool:
         autocast: bool = False,
         block: int = 256,
         max_pending: int | None = None,
+        per_variable: bool = False,
     ) -> None:
         if workers < 1 or threads < 1 or block < 1:
             raise ValueError(f"workers, threads and block must be >= 1, got {workers}, {threads}, {block}")
@@ -121,13 +138,14 @@ class ErrorPool:
         self.num_masks = int(np.asarray(masks).shape[0])
         self.max_pending = max_pending or 4 * workers
         self._inflight: deque[Future] = deque()
+        self.num_variables = int(model.num_state_variables) if per_variable else None
         # pickled here, once: every worker unpickles its own copy of the (small) network. An
         # executor, not multiprocessing.Pool: a dead worker breaks its futures (an error) where
         # Pool would wait for its task forever.
         blob = pickle.dumps(model.cpu())
         self._pool = ProcessPoolExecutor(
             workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init,
-            initargs=(blob, np.asarray(masks, dtype=bool), threads, batch_size, autocast),
+            initargs=(blob, np.asarray(masks, dtype=bool), threads, batch_size, autocast, per_variable),
         )
 
     def submit(self, snippets: np.ndarray) -> PendingErrors:
@@ -140,7 +158,7 @@ class ErrorPool:
             part = self._pool.submit(_errors, snippets[i : i + self.block])
             self._inflight.append(part)
             parts.append(part)
-        return PendingErrors(parts, self.num_masks)
+        return PendingErrors(parts, self.num_masks, self.num_variables)
 
     def close(self) -> None:
         """Let the workers finish and exit."""

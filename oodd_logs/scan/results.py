@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Span", "EpisodeScan", "FileScan"]
+__all__ = ["Span", "EpisodeScan", "FileScan", "normalised_feature_errors", "span_attribution"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,17 @@ class Span:
     detected_at_ns: int  #: log time of ``detected_at``, ns
     detectors: tuple[str, ...] = ()  #: detectors that flagged at least one window of the span
     rule: str = "any-detector"  #: the decision rule that raised it
+    #: ``(feature name, share)`` of every model input feature, largest share first; the shares sum
+    #: to 1 (see :func:`span_attribution`); empty when the scan computed none
+    attribution: tuple[tuple[str, float], ...] = ()
+
+    def top_features(self, n: int = 2, min_share: float = 0.05) -> list[tuple[str, float]]:
+        """The ``n`` leading features of :attr:`attribution` with at least ``min_share`` (the first always)."""
+        return [(k, v) for i, (k, v) in enumerate(self.attribution[:n]) if i == 0 or v >= min_share]
+
+    def driven_by(self, n: int = 2) -> str:
+        """The leading features as text, e.g. ``pole angular velocity 71%, cart velocity 20%``."""
+        return ", ".join(f"{k} {v:.0%}" for k, v in self.top_features(n))
 
     @property
     def evidence_start(self) -> int:
@@ -77,6 +88,7 @@ class Span:
             "num_snippets": int(self.num_snippets),
             "peak_score": peak if math.isfinite(peak) else None,
             "detectors": list(self.detectors),
+            "attribution": [{"name": k, "share": float(v)} for k, v in self.attribution],
         }
 
 
@@ -99,6 +111,10 @@ class EpisodeScan:
         score: ``(S,)`` float64, combined score (max over detectors).
         spans: merged flagged spans.
         observation_perturbed: ``(n + 1,)`` bool ground truth if the log has it, else None.
+        feature_errors: ``(S, len(FileScan.feature_names))`` float64, each model input feature's
+            error divided by its nominal level (:func:`normalised_feature_errors`); NaN for
+            action components, which the model takes as inputs and does not reconstruct. None
+            when the scan did not compute them.
     """
 
     episode_id: int
@@ -114,6 +130,7 @@ class EpisodeScan:
     score: np.ndarray
     spans: list[Span] = field(default_factory=list)
     observation_perturbed: np.ndarray | None = None
+    feature_errors: np.ndarray | None = None
 
     @property
     def num_snippets(self) -> int:
@@ -142,8 +159,10 @@ class FileScan:
         episodes: scanned episodes.
         unscanned: ``(episode_id, num_observations)`` of runs shorter than Δ.
         warnings: reader warnings (damage, salvage), each naming the file.
-        observation_names: feature names for the viewer, e.g. ``["obs/0", ...]``.
+        observation_names: one name per observation component, e.g. ``["cart position", ...]``.
         action_names: same for actions.
+        feature_names: the model's input features: the state variables, then the action
+            components when the model takes actions (the column order of ``feature_errors``).
         artifact_sha256: hash of the artifact used.
         input_sha256: hash of the input log.
         damaged: the reader found damage (see the warnings).
@@ -171,7 +190,44 @@ class FileScan:
     #: the log carries ground truth (perturbation labels); without it every alarm reads as false
     has_ground_truth: bool = True
     integrity: dict[str, int] = field(default_factory=dict)
+    feature_names: list[str] = field(default_factory=list)
 
     @property
     def spans(self) -> list[Span]:
         return [s for e in self.episodes for s in e.spans]
+
+
+def normalised_feature_errors(variable_errors: np.ndarray, scale: np.ndarray, num_features: int) -> np.ndarray:
+    """``(S, num_features)`` float64: each state variable's error ``(S, V)`` divided by its
+    nominal level ``scale`` (``(V,)``, floored at 1e-12), NaN in the action columns after them."""
+    v = np.asarray(variable_errors, dtype=np.float64)
+    out = np.full((len(v), num_features), np.nan)
+    out[:, : v.shape[1]] = v / np.maximum(np.asarray(scale, dtype=np.float64), 1e-12)
+    return out
+
+
+def span_attribution(
+    names: list[str], feature_errors: np.ndarray, snippet_start: np.ndarray, flagged: np.ndarray,
+    span: Span, snippet_len: int,
+) -> tuple[tuple[str, float], ...]:
+    """Each feature's share of a span: the mean normalised error of the span's flagged snippets
+    (all its snippets when none is flagged, as a CUSUM alarm's may not be), divided by the sum
+    over features; action components (NaN errors) get 0, and infinite errors share it all.
+    Largest share first, ties in feature order; empty when every error is 0."""
+    start = np.asarray(snippet_start, dtype=np.int64)
+    inside = (start >= span.first_step) & (start + snippet_len - 1 <= span.last_step)
+    sel = inside & np.asarray(flagged, dtype=bool)
+    if not sel.any():
+        sel = inside
+    if not sel.any() or not names:
+        return ()
+    fe = np.asarray(feature_errors, dtype=np.float64)[sel]
+    level = np.where(np.isnan(fe), 0.0, fe).mean(axis=0)
+    if np.isinf(level).any():  # an error the model could not compute outweighs every finite one
+        level = np.isinf(level).astype(np.float64)
+    total = float(level.sum())
+    if not total > 0:
+        return ()
+    shares = level / total
+    order = np.argsort(-shares, kind="stable")
+    return tuple((names[i], float(shares[i])) for i in order)

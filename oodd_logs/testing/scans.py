@@ -3,13 +3,17 @@ write-speed benchmarks: synthetic episodes with seeded errors and the spans a sc
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
-from oodd_logs.scan.results import EpisodeScan, FileScan, Span
+from oodd_logs.scan.results import EpisodeScan, FileScan, Span, span_attribution
 
 #: first log time of a synthetic scan, and its step period (50 Hz)
 START_NS = 1_767_225_600_000_000_000
 DT_NS = 20_000_000
+#: the synthetic model's input features: three state variables and one action
+FEATURE_NAMES = ["x", "v", "t", "action"]
 
 
 def merge_spans(ep: EpisodeScan, snippet_len: int, names: list[str] | None = None) -> list[Span]:
@@ -93,7 +97,18 @@ def make_episode(
         score=scores.max(axis=1),
         observation_perturbed=pert,
     )
-    ep.spans = merge_spans(ep, snippet_len)
+    # per-variable errors of x, v, t (their own seeded stream, so the detector errors above are
+    # what they always were): around 1, the nominal level; after the onset v alone rises
+    frng = np.random.default_rng([episode_id, 7])
+    feats = frng.uniform(0.5, 1.5, size=(len(starts), 3))
+    if onset is not None:
+        feats[starts + snippet_len - 1 >= onset, 1] *= 6.0
+    if with_actions:
+        feats = np.column_stack([feats, np.full(len(starts), np.nan)])
+    ep.feature_errors = feats
+    names = FEATURE_NAMES if with_actions else FEATURE_NAMES[:3]
+    ep.spans = [replace(sp, attribution=span_attribution(names, feats, starts, ep.flagged, sp, snippet_len))
+                for sp in merge_spans(ep, snippet_len)]
     return ep
 
 
@@ -118,8 +133,9 @@ def make_scan(path: str = "run.mcap", seed: int = 0) -> FileScan:
         episodes=[ep0, ep2],
         unscanned=[(1, 5)],
         warnings=[],
-        observation_names=["obs/x", "obs/v", "obs/t"],
-        action_names=["action"],
+        observation_names=FEATURE_NAMES[:3],
+        action_names=FEATURE_NAMES[3:],
+        feature_names=list(FEATURE_NAMES),
         artifact_sha256="a" * 64,
         input_sha256="b" * 64,
     )
@@ -136,6 +152,6 @@ def scan_frame(thresholds: tuple[float, ...], *, snippet_len: int = 8, path: str
         masks=rng.random((len(thresholds), snippet_len)) < 0.5,
         intervals=[[(float(t), float("inf"))] for t in thresholds], thresholds=[float(t) for t in thresholds],
         threshold_method="intervals", episodes=[], unscanned=[], warnings=[],
-        observation_names=["obs/x", "obs/v", "obs/t"], action_names=["action"],
+        observation_names=FEATURE_NAMES[:3], action_names=FEATURE_NAMES[3:], feature_names=list(FEATURE_NAMES),
         artifact_sha256="a" * 64, input_sha256="b" * 64,
     )

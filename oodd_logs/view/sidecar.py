@@ -100,6 +100,9 @@ SNIPPET_SCHEMA: dict[str, Any] = {
         "scores": {**_NUMS, "description": "each detector's score, higher = more OOD"},
         "flagged": {"type": "boolean", "description": "combined verdict: OOD if any detector says so"},
         "score": {**_NUM, "description": "combined score (max over detectors), higher = more OOD"},
+        "feature_errors": {**_NUMS, "description": "each model input feature's error (masked positions, mean over "
+                           "detectors) divided by its level on nominal data, in the order of the metadata's "
+                           "feature_names; null for action inputs, which are not reconstructed"},
     },
     "required": ["episode_id", "first_step", "last_step", "errors", "verdicts", "scores", "flagged", "score"],
 }
@@ -125,6 +128,13 @@ SPAN_SCHEMA: dict[str, Any] = {
         "peak_score": {**_NUM, "description": "highest combined score in the span"},
         "detectors": {"type": "array", "items": {"type": "string"},
                       "description": "detectors that flagged at least one window of the span"},
+        "attribution": {
+            "type": "array",
+            "description": "every model input feature's share of the span's normalised error, largest first; "
+            "shares sum to 1",
+            "items": {"type": "object", "properties": {"name": {"type": "string"}, "share": {"type": "number"}},
+                      "required": ["name", "share"]},
+        },
     },
     "required": ["episode_id", "detected_at", "detected_at_ns", "evidence_start", "first_step", "last_step",
                  "start_ns", "end_ns", "length", "num_snippets"],
@@ -189,7 +199,7 @@ def _dumps(obj: Any) -> bytes:
 _JSON_BOOL = ("false", "true")
 _SNIPPET_JSON = (
     '{"episode_id":%d,"first_step":%d,"last_step":%d,"first_log_time_ns":%d,"last_log_time_ns":%d,'
-    '"errors":[%s],"verdicts":[%s],"scores":[%s],"flagged":%s,"score":%s}'
+    '"errors":[%s],"verdicts":[%s],"scores":[%s],"flagged":%s,"score":%s,"feature_errors":[%s]}'
 )
 _STEP_JSON = '{"episode_id":%d,"step":%d,"score":%s,"flagged":%s,"in_span":%s}'
 
@@ -216,6 +226,9 @@ def _check_episode(scan: FileScan, ep: EpisodeScan) -> None:
     for name in ("flagged", "score"):
         if np.shape(getattr(ep, name)) != (s,):
             raise ValueError(f"{scan.path}: episode {ep.episode_id}: {name} has shape {np.shape(getattr(ep, name))}")
+    if ep.feature_errors is not None and np.shape(ep.feature_errors) != (s, len(scan.feature_names)):
+        raise ValueError(f"{scan.path}: episode {ep.episode_id}: feature_errors has shape {np.shape(ep.feature_errors)}, "
+                         f"expected {(s, len(scan.feature_names))}")
     n_obs = len(ep.log_times_ns)
     if s and (
         ep.snippet_start.min() < ep.first_step or ep.snippet_start.max() + scan.snippet_len > ep.first_step + n_obs
@@ -252,11 +265,17 @@ def _episode_records(scan: FileScan, ep: EpisodeScan, with_steps: bool) -> list[
     t_first = times[starts - ep.first_step].tolist()
     t_last = times[lasts - ep.first_step].tolist()
     eid = int(ep.episode_id)
+    nf = len(scan.feature_names)
+    if ep.feature_errors is None:
+        feats = ["null"] * (len(starts) * nf)
+    else:
+        feats = _json_numbers(ep.feature_errors)
     for k, (a, b) in enumerate(zip(starts.tolist(), lasts.tolist(), strict=True)):
         j = k * m
+        f = k * nf
         data = _SNIPPET_JSON % (
             eid, a, b, t_first[k], t_last[k], ",".join(errs[j : j + m]), ",".join(verdict_text[j : j + m]),
-            ",".join(scores[j : j + m]), flag_text[k], score[k],
+            ",".join(scores[j : j + m]), flag_text[k], score[k], ",".join(feats[f : f + nf]),
         )
         out.append((t_first[k], SNIPPET_TOPIC, data.encode()))
     flagged = np.asarray(ep.flagged, dtype=bool)
@@ -320,6 +339,7 @@ def _metadata(scan: FileScan, extra: Mapping[str, Any] | None, counts: Mapping[s
         "thresholds": json.dumps([_num(t) for t in scan.thresholds], allow_nan=False),
         "observation_names": json.dumps(list(scan.observation_names)),
         "action_names": json.dumps(list(scan.action_names)),
+        "feature_names": json.dumps(list(scan.feature_names)),
         "complete": "false",
     }
     if counts is not None:
@@ -488,7 +508,11 @@ class SidecarData:
         errors, scores: ``(S, M)`` float64 (NaN where the file holds null).
         verdicts: ``(S, M)`` bool.
         flagged: ``(S,)`` bool; score: ``(S,)`` float64.
-        spans: merged flagged spans, in file order.
+        feature_names: the model's input features (metadata ``feature_names``), the column order
+            of ``feature_errors``; empty in sidecars written before they were recorded.
+        feature_errors: ``(S, len(feature_names))`` float64 normalised per-feature errors (NaN
+            where the file holds null or has none).
+        spans: merged flagged spans, in file order, each with its ``attribution``.
         span_detectors: per span, the detectors that flagged inside it.
         num_events: ``foxglove.Log`` messages read.
         topics: message count per topic.
@@ -512,6 +536,8 @@ class SidecarData:
     score: np.ndarray
     spans: list[Span] = field(default_factory=list)
     span_detectors: list[list[str]] = field(default_factory=list)
+    feature_names: list[str] = field(default_factory=list)
+    feature_errors: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     num_events: int = 0
     topics: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
@@ -599,8 +625,9 @@ def _loads(data: Any) -> Any:
 _SNIPPET_INTS = ("episode_id", "first_step", "last_step", "first_log_time_ns", "last_log_time_ns")
 
 
-def _snippet_row(s: Any, m_det: int) -> tuple[Any, ...]:
-    """One ``/oodd/snippets`` message as checked values (ints, per-detector lists, flags, score)."""
+def _snippet_row(s: Any, m_det: int, n_feat: int = 0) -> tuple[Any, ...]:
+    """One ``/oodd/snippets`` message as checked values (ints, per-detector lists, flags, score,
+    per-feature errors: all NaN when the message has none)."""
     if not isinstance(s, dict):
         raise TypeError(f"a JSON {type(s).__name__}, not an object")
     ints = tuple(_int(s.get(k, 0)) for k in _SNIPPET_INTS)
@@ -609,8 +636,13 @@ def _snippet_row(s: Any, m_det: int) -> tuple[Any, ...]:
         raise ValueError(f"per-detector arrays do not have {m_det} entries")
     if not all(isinstance(v, (bool, int)) for v in verdicts) or not isinstance(s.get("flagged", False), (bool, int)):
         raise TypeError("a verdict is not true or false")
+    feats = s.get("feature_errors")
+    if feats is None:
+        feats = [None] * n_feat
+    elif len(_list(feats)) != n_feat:
+        raise ValueError(f"feature_errors do not have {n_feat} entries")
     return (*ints, [_nan(v) for v in errors], [bool(v) for v in verdicts], [_nan(v) for v in scores],
-            bool(s.get("flagged", False)), _nan(s.get("score")))
+            bool(s.get("flagged", False)), _nan(s.get("score")), [_nan(v) for v in feats])
 
 
 def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
@@ -682,11 +714,18 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
     except (TypeError, ValueError):
         raise LogFormatError(f"{p}: metadata entry 'detectors' is not a JSON list of names") from None
     m_det = len(names)
+    try:
+        feature_names = _list(_loads(md.get("feature_names", "[]")))
+        if not all(isinstance(n, str) for n in feature_names):
+            raise TypeError("a feature name is not a string")
+    except (TypeError, ValueError):
+        raise LogFormatError(f"{p}: metadata entry 'feature_names' is not a JSON list of names") from None
+    n_feat = len(feature_names)
 
     rows: list[tuple[Any, ...]] = []
     for s in snippets:
         try:
-            rows.append(_snippet_row(s, m_det))
+            rows.append(_snippet_row(s, m_det, n_feat))
         except (KeyError, TypeError, ValueError) as exc:
             warnings.append(f"{p}: a snippet message is malformed ({exc!r}); skipped")
     n = len(rows)
@@ -706,6 +745,11 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
             rule = m.get("rule", "any-detector")
             if not isinstance(rule, str):
                 raise TypeError("the rule is not a string")
+            attribution = []
+            for a in _list(m.get("attribution", [])):
+                if not isinstance(a, dict) or not isinstance(a.get("name"), str):
+                    raise TypeError("an attribution entry is not a {name, share} object")
+                attribution.append((a["name"], _nan(a.get("share"))))
             span = Span(
                 episode_id=_int(m["episode_id"]),
                 first_step=_int(m["first_step"]),
@@ -718,6 +762,7 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
                 detected_at_ns=_int(m["detected_at_ns"]),
                 detectors=tuple(dets),
                 rule=rule,
+                attribution=tuple(attribution),
             )
             spans.append(span)
             span_dets.append(list(dets))
@@ -742,6 +787,8 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
         score=col(9, np.float64),
         spans=spans,
         span_detectors=span_dets,
+        feature_names=[str(n) for n in feature_names],
+        feature_errors=np.array([r[10] for r in rows], dtype=np.float64).reshape(n, n_feat),
         num_events=num_events,
         topics=topics,
         warnings=warnings,
@@ -805,6 +852,7 @@ def summarize_sidecar(path: str | os.PathLike[str]) -> dict[str, Any]:
         "snippet_len": as_int("snippet_len"),
         "context_len": as_int("context_len"),
         "detectors": sc.detector_names,
+        "feature_names": sc.feature_names,
         "episodes": int(len(np.unique(sc.episode_id))),
         "snippets": sc.num_snippets,
         "flagged_snippets": int(np.count_nonzero(sc.flagged)),

@@ -31,12 +31,15 @@ Entity layout (``<log>`` is the log's file name without ``.mcap``, made path-saf
                                               constant lines, "<det> OOD interval <i> start|end"
     /oodd/<log>/episode_<id>/verdict/ood      StateChange, M + 1 lanes: "combined", then each
                                               detector; states "<lane>: ID" / "<lane>: OOD"
-    /oodd/<log>/episode_<id>/verdict/ground_truth  normal / perturbed, when the log has labels
+    /oodd/<log>/episode_<id>/verdict/ground_truth  normal / perturbed, only when the log has ground truth
     /oodd/<log>/episode_<id>/verdict/alarm    StateChange: none / evidence (not yet known) / raised,
                                               over each span, raised from its detected_at
-    /oodd/<log>/episode_<id>/detections       TextLog at each span's detected_at
+    /oodd/<log>/episode_<id>/detections       TextLog at each span's detected_at, with the
+                                              features that drove it ("driven by: ...")
+    /oodd/<log>/episode_<id>/feature_errors   (S, V), flagged episodes only: each state variable's
+                                              error over its nominal level, "<name> (error / nominal)"
 
-**An episode costs the same few chunks whatever M is** (at most 19: a static style chunk and
+**An episode costs the same few chunks whatever M is** (at most 21: a static style chunk and
 one data chunk per entity, none of a detector's own): the ``.rrd`` footer keeps a manifest row
 per chunk until the file closes, so per-detector entities made the memory and the write time of
 a many-episode scan grow with M (benchmarks/results/scan_speed.md, section (c)). The default
@@ -103,7 +106,7 @@ MAX_EPISODE_TABS = 12
 #: Episodes one file may log in detail (:class:`RerunSink`); the rest are counted in the
 #: summary. An ``.rrd`` whose footer lists too many chunks cannot be read back (RrdReader and
 #: ``rerun rrd verify``: "TooManyTables"); this budget stays clear of that limit in the worst
-#: case, every episode with ground truth, detections and the alarm lane (19 chunks an episode;
+#: case, every episode with ground truth, detections, the alarm lane and per-variable errors (21 chunks an episode;
 #: ``python -m benchmarks.speed.rerun_budget``, benchmarks/results/scan_speed.md, "The footer's limit and the episode budget").
 #: The budget is per scanned file (``oodd-logs scan`` writes one recording per file); a sink
 #: that streams several files into one recording allows this many for each of them.
@@ -325,7 +328,25 @@ def _lane(rec: rr.RecordingStream, path: str, ep: EpisodeScan, steps: np.ndarray
 
 
 def _feature_names(names: Sequence[str], width: int, prefix: str) -> list[str]:
-    return list(names) if len(names) == width else [f"{prefix}/{i}" for i in range(width)]
+    return list(names) if len(names) == width else [f"{prefix}[{i}]" for i in range(width)]
+
+
+def _state_columns(scan: FileScan) -> int:
+    """How many leading columns of ``feature_errors`` are state variables (the rest are actions)."""
+    return min(len(scan.observation_names), len(scan.feature_names)) or len(scan.feature_names)
+
+
+def _is_flagged(ep: EpisodeScan) -> bool:
+    return bool(ep.spans) or bool(np.any(ep.flagged))
+
+
+def _alarm_text(sp) -> str:
+    """A detection's text: the ``/oodd/events`` line and, where the scan attributed it, the
+    features that drove it."""
+    from oodd_logs.view.sidecar import event_text
+
+    text = event_text(sp)
+    return f"{text}; driven by: {sp.driven_by(3)}" if sp.attribution else text
 
 
 def _bounds(intervals: Sequence[tuple[float, float]], name: str) -> tuple[list[float], list[str]]:
@@ -393,6 +414,11 @@ class _FileStyle:
         self._obs_names = list(scan.observation_names)
         self._act_names = list(scan.action_names)
         self._features: dict[tuple[str, int], rr.SeriesLines] = {}
+        self.has_ground_truth = bool(scan.has_ground_truth)
+        self.num_state = _state_columns(scan)
+        self.feature_errors_style = rr.SeriesLines(
+            names=[f"{n} (error / nominal)" for n in scan.feature_names[: self.num_state]]
+        ) if self.num_state else None
 
     def features(self, kind: str, width: int) -> rr.SeriesLines:
         """The style of ``observations`` or ``actions`` with ``width`` series."""
@@ -412,7 +438,7 @@ class _FileStyle:
 def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan, style: _FileStyle | None = None) -> None:
     """Send one episode in a fixed number of chunks, whatever the number of detectors M.
 
-    At most 19 chunks (10 entities, each a static style chunk and one ``send_columns`` chunk; no
+    At most 21 chunks (11 entities, each a static style chunk and one ``send_columns`` chunk; no
     style for the detections): every detector shares the ``errors``, ``bounds`` and
     ``verdict/ood`` entities as series / lanes of one column, since the ``.rrd`` footer keeps a
     row per chunk until the file closes (benchmarks/results/scan_speed.md (c)).
@@ -431,7 +457,7 @@ def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan, style
         rec.send_columns(
             f"{e}/actions", indexes=_indexes(ep, steps[: len(act)]), columns=rr.Scalars.columns(scalars=act)
         )
-    if ep.observation_perturbed is not None:
+    if ep.observation_perturbed is not None and style.has_ground_truth:
         truth = np.asarray(ep.observation_perturbed, dtype=bool)
         _lane(rec, f"{e}/verdict/ground_truth", ep, steps, truth, (_NORMAL, _PERTURBED))
 
@@ -472,6 +498,14 @@ def _log_episode(rec: rr.RecordingStream, scan: FileScan, ep: EpisodeScan, style
         columns=rr.StateChange.columns(state=states.ravel().tolist()).partition([m + 1] * len(at)),
     )
 
+    fe = ep.feature_errors
+    if fe is not None and style.feature_errors_style is not None and _is_flagged(ep):
+        # flagged episodes only: which variable's error rose is the question there, and every
+        # entity costs an episode two chunks of the .rrd footer's budget
+        rec.log(f"{e}/feature_errors", style.feature_errors_style, static=True)
+        values = np.asarray(fe, dtype=np.float64).reshape(ep.num_snippets, -1)[:, : style.num_state]
+        rec.send_columns(f"{e}/feature_errors", indexes=ix, columns=rr.Scalars.columns(scalars=values))
+
     if ep.spans:
         _log_alarms(rec, e, ep)
 
@@ -485,10 +519,8 @@ def _log_alarms(rec: rr.RecordingStream, e: str, ep: EpisodeScan) -> None:
     shaded from its evidence start to its end, the part before ``detected_at`` set apart."""
     import rerun as rr
 
-    from oodd_logs.view.sidecar import event_text
-
     at = np.asarray([s.detected_at for s in ep.spans], dtype=np.int64)
-    texts = [event_text(s) for s in ep.spans]
+    texts = [_alarm_text(s) for s in ep.spans]
     rec.send_columns(
         f"{e}/detections", indexes=_indexes(ep, at), columns=rr.TextLog.columns(text=texts, level=["WARN"] * len(texts))
     )
@@ -531,6 +563,8 @@ def _summary(scan: FileScan, budget: _Budget | None = None, sidecar: str | None 
         f"- snippet length Δ = {scan.snippet_len}, context C = {scan.context_len}",
         f"- threshold method: {scan.threshold_method}; alarm rule: {scan.alarm_rule}",
         f"- episodes scanned: {len(scan.episodes)}, alarms: {len(scan.spans)}",
+        f"- model input features: {', '.join(scan.feature_names) or '?'}"
+        + ("" if scan.has_ground_truth else "; the log has no ground truth"),
         "- snippet values are drawn at each snippet's **last** step (when an online detector would know them)",
         "",
         "| detector | mask (1 = masked) | OOD intervals on the error axis | threshold |",
@@ -692,7 +726,7 @@ class RerunSink:
     covering every file this sink has seen, so several files can share one recording. The
     stream itself belongs to the caller (see :func:`recording`), so ``abort`` leaves it open.
 
-    **Episode budget.** Each episode costs up to 19 chunks and an ``.rrd`` of too many chunks
+    **Episode budget.** Each episode costs up to 21 chunks and an ``.rrd`` of too many chunks
     cannot be read back, so a file logs at most ``max_detailed_episodes`` episodes, decided in
     stream order: the first two thirds of them whatever they hold, then only episodes with a
     flagged snippet (what a forensic user opens) until the budget is full, then none. The first
@@ -827,6 +861,11 @@ def _episode_layout(scan: FileScan, ep: EpisodeScan) -> rrb.Container:
                 overrides=overrides,
             )
         )
+    if ep.feature_errors is not None and _state_columns(scan) and _is_flagged(ep):
+        error_views.insert(0, rrb.TimeSeriesView(origin=f"{e}/feature_errors",
+                                                 name="error of each state variable / its nominal level"))
+    truth = scan.has_ground_truth
+    lanes = "OOD verdicts: combined, per detector" + (", ground truth" if truth else "")
     rows: list[rrb.Container | rrb.View] = [
         rrb.TimeSeriesView(
             origin=e,
@@ -834,11 +873,11 @@ def _episode_layout(scan: FileScan, ep: EpisodeScan) -> rrb.Container:
             name="combined OOD score and verdict (at each snippet's last step)",
         ),
         rrb.Tabs(*error_views, name="detector errors"),
-        rrb.StateTimelineView(origin=f"{e}/verdict", name="OOD verdicts: combined, per detector, ground truth"),
+        rrb.StateTimelineView(origin=f"{e}/verdict", name=lanes),
         rrb.TimeSeriesView(origin=f"{e}/observations", name="observations"),
     ]
     # the state view needs the height of its lanes: ground truth, combined, one per detector
-    shares = [2.0, 2.0, 1.0 + 0.3 * (len(names) + 2), 2.0]
+    shares = [2.0, 2.0, 1.0 + 0.3 * (len(names) + 1 + truth), 2.0]
     # action_names too: a streamed scan keeps only spans of its episodes, not their arrays
     if ep.actions is not None or scan.action_names:
         rows.append(rrb.TimeSeriesView(origin=f"{e}/actions", name="actions"))

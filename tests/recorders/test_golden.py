@@ -43,9 +43,9 @@ CASES = {
 
 #: scenario -> (messages, sha256 of the decoded content), recorded with seed 7.
 GOLDEN = {
-    "cartpole": (93, "6593fd409004f2e54606ad385277a481cb798b067ae07eb9cde145a711942b34"),
-    "mountaincar": (93, "72d76a1c04ca67e695ce4d553f01af1a2077811a555a27c9648d7a9ac6a1bdb4"),
-    "gridworld": (93, "4488d514abfb7b953c118c9517654ce370783b11c26874d6a1d24b8478843405"),
+    "cartpole": (93, "630cd803f8c5b1f5473b4d95eb691bd281ed6b8cdd63f5e804af38d7e3c12967"),
+    "mountaincar": (93, "4a12d50a210a7a0622719e63ad0a508aacd5b98cd1c7694f1395f578fccabfbd"),
+    "gridworld": (93, "8ab2c7364cce754693963e2b6b3817ac5dbad267bb1a8792b64b93d8306b711d"),
 }
 
 
