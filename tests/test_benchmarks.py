@@ -52,7 +52,7 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
         then[f"scan_speed {mode}"] = (["benchmarks.speed.scan_speed", mode, "--smoke", "--out", str(d / f"{mode}.md")],
                                       d / f"{mode}.md")
     for name in ("scan_hour", "model_speed", "read_speed", "record_speed", "sources_speed", "bench_scan_outputs",
-                 "rerun_budget"):
+                 "rerun_budget", "attribution_cost"):
         then[name] = ([f"benchmarks.speed.{name}", "--smoke", "--out", str(d / f"{name}.md")], d / f"{name}.md")
     then["model_quality"] = (["benchmarks.experiments.model_quality", "--smoke", "--out", str(d / "mq.json")],
                              d / "mq.json")
