@@ -76,7 +76,7 @@ def _markdown(results: list[tuple[str, list[dict[str, Any]]]], logs: Sequence[st
         "",
     ]
     for model, rows in results:
-        lines += [f"## `{model}`", "", "| first step | snippets | flagged | median score | rel. error | alarms |",
+        lines += [f"## {model}", "", "| first step | snippets | flagged | median score | rel. error | alarms |",
                   "|---|---:|---:|---:|---:|---:|"]
         for r in rows:
             lines.append(f"| {r['bin']} | {r['snippets']:,} | {100 * r['flagged']:.1f}% | {r['median_score']:.3f} | "
@@ -89,7 +89,7 @@ def _markdown(results: list[tuple[str, list[dict[str, Any]]]], logs: Sequence[st
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.experiments.episode_starts", description=__doc__.split("\n")[0])
-    p.add_argument("--model", nargs="+", help="fitted artifact(s)")
+    p.add_argument("--model", nargs="+", help="fitted artifact(s), each PATH or LABEL=PATH")
     p.add_argument("--logs", nargs="+", help="nominal logs")
     p.add_argument("--edges", type=int, nargs="+", default=list(DEFAULT_EDGES), help="bin lower edges (first steps)")
     p.add_argument("--stride", type=int, default=1)
@@ -111,14 +111,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("--model and --logs are required (or --smoke)")
     results = []
     try:
-        for model in args.model:
+        for item in args.model:
+            label, _, model = item.rpartition("=") if "=" in item else ("", "", item)
             from oodd_logs.detect.inference import fitted_state
             from oodd_logs.model.artifact import Artifact
 
             art = Artifact.load(model)
             method = fitted_state(art).resolve_method(None)
             scans = scan_for_evaluation(args.logs, art, methods=[method], stride=args.stride)[method]
-            results.append((model, start_profile(scans, sorted(set(args.edges)))))
+            results.append((f"{label}: `{model}`" if label else f"`{model}`", start_profile(scans, sorted(set(args.edges)))))
     except OoddError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

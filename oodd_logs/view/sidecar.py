@@ -198,7 +198,7 @@ LOG_SCHEMA: dict[str, Any] = {
 #: sidecar cut before its end (no record, no summary) still says what it is and what it scanned.
 CHANNEL_METADATA_KEYS = (
     "sidecar_format_version", "software_version", "input_file", "input_path", "input_sha256",
-    "artifact_sha256", "snippet_len", "context_len", "detectors",
+    "artifact_sha256", "snippet_len", "context_len", "detectors", "feature_names",
 )
 
 
