@@ -387,7 +387,7 @@ def scan_one(
         saved = saved_rrd(target)
         check_outputs(path, job, sidecar, saved, writing=False)
         options = output_options(job, _autocast_for(job.config))
-        input_sha256 = file_sha256(path) if os.path.exists(path) else None
+        input_sha256 = file_sha256(path) if os.path.isfile(path) or os.path.isdir(path) else None
         if not job.force:
             done = already_done(path, job, artifact_sha256, input_sha256)
             if done is not None:
