@@ -176,10 +176,11 @@ def test_html_is_self_contained_and_its_numbers_match_the_sidecar(scanned):
 
     spans = _severity_order(side.spans)
     assert doc["alarms"] == len(side.spans) == 7 and doc["shown"] == 7
-    # one state plot and one error plot per alarm, every one a real picture
+    # a state plot, an error plot and an attribution chart per alarm, every one a real picture
     imgs = _images(page)
-    assert len(imgs) == 2 * len(spans)
+    assert len(imgs) == 3 * len(spans)
     assert sum(alt.startswith("State of episode") for alt, _ in imgs) == len(spans)
+    assert all(sp.attribution for sp in spans)  # the scan recorded what drove every alarm
 
     # the alarms table: most severe first, steps and peak scores as the sidecar has them
     header, *rows = page.table("alarms")
@@ -224,7 +225,10 @@ def test_html_is_self_contained_and_its_numbers_match_the_sidecar(scanned):
             lo = side.intervals[m][0][0]
             assert r[2].startswith(f"[{lo:.4g}, ")
     text = " ".join(page.text)
-    assert text.count("attribution not recorded by this scan") == len(spans)
+    assert "attribution not recorded by this scan" not in text
+    for sp in spans:  # each alarm's leading variable, with its share, as the sidecar has it
+        name, share = sp.attribution[0]
+        assert [name, f"{share:.3f}"] in [r for t in page.all_tables("attribution") for r in t]
     assert _sha(LOG) in text and side.metadata["artifact_sha256"] in text
 
 
@@ -239,7 +243,7 @@ def test_max_alarms_keeps_the_most_severe(scanned, tmp_path):
     _h, *rows = page.table("alarms")
     top = _severity_order(read_sidecar(sidecar).spans)[:2]
     assert [int(r[3]) for r in rows] == [s.detected_at for s in top]
-    assert len(_images(page)) == 4
+    assert len(_images(page)) == 6
     assert "5 less severe alarm(s) not shown" in " ".join(page.text)
 
 
@@ -270,7 +274,7 @@ def test_missing_source_log_still_writes_the_report(scanned, tmp_path):
     text = " ".join(page.text)
     assert "Source log missing" in text and "state plots left out" in text
     imgs = _images(page)
-    assert len(imgs) == 2 and not any(alt.startswith("State") for alt, _ in imgs)  # the error plots remain
+    assert len(imgs) == 4 and not any(alt.startswith("State") for alt, _ in imgs)  # error plots, attribution remain
     assert all(r[6].startswith("unknown") for r in page.table("alarms")[1:])
 
     # --log names it: the state plots are back; another log is refused by its hash
@@ -289,7 +293,7 @@ def test_markdown_writes_its_pngs_beside_it(scanned, tmp_path):
     for _ in range(2):  # a second run replaces its own files
         doc = json.loads(run_cli(["report", str(sidecar), "-o", str(out), "--max-alarms", "2", "--json"]).stdout)
     text = out.read_text()
-    assert doc["report"] == str(out) and len(doc["images"]) == 4
+    assert doc["report"] == str(out) and len(doc["images"]) == 6
     refs = [line.split("](", 1)[1].rstrip(")") for line in text.splitlines() if line.startswith("![")]
     assert sorted(refs) == sorted(os.path.basename(p) for p in doc["images"])
     for ref in refs:
