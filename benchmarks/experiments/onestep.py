@@ -569,8 +569,9 @@ class _Group:
             tag = f"e{args.pedm_epochs}-n{args.pedm_train_episodes}"
             row["pedm"] = _cached(os.path.join(res, f"pedm-{tag}_{pt}.json"), lambda: self._pedm(tests()))
         if "oodd" in args.methods and self.noise in args.oodd_noise:
+            # keyed by the model's hash: another artifact never reads this one's results
             row["oodd"] = _cached(
-                os.path.join(res, f"oodd-s{args.stride}_{pt}.json"), lambda: self._oodd(test_file, art)
+                os.path.join(res, f"oodd-{art.sha256()[:12]}-s{args.stride}_{pt}.json"), lambda: self._oodd(test_file, art)
             )
         _log(
             f"σ={self.noise:g} {pt}: "
