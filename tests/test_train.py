@@ -170,3 +170,26 @@ def test_train_cli_refuses_logs_with_different_spaces(tmp_path):
     assert not (tmp_path / "m.pt").exists()
     res = CliRunner().invoke(main, ["train", str(a), "--val", str(a), "-o", str(tmp_path / "m.pt"), "--mask-ratios", "2"])
     assert res.exit_code == 2
+
+
+def test_default_classic_preset_keeps_actions_visible_and_falls_back_without_them(tmp_path):
+    """cpu-classic feeds the actions in, never masked; a log without actions trains on the states
+    with a note, unless --actions asked for them."""
+    cfg = get_preset("cpu-classic").train_config()
+    assert cfg.use_actions and not cfg.mask_actions
+    log = tmp_path / "states.mcap"
+    with EpisodeWriter(log, OSC_HEADER) as w:
+        for ep in oscillator_episodes(3, 40, 0):
+            w.begin_episode()
+            for t in range(len(ep.observations) - 1):
+                w.add_step(ep.observations[t], None, 0.0, False, False, False)
+            w.end_episode(ep.observations[-1])
+    out = tmp_path / "m.pt"
+    args = ["train", str(log), "--val", str(log), "-o", str(out), "--preset", "cpu-classic", "--epochs", "1",
+            "--max-epoch-snippets", "16", "--n-blocks", "1", "--num-threads", "1", "-q"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert "records no actions; training on the states alone" in res.stderr
+    assert Artifact.load(out).config.use_actions is False
+    res = CliRunner().invoke(main, [*args, "--actions", "--force"])
+    assert res.exit_code == 1 and "records no actions" in res.stderr and "--actions" in res.stderr

@@ -12,7 +12,7 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -329,7 +329,12 @@ def train_from_files(
         raise ConfigError(f"unknown training option(s): {', '.join(sorted(bad))}")
     config = get_preset(name).train_config(**overrides)
     if config.use_actions and header.action_space is None:
-        raise ConfigError(f"{ref[0]}: the log records no actions but preset {name!r} uses them; pass --no-actions")
+        if overrides.get("use_actions"):
+            raise ConfigError(f"{ref[0]}: the log records no actions, so they cannot be inputs; train without --actions")
+        # the preset's choice, not the user's: a log without actions trains on the states alone
+        config = replace(config, use_actions=False)
+        if warn is not None:
+            warn(f"{ref[0]}: the log records no actions; training on the states alone")
     try:
         artifact = train_model(train_eps, val_eps, header, config, progress, preset=name)
     except ConfigError as exc:  # name the logs: "no training snippets", "diverged" are about them

@@ -94,7 +94,10 @@ PRESETS: dict[str, Preset] = {
             TrainConfig(
                 context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.9,),
                 lr=4e-3, batch_size=128, epochs=20, stride=1, val_stride=4, max_epoch_snippets=12_000,
-                use_actions=False,
+                # the pushes as inputs, never hidden by a mask: a bang-bang controller's pushes cannot
+                # be told from the states, and hiding them left an error floor far above the noise
+                # that mild mass and force changes sat under (benchmarks/results/action_inputs.md)
+                use_actions=True, mask_actions=False,
             ),
             _CLASSIC_FIT,
         ),
