@@ -49,6 +49,9 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--batch-size", type=click.IntRange(min=1), help="(snippet, mask) pairs per forward pass.  [default: 2048]")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to run (auto: cuda if available).")
 @click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default, the default).")
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]),
+              help="Number format the errors are computed and fitted in; scans use it by default. bf16 needs "
+                   "bf16 units (AMX or AVX-512-bf16 CPUs, CUDA).  [default: fp32]")
 @logspec_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document on stdout instead of tables.")
 @click.option("--force", is_flag=True,
@@ -106,7 +109,7 @@ def _print_tables(doc: dict) -> None:
     out.print(
         f"{doc['num_snippets']} validation snippets from {doc['num_episodes']} episode(s) (stride {cfg['stride']}); "
         f"{doc['num_candidates']} candidate masks, kept {len(doc['masks'])} (pwr {cfg['pwr']}); "
-        f"{doc['error_seconds']:.1f} s in the model",
+        f"{doc['error_seconds']:.1f} s in the model ({cfg.get('precision', 'fp32')})",
         markup=False, highlight=False,
     )
     if doc["too_short"]:

@@ -52,7 +52,7 @@ def _workers_option(ctx: click.Context, param: click.Parameter, value: str | int
 @click.option("--no-steps", is_flag=True, help="Leave the per-step /oodd/steps topic out of the sidecar.")
 @click.option("--no-layout", is_flag=True, help="Do not write the Foxglove layout RUN.oodd.layout.json beside the sidecar.")
 @click.option("--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto", show_default=True,
-              help="auto: bf16 autocast on CUDA, float32 on CPU.")
+              help="auto: the precision the model was fitted at (fp32 where bf16 units are missing).")
 @click.option("--workers", "-j", default="auto", show_default=True, callback=_workers_option, metavar="auto|N",
               help="Processes on this machine: several files are scanned that many at once; one file has its "
                    "snippets split over them (this process reads and writes). auto: one per core for several "

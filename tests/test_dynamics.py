@@ -171,3 +171,52 @@ def test_reconstruct_returns_raw_units():
     gm, gx = _grid_model()
     cells = gm.reconstruct(gx, mask)
     assert cells.shape == (len(gx), D, 1) and set(np.unique(cells)) <= set(range(16))
+
+
+def _loop_errors_with(model, net, x, masks):
+    """The per-mask loop of the plain formula, through ``net`` (the model's network or its bf16 copy)."""
+    out = torch.zeros(len(x), len(masks))
+    with torch.no_grad():
+        for j, m in enumerate(masks):
+            pos = model.position_losses(model._predict(net, x, m.expand(len(x), -1)), x)
+            out[:, j] = pos[:, m].mean(dim=1)
+    return out
+
+
+@pytest.mark.parametrize("which", ["box", "grid-visible-actions"])
+def test_bf16_errors_are_the_bf16_network_s_per_mask_loop(which):
+    """precision="bf16" runs the bf16 copy of the network: the batched, chunked errors agree with the
+    plain per-mask formula through that copy, and differ from the float32 errors only by rounding."""
+    model, x = _box_model() if which == "box" else _grid_model(mask_actions=False)
+    masks = torch.from_numpy(training_masks(5, C, R, (0.3, 0.6, 0.9), np.random.default_rng(2)))
+    with torch.no_grad():
+        low = model.masked_errors(x, masks, precision="bf16")
+        chunks = model.masked_errors(x, masks, precision="bf16", chunk_rows=7)
+        full = model.masked_errors(x, masks)
+    net = model.inference_net("bf16")
+    assert net.blocks[0].proj_in.weight.dtype == torch.bfloat16
+    torch.testing.assert_close(low, _loop_errors_with(model, net, x, masks), rtol=0.05, atol=1e-3)
+    torch.testing.assert_close(chunks, low, rtol=0.05, atol=1e-3)
+    torch.testing.assert_close(low, full, rtol=0.2, atol=1e-2)
+    assert not torch.equal(low, full)
+    np.testing.assert_array_equal(snippet_errors(model, x.numpy(), masks.numpy(), precision="bf16"),
+                                  low.double().numpy())
+    with pytest.raises(ConfigError, match="precision"):
+        model.masked_errors(x, masks, precision="fp16")
+
+
+def test_the_bf16_network_follows_the_weights():
+    """The bf16 copy is made once, remade when a weight changes, and left out of pickles and the state dict."""
+    import pickle
+
+    model, x = _box_model()
+    net = model.inference_net("bf16")
+    assert model.inference_net("bf16") is net
+    with torch.no_grad():
+        model.net.blocks[0].proj_in.weight.mul_(2.0)
+    again = model.inference_net("bf16")
+    assert again is not net
+    torch.testing.assert_close(again.blocks[0].proj_in.weight.float(), model.net.blocks[0].proj_in.weight,
+                               rtol=1e-2, atol=1e-3)
+    assert "_bf16_net" not in pickle.loads(pickle.dumps(model)).__dict__
+    assert not any("bf16" in k for k in model.state_dict())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from oodd_logs.model import gmlp
 from oodd_logs.model.gmlp import GMLP, SpatialGatingUnit
 
 torch.set_num_threads(1)
@@ -67,7 +68,14 @@ def test_flop_count_matches_layer_sizes():
     assert net.flops_per_sequence() == expected
 
 
-def test_the_inference_path_computes_the_training_path_s_map():
+@pytest.fixture(params=[True, False], ids=["fused-kernels", "separate-ops"])
+def kernels(request, monkeypatch):
+    """Every inference-path test runs with the fused oneDNN kernels and with plain torch ops."""
+    monkeypatch.setattr(gmlp, "FUSED_CPU_KERNELS", request.param)
+    return request.param
+
+
+def test_the_inference_path_computes_the_training_path_s_map(kernels):
     net = GMLP(d_in=5, d_out=4, seq_len=9, n_blocks=3, d_model=16, d_ffn=32, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():  # give W and b real values: the initial W is ~0 and would hide a mistake there
         for blk in net.blocks:
@@ -86,7 +94,20 @@ def test_the_inference_path_computes_the_training_path_s_map():
     torch.testing.assert_close(low.float(), ref.detach(), rtol=0.1, atol=0.1)
 
 
-def test_forward_masked_is_forward_on_every_masked_input():
+def test_fused_kernels_are_the_plain_ops():
+    """linear_gelu / linear_add compute GELU(xWᵀ + b) and xWᵀ + b + r, fused or not."""
+    g = torch.Generator().manual_seed(0)
+    x, w, b = torch.randn(50, 16, generator=g), torch.randn(24, 16, generator=g), torch.randn(24, generator=g)
+    r = torch.randn(50, 24, generator=g)
+    with torch.inference_mode():
+        torch.testing.assert_close(gmlp.linear_gelu(x, w, b), torch.nn.functional.gelu(x @ w.t() + b), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(gmlp.linear_add(x, w, b, r), x @ w.t() + b + r, rtol=1e-5, atol=1e-6)
+        xb, wb, bb, rb = (t.bfloat16() for t in (x, w, b, r))
+        torch.testing.assert_close(gmlp.linear_gelu(xb, wb, bb).float(),
+                                   torch.nn.functional.gelu(xb.float() @ wb.float().t() + bb.float()), rtol=0.02, atol=0.05)
+
+
+def test_forward_masked_is_forward_on_every_masked_input(kernels):
     """The shared-token path gives, row i·M + j, what forward gives on snippet i under mask j."""
     net = GMLP(d_in=5, d_out=4, seq_len=9, n_blocks=3, d_model=16, d_ffn=32, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
@@ -114,3 +135,35 @@ def test_forward_masked_is_forward_on_every_masked_input():
     assert (moved[4] > 1e-4).all() and (moved[[0, 1, 2, 3, 5]] == 0).all()
     with pytest.raises(ValueError, match="expected tokens"):
         net.forward_masked(tokens[:, :8], masks[:, :8])
+
+
+def test_the_bf16_copy_runs_the_same_formula_in_bf16(kernels):
+    """bf16_copy: blocks in bf16 and the decoder in float32; its inference paths (plain and
+    shared-token) agree with its own grad-mode formula to bf16 rounding, and with the float32
+    network to a few percent."""
+    net = GMLP(d_in=5, d_out=4, seq_len=9, n_blocks=3, d_model=16, d_ffn=32, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        for blk in net.blocks:
+            blk.sgu.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(2))
+    low = net.bf16_copy()
+    assert low.blocks[0].proj_in.weight.dtype == torch.bfloat16 and low.encoder.weight.dtype == torch.bfloat16
+    assert low.decoder.weight.dtype == torch.float32 and low.norm.weight.dtype == torch.float32
+    assert net.blocks[0].proj_in.weight.dtype == torch.float32  # a copy: the network itself is untouched
+    tokens = torch.randn(6, 9, 4, generator=torch.Generator().manual_seed(5))
+    masks = torch.zeros(3, 9, dtype=torch.bool)
+    masks[0, 3:] = True
+    masks[1, [2, 5, 8]] = True
+    masks[2, 4] = True
+    b, M = tokens.shape[0], masks.shape[0]
+    x = tokens.unsqueeze(1).expand(b, M, 9, 4).reshape(b * M, 9, 4)
+    m = masks.unsqueeze(0).expand(b, M, 9).reshape(b * M, 9, 1).float()
+    inputs = torch.cat([x * (1 - m), m], dim=-1)
+    with torch.enable_grad():
+        ref = low(inputs).detach()  # the grad-mode formula, in bf16
+        full = net(inputs).detach()
+    with torch.inference_mode():
+        fast = low.forward_masked(tokens, masks)
+    assert fast.dtype == torch.float32 and ref.dtype == torch.float32
+    torch.testing.assert_close(fast, ref, rtol=0.05, atol=0.05)
+    torch.testing.assert_close(fast, full, rtol=0.1, atol=0.1)
+    assert not torch.equal(fast, full)  # it did run in bf16

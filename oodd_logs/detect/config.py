@@ -67,6 +67,10 @@ class FitConfig:
     batch_size: int = 2048
     #: "auto" (cuda when available), "cpu" or "cuda".
     device: str = "auto"
+    #: number format of the model's errors: "fp32", or "bf16" (needs bf16 units: AMX or
+    #: AVX-512-bf16 on CPU, or CUDA). The intervals are fitted on these errors, so scans run at
+    #: the same precision by default.
+    precision: str = "fp32"
     #: torch intra-op threads for the fit (restored afterwards); None = leave torch's setting.
     num_threads: int | None = None
 
@@ -91,6 +95,7 @@ class FitConfig:
             (self.stride is None or self.stride >= 1, "stride must be >= 1"),
             (self.batch_size >= 1, "batch_size must be >= 1"),
             (self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda"),
+            (self.precision in ("fp32", "bf16"), "precision must be fp32 or bf16"),
             (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
         ]
         for ok, msg in checks:

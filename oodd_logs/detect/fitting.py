@@ -212,6 +212,7 @@ def fit_inference(
 
     from oodd_logs.model.dynamics import snippet_errors
     from oodd_logs.model.snippets import build_snippets
+    from oodd_logs.runtime.precision import bf16_units
     from oodd_logs.train.loop import resolve_device
 
     config = config or FitConfig()
@@ -238,13 +239,17 @@ def fit_inference(
     rng = np.random.default_rng(config.seed)
     candidates = candidate_masks(C, R, config.min_unmasked, config.max_unmasked, config.num_per_unmasked, rng)
     device = resolve_device(config.device)
+    if config.precision == "bf16" and not bf16_units(device.type):
+        raise ConfigError(f"this {device.type.upper()} has no bf16 units (AMX or AVX-512-bf16 on CPU, or CUDA), so it "
+                          "cannot compute the errors a bf16 model is fitted on; fit with --precision fp32")
     timing = {"errors": 0.0}
 
     def errors_fn(masks: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
         # batch_size counts (snippet, mask) pairs: each forward pass runs every candidate.
         per = max(1, config.batch_size // len(masks))
-        errs = snippet_errors(artifact.model, val.snippets, masks, batch_size=per, device=device)  # (S, K)
+        errs = snippet_errors(artifact.model, val.snippets, masks, batch_size=per, device=device,
+                              precision=config.precision)  # (S, K)
         timing["errors"] += time.perf_counter() - t0
         if not np.all(np.isfinite(errs)):
             where = artifact.path or "the model"
@@ -375,7 +380,7 @@ def _fit_alarm_rules(
             continue
         tokens = make_snippets(artifact.encoder.encode(ep), D, 1)
         errors = snippet_errors(artifact.model, tokens, masks, batch_size=max(1, config.batch_size // len(masks)),
-                                device=device)
+                                device=device, precision=config.precision)
         for method, dets in detectors.items():
             scores[method].append(judge_errors(errors, dets).score)
         times.append(ep.log_times_ns)

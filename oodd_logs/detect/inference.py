@@ -71,7 +71,8 @@ class InferenceState:
         detectors: threshold method -> M fitted detectors, detector ``m`` judging mask ``m``.
         default_method: the method scan uses when not told otherwise.
         eps, eps_adj: per mask, mean validation error and its ``N**β``-adjusted value.
-        fit_config: the :class:`~oodd_logs.detect.fitting.FitConfig` fields the fit ran with.
+        fit_config: the :class:`~oodd_logs.detect.fitting.FitConfig` fields the fit ran with,
+            its ``precision`` among them (:attr:`precision`).
         val_flag_share: method -> ``{"per_detector": [M floats], "combined": float}``.
         num_val_snippets: validation snippets S.
         val_errors: ``(S, M)`` float32 validation errors of the masks (for refits and plots).
@@ -129,6 +130,12 @@ class InferenceState:
     def detectors_for(self, method: str | None = None) -> list[Any]:
         """The M fitted detectors of a threshold method (None = the default one)."""
         return self.detectors[self.resolve_method(method)]
+
+    @property
+    def precision(self) -> str:
+        """The number format the errors were fitted at (``fp32`` or ``bf16``); models fitted
+        before it was recorded are fp32."""
+        return str((self.fit_config or {}).get("precision", "fp32"))
 
     @property
     def default_rule(self) -> str:

@@ -39,9 +39,10 @@ GPU_CHUNK_ROWS = 16384
 __all__ = ["MaskedDynamics", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
 
 
-def cpu_chunk_rows(snippet_len: int, d_ffn: int) -> int:
-    """(snippet, mask) rows per CPU forward pass: :data:`CPU_CHUNK_BYTES` of ``U`` output, 32 to 4096."""
-    return int(min(4096, max(32, CPU_CHUNK_BYTES // (4 * snippet_len * d_ffn))))
+def cpu_chunk_rows(snippet_len: int, d_ffn: int, itemsize: int = 4) -> int:
+    """(snippet, mask) rows per CPU forward pass: :data:`CPU_CHUNK_BYTES` of ``U`` output at
+    ``itemsize`` bytes a number (4 float32, 2 bf16), 32 to 4096."""
+    return int(min(4096, max(32, CPU_CHUNK_BYTES // (itemsize * snippet_len * d_ffn))))
 
 
 def num_masked(ratio: float, recon_len: int) -> int:
@@ -175,10 +176,14 @@ class MaskedDynamics(nn.Module):
             tokens: ``(B, Δ, F)`` float32 tokens.
             mask: ``(B, Δ)`` bool, ``True`` = masked (its token is hidden from the network).
         """
+        return self._predict(self.net, tokens, mask)
+
+    def _predict(self, net: GMLP, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` through ``net`` (this model's network or a copy of it in another dtype)."""
         m = mask.to(tokens.dtype).unsqueeze(-1)  # (B, Δ, 1)
         keep = 1.0 - m if self.mask_actions else 1.0 - m * self._hidden_cols.to(tokens.dtype)  # (B, Δ, 1 or F)
         x = torch.cat([tokens * keep, m], dim=-1)  # (B, Δ, F + 1): hidden columns are zero, the last channel is the mask bit
-        return self.net(x).float()  # (B, Δ, O); float so losses stay float32 under autocast
+        return net(x).float()  # (B, Δ, O); float so losses stay float32 under autocast
 
     def _visible_cols(self) -> int:
         """Trailing token columns that masks never hide (the action columns when actions stay visible)."""
@@ -206,7 +211,27 @@ class MaskedDynamics(nn.Module):
         included, as the thesis does) and the batch. Scalar."""
         return self.position_losses(self(tokens, mask), tokens).mean()
 
-    def masked_errors(self, tokens: torch.Tensor, masks: torch.Tensor, *, chunk_rows: int | None = None) -> torch.Tensor:
+    def inference_net(self, precision: str = "fp32") -> GMLP:
+        """The network that computes ``precision``'s errors: :attr:`net` for fp32, for bf16 its
+        :meth:`~oodd_logs.model.gmlp.GMLP.bf16_copy`, made once and remade when a weight changes."""
+        if precision == "fp32":
+            return self.net
+        if precision != "bf16":
+            raise ConfigError(f"precision must be fp32 or bf16, got {precision!r}")
+        key = tuple((p.data_ptr(), p._version, p.device) for p in self.net.parameters())
+        cached = self.__dict__.get("_bf16_net")  # a plain attribute: not a submodule, not in the state dict
+        if cached is None or cached[0] != key:
+            cached = (key, self.net.bf16_copy())
+            self.__dict__["_bf16_net"] = cached
+        return cached[1]
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_bf16_net", None)  # remade on demand; a pickled model stays its weights only
+        return state
+
+    def masked_errors(self, tokens: torch.Tensor, masks: torch.Tensor, *, chunk_rows: int | None = None,
+                      precision: str = "fp32") -> torch.Tensor:
         """Each snippet's error under each mask, on MASKED positions only: ``(B, M)`` float32.
 
         The same loss as training, averaged over the masked positions of each mask. All ``B·M``
@@ -218,14 +243,17 @@ class MaskedDynamics(nn.Module):
         Args:
             tokens: ``(B, Δ, F)``.
             masks: ``(M, Δ)`` bool; may not mask context positions and must mask >= 1 position.
+            precision: ``fp32``, or ``bf16``: the network of :meth:`inference_net` (activations
+                in bf16, predictions and losses in float32).
         """
         check_masks(masks, self.context_len, self.snippet_len)
+        net = self.inference_net(precision)
         masks = masks.to(device=tokens.device, dtype=torch.bool)
         B, D, Fw = tokens.shape
         M = masks.shape[0]
         cpu = tokens.device.type == "cpu"
         if chunk_rows is None:
-            chunk_rows = cpu_chunk_rows(D, self.arch["d_ffn"]) if cpu else GPU_CHUNK_ROWS
+            chunk_rows = cpu_chunk_rows(D, self.arch["d_ffn"], 2 if precision == "bf16" else 4) if cpu else GPU_CHUNK_ROWS
         per = max(1, chunk_rows // M)  # snippets per chunk
         counts = masks.sum(dim=1).to(torch.float32)  # (M,)
         fast = not torch.is_grad_enabled() and not torch.is_autocast_enabled(tokens.device.type)
@@ -235,9 +263,9 @@ class MaskedDynamics(nn.Module):
             b = t.shape[0]
             x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F): the targets
             if fast:  # the encoder and block 1's per-token half once per snippet, not per mask
-                pred = self.net.forward_masked(t, masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
+                pred = net.forward_masked(t, masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
             else:
-                pred = self(x, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
+                pred = self._predict(net, x, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
             pos = self.position_losses(pred, x).view(b, M, D)  # (b, M, Δ)
             out.append((pos * masks).sum(dim=-1) / counts)  # (b, M)
         if not out:
@@ -271,6 +299,7 @@ def snippet_errors(
     batch_size: int = 512,
     device: str | torch.device | None = None,
     autocast: bool = False,
+    precision: str = "fp32",
 ) -> np.ndarray:
     """Error of every snippet under every mask (masked positions only): ``(S, M)`` float64.
 
@@ -281,7 +310,9 @@ def snippet_errors(
         batch_size: snippets moved to the device at a time; the forward passes inside are cut
             into chunks of efficient size (see :meth:`MaskedDynamics.masked_errors`).
         device: where to run; default the model's device.
-        autocast: bf16 autocast (see ``benchmarks/results/model_speed.md`` for its effect).
+        autocast: bf16 autocast around fp32 weights (see ``benchmarks/results/model_speed.md``).
+        precision: ``fp32`` or ``bf16``, the network :meth:`MaskedDynamics.masked_errors` runs;
+            a fitted model's errors are those of the precision it was fitted at.
     """
     snippets = np.asarray(snippets, dtype=np.float32)
     masks_np = np.asarray(masks, dtype=bool)
@@ -300,5 +331,5 @@ def snippet_errors(
     with torch.inference_mode(), autocast_context(dev, autocast):
         for i in range(0, len(snippets), batch_size):
             t = torch.from_numpy(snippets[i : i + batch_size]).to(dev)
-            out[i : i + len(t)] = model.masked_errors(t, m).double().cpu().numpy()
+            out[i : i + len(t)] = model.masked_errors(t, m, precision=precision).double().cpu().numpy()
     return out

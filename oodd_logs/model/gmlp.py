@@ -14,7 +14,32 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["SpatialGatingUnit", "GMLPBlock", "GMLP"]
+__all__ = ["SpatialGatingUnit", "GMLPBlock", "GMLP", "linear_gelu", "linear_add"]
+
+#: use oneDNN's fused linear kernels (``torch.ops.mkldnn._linear_pointwise``) on CPU in the
+#: inference path; False runs the same maps as separate torch ops
+FUSED_CPU_KERNELS = True
+
+
+def _fused(x: torch.Tensor) -> bool:
+    return (FUSED_CPU_KERNELS and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16)
+            and torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
+
+
+def linear_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``GELU(x Wᵀ + b)`` (exact erf GELU), on CPU as one oneDNN matmul with the GELU in its
+    epilogue: one pass over the output instead of three."""
+    if _fused(x):
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "gelu", [], "none")
+    return F.gelu(F.linear(x, weight, bias))
+
+
+def linear_add(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """``x Wᵀ + b + other`` (a residual), on CPU as one oneDNN matmul with the sum in its epilogue."""
+    if _fused(x):
+        return torch.ops.mkldnn._linear_pointwise.binary(x, other, weight, bias, "add")
+    out = torch.addmm(other, x, weight.t())
+    return out.add_(bias)
 
 
 class SpatialGatingUnit(nn.Module):
@@ -76,11 +101,12 @@ class GMLPBlock(nn.Module):
         return x + self.proj_out(self.sgu(z1, z2))  # (Δ, B, d)
 
     def _forward_inference(self, x: torch.Tensor) -> torch.Tensor:
-        """The same map without autograd, with fewer passes over memory: the SGU's bias and the
-        block's residual are folded into their matmuls (``addmm``) and SELU and the gating product
-        run in place, because at these widths the elementwise passes cost about as much as the
-        matmuls (benchmarks/results/inference_path.md). Agrees with the grad-mode formula to
-        float32 rounding (tests/test_model.py)."""
+        """The same map without autograd, with fewer passes over memory: U's GELU and V's bias
+        and residual run in the matmuls' epilogues (:func:`linear_gelu`, :func:`linear_add`), the
+        SGU's bias is one broadcast add and SELU and the gating product run in place, because at
+        these widths the elementwise passes cost about as much as the matmuls
+        (benchmarks/results/op_profile.md). Agrees with the grad-mode formula to float32
+        rounding (tests/test_model.py)."""
         z1, z2 = self._tokenwise(x)
         return self._mix(x, z1, z2)
 
@@ -90,8 +116,8 @@ class GMLPBlock(nn.Module):
         half = self.proj_in.out_features // 2
         h = self.norm(x)
         w, b = self.proj_in.weight, self.proj_in.bias
-        z1 = F.gelu(F.linear(h, w[:half], b[:half]))
-        z2 = self.sgu.norm(F.gelu(F.linear(h, w[half:], b[half:])))
+        z1 = linear_gelu(h, w[:half], b[:half])
+        z2 = self.sgu.norm(linear_gelu(h, w[half:], b[half:]))
         return z1, z2
 
     def _mix(self, x: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
@@ -100,11 +126,12 @@ class GMLPBlock(nn.Module):
         D, B, d = x.shape
         sgu = self.sgu
         half = z2.shape[-1]
-        g = torch.addmm(sgu.bias[:, None], sgu.weight, z2.reshape(D, B * half)).view(D, B, half)  # W·z2 + b
+        # W·z2, then + b as a broadcast add (addmm would first copy the broadcast bias into the output)
+        g = torch.mm(sgu.weight, z2.reshape(D, B * half)).view(D, B, half)
+        g.add_(sgu.bias[:, None, None])
         F.selu(g, inplace=True)
         g.mul_(z1)  # Z1 ⊙ SELU(W·Z2 + b)
-        out = torch.addmm(x.reshape(D * B, d), g.view(D * B, half), self.proj_out.weight.t())  # x + V·g
-        out.add_(self.proj_out.bias)
+        out = linear_add(g.view(D * B, half), self.proj_out.weight, self.proj_out.bias, x.reshape(D * B, d))  # x + V·g
         return out.view(D, B, d)
 
 
@@ -166,10 +193,25 @@ class GMLP(nn.Module):
             raise ValueError(f"expected (B, {self.seq_len}, d_in) input, got {tuple(x.shape)}: sequence length must be the model's")
         # Internally sequence-first (Δ, B, ·): Linear layers do not care, and the spatial
         # projection becomes a single matmul (see SpatialGatingUnit.forward).
-        h = self.encoder(x.transpose(0, 1).contiguous())  # (Δ, B, d)
+        h = self.encoder(x.transpose(0, 1).to(self.encoder.weight.dtype).contiguous())  # (Δ, B, d)
         for block in self.blocks:
             h = block(h)  # (Δ, B, d)
-        return self.decoder(self.norm(h)).transpose(0, 1)  # (B, Δ, d_out)
+        return self.decode(h).transpose(0, 1)  # (B, Δ, d_out)
+
+    def decode(self, h: torch.Tensor) -> torch.Tensor:
+        """The final norm and decoder, in their own dtype: a bf16 network may keep them float32
+        (:meth:`bf16_copy`), so its predictions are not rounded to bf16."""
+        return self.decoder(self.norm(h.to(self.norm.weight.dtype)))
+
+    def bf16_copy(self) -> GMLP:
+        """A copy for bf16 inference: encoder and blocks in bf16 (matmuls on the bf16 units), the
+        final norm and decoder in float32."""
+        import copy
+
+        net = copy.deepcopy(self).to(torch.bfloat16)
+        net.norm.float()
+        net.decoder.float()
+        return net
 
     def forward_masked(self, tokens: torch.Tensor, masks: torch.Tensor, *, visible_cols: int = 0) -> torch.Tensor:
         """Predictions for every (snippet, mask) pair, inference only: ``tokens (b, Δ, F)`` and
@@ -187,6 +229,7 @@ class GMLP(nn.Module):
         """
         b, D, Fw = tokens.shape
         M = masks.shape[0]
+        tokens = tokens.to(self.encoder.weight.dtype)
         if D != self.seq_len or masks.shape[1] != D or self.encoder.in_features != Fw + 1:
             raise ValueError(f"expected tokens (b, {self.seq_len}, {self.encoder.in_features - 1}) and masks (M, {self.seq_len}), "
                              f"got {tuple(tokens.shape)} and {tuple(masks.shape)}")
@@ -215,7 +258,7 @@ class GMLP(nn.Module):
         h = first._mix(spread(rows), spread(z1), spread(z2))  # (Δ, b·M, d)
         for block in self.blocks[1:]:
             h = block(h)
-        return self.decoder(self.norm(h)).transpose(0, 1)  # (b·M, Δ, d_out)
+        return self.decode(h).transpose(0, 1)  # (b·M, Δ, d_out)
 
     def flops_per_sequence(self) -> int:
         """Multiply-adds x 2 of one forward pass over one sequence (matmuls only), for GFLOP/s."""

@@ -24,6 +24,7 @@ from oodd_logs.io.fileio import sha256_file
 from oodd_logs.io.foreign import open_log
 from oodd_logs.io.logspec import resolve_spec
 from oodd_logs.io.reader import Episode
+from oodd_logs.runtime.precision import resolve_precision
 from oodd_logs.scan.results import EpisodeScan, FileScan, Span
 
 __all__ = [
@@ -46,9 +47,10 @@ class ScanConfig:
         threshold: detector family (``intervals``, ``mean_std``, ``max``); None = the artifact's default.
         batch_size: snippets per forward pass (each pass runs all masks, so B x M sequences).
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
-        precision: ``auto`` (bf16 autocast on CUDA, float32 on CPU), ``fp32`` or ``bf16``
-            (bf16 autocast on any device; its measured speed and error are in
-            ``benchmarks/results/scan_speed.md``).
+        precision: ``auto`` (the precision the model was fitted at), ``fp32`` or ``bf16``. bf16
+            on a device without bf16 units runs in fp32 with a warning
+            (:func:`oodd_logs.runtime.precision.resolve_precision`); speed and error in
+            ``benchmarks/results/scan_speed.md``.
         keep_arrays: keep every episode's per-snippet arrays and observations in the returned
             :class:`FileScan` (evaluation wants them; a scan of a huge log does not).
         log_spec: log-spec fields over the artifact's stored spec (``oodd_logs.io.logspec``); None =
@@ -221,9 +223,8 @@ class _Scanner:
                 "(`oodd-logs fit`) or scan with --alarm-rule any-detector"
             )
         self.device = _device(config.device)
-        # bf16 by default only on CUDA, where it is the usual inference mode; on CPU only when asked
-        # (its speed and error cost there: benchmarks/results/scan_speed.md)
-        self.autocast = config.precision == "bf16" or (config.precision == "auto" and self.device == "cuda")
+        # the intervals were fitted on errors of one precision: run at it unless told otherwise
+        self.precision, self.precision_warning = resolve_precision(config.precision, self.state.precision, self.device)
         artifact.model.to(self.device)
         artifact.model.eval()
 
@@ -243,7 +244,7 @@ class _Scanner:
             self.masks,
             batch_size=self.config.batch_size,
             device=self.device,
-            autocast=self.autocast,
+            precision=self.precision,
         )
 
     def judge(self, ep: Episode, errors: np.ndarray | None = None) -> EpisodeScan:
@@ -374,7 +375,7 @@ def scan_file(
 
         pool = ErrorPool(
             artifact.model, scanner.masks, workers=error_workers, threads=error_threads,
-            batch_size=config.batch_size, autocast=scanner.autocast,
+            batch_size=config.batch_size, precision=scanner.precision,
         )
     # episodes whose errors the pool is computing, oldest first: (episode, pending errors)
     waiting: deque[tuple[Episode, Any]] = deque()
@@ -431,6 +432,8 @@ def scan_file(
             pool.close()
             pool = None
         scan.warnings = list(compat_warnings) + list(log.report.warnings)
+        if scanner.precision_warning:
+            scan.warnings.append(scanner.precision_warning)
         scan.damaged = log.report.damaged
         scan.integrity = log.report.integrity()
         t0 = time.perf_counter()

@@ -46,11 +46,11 @@ def _result(part: Future) -> np.ndarray:
             "a worker process computing snippet errors died (killed for memory?); scan with fewer --workers"
         ) from None
 
-# Per-worker state, set once by _init: (model, masks, batch_size, autocast)
-_state: tuple[Any, np.ndarray, int, bool] | None = None
+# Per-worker state, set once by _init: (model, masks, batch_size, precision)
+_state: tuple[Any, np.ndarray, int, str] | None = None
 
 
-def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int, autocast: bool) -> None:
+def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int, precision: str) -> None:
     global _state
     from oodd_logs.runtime.allocator import tune_allocator
     from oodd_logs.runtime.termination import die_with_parent
@@ -62,15 +62,15 @@ def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int,
     torch.set_num_threads(threads)
     model = pickle.loads(model_pickle)
     model.eval()
-    _state = (model, masks, batch_size, autocast)
+    _state = (model, masks, batch_size, precision)
 
 
 def _errors(snippets: np.ndarray) -> np.ndarray:
     from oodd_logs.model.dynamics import snippet_errors
 
     assert _state is not None, "worker not initialised"
-    model, masks, batch_size, autocast = _state
-    return snippet_errors(model, snippets, masks, batch_size=batch_size, device="cpu", autocast=autocast)
+    model, masks, batch_size, precision = _state
+    return snippet_errors(model, snippets, masks, batch_size=batch_size, device="cpu", precision=precision)
 
 
 class PendingErrors:
@@ -95,7 +95,8 @@ class ErrorPool:
         workers: processes.
         threads: torch threads per worker.
         batch_size: snippets per ``snippet_errors`` batch inside a worker.
-        autocast: bf16 autocast in the workers.
+        precision: ``fp32`` or ``bf16``, the network the workers run
+            (:meth:`~oodd_logs.model.dynamics.MaskedDynamics.masked_errors`).
         block: snippets per task; a 500-step episode at stride 1 is two tasks of ~235.
         max_pending: blocks in flight before :meth:`submit` waits (default ``4 x workers``).
 
@@ -110,7 +111,7 @@ class ErrorPool:
         workers: int,
         threads: int = 1,
         batch_size: int = 512,
-        autocast: bool = False,
+        precision: str = "fp32",
         block: int = 256,
         max_pending: int | None = None,
     ) -> None:
@@ -127,7 +128,7 @@ class ErrorPool:
         blob = pickle.dumps(model.cpu())
         self._pool = ProcessPoolExecutor(
             workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init,
-            initargs=(blob, np.asarray(masks, dtype=bool), threads, batch_size, autocast),
+            initargs=(blob, np.asarray(masks, dtype=bool), threads, batch_size, precision),
         )
 
     def submit(self, snippets: np.ndarray) -> PendingErrors:

@@ -262,7 +262,8 @@ def run_scan(
         # processes (each importing torch and loading the model) only to find nothing to do.
         slots: list[FileResult | None] = [None] * len(files)
         for i, path in enumerate(files):
-            done = None if job.force else already_done(path, job, artifact_hash)
+            done = None if job.force else already_done(path, job, artifact_hash,
+                                                        fitted_precision=artifact.inference.precision)
             if done is not None:
                 slots[i] = done
                 if on_file is not None:

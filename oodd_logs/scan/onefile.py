@@ -223,11 +223,11 @@ def resolve_rerun_target(target: str, rrd_path: str, *, several_processes: bool 
     return target
 
 
-def output_options(job: ScanJob, autocast: bool) -> dict[str, Any]:
+def output_options(job: ScanJob, precision: str) -> dict[str, Any]:
     """What, besides the input and the model, decides a sidecar's contents (stored in it, so a
     rescan with other options is not mistaken for work already done)."""
     opts = {k: v for k, v in asdict(job.config).items() if k not in _SPEED_ONLY}
-    opts["precision"] = "bf16" if autocast else "fp32"
+    opts["precision"] = precision
     opts["steps"] = bool(job.sidecar_steps)
     return opts
 
@@ -275,7 +275,7 @@ def sidecar_up_to_date(
 
 
 def already_done(
-    path: str, job: ScanJob, artifact_sha256: str, input_sha256: str | None = None
+    path: str, job: ScanJob, artifact_sha256: str, input_sha256: str | None = None, fitted_precision: str = "fp32"
 ) -> FileResult | None:
     """A :data:`SKIPPED` result if ``path``'s sidecar is up to date (and its ``.rrd`` and layout
     exist when the job writes them), else None. Reads the input once to hash it (unless
@@ -288,7 +288,7 @@ def already_done(
     sidecar, rrd = output_paths(path, job.out, job.out_dir)
     target = resolve_rerun_target(job.rerun, rrd, several_processes=job.distributed)
     input_sha256 = input_sha256 or file_sha256(path)
-    counts = sidecar_up_to_date(sidecar, input_sha256, artifact_sha256, output_options(job, _autocast_for(job.config)))
+    counts = sidecar_up_to_date(sidecar, input_sha256, artifact_sha256, output_options(job, precision_for(job.config, fitted_precision)))
     if counts is None:
         return None
     saved = saved_rrd(target)
@@ -324,13 +324,11 @@ def on_cuda(config: ScanConfig) -> bool:
     return config.device == "cuda" or torch.cuda.is_available()
 
 
-def _autocast_for(config: ScanConfig) -> bool:
-    """Whether the scan will run under bf16 autocast (mirrors :class:`oodd_logs.scan.core.ScanConfig`)."""
-    if config.precision == "bf16":
-        return True
-    if config.precision == "fp32":
-        return False
-    return on_cuda(config)  # auto: bf16 on a GPU
+def precision_for(config: ScanConfig, fitted: str) -> str:
+    """The precision the scan will run at for a model fitted at ``fitted`` (as :class:`oodd_logs.scan.core.ScanConfig` resolves it)."""
+    from oodd_logs.runtime.precision import resolve_precision
+
+    return resolve_precision(config.precision, fitted, "cuda" if on_cuda(config) else "cpu")[0]
 
 
 def scan_one(
@@ -377,10 +375,11 @@ def scan_one(
         result.rerun = target if target != "none" else None
         saved = saved_rrd(target)
         check_outputs(path, job, sidecar, saved, writing=False)
-        options = output_options(job, _autocast_for(job.config))
+        fitted_precision = artifact.inference.precision if artifact.inference is not None else "fp32"
+        options = output_options(job, precision_for(job.config, fitted_precision))
         input_sha256 = file_sha256(path) if os.path.isfile(path) else None
         if not job.force:
-            done = already_done(path, job, artifact_sha256, input_sha256)
+            done = already_done(path, job, artifact_sha256, input_sha256, fitted_precision)
             if done is not None:
                 return done
         notes: list[str] = []
