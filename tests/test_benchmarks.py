@@ -52,7 +52,7 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
         then[f"scan_speed {mode}"] = (["benchmarks.speed.scan_speed", mode, "--smoke", "--out", str(d / f"{mode}.md")],
                                       d / f"{mode}.md")
     for name in ("scan_hour", "model_speed", "read_speed", "record_speed", "sources_speed", "bench_scan_outputs",
-                 "rerun_budget"):
+                 "rerun_budget", "op_profile", "gpu_check", "precision_quality"):
         then[name] = ([f"benchmarks.speed.{name}", "--smoke", "--out", str(d / f"{name}.md")], d / f"{name}.md")
     then["model_quality"] = (["benchmarks.experiments.model_quality", "--smoke", "--out", str(d / "mq.json")],
                              d / "mq.json")
@@ -155,6 +155,33 @@ def test_model_speed(runs):
     t = _table(runs, "model_speed", ["L", "d_model", "Δ", "train snippets/s (range)", "train GFLOP/s",
                                      "infer snippets/s"], rows=1)
     assert t[0]["preset"] == "tiny" and _num(t[0]["infer snippets/s"]) > 0
+
+
+def test_op_profile(runs):
+    speed, ops = _tables(_output(runs, "op_profile").read_text())
+    assert [(r["precision"], r["kernels"]) for r in speed] == [
+        ("fp32", "fused oneDNN"), ("fp32", "separate ops"), ("bf16", "fused oneDNN"), ("bf16", "separate ops")]
+    for r in speed:
+        assert _num(r["snippets per CPU-s (median)"]) > 0 and 0 < _num(r["of fp32 mm"]) and 0 < _num(r["of bf16 mm"])
+    assert _num(speed[1]["max relative error change vs fp32 fused"]) < 1e-3  # the same formula, rounding only
+    shares = [_num(r["fp32 share"]) for r in ops if r["operation"] != "total"]
+    assert abs(sum(shares) - 100) < 1.0 and all(s >= 0 for s in shares)
+    assert any("matmuls" in r["operation"] and _num(r["fp32 share"]) > 0 for r in ops)
+
+
+def test_gpu_check_runs_on_the_cpu_in_smoke_mode(runs):
+    t = _table(runs, "gpu_check", ["train snippets/s (1 epoch)", "fit s (model s)", "scan steps/s", "of fp32 mm"],
+               rows=1)
+    assert t[0]["preset"] == "tiny" and t[0]["fit precision"] == "fp32" and _num(t[0]["scan steps/s"]) > 0
+    assert "Reference, same run: torch.mm" in _output(runs, "gpu_check").read_text()
+
+
+def test_precision_quality(runs):
+    t = _table(runs, "precision_quality", ["OOD F1", "ID snippets flagged", "CUSUM false alarms / h", "evaluate CPU-s"])
+    from oodd_logs.runtime.precision import bf16_units
+
+    assert [r["precision"] for r in t] == (["fp32", "bf16"] if bf16_units("cpu") else ["fp32"])
+    assert t[0]["vs first"] == "+0.000" and t[0]["CPU vs first"] == "1.00x"
 
 
 def test_read_speed(runs):

@@ -3,7 +3,9 @@
 Runs the real command (a subprocess, so start-up, reading, the model and writing all count) on one
 log for each setting, interleaved over ``--repeats`` (repeat 1 of every setting, then repeat 2,
 ...), and reports the median wall time, steps/s, the CPU time of the command and its children
-(all threads and worker processes), and the load average around each run. Settings are
+(all threads and worker processes), the model's achieved matmul GFLOP per CPU-second beside a large
+``torch.mm`` on one thread in fp32 and bf16 timed in the same run (what one core can reach), and
+the load average around each run. Settings are
 ``NAME=ARGS`` with the scan options that distinguish them, e.g.::
 
     python -m benchmarks.speed.scan_hour --log hour.mcap --model samples/cartpole.oodd.pt --repeats 1 \\
@@ -19,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import shlex
 import shutil
@@ -29,7 +30,29 @@ import sys
 import tempfile
 import time
 
-from benchmarks.common import command_line, emit, smoke_artifacts
+from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts
+
+
+def model_flops_per_snippet(model: str) -> float:
+    """Matmul FLOPs the model spends on one snippet: every inference mask's forward pass."""
+    from oodd_logs.model.artifact import Artifact
+
+    art = Artifact.load(model)
+    return float(art.model.net.flops_per_sequence() * art.inference.num_masks)
+
+
+def reference_gflops(seconds: float, size: int) -> tuple[float, float]:
+    """One-thread ``torch.mm`` GFLOP/s in fp32 and bf16, for the ratio to this machine's limit."""
+    import torch
+
+    from benchmarks.speed.model_speed import matmul_gflops
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return matmul_gflops(torch.float32, seconds, size), matmul_gflops(torch.bfloat16, seconds, size)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _children_cpu() -> float:
@@ -88,19 +111,30 @@ def main() -> None:
         ap.error("give --log, --model and at least one setting (or --smoke)")
     settings = [(s.split("=", 1)[0], shlex.split(s.split("=", 1)[1]) if "=" in s else []) for s in args.settings]
     runs: dict[str, list[dict[str, float]]] = {name: [] for name, _ in settings}
+    per_snippet = model_flops_per_snippet(args.model)
+    size, seconds = (256, 0.05) if args.smoke else (2048, 1.0)
+    refs = [reference_gflops(seconds, size)]
+    load_start = load_avg()
     for rep in range(args.repeats):
         for name, extra in settings:
             r = run_once(args.log, args.model, extra)
             runs[name].append(r)
             print(f"[repeat {rep + 1}] {name}: {r['wall']:.1f} s wall, {r['steps'] / r['wall']:.0f} steps/s, "
                   f"CPU {r['cpu']:.1f} s, load {r['load0']:.1f} -> {r['load1']:.1f}", file=sys.stderr, flush=True)
+    refs.append(reference_gflops(seconds, size))
+    ref32, ref16 = statistics.median(r[0] for r in refs), statistics.median(r[1] for r in refs)
     base = None
     lines = [
         f"Log `{os.path.basename(args.log)}`, model `{os.path.basename(args.model)}`; median of {args.repeats} "
-        f"interleaved run(s); {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}.",
+        f"interleaved run(s); {machine()}; {load_start} at the start, {load_avg()} at the end.",
         "",
-        "| setting | scan options | steps | snippets | wall s (whole command) | steps/s | vs first | CPU s (all processes) | read / inference / write s | load avg at start → end |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---|---|",
+        f"Reference, same run: one-thread torch.mm {size}x{size} fp32 {ref32:.0f} GFLOP/s, bf16 {ref16:.0f} GFLOP/s "
+        f"(medians of {len(refs)}, before and after the scans); the model's matmuls are "
+        f"{per_snippet / 1e6:.1f} MFLOP a snippet (all masks).",
+        "",
+        "| setting | scan options | steps | snippets | wall s (whole command) | steps/s | vs first | CPU s (all processes) "
+        "| model GFLOP per CPU-s | of fp32 mm | of bf16 mm | read / inference / write s | load avg at start → end |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|",
     ]
     for name, extra in settings:
         rs = runs[name]
@@ -109,9 +143,11 @@ def main() -> None:
         r0 = rs[0]
         loads = ", ".join(f"{r['load0']:.1f} → {r['load1']:.1f}" for r in rs)
         parts = " / ".join(f"{statistics.median(r[k] for r in rs):.1f}" for k in ("read", "inference", "write"))
+        cpu = statistics.median(r["cpu"] for r in rs)
+        gf = r0["snippets"] * per_snippet / cpu / 1e9 if cpu > 0 else float("nan")
         lines.append(
             f"| {name} | `{' '.join(extra)}` | {r0['steps']:.0f} | {r0['snippets']:.0f} | {wall:.1f} | "
-            f"{r0['steps'] / wall:,.0f} | {base / wall:.2f}x | {statistics.median(r['cpu'] for r in rs):.1f} | "
+            f"{r0['steps'] / wall:,.0f} | {base / wall:.2f}x | {cpu:.1f} | {gf:.1f} | {gf / ref32:.1%} | {gf / ref16:.1%} | "
             f"{parts} | {loads} |"
         )
     lines += ["", f"Command: `{command_line('benchmarks.speed.scan_hour')}`", ""]
