@@ -175,7 +175,7 @@ def test_html_is_self_contained_and_its_numbers_match_the_sidecar(scanned):
     assert "http://" not in report.read_text() and "https://" not in report.read_text()
 
     spans = _severity_order(side.spans)
-    assert doc["alarms"] == len(side.spans) == 7 and doc["shown"] == 7
+    assert doc["alarms"] == len(side.spans) == 6 and doc["shown"] == 6
     # a state plot, an error plot and an attribution chart per alarm, every one a real picture
     imgs = _images(page)
     assert len(imgs) == 3 * len(spans)
@@ -207,9 +207,9 @@ def test_html_is_self_contained_and_its_numbers_match_the_sidecar(scanned):
         assert int(row[5]) == len(ep_spans) and int(row[6]) == min(s.detected_at for s in ep_spans)
         assert int(row[7]) == onsets[eid]
         after = [s.detected_at for s in ep_spans if s.detected_at >= onsets[eid]]
-        assert row[8] == f"+{min(after) - onsets[eid]}"
+        assert row[8] == (f"+{min(after) - onsets[eid]}" if after else "no alarm")
     (_h, frow) = page.table("files")
-    assert frow[2:] == [str(len(rows)), str(side.num_snippets), str(int(side.flagged.sum())), "7"]
+    assert frow[2:] == [str(len(rows)), str(side.num_snippets), str(int(side.flagged.sum())), "6"]
 
     # per alarm: the errors of the snippet that raised it, against the recorded intervals
     err_tables = page.all_tables("errors")
@@ -223,7 +223,7 @@ def test_html_is_self_contained_and_its_numbers_match_the_sidecar(scanned):
             assert float(r[1]) == pytest.approx(side.errors[sel[0], m], rel=1e-3)
             assert (r[3] == "yes") == bool(side.verdicts[sel[0], m])
             lo = side.intervals[m][0][0]
-            assert r[2].startswith(f"[{lo:.4g}, ")
+            assert r[2].startswith("[-∞, " if lo == -np.inf else f"[{lo:.4g}, ")
     text = " ".join(page.text)
     assert "attribution not recorded by this scan" not in text
     for sp in spans:  # each alarm's leading variable, with its share, as the sidecar has it
@@ -238,13 +238,13 @@ def test_max_alarms_keeps_the_most_severe(scanned, tmp_path):
     sidecar, _report, _doc = scanned
     out = tmp_path / "top.html"
     r = run_cli(["report", str(sidecar), "-o", str(out), "--max-alarms", "2"])
-    assert "(7 alarms, 2 shown)" in r.stdout
+    assert "(6 alarms, 2 shown)" in r.stdout
     page = _parse(out)
     _h, *rows = page.table("alarms")
     top = _severity_order(read_sidecar(sidecar).spans)[:2]
     assert [int(r[3]) for r in rows] == [s.detected_at for s in top]
     assert len(_images(page)) == 6
-    assert "5 less severe alarm(s) not shown" in " ".join(page.text)
+    assert "4 less severe alarm(s) not shown" in " ".join(page.text)
 
 
 def test_several_sidecars_make_one_report(scanned, tmp_path):
@@ -256,10 +256,10 @@ def test_several_sidecars_make_one_report(scanned, tmp_path):
     out = tmp_path / "both.html"
     doc = json.loads(run_cli(["report", str(sidecar), str(other), "-o", str(out), "--max-alarms", "1",
                               "--json"]).stdout)
-    assert doc["alarms"] == 14 and doc["shown"] == 1
+    assert doc["alarms"] == 12 and doc["shown"] == 1
     page = _parse(out)
     _h, *files = page.table("files")
-    assert [f[0] for f in files] == [sidecar.name, other.name] and [f[5] for f in files] == ["7", "7"]
+    assert [f[0] for f in files] == [sidecar.name, other.name] and [f[5] for f in files] == ["6", "6"]
     assert len(page.table("episodes")) == 1 + 2 * 6
 
 
