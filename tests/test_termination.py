@@ -111,3 +111,21 @@ def test_sigterm_becomes_terminated_in_the_main_thread():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
     assert out.stdout.strip() == f"caught {int(signal.SIGTERM)} True"
+
+
+def test_a_signal_while_workers_start_is_held_until_they_have_started():
+    code = (
+        "import os, signal, time\n"
+        "from oodd_logs.runtime.termination import Terminated, signals_deferred, terminate_as_interrupt\n"
+        "terminate_as_interrupt()\n"
+        "try:\n"
+        "    with signals_deferred():\n"
+        "        os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        time.sleep(0.2)\n"
+        "        print('block finished')\n"
+        "    time.sleep(5)\n"
+        "except Terminated as e:\n"
+        "    print('caught', e.signum)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    assert out.stdout.split("\n")[:2] == ["block finished", f"caught {int(signal.SIGTERM)}"]

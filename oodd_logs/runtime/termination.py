@@ -12,14 +12,16 @@ left running.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
+from collections.abc import Iterator
 from typing import Any
 
 from oodd_logs.runtime._libc import linux_libc_function
 
-__all__ = ["Terminated", "terminate_as_interrupt", "die_with_parent"]
+__all__ = ["Terminated", "terminate_as_interrupt", "die_with_parent", "signals_deferred"]
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
@@ -61,3 +63,20 @@ def die_with_parent() -> bool:
     if ok and parent is not None and parent.pid != os.getppid():
         os._exit(1)  # orphaned before the call: nobody will read this worker's results
     return ok
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Hold SIGTERM / SIGHUP until the block ends (main thread, POSIX), for starting worker
+    processes: a signal in the middle of handing a spawned child its start-up data would cut the
+    pipe and make the child print a traceback. The held signal is handled as soon as the block ends."""
+    block = getattr(signal, "pthread_sigmask", None)
+    sigs = {s for s in (signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None}
+    if block is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)

@@ -156,7 +156,10 @@ class ErrorPool:
         for i in range(0, len(snippets), self.block):
             while len(self._inflight) >= self.max_pending:
                 _result(self._inflight.popleft())
-            part = self._pool.submit(_errors, snippets[i : i + self.block])
+            from oodd_logs.runtime.termination import signals_deferred
+
+            with signals_deferred():  # a submit may start a worker: never cut its start-up pipe
+                part = self._pool.submit(_errors, snippets[i : i + self.block])
             self._inflight.append(part)
             parts.append(part)
         return PendingErrors(parts, self.num_masks, self.num_variables)

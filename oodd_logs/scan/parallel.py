@@ -24,6 +24,7 @@ from typing import Any
 
 from oodd_logs.errors import ArtifactError, ConfigError, OoddError
 from oodd_logs.io.bags import bag_folder
+from oodd_logs.runtime.termination import signals_deferred
 from oodd_logs.scan.onefile import FAILED, FileResult, ScanJob, scan_one, worker_name
 
 __all__ = [
@@ -236,7 +237,8 @@ def run_pool(
         max_workers=workers, mp_context=ctx, initializer=init_worker, initargs=(job.model, artifact_sha256, threads)
     )
     try:
-        futs = {ex.submit(scan_file_task, files[i], job, artifact_sha256): i for i in order}
+        with signals_deferred():  # a submit may start a worker: never cut its start-up pipe
+            futs = {ex.submit(scan_file_task, files[i], job, artifact_sha256): i for i in order}
         for fut in as_completed(futs):
             i = futs[fut]
             try:
