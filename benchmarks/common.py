@@ -87,6 +87,14 @@ def synth_log(path: str, like: str, episodes: int, steps: int, seed: int = 0) ->
 # ------------------------------------------------------------------------ smoke artifacts
 
 
+def smoke_folder(out: str | None) -> str:
+    """Where a ``--smoke`` run keeps its tiny model and logs: beside its ``--out`` file, so the
+    scripts of one test run share them, else a fresh temporary folder."""
+    import tempfile
+
+    return os.path.join(os.path.dirname(os.path.abspath(out)) if out else tempfile.mkdtemp(), "smoke-artifacts")
+
+
 def smoke_artifacts(folder: str) -> tuple[str, str]:
     """A tiny fitted CartPole model and a short log to scan, for the ``--smoke`` modes:
     ``(model, log)`` under ``folder``, made once (seeded) and reused by later calls."""

@@ -14,7 +14,6 @@ flag share and relative error in every bin.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -22,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts
+from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts, smoke_folder
 
 #: first-step bins (inclusive lower, exclusive upper); the last bin is open-ended
 DEFAULT_EDGES = (0, 10, 20, 30, 60, 120)
@@ -101,11 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     if args.smoke:
-        import tempfile
-
-        folder = os.path.join(os.path.dirname(os.path.abspath(args.out)) if args.out else tempfile.mkdtemp(),
-                              "smoke-artifacts")
-        model, log = smoke_artifacts(folder)
+        model, log = smoke_artifacts(smoke_folder(args.out))
         args.model, args.logs, args.edges = [model], [log], [0, 5, 10, 20]
     if not args.model or not args.logs:
         p.error("--model and --logs are required (or --smoke)")

@@ -22,21 +22,7 @@ import time
 import torch
 
 from benchmarks.common import command_line, emit, load_avg, machine
-
-
-def _mm_gflops(dtype: torch.dtype, device: str, size: int, seconds: float) -> float:
-    g = torch.Generator(device=device).manual_seed(0)
-    a = torch.randn(size, size, generator=g, device=device).to(dtype)
-    b = torch.randn(size, size, generator=g, device=device).to(dtype)
-    for _ in range(3):
-        torch.mm(a, b)
-    _sync(device)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        torch.mm(a, b)
-        n += 1
-    _sync(device)
-    return n * 2 * size**3 / (time.perf_counter() - t0) / 1e9
+from benchmarks.speed.model_speed import matmul_gflops
 
 
 def _sync(device: str) -> None:
@@ -121,8 +107,8 @@ def main() -> None:
     tune_allocator()
     t_start = time.perf_counter()
     where = torch.cuda.get_device_name(0) if args.device == "cuda" else "CPU"
-    ref32 = _mm_gflops(torch.float32, args.device, args.ref_size, 1.0 if not args.smoke else 0.05)
-    ref16 = _mm_gflops(torch.bfloat16, args.device, args.ref_size, 1.0 if not args.smoke else 0.05)
+    ref32 = matmul_gflops(torch.float32, 1.0 if not args.smoke else 0.05, args.ref_size, args.device)
+    ref16 = matmul_gflops(torch.bfloat16, 1.0 if not args.smoke else 0.05, args.ref_size, args.device)
     rows = []
     with tempfile.TemporaryDirectory(prefix="oodd-gpu-check-") as folder:
         logs = _record(folder, {"train": args.train_episodes, "val": args.val_episodes, "scan": args.scan_episodes},

@@ -61,22 +61,28 @@ def _tokens(enc: FeatureEncoder, num: int, length: int, rng: np.random.Generator
     return torch.from_numpy(x)
 
 
-def _timeit(fn, seconds: float, warmup: int = 3) -> float:
-    """Calls per second of ``fn`` over about ``seconds`` (after ``warmup`` calls)."""
+def _timeit(fn, seconds: float, warmup: int = 3, sync=None) -> float:
+    """Calls per second of ``fn`` over about ``seconds`` (after ``warmup`` calls); ``sync`` waits
+    for queued device work (CUDA) before the clock starts and stops."""
+    wait = sync or (lambda: None)
     for _ in range(warmup):
         fn()
+    wait()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         fn()
         n += 1
+    wait()
     return n / (time.perf_counter() - t0)
 
 
-def matmul_gflops(dtype: torch.dtype, seconds: float, size: int = 2048) -> float:
-    g = torch.Generator().manual_seed(0)
-    a = torch.randn(size, size, generator=g).to(dtype)
-    b = torch.randn(size, size, generator=g).to(dtype)
-    rate = _timeit(lambda: torch.mm(a, b), seconds, warmup=2)
+def matmul_gflops(dtype: torch.dtype, seconds: float, size: int = 2048, device: str = "cpu") -> float:
+    """GFLOP/s of a ``size``-square ``torch.mm`` in ``dtype`` on ``device``: what the hardware can reach."""
+    g = torch.Generator(device=device).manual_seed(0)
+    a = torch.randn(size, size, generator=g, device=device).to(dtype)
+    b = torch.randn(size, size, generator=g, device=device).to(dtype)
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else None
+    rate = _timeit(lambda: torch.mm(a, b), seconds, warmup=2, sync=sync)
     return rate * 2 * size**3 / 1e9
 
 

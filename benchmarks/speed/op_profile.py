@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 import time
 from collections import defaultdict
 
 import numpy as np
 import torch
 
-from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts
+from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts, smoke_folder
 from benchmarks.speed.model_speed import matmul_gflops
 
 #: profiler op name -> category; shapes refine aten::mm/add_/mul_ (see _category)
@@ -95,8 +94,7 @@ def main() -> None:
     ap.add_argument("--smoke", action="store_true", help="a tiny model on a short log: checks the script runs")
     args = ap.parse_args()
     if args.smoke:
-        folder = os.path.join(os.path.dirname(os.path.abspath(args.out)) if args.out else tempfile.mkdtemp(),
-                              "smoke-artifacts")
+        folder = smoke_folder(args.out)
         model, log = smoke_artifacts(folder)
         args.model, args.log = args.model or model, args.log or log
         args.snippets, args.repeats, args.ref_size, args.ref_seconds = 40, 1, 256, 0.05

@@ -25,7 +25,7 @@ import sys
 import tempfile
 import time
 
-from benchmarks.common import REPO, command_line, emit, load_avg, machine, smoke_artifacts
+from benchmarks.common import REPO, command_line, emit, load_avg, machine, smoke_artifacts, smoke_folder
 
 
 def _run(args: list[str]) -> tuple[subprocess.CompletedProcess, float, float]:
@@ -55,8 +55,7 @@ def main() -> None:
     if args.smoke:
         from oodd_logs.runtime.precision import bf16_units
 
-        folder = os.path.join(os.path.dirname(os.path.abspath(args.out)) if args.out else tempfile.mkdtemp(),
-                              "smoke-artifacts")
+        folder = smoke_folder(args.out)
         model, log = smoke_artifacts(folder)
         args.model, args.val = model, os.path.join(folder, "smoke-val.mcap")
         args.test = [f"smoke={log}"]

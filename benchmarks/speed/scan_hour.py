@@ -30,7 +30,7 @@ import sys
 import tempfile
 import time
 
-from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts
+from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts, smoke_folder
 
 
 def model_flops_per_snippet(model: str) -> float:
@@ -102,8 +102,7 @@ def main() -> None:
     ap.add_argument("settings", nargs="*", help='"NAME=SCAN OPTIONS"')
     args = ap.parse_args()
     if args.smoke:
-        folder = os.path.join(os.path.dirname(os.path.abspath(args.out)) if args.out else tempfile.mkdtemp(),
-                              "smoke-artifacts")
+        folder = smoke_folder(args.out)
         model, log = smoke_artifacts(folder)
         args.model, args.log = args.model or model, args.log or log
         args.settings = args.settings or ["1 thread=--threads 1"]

@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-from benchmarks.common import REPO, emit, module_command, smoke_artifacts, synth_log
+from benchmarks.common import REPO, emit, module_command, smoke_artifacts, smoke_folder, synth_log
 from benchmarks.common import load_avg as _load
 from oodd_logs.testing.scans import make_episode, scan_frame
 
@@ -352,8 +352,7 @@ def cmd_rerun_memory(args) -> None:
 def _smoke(args) -> None:
     """Toy sizes for ``--smoke``: a tiny model and log made next to ``--out`` unless given."""
     if args.cmd != "rerun-memory" and not getattr(args, "model", None):
-        folder = os.path.join(os.path.dirname(os.path.abspath(args.out)) if args.out else tempfile.mkdtemp(),
-                              "smoke-artifacts")
+        folder = smoke_folder(args.out)
         args.model, log = smoke_artifacts(folder)
         if args.cmd == "single":
             args.log = args.log or log
