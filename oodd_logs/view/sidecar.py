@@ -671,6 +671,17 @@ def _snippet_row(s: Any, m_det: int, n_feat: int = 0) -> tuple[Any, ...]:
             bool(s.get("flagged", False)), _nan(s.get("score")), [_nan(v) for v in feats])
 
 
+def _name_list(path: str, md: Mapping[str, str], key: str) -> list[str]:
+    """Metadata entry ``key`` as a list of names (empty when absent); a one-line error otherwise."""
+    try:
+        names = _list(_loads(md.get(key, "[]")))
+        if all(isinstance(n, str) for n in names):
+            return names
+    except (TypeError, ValueError):
+        pass
+    raise LogFormatError(f"{path}: metadata entry '{key}' is not a JSON list of names")
+
+
 def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
     """Read a sidecar written by :func:`write_sidecar`.
 
@@ -738,19 +749,9 @@ def read_sidecar(path: str | os.PathLike[str]) -> SidecarData:
         raise LogFormatError(
             f"{p}: sidecar format version {version!r}; this oodd-logs reads {SIDECAR_FORMAT_VERSION!r}"
         )
-    try:
-        names = _list(_loads(md.get("detectors", "[]")))
-        if not all(isinstance(n, str) for n in names):
-            raise TypeError("a detector name is not a string")
-    except (TypeError, ValueError):
-        raise LogFormatError(f"{p}: metadata entry 'detectors' is not a JSON list of names") from None
+    names = _name_list(p, md, "detectors")
     m_det = len(names)
-    try:
-        feature_names = _list(_loads(md.get("feature_names", "[]")))
-        if not all(isinstance(n, str) for n in feature_names):
-            raise TypeError("a feature name is not a string")
-    except (TypeError, ValueError):
-        raise LogFormatError(f"{p}: metadata entry 'feature_names' is not a JSON list of names") from None
+    feature_names = _name_list(p, md, "feature_names")
     n_feat = len(feature_names)
 
     rows: list[tuple[Any, ...]] = []
