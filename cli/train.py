@@ -48,6 +48,8 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @click.option("--actions/--no-actions", "use_actions", default=None, help="Use actions as inputs.")
 @click.option("--mask-actions/--keep-actions", "mask_actions", default=None,
               help="Whether a masked step hides its action too (--keep-actions: actions are always visible).")
+@click.option("--noise-weighting/--no-noise-weighting", "noise_weighting", default=None,
+              help="Weight each state variable's error by the inverse of its own error level.")
 @click.option("--seed", type=int, help="Seed of weights, shuffling and masks.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to train (auto: cuda if available).")
 @click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default, also when not given).")

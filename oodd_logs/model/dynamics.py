@@ -35,6 +35,9 @@ from oodd_logs.model.snippets import FeatureEncoder
 #: the chunk's activations stay in it (benchmarks/results/chunk_size.md).
 CPU_CHUNK_BYTES = 4 << 20
 GPU_CHUNK_ROWS = 16384
+#: share of the way ``noise_var`` moves to a training batch's error level per step (a time
+#: constant of 100 steps, about one epoch of the CPU presets)
+NOISE_MOMENTUM = 0.01
 
 __all__ = ["MaskedDynamics", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
 
@@ -105,6 +108,9 @@ class MaskedDynamics(nn.Module):
         n_blocks, d_model, d_ffn: the gMLP's size (see :class:`~oodd_logs.model.gmlp.GMLP`).
         mask_actions: a masked step hides its action columns too; False hides only state columns,
             so actions stay visible inputs at every step.
+        noise_weighting: divide each continuous state variable's squared error by its error level
+            (the buffer ``noise_var``, a running mean of that variable's squared error over the
+            training batches), so every variable counts in units of its own noise.
         generator: seeds the initial weights.
     """
 
@@ -119,6 +125,7 @@ class MaskedDynamics(nn.Module):
             d_model=config.d_model,
             d_ffn=config.d_ffn,
             mask_actions=getattr(config, "mask_actions", True),
+            noise_weighting=getattr(config, "noise_weighting", False),
             generator=generator,
         )
 
@@ -132,6 +139,7 @@ class MaskedDynamics(nn.Module):
         d_model: int,
         d_ffn: int,
         mask_actions: bool = True,
+        noise_weighting: bool = False,
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -163,6 +171,9 @@ class MaskedDynamics(nn.Module):
         # Box states are the first num_continuous token columns (FeatureEncoder puts them there).
         assert lay.continuous == tuple(range(self._n_cont))
         self._groups = list(zip(lay.groups, lay.output_groups(), strict=True))  # ((token_col, size), (output_col, size))
+        self.noise_weighting = bool(noise_weighting) and self._n_cont > 0
+        if self.noise_weighting:
+            self.register_buffer("noise_var", torch.ones(self._n_cont))
 
     # ----------------------------------------------------------------- core
     @property
@@ -211,6 +222,8 @@ class MaskedDynamics(nn.Module):
         c = self._n_cont
         if c:
             sq = (pred[..., :c] - tokens[..., :c].float()).pow(2)  # (B, Δ, c)
+            if self.noise_weighting:
+                sq = sq / self.noise_var
             total = total + sq.mean(dim=-1)  # (B, Δ)
             if per_variable:
                 parts.append(sq)
@@ -230,8 +243,24 @@ class MaskedDynamics(nn.Module):
 
     def loss(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Training loss: the per-position loss averaged over the WHOLE snippet (visible positions
-        included, as the thesis does) and the batch. Scalar."""
-        return self.position_losses(self(tokens, mask), tokens).mean()
+        included, as the thesis does) and the batch. Scalar.
+
+        With noise weighting, a call in training mode first moves ``noise_var`` 1% of the way to
+        this batch's squared error per variable, and the loss adds :meth:`loss_offset`, so it is
+        the Gaussian negative log-likelihood whose minimum over ``noise_var`` is that error level."""
+        pred = self(tokens, mask)
+        if self.noise_weighting and self.training:
+            c = self._n_cont
+            with torch.no_grad():
+                level = (pred[..., :c].detach() - tokens[..., :c].float()).pow(2).mean(dim=(0, 1))  # (c,)
+                self.noise_var.lerp_(level.clamp_min(1e-12), NOISE_MOMENTUM)
+        loss = self.position_losses(pred, tokens).mean()
+        return loss + self.noise_var.log().mean() if self.noise_weighting else loss
+
+    def loss_offset(self) -> float:
+        """The log-variance half of the noise-weighted loss, the mean of ``log noise_var``; 0 without
+        weighting. Added to the weighted errors it makes losses under different levels comparable."""
+        return float(self.noise_var.log().mean()) if self.noise_weighting else 0.0
 
     def inference_net(self, precision: str = "fp32") -> GMLP:
         """The network that computes ``precision``'s errors: :attr:`net` for fp32, for bf16 its

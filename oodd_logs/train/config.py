@@ -56,6 +56,11 @@ class TrainConfig:
     #: actions visible everywhere, so the model reconstructs each hidden state knowing the pushes
     #: that produced it; only state columns are ever hidden.
     mask_actions: bool = True
+    #: weight each continuous state variable's squared error by the inverse of its own error
+    #: level, tracked during training (a Gaussian likelihood with one variance per variable): a
+    #: variable whose observation noise is large against its spread, like CartPole's pole angle,
+    #: then no longer drowns the errors of the others, in the loss and in the detectors' errors.
+    noise_weighting: bool = False
     #: seeds the weights, the shuffling and the training / validation masks.
     seed: int = 0
     #: "auto" (cuda when available), "cpu" or "cuda".

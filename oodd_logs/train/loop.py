@@ -73,7 +73,7 @@ def _evaluate(model: MaskedDynamics, val: _ValSet, use_autocast: bool) -> tuple[
             total += float(pos.mean(dim=1).sum())
             masked += float(((pos * m).sum(dim=1) / m.sum(dim=1)).sum())
             n += len(t)
-    return total / n, masked / n
+    return total / n + model.loss_offset(), masked / n
 
 
 def train_model(
