@@ -280,7 +280,7 @@ class Detector:
             if config.use_actions and header.action_space is None:
                 raise ConfigError(f"preset {name!r} uses actions as inputs: give train_actions and val_actions, "
                                   "or use_actions=False")
-            fit_config = FitConfig.from_preset(name, header.observation_space, **self._fit_overrides).validate()
+            fit_config = FitConfig.from_preset(name, header.observation_space, config, **self._fit_overrides).validate()
             artifact = train_model(train_eps, val_eps, header, config, progress, preset=name)
             result = fit_inference(artifact, val_eps, fit_config, source="validation arrays")
         self.artifact_ = artifact
@@ -318,7 +318,7 @@ class Detector:
         else:
             from oodd_logs.io.arrays import episodes_from_arrays
 
-            config = FitConfig.from_preset(artifact.preset, artifact.header.observation_space, **overrides).validate()
+            config = FitConfig.from_preset(artifact.preset, artifact.header.observation_space, artifact.config, **overrides).validate()
             step = dt if dt is not None else artifact.header.dt_ns / 1e9
             cal = episodes_from_arrays(calibrate, None, dt=step) if calibrate is not None else None
             result = fit_inference(artifact, episodes_from_arrays(val, actions, dt=step), config,

@@ -65,6 +65,8 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
     then["onestep"] = (["benchmarks.experiments.onestep", "--smoke", "--out", str(d / "onestep.md")], d / "onestep.md")
     then["episode_starts"] = (["benchmarks.experiments.episode_starts", "--smoke", "--out", str(d / "starts.md")],
                               d / "starts.md")
+    then["short_masks"] = (["benchmarks.experiments.short_masks", "--smoke", "--out", str(d / "short.md")],
+                           d / "short.md")
     done: dict[str, tuple[subprocess.CompletedProcess, Path]] = {}
     with ThreadPoolExecutor(max_workers=2) as pool:
         for stage in (first, then):
@@ -298,3 +300,13 @@ def test_onestep(runs):
     t = _table(runs, "onestep", ["columns", "step AUROC", "snippet-end AUROC", "OOD F1"], rows=3)
     assert [r["features"] for r in t] == ["poly", "linear", "cartpole10"]
     assert all(_num(r["step AUROC"]) > 0.9 for r in t)  # masspole x5 is plain in every map
+
+
+def test_short_masks(runs):
+    tables = _tables(_output(runs, "short_masks").read_text())
+    assert len(tables) == 2
+    noise, cells = tables
+    names = ["cart position", "cart velocity", "pole angle", "pole angular velocity"]
+    assert len(noise) == 1 and all(_num(noise[0][n]) > 0 for n in names)  # above zero: errors include the noise
+    assert [r["cell"] for r in cells] == ["length=3"]
+    assert 0.5 < _num(cells[0]["smoke.fitted.pt"]) <= 1.0  # a pole three times longer is seen by a 1-epoch model

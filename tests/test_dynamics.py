@@ -220,3 +220,71 @@ def test_the_bf16_network_follows_the_weights():
                                rtol=1e-2, atol=1e-3)
     assert "_bf16_net" not in pickle.loads(pickle.dumps(model)).__dict__
     assert not any("bf16" in k for k in model.state_dict())
+
+
+def _weighted_model(seed: int = 0) -> tuple[MaskedDynamics, torch.Tensor]:
+    eps = oscillator_episodes(4, 30, seed=seed)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32, noise_weighting=True,
+                           generator=torch.Generator().manual_seed(seed))
+    return model, torch.from_numpy(build_snippets(eps, enc, D).snippets[:20])
+
+
+def test_noise_weighting_divides_each_variable_by_its_level():
+    model, x = _weighted_model()
+    plain, _ = _box_model()
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if k != "noise_var"})
+    model.eval()
+    model.noise_var.copy_(torch.tensor([0.5, 4.0]))
+    mask = torch.zeros(len(x), D, dtype=torch.bool)
+    mask[:, [4, 7]] = True
+    with torch.no_grad():
+        pred = plain(x, mask)
+        sq = (pred - x).pow(2)
+        torch.testing.assert_close(model.position_losses(pred, x), (sq / torch.tensor([0.5, 4.0])).mean(-1))
+        _, per_var = model.masked_errors(x, mask[:1], per_variable=True)
+        _, plain_var = plain.masked_errors(x, mask[:1], per_variable=True)
+        torch.testing.assert_close(per_var, plain_var / torch.tensor([0.5, 4.0]))
+        # the evaluation loss is the Gaussian likelihood: weighted errors plus the mean log level
+        assert model.loss_offset() == pytest.approx(float(np.log([0.5, 4.0]).mean()))
+    # eval mode leaves the levels alone; training mode moves them towards the batch's error
+    before = model.noise_var.clone()
+    model.loss(x, mask)
+    torch.testing.assert_close(model.noise_var, before)
+    model.train()
+    with torch.no_grad():
+        level = (model(x, mask) - x).pow(2).mean(dim=(0, 1))
+    model.loss(x, mask)
+    torch.testing.assert_close(model.noise_var, before + 0.01 * (level - before))
+
+
+def test_noise_weighting_tracks_a_noisy_variable():
+    """Trained on a state whose second variable carries 100x the noise of the first, the level of
+    the second ends far above the first's, and each level near that variable's squared error."""
+    rng = np.random.default_rng(0)
+    eps = oscillator_episodes(8, 40, seed=1)
+    for ep in eps:
+        ep.observations[:, 1] += rng.normal(0, 1.0, len(ep.observations))
+        ep.observations[:, 0] += rng.normal(0, 0.01, len(ep.observations))
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32, noise_weighting=True,
+                           generator=torch.Generator().manual_seed(0))
+    x = torch.from_numpy(build_snippets(eps, enc, D).snippets)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    gen = np.random.default_rng(2)
+    model.train()
+    for _ in range(400):
+        idx = torch.from_numpy(gen.integers(0, len(x), 64))
+        mask = torch.from_numpy(training_masks(64, C, R, (0.3,), gen))
+        loss = model.loss(x[idx], mask)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert model.noise_var[1] > 3 * model.noise_var[0]
+    # with the weights held, the levels settle on the squared error of each variable
+    mask = torch.from_numpy(training_masks(len(x), C, R, (0.3,), np.random.default_rng(3)))
+    with torch.no_grad():
+        for _ in range(1000):
+            model.loss(x, mask)
+        sq = (model(x, mask) - x).pow(2).mean(dim=(0, 1))  # whole snippets, as the loss averages
+    torch.testing.assert_close(model.noise_var, sq, rtol=0.01, atol=0)

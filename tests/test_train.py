@@ -19,7 +19,7 @@ from oodd_logs.model.artifact import Artifact
 from oodd_logs.model.dynamics import snippet_errors, training_masks
 from oodd_logs.model.snippets import build_snippets
 from oodd_logs.train.loop import TrainConfig, train_model
-from oodd_logs.train.presets import PRESETS, fit_defaults_for, get_preset
+from oodd_logs.train.presets import PRESETS, fit_defaults_for, get_preset, unmasked_range
 
 torch.set_num_threads(1)
 
@@ -128,7 +128,17 @@ def test_bad_configs_and_short_episodes_are_clear_errors():
 def test_presets_are_valid_and_carry_fit_defaults():
     for p in PRESETS.values():
         p.train_config()  # validates
-        assert p.fit.min_unmasked <= p.fit.max_unmasked < p.train.recon_len
+        fit = fit_defaults_for(p.name)
+        assert 1 <= fit.min_unmasked <= fit.max_unmasked < p.train.recon_len
+    # the CPU classic preset's candidates hide as many steps as its training masks: 1, 3 or 5 of 27
+    cpu = get_preset("cpu-classic")
+    assert cpu.fit.min_unmasked is None and (fit_defaults_for("cpu-classic").min_unmasked,
+                                             fit_defaults_for("cpu-classic").max_unmasked) == (22, 26)
+    assert unmasked_range(cpu.train_config(mask_ratios=(0.9,))) == (3, 3)
+    assert unmasked_range(cpu.train_config(mask_ratios=(1.0,))) == (1, 1)  # never 0 visible
+    longer = cpu.train_config(recon_len=40)
+    lo_hi = fit_defaults_for("cpu-classic", None, longer)
+    assert (lo_hi.min_unmasked, lo_hi.max_unmasked) == (40 - 8, 40 - 2)  # 0.2·40 and 0.04·40, rounded
     assert get_preset("thesis-classic").train.n_blocks == 24 and get_preset("thesis-classic").train.snippet_len == 32
     grid = get_preset("thesis-grid")
     assert (grid.train.n_blocks, grid.train.snippet_len, grid.train.mask_ratios) == (48, 13, (0.8,))
@@ -190,6 +200,12 @@ def test_default_classic_preset_keeps_actions_visible_and_falls_back_without_the
     res = CliRunner().invoke(main, args)
     assert res.exit_code == 0, res.output
     assert "records no actions; training on the states alone" in res.stderr
-    assert Artifact.load(out).config.use_actions is False
+    loaded = Artifact.load(out)
+    assert loaded.config.use_actions is False
+    # the preset's noise levels are trained, stored and loaded with the weights
+    assert loaded.config.noise_weighting and loaded.model.noise_weighting
+    assert torch.all(loaded.model.noise_var < 1.0) and torch.all(loaded.model.noise_var > 0)
+    res = CliRunner().invoke(main, [*args, "--no-noise-weighting", "--force"])
+    assert res.exit_code == 0 and "noise_var" not in Artifact.load(out).model.state_dict()
     res = CliRunner().invoke(main, [*args, "--actions", "--force"])
     assert res.exit_code == 1 and "records no actions" in res.stderr and "--actions" in res.stderr

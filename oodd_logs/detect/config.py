@@ -23,7 +23,8 @@ class FitConfig:
     #: fewest visible steps N in the reconstruction window of a candidate mask. Visible steps pin
     #: the reconstruction down where the dynamics are noisy. Thesis: 2 (classic), 3 (grid world).
     min_unmasked: int = 2
-    #: most visible steps N (inclusive). Too many and the model can interpolate even OOD dynamics.
+    #: most visible steps N (inclusive). The thesis's 5 leaves long hidden stretches; the CPU
+    #: classic-control preset hides only the few steps its training masks hid.
     max_unmasked: int = 5
     #: random candidate masks drawn per N; the error call runs S x (#N x this) snippets.
     num_per_unmasked: int = 10
@@ -104,15 +105,16 @@ class FitConfig:
         return self
 
     @classmethod
-    def from_preset(cls, preset: str, observation_space: Any = None, **overrides: Any) -> FitConfig:
-        """The preset's fit defaults (:class:`oodd_logs.train.presets.FitDefaults`) with ``overrides``
-        (None values ignored) on top."""
+    def from_preset(cls, preset: str, observation_space: Any = None, train: Any = None, **overrides: Any) -> FitConfig:
+        """The preset's fit defaults (:class:`oodd_logs.train.presets.FitDefaults`, a visible range
+        left open following ``train``, the model's training config) with ``overrides`` (None values
+        ignored) on top."""
         from oodd_logs.train.presets import fit_defaults_for
 
         names = {f.name for f in fields(cls)}
         bad = set(overrides) - names
         if bad:
             raise ConfigError(f"unknown fit option(s): {', '.join(sorted(bad))}")
-        base = {k: v for k, v in asdict(fit_defaults_for(preset, observation_space)).items() if k in names}
+        base = {k: v for k, v in asdict(fit_defaults_for(preset, observation_space, train)).items() if k in names}
         base.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**base)

@@ -476,7 +476,7 @@ def fit_logs(
     """
     if not val_files:
         raise ConfigError("no validation logs given")
-    config = FitConfig.from_preset(artifact.preset, artifact.header.observation_space, **(overrides or {}))
+    config = FitConfig.from_preset(artifact.preset, artifact.header.observation_space, artifact.config, **(overrides or {}))
     config.validate()
     episodes, notes = read_validation_logs(artifact, val_files, warn=warn, spec=spec)
     source = ", ".join(os.fspath(f) for f in val_files)

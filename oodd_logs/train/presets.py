@@ -18,7 +18,10 @@ from oodd_logs.errors import ConfigError
 from oodd_logs.io.spaces import SpaceSpec
 from oodd_logs.train.config import TrainConfig
 
-__all__ = ["FitDefaults", "Preset", "PRESETS", "get_preset", "preset_names", "default_preset_for", "fit_defaults_for"]
+__all__ = [
+    "FitDefaults", "Preset", "PRESETS", "get_preset", "preset_names", "default_preset_for", "fit_defaults_for",
+    "unmasked_range",
+]
 
 
 @dataclass(frozen=True)
@@ -26,8 +29,10 @@ class FitDefaults:
     """Defaults of the fit stage (thesis 3.2.2-3.2.3; names as in the thesis's tables A.1-A.4)."""
 
     num_inf_masks: int  #: M, inference masks kept (one detector each)
-    min_unmasked: int  #: fewest visible positions in the reconstruction window of a candidate mask
-    max_unmasked: int  #: most visible positions (inclusive)
+    #: fewest visible positions in the reconstruction window of a candidate mask; None: as few as
+    #: the training masks left (:func:`unmasked_range`)
+    min_unmasked: int | None
+    max_unmasked: int | None  #: most visible positions (inclusive); None: as many as the training masks left
     num_per_unmasked: int  #: random candidate masks drawn per visible count
     pwr: float  #: β in ε_adj = N^β · ε (0 = no adjustment)
     detection_err_rate: float  #: share of validation errors taken as low-density (OOD)
@@ -62,6 +67,11 @@ _GRID_FIT = FitDefaults(
     detection_err_rate=0.01, min_error_dist=0.05,
 )
 
+# CPU classic control: candidate masks hide as many steps as the training masks did (a few), so
+# each detector checks short stretches against the states around them, where a mild mass or force
+# change stands out of the noise (benchmarks/results/short_masks.md).
+_CPU_CLASSIC_FIT = dataclasses.replace(_CLASSIC_FIT, min_unmasked=None, max_unmasked=None)
+
 PRESETS: dict[str, Preset] = {
     p.name: p
     for p in [
@@ -92,14 +102,20 @@ PRESETS: dict[str, Preset] = {
             "cpu-classic",
             "classic control sized to train 200 + 50 episodes in minutes on a CPU",
             TrainConfig(
-                context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.9,),
-                lr=4e-3, batch_size=128, epochs=20, stride=1, val_stride=4, max_epoch_snippets=12_000,
+                # 1, 3 or 5 of 27 steps hidden: a hidden step between visible ones is pinned down to
+                # near the observation noise, a long hidden stretch is not (short_masks.md); 50
+                # epochs because the error kept falling towards that noise until then
+                context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.04, 0.1, 0.2),
+                lr=4e-3, batch_size=128, epochs=50, stride=1, val_stride=4, max_epoch_snippets=12_000,
                 # the pushes as inputs, never hidden by a mask: a bang-bang controller's pushes cannot
                 # be told from the states, and hiding them left an error floor far above the noise
                 # that mild mass and force changes sat under (benchmarks/results/action_inputs.md)
                 use_actions=True, mask_actions=False,
+                # CartPole's pole angle is noisy against its spread; unweighted, its noise was most
+                # of the error and hid the cart and pole rates (short_masks.md)
+                noise_weighting=True,
             ),
-            _CLASSIC_FIT,
+            _CPU_CLASSIC_FIT,
         ),
         # lr 1e-3 separated changed dynamics better than 2e-3 at the same validation loss. The grid
         # model overfits 200 short episodes, hence early stopping and 3 blocks, which overfit
@@ -145,11 +161,36 @@ def default_preset_for(observation_space: SpaceSpec) -> str:
     return "cpu-grid" if observation_space.is_discrete else "cpu-classic"
 
 
-def fit_defaults_for(preset: str, observation_space: SpaceSpec | None = None) -> FitDefaults:
+def unmasked_range(train: TrainConfig) -> tuple[int, int]:
+    """Visible reconstruction steps the training masks left: ``R - num_masked(r)`` over the
+    training ratios ``r``, as (fewest, most), kept within 1 and ``R - 1``."""
+    from oodd_logs.model.dynamics import num_masked  # torch: only when a range is resolved
+
+    R = train.recon_len
+    visible = [R - num_masked(r, R) for r in train.mask_ratios]
+    lo, hi = min(visible), max(visible)
+    top = max(1, R - 1)
+    return min(max(lo, 1), top), min(max(hi, 1), top)
+
+
+def fit_defaults_for(
+    preset: str, observation_space: SpaceSpec | None = None, train: TrainConfig | None = None
+) -> FitDefaults:
     """Fit defaults of a preset (e.g. ``artifact.preset``); an unknown or empty name falls back to
-    the default preset for ``observation_space`` (classic control if that is None too)."""
+    the default preset for ``observation_space`` (classic control if that is None too). A visible
+    range the preset leaves open (None) follows ``train``'s masks, else the preset's own."""
     if preset in PRESETS:
-        return PRESETS[preset].fit
-    if observation_space is not None:
-        return PRESETS[default_preset_for(observation_space)].fit
-    return _CLASSIC_FIT
+        name = preset
+    elif observation_space is not None:
+        name = default_preset_for(observation_space)
+    else:
+        return _CLASSIC_FIT
+    fit = PRESETS[name].fit
+    if fit.min_unmasked is None or fit.max_unmasked is None:
+        lo, hi = unmasked_range(train if train is not None else PRESETS[name].train)
+        fit = dataclasses.replace(
+            fit,
+            min_unmasked=lo if fit.min_unmasked is None else fit.min_unmasked,
+            max_unmasked=hi if fit.max_unmasked is None else fit.max_unmasked,
+        )
+    return fit
