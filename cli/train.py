@@ -50,6 +50,11 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
               help="Whether a masked step hides its action too (--keep-actions: actions are always visible).")
 @click.option("--noise-weighting/--no-noise-weighting", "noise_weighting", default=None,
               help="Weight each state variable's error by the inverse of its own error level.")
+@click.option("--relative", "relative_features", multiple=True, metavar="NAME",
+              help="State component the dynamics do not depend on the absolute value of (repeat; a name "
+                   "such as 'cart position', or an index), read relative to the last context step. "
+                   "Default: what the log declares or its environment is known for (CartPole's cart position).")
+@click.option("--no-relative", is_flag=True, help="Read every state component as it is.")
 @click.option("--seed", type=int, help="Seed of weights, shuffling and masks.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to train (auto: cuda if available).")
 @click.option("--num-threads", type=click.IntRange(min=0), help="torch CPU threads (0 = torch's default, also when not given).")
@@ -74,7 +79,12 @@ def train(train_files, val_files, output, preset, as_json, quiet, force, log_spe
     inputs = [*train_files, *val_files]
     check_output(output, MODEL, inputs=inputs, force=force)  # before the training, not after it
     # On the command line 0 means "off" for the optional fields (None in TrainConfig).
+    relative, no_relative = options.pop("relative_features"), options.pop("no_relative")
+    if relative and no_relative:
+        raise click.UsageError("give --relative or --no-relative, not both")
     overrides = {}
+    if relative or no_relative:
+        overrides["relative_features"] = tuple(relative)
     for key, value in options.items():
         if value is None:
             continue

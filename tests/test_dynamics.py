@@ -288,3 +288,44 @@ def test_noise_weighting_tracks_a_noisy_variable():
             model.loss(x, mask)
         sq = (model(x, mask) - x).pow(2).mean(dim=(0, 1))  # whole snippets, as the loss averages
     torch.testing.assert_close(model.noise_var, sq, rtol=0.01, atol=0)
+
+
+def _relative_model() -> tuple[MaskedDynamics, torch.Tensor]:
+    eps = oscillator_episodes(4, 30, seed=0)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32, relative=(0,),
+                           generator=torch.Generator().manual_seed(0))
+    return model.eval(), torch.from_numpy(build_snippets(eps, enc, D).snippets[:20])
+
+
+def test_relative_columns_shift_with_the_snippet():
+    """A relative column moved by the same amount at every step of a snippet moves its predictions
+    by that amount and leaves the other column's predictions and every error unchanged."""
+    model, x = _relative_model()
+    moved = x.clone()
+    moved[..., 0] += 5.0  # far beyond anything in training
+    mask = torch.zeros(len(x), D, dtype=torch.bool)
+    mask[:, [4, 6, 7]] = True
+    masks = torch.from_numpy(training_masks(4, C, R, (0.5,), np.random.default_rng(0)))
+    with torch.no_grad():
+        a, b = model(x, mask), model(moved, mask)
+        torch.testing.assert_close(b[..., 0], a[..., 0] + 5.0)
+        torch.testing.assert_close(b[..., 1], a[..., 1])
+        fast = model.masked_errors(moved, masks)  # no grad: the shared-encoder fast path
+    torch.testing.assert_close(fast, model.masked_errors(x, masks).detach(), rtol=1e-4, atol=1e-5)
+    with torch.enable_grad():  # grad mode: the plain per-mask path
+        plain = model.masked_errors(moved, masks)
+    torch.testing.assert_close(plain.detach(), fast, rtol=1e-4, atol=1e-5)
+    # without relative columns the same move changes the errors
+    flat, _ = _box_model()
+    with torch.no_grad():
+        assert not torch.allclose(flat.masked_errors(moved, masks), flat.masked_errors(x, masks), rtol=1e-3)
+
+
+def test_relative_columns_are_checked():
+    eps = oscillator_episodes(2, 20, seed=0)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    with pytest.raises(ConfigError, match="continuous state columns"):
+        MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, relative=(2,))
+    with pytest.raises(ConfigError, match="context step"):
+        MaskedDynamics(enc, context_len=0, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, relative=(0,))

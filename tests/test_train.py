@@ -18,7 +18,7 @@ from oodd_logs.io.spaces import SpaceSpec
 from oodd_logs.model.artifact import Artifact
 from oodd_logs.model.dynamics import snippet_errors, training_masks
 from oodd_logs.model.snippets import build_snippets
-from oodd_logs.train.loop import TrainConfig, train_model
+from oodd_logs.train.loop import TrainConfig, resolve_relative, train_model
 from oodd_logs.train.presets import PRESETS, fit_defaults_for, get_preset, unmasked_range
 
 torch.set_num_threads(1)
@@ -209,3 +209,44 @@ def test_default_classic_preset_keeps_actions_visible_and_falls_back_without_the
     assert res.exit_code == 0 and "noise_var" not in Artifact.load(out).model.state_dict()
     res = CliRunner().invoke(main, [*args, "--actions", "--force"])
     assert res.exit_code == 1 and "records no actions" in res.stderr and "--actions" in res.stderr
+
+
+def _header(env_id: str, width: int, metadata: dict[str, str] | None = None) -> LogHeader:
+    return LogHeader(env_id, SpaceSpec.box([-9] * width, [9] * width), SpaceSpec.discrete(2), 20_000_000, metadata or {})
+
+
+def test_relative_features_follow_the_log_and_the_environment():
+    cfg = TrainConfig()
+    assert resolve_relative(cfg, _header("CartPole-v1", 4)).relative_features == (0,)  # cart position
+    assert resolve_relative(cfg, _header("MountainCar-v0", 2)).relative_features == ()  # the hill depends on it
+    declared = _header("Robot-v0", 3, {"observation_names": json.dumps(["x", "y", "speed"]),
+                                       "shift_invariant_observations": json.dumps(["y", "x"])})
+    assert resolve_relative(cfg, declared).relative_features == (0, 1)
+    assert resolve_relative(TrainConfig(relative_features=()), _header("CartPole-v1", 4)).relative_features == ()
+    given = TrainConfig(relative_features=("pole angle", "0"))
+    assert resolve_relative(given, _header("CartPole-v1", 4)).relative_features == (0, 2)
+    with pytest.raises(ConfigError, match="'wheel' is not an observation component"):
+        resolve_relative(TrainConfig(relative_features=("wheel",)), _header("CartPole-v1", 4))
+    with pytest.raises(ConfigError, match="out of range"):
+        resolve_relative(TrainConfig(relative_features=(7,)), _header("CartPole-v1", 4))
+    with pytest.raises(ConfigError, match="discrete"):
+        resolve_relative(TrainConfig(relative_features=(0,)), GRID_HEADER)
+    assert resolve_relative(cfg, GRID_HEADER).relative_features == ()
+    # a model stored before relative features existed reads every column as it is
+    assert TrainConfig.from_dict({"epochs": 2}).relative_features == ()
+
+
+def test_train_cli_relative_options(tmp_path):
+    train, val, out = tmp_path / "train.mcap", tmp_path / "val.mcap", tmp_path / "model.pt"
+    write_toy_log(train, episodes=4, steps=30, seed=0)
+    write_toy_log(val, episodes=2, steps=30, seed=1)
+    base = ["train", str(train), "--val", str(val), "-o", str(out), "--preset", "tiny", "--epochs", "1",
+            "--num-threads", "1", "-q", "--force"]
+    res = CliRunner().invoke(main, [*base, "--relative", "0"])
+    assert res.exit_code == 0, res.output
+    art = Artifact.load(out)
+    assert art.config.relative_features == (0,) and art.model.relative == (0,)
+    res = CliRunner().invoke(main, [*base, "--no-relative"])
+    assert res.exit_code == 0 and Artifact.load(out).config.relative_features == ()
+    res = CliRunner().invoke(main, [*base, "--relative", "nope"])
+    assert res.exit_code == 1 and "'nope' is not an observation component" in res.stderr

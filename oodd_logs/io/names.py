@@ -16,8 +16,9 @@ from typing import Any
 
 from oodd_logs.io.spaces import DISCRETE, SpaceSpec
 
-__all__ = ["KNOWN_NAMES", "OBSERVATION_NAMES_KEY", "ACTION_NAMES_KEY", "num_components", "default_names",
-           "known_names", "given_names", "component_names", "names_metadata"]
+__all__ = ["KNOWN_NAMES", "KNOWN_INVARIANT", "OBSERVATION_NAMES_KEY", "ACTION_NAMES_KEY", "INVARIANT_KEY",
+           "num_components", "default_names", "known_names", "given_names", "component_names",
+           "invariant_components", "names_metadata"]
 
 #: ``oodd.log`` metadata keys of the names (JSON lists of strings).
 OBSERVATION_NAMES_KEY = "observation_names"
@@ -33,6 +34,18 @@ KNOWN_NAMES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "Acrobot": (("cos theta1", "sin theta1", "cos theta2", "sin theta2", "theta1 angular velocity",
                  "theta2 angular velocity"), ("torque",)),
     "oodd/GridWorld": (("cell",), ("move",)),
+}
+
+
+#: ``oodd.log`` metadata key of the observation components whose absolute value the dynamics do
+#: not depend on (a JSON list of names).
+INVARIANT_KEY = "shift_invariant_observations"
+
+#: Observation components whose absolute value does not enter an environment's dynamics: a
+#: cart's position on CartPole's flat track (the episode ends at its edges, but no force depends
+#: on where the cart is). MountainCar's position does enter them, through the hill.
+KNOWN_INVARIANT: dict[str, tuple[str, ...]] = {
+    "CartPole": ("cart position",),
 }
 
 
@@ -93,6 +106,25 @@ def component_names(
         names = given_names(metadata.get(key), space) or known_names(env_id, space, role)
         out.append(names or default_names(space, prefix))
     return out[0], out[1]
+
+
+def invariant_components(
+    metadata: Mapping[str, str], env_id: str, observation_space: SpaceSpec | None, observation_names: Sequence[str],
+) -> list[str]:
+    """Names of the observation components a log declares shift-invariant (:data:`INVARIANT_KEY`),
+    else those :data:`KNOWN_INVARIANT` knows for its environment, kept where the log has them;
+    none for non-Box observations."""
+    if observation_space is None or observation_space.kind == DISCRETE:
+        return []
+    declared: Any = metadata.get(INVARIANT_KEY)
+    if isinstance(declared, str):
+        try:
+            declared = json.loads(declared)
+        except ValueError:
+            declared = None
+    if not isinstance(declared, list) or not all(isinstance(n, str) for n in declared):
+        declared = KNOWN_INVARIANT.get(_base_id(env_id or ""), ())
+    return [n for n in declared if n in observation_names]
 
 
 def names_metadata(observation_names: Sequence[str], action_names: Sequence[str]) -> dict[str, str]:

@@ -111,6 +111,10 @@ class MaskedDynamics(nn.Module):
         noise_weighting: divide each continuous state variable's squared error by its error level
             (the buffer ``noise_var``, a running mean of that variable's squared error over the
             training batches), so every variable counts in units of its own noise.
+        relative: continuous state columns the dynamics do not depend on the absolute value of (a
+            cart's position on a flat track): the network reads them relative to the last context
+            step and its predictions get that value back, so a position the training episodes
+            never reached reads like any other.
         generator: seeds the initial weights.
     """
 
@@ -126,6 +130,7 @@ class MaskedDynamics(nn.Module):
             d_ffn=config.d_ffn,
             mask_actions=getattr(config, "mask_actions", True),
             noise_weighting=getattr(config, "noise_weighting", False),
+            relative=tuple(getattr(config, "relative_features", None) or ()),
             generator=generator,
         )
 
@@ -140,6 +145,7 @@ class MaskedDynamics(nn.Module):
         d_ffn: int,
         mask_actions: bool = True,
         noise_weighting: bool = False,
+        relative: Sequence[int] = (),
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -172,6 +178,15 @@ class MaskedDynamics(nn.Module):
         assert lay.continuous == tuple(range(self._n_cont))
         self._groups = list(zip(lay.groups, lay.output_groups(), strict=True))  # ((token_col, size), (output_col, size))
         self.noise_weighting = bool(noise_weighting) and self._n_cont > 0
+        self.relative = tuple(sorted({int(i) for i in relative}))
+        if self.relative:
+            if any(not 0 <= i < self._n_cont for i in self.relative):
+                raise ConfigError(f"relative features {list(self.relative)} must be continuous state columns 0-{self._n_cont - 1}")
+            if self.context_len < 1:
+                raise ConfigError("relative features need a context step (context_len >= 1) to be relative to")
+            rel = torch.zeros(lay.token_width)
+            rel[list(self.relative)] = 1.0
+            self.register_buffer("_rel_cols", rel, persistent=False)
         if self.noise_weighting:
             self.register_buffer("noise_var", torch.ones(self._n_cont))
 
@@ -191,10 +206,27 @@ class MaskedDynamics(nn.Module):
 
     def _predict(self, net: GMLP, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """:meth:`forward` through ``net`` (this model's network or a copy of it in another dtype)."""
+        tokens, ref = self._relative(tokens)
         m = mask.to(tokens.dtype).unsqueeze(-1)  # (B, Δ, 1)
         keep = 1.0 - m if self.mask_actions else 1.0 - m * self._hidden_cols.to(tokens.dtype)  # (B, Δ, 1 or F)
         x = torch.cat([tokens * keep, m], dim=-1)  # (B, Δ, F + 1): hidden columns are zero, the last channel is the mask bit
-        return net(x).float()  # (B, Δ, O); float so losses stay float32 under autocast
+        return self._absolute(net(x).float(), ref)  # (B, Δ, O); float so losses stay float32 under autocast
+
+    def _relative(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``tokens`` with the relative columns minus their value at the last context step, and
+        that value ``(B, 1, F)`` (zero in the other columns); unchanged and None without them."""
+        if not self.relative:
+            return tokens, None
+        ref = tokens[:, self.context_len - 1 : self.context_len] * self._rel_cols.to(tokens.dtype)
+        return tokens - ref, ref
+
+    def _absolute(self, pred: torch.Tensor, ref: torch.Tensor | None) -> torch.Tensor:
+        """Predictions ``(B, Δ, O)`` with the reference of :meth:`_relative` added back (the
+        relative columns are continuous, so their outputs are the same first columns)."""
+        if ref is None:
+            return pred
+        c = self._n_cont
+        return torch.cat([pred[..., :c] + ref[..., :c].to(pred.dtype), pred[..., c:]], dim=-1)
 
     def _visible_cols(self) -> int:
         """Trailing token columns that masks never hide (the action columns when actions stay visible)."""
@@ -323,7 +355,10 @@ class MaskedDynamics(nn.Module):
             b = t.shape[0]
             x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F): the targets
             if fast:  # the encoder and block 1's per-token half once per snippet, not per mask
-                pred = net.forward_masked(t, masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
+                t_in, ref = self._relative(t)
+                pred = net.forward_masked(t_in, masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
+                if ref is not None:  # (b, 1, F) -> (b·M, 1, F): each snippet's reference for each of its masks
+                    pred = self._absolute(pred, ref.unsqueeze(1).expand(b, M, 1, Fw).reshape(b * M, 1, Fw))
             else:
                 pred = self._predict(net, x, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
             pos, parts = self._position_terms(pred, x, per_variable)

@@ -61,6 +61,11 @@ class TrainConfig:
     #: variable whose observation noise is large against its spread, like CartPole's pole angle,
     #: then no longer drowns the errors of the others, in the loss and in the detectors' errors.
     noise_weighting: bool = False
+    #: Box observation components (flat indices, or names before training resolves them) whose
+    #: absolute value the dynamics do not depend on, read relative to the last context step;
+    #: None: the ones the training log declares or its environment is known to have (CartPole's
+    #: cart position), see :func:`oodd_logs.io.names.invariant_components`.
+    relative_features: tuple[int | str, ...] | None = None
     #: seeds the weights, the shuffling and the training / validation masks.
     seed: int = 0
     #: "auto" (cuda when available), "cpu" or "cuda".
@@ -79,6 +84,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         self.mask_ratios = tuple(float(r) for r in self.mask_ratios)
+        if self.relative_features is not None:
+            self.relative_features = tuple(self.relative_features)
 
     @property
     def snippet_len(self) -> int:
@@ -113,10 +120,16 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["mask_ratios"] = list(self.mask_ratios)
+        if self.relative_features is not None:
+            d["relative_features"] = list(self.relative_features)
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         """Known fields only (an artifact from a newer build may carry more)."""
         names = {f.name for f in fields(cls)}
-        return cls(**{k: (tuple(v) if k == "mask_ratios" else v) for k, v in d.items() if k in names})
+        known = {k: v for k, v in d.items() if k in names}
+        # a model trained before relative features existed read every column as it is
+        known.setdefault("relative_features", [])
+        return cls(**{k: (tuple(v) if k in ("mask_ratios", "relative_features") and v is not None else v)
+                      for k, v in known.items()})

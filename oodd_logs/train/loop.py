@@ -9,6 +9,7 @@ validation loss and stops early on request.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -98,7 +99,7 @@ def train_model(
     Returns:
         The artifact, holding the weights with the lowest validation loss (``inference`` unset).
     """
-    config.validate()
+    config = resolve_relative(config.validate(), header)
     if not train_episodes:
         raise ConfigError("no training episodes")
     if not val_episodes:
@@ -111,6 +112,34 @@ def train_model(
         return _train(train_episodes, val_episodes, header, config, progress, preset, dev)
     finally:
         torch.set_num_threads(old_threads)
+
+
+def resolve_relative(config: TrainConfig, header: LogHeader) -> TrainConfig:
+    """``config`` with ``relative_features`` as sorted flat indices: names and indices given are
+    checked against the log's observation components; None becomes what the log declares or its
+    environment is known for (:func:`oodd_logs.io.names.invariant_components`)."""
+    from oodd_logs.io.names import invariant_components
+
+    obs_names, _ = header.component_names
+    space = header.observation_space
+    wanted = config.relative_features
+    if wanted is None:
+        wanted = tuple(invariant_components(header.metadata, header.env_id, space, obs_names))
+    if wanted and space.is_discrete:
+        raise ConfigError("relative features need a Box observation; this log's observation is discrete")
+    out = set()
+    for item in wanted:
+        if isinstance(item, str) and item not in obs_names and item.isdigit():
+            item = int(item)
+        if isinstance(item, str):
+            if item not in obs_names:
+                raise ConfigError(f"relative feature {item!r} is not an observation component "
+                                  f"(the log has {', '.join(obs_names)})")
+            item = obs_names.index(item)
+        if not 0 <= int(item) < len(obs_names):
+            raise ConfigError(f"relative feature index {item} is out of range (the observation has {len(obs_names)} components)")
+        out.add(int(item))
+    return dataclasses.replace(config, relative_features=tuple(sorted(out)))
 
 
 def _train(
