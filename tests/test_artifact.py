@@ -137,3 +137,22 @@ def test_check_compatible_checks_actions_when_used(grid_artifact):
     with pytest.raises(ArtifactError, match=r"^/models/grid.pt: trained on action space Discrete\(4\), "
                                             r"but g.mcap has Discrete\(5\)"):
         art.check_compatible(wrong, source="g.mcap")
+
+
+def test_loaded_models_rebuild_their_column_buffers(tmp_path):
+    """Buffers that follow from the layout are not stored; a loaded model must refill them rather
+    than keep the uninitialised memory the meta-device build leaves."""
+    import torch
+
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.train.loop import TrainConfig, train_model
+    from _dynamics_data import OSC_HEADER, oscillator_episodes
+
+    cfg = TrainConfig(context_len=2, recon_len=4, n_blocks=1, d_model=8, d_ffn=16, epochs=1, relative_features=(1,),
+                      noise_weighting=True, num_threads=1)
+    art = train_model(oscillator_episodes(3, 20, 0), oscillator_episodes(1, 20, 1), OSC_HEADER, cfg)
+    path = art.save(tmp_path / "m.pt")
+    loaded = Artifact.load(path)
+    torch.testing.assert_close(loaded.model._rel_cols, torch.tensor([0.0, 1.0]))
+    torch.testing.assert_close(loaded.model._hidden_cols, art.model._hidden_cols)
+    torch.testing.assert_close(loaded.model.noise_var, art.model.noise_var.cpu())

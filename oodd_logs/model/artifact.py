@@ -413,6 +413,7 @@ class Artifact:
             model = MaskedDynamics.from_config(encoder, config)
         _check_weights(state, model)
         model.to_empty(device="cpu")
+        model.reset_column_buffers()
         model.load_state_dict(state, strict=True)
 
         inference = doc.get("inference")

@@ -160,10 +160,7 @@ class MaskedDynamics(nn.Module):
         lay = self.layout
         self.mask_actions = bool(mask_actions) or lay.action_width == 0
         # per token column: 1 where a mask hides it (state columns, and action columns when masked)
-        hidden = torch.ones(lay.token_width)
-        if not self.mask_actions:
-            hidden[lay.action_slice] = 0.0
-        self.register_buffer("_hidden_cols", hidden, persistent=False)
+        self.register_buffer("_hidden_cols", torch.ones(lay.token_width), persistent=False)
         self.net = GMLP(
             d_in=lay.token_width + 1,
             d_out=lay.output_width,
@@ -178,17 +175,28 @@ class MaskedDynamics(nn.Module):
         assert lay.continuous == tuple(range(self._n_cont))
         self._groups = list(zip(lay.groups, lay.output_groups(), strict=True))  # ((token_col, size), (output_col, size))
         self.noise_weighting = bool(noise_weighting) and self._n_cont > 0
+        if self.noise_weighting:
+            self.register_buffer("noise_var", torch.ones(self._n_cont))
         self.relative = tuple(sorted({int(i) for i in relative}))
         if self.relative:
             if any(not 0 <= i < self._n_cont for i in self.relative):
                 raise ConfigError(f"relative features {list(self.relative)} must be continuous state columns 0-{self._n_cont - 1}")
             if self.context_len < 1:
                 raise ConfigError("relative features need a context step (context_len >= 1) to be relative to")
-            rel = torch.zeros(lay.token_width)
-            rel[list(self.relative)] = 1.0
-            self.register_buffer("_rel_cols", rel, persistent=False)
-        if self.noise_weighting:
-            self.register_buffer("noise_var", torch.ones(self._n_cont))
+            self.register_buffer("_rel_cols", torch.zeros(lay.token_width), persistent=False)
+        self.reset_column_buffers()
+
+    def reset_column_buffers(self) -> None:
+        """Fill the column buffers that follow from the layout (not stored in the state dict): call
+        it again after ``to_empty``, which leaves them uninitialised."""
+        lay = self.layout
+        with torch.no_grad():
+            self._hidden_cols.fill_(1.0)
+            if not self.mask_actions:
+                self._hidden_cols[lay.action_slice] = 0.0
+            if self.relative:
+                self._rel_cols.zero_()
+                self._rel_cols[list(self.relative)] = 1.0
 
     # ----------------------------------------------------------------- core
     @property
