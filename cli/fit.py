@@ -19,6 +19,9 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--num-inf-masks", type=click.IntRange(min=1), help="M: inference masks (one detector each).")
 @click.option("--min-unmasked", type=click.IntRange(min=0), help="Fewest visible reconstruction steps of a candidate.")
 @click.option("--max-unmasked", type=click.IntRange(min=0), help="Most visible reconstruction steps of a candidate.")
+@click.option("--visible-counts", metavar="N,N,...",
+              help="Draw candidates for exactly these visible counts, each keeping its share of the masks "
+                   "(instead of the min-max range), e.g. 3,22,26.")
 @click.option("--num-per-unmasked", type=click.IntRange(min=1), help="Candidate masks drawn per visible count.")
 @click.option("--pwr", type=click.FloatRange(min=0), help="β in eps_adj = N^β · eps (0 = no adjustment).")
 @click.option("--detection-err-rate", type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
@@ -73,6 +76,12 @@ def fit(model, val_files, output, as_json, force, calibrate_files, log_spec=None
     check_output(out_path, MODEL, inputs=[model, *val_files, *calibrate_files], replaces=[model] if output else (),
                  force=force)
     overrides = {k: v for k, v in options.items() if v is not None}
+    if "visible_counts" in overrides:
+        try:
+            overrides["visible_counts"] = tuple(int(n) for n in overrides["visible_counts"].split(","))
+        except ValueError:
+            raise click.BadParameter(f"{overrides['visible_counts']!r} is not a comma-separated list of counts",
+                                     param_hint="--visible-counts") from None
     if overrides.get("num_threads") == 0:
         overrides["num_threads"] = None  # CLI 0 = leave torch's default (None in FitConfig)
 

@@ -100,3 +100,22 @@ def test_mask_strings_round_trip():
     back, c = mask_from_string(text)
     assert c == 3
     np.testing.assert_array_equal(back, mask)
+
+
+def test_visible_counts_draw_exactly_those_and_each_keeps_its_share():
+    rng = np.random.default_rng(0)
+    cand = candidate_masks(2, 10, 0, 0, 4, rng, counts=(8, 1, 5))
+    visible = (~cand[:, 2:]).sum(axis=1)
+    assert sorted(set(visible.tolist())) == [1, 5, 8] and len(cand) == 12
+    # errors that favour many visible steps: the plain rule keeps only N=8, per count keeps 3/2/2
+    def errors(m):
+        return np.tile(1.0 / (~m[:, 2:]).sum(axis=1), (5, 1)) + np.arange(len(m)) * 1e-3
+    plain = select_masks(cand, errors, 7, 0.0, 2)
+    assert set(plain.visible_counts.tolist()) == {8, 5}
+    split = select_masks(cand, errors, 7, 0.0, 2, per_count=True)
+    assert sorted(split.visible_counts.tolist()) == [1, 1, 1, 5, 5, 8, 8]
+    assert np.all(np.diff(split.eps_adj) >= 0)  # still ordered by adjusted error
+    with pytest.raises(ConfigError, match="only 1 candidates"):
+        select_masks(cand[:9], errors, 8, 0.0, 2, per_count=True)  # N=8 has 1 candidate left, wants 2
+    with pytest.raises(ConfigError, match="must be below"):
+        candidate_masks(2, 10, 0, 0, 4, rng, counts=(3, 10))

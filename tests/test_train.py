@@ -130,15 +130,16 @@ def test_presets_are_valid_and_carry_fit_defaults():
         p.train_config()  # validates
         fit = fit_defaults_for(p.name)
         assert 1 <= fit.min_unmasked <= fit.max_unmasked < p.train.recon_len
-    # the CPU classic preset's candidates hide as many steps as its training masks: 1, 3 or 5 of 27
+    # the CPU classic preset's candidates hide as many steps as its training masks: 1, 5 or 24 of 27
     cpu = get_preset("cpu-classic")
-    assert cpu.fit.min_unmasked is None and (fit_defaults_for("cpu-classic").min_unmasked,
-                                             fit_defaults_for("cpu-classic").max_unmasked) == (22, 26)
+    resolved = fit_defaults_for("cpu-classic")
+    assert cpu.fit.min_unmasked is None and (resolved.min_unmasked, resolved.max_unmasked) == (3, 26)
+    assert resolved.visible_counts == (3, 22, 26)
     assert unmasked_range(cpu.train_config(mask_ratios=(0.9,))) == (3, 3)
     assert unmasked_range(cpu.train_config(mask_ratios=(1.0,))) == (1, 1)  # never 0 visible
     longer = cpu.train_config(recon_len=40)
     lo_hi = fit_defaults_for("cpu-classic", None, longer)
-    assert (lo_hi.min_unmasked, lo_hi.max_unmasked) == (40 - 8, 40 - 2)  # 0.2·40 and 0.04·40, rounded
+    assert lo_hi.visible_counts == (40 - 36, 40 - 8, 40 - 2)  # 0.9·40, 0.2·40 and 0.04·40, rounded
     assert get_preset("thesis-classic").train.n_blocks == 24 and get_preset("thesis-classic").train.snippet_len == 32
     grid = get_preset("thesis-grid")
     assert (grid.train.n_blocks, grid.train.snippet_len, grid.train.mask_ratios) == (48, 13, (0.8,))

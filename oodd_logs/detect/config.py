@@ -28,6 +28,10 @@ class FitConfig:
     max_unmasked: int = 5
     #: random candidate masks drawn per N; the error call runs S x (#N x this) snippets.
     num_per_unmasked: int = 10
+    #: when set, candidates are drawn for exactly these N (not the min-max range) and each N keeps
+    #: its share of the M masks: detectors at several horizons (the CPU classic-control preset
+    #: takes the counts its training masks left: short hidden stretches and a long one).
+    visible_counts: tuple[int, ...] | None = None
     #: β in ε_adj = N**β · ε; > 0 makes masks with more visible steps earn their lower error.
     pwr: float = 0.27
     #: share of validation errors taken as lying in low-density regions, per detector.
@@ -81,6 +85,8 @@ class FitConfig:
             (self.num_inf_masks >= 1, "num_inf_masks must be >= 1"),
             (0 <= self.min_unmasked <= self.max_unmasked, "need 0 <= min_unmasked <= max_unmasked"),
             (self.num_per_unmasked >= 1, "num_per_unmasked must be >= 1"),
+            (self.visible_counts is None or (len(self.visible_counts) > 0 and all(
+                isinstance(n, int) and n >= 0 for n in self.visible_counts)), "visible_counts must be counts >= 0"),
             (self.pwr >= 0, "pwr must be >= 0"),
             (0 < self.detection_err_rate < 1, "detection_err_rate must be in (0, 1)"),
             (self.false_alarm_rate is None or 0 < self.false_alarm_rate < 1, "false_alarm_rate must be in (0, 1)"),
@@ -116,5 +122,10 @@ class FitConfig:
         if bad:
             raise ConfigError(f"unknown fit option(s): {', '.join(sorted(bad))}")
         base = {k: v for k, v in asdict(fit_defaults_for(preset, observation_space, train)).items() if k in names}
-        base.update({k: v for k, v in overrides.items() if v is not None})
+        given = {k: v for k, v in overrides.items() if v is not None}
+        if ("min_unmasked" in given or "max_unmasked" in given) and "visible_counts" not in given:
+            base["visible_counts"] = None  # a range asked for replaces the preset's counts
+        base.update(given)
+        if base.get("visible_counts") is not None:
+            base["visible_counts"] = tuple(int(n) for n in base["visible_counts"])
         return cls(**base)

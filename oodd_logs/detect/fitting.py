@@ -237,7 +237,8 @@ def fit_inference(
         )
 
     rng = np.random.default_rng(config.seed)
-    candidates = candidate_masks(C, R, config.min_unmasked, config.max_unmasked, config.num_per_unmasked, rng)
+    candidates = candidate_masks(C, R, config.min_unmasked, config.max_unmasked, config.num_per_unmasked, rng,
+                                 counts=config.visible_counts)
     device = resolve_device(config.device)
     if config.precision == "bf16" and not bf16_units(device.type):
         raise ConfigError(f"this {device.type.upper()} has no bf16 units (AMX or AVX-512-bf16 on CPU, or CUDA), so it "
@@ -257,7 +258,8 @@ def fit_inference(
         return errs
 
     with _torch_threads(config.num_threads):
-        selection = select_masks(candidates, errors_fn, config.num_inf_masks, config.pwr, C)
+        selection = select_masks(candidates, errors_fn, config.num_inf_masks, config.pwr, C,
+                                 per_count=config.visible_counts is not None)
 
     errors = selection.errors  # (S, M)
     calibration = None

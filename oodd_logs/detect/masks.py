@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +49,7 @@ def candidate_masks(
     max_unmasked: int,
     num_per_unmasked: int,
     rng: np.random.Generator,
+    counts: Sequence[int] | None = None,
 ) -> np.ndarray:
     """Random candidate inference masks, ``num_per_unmasked`` for each visible count ``N``.
 
@@ -60,16 +61,23 @@ def candidate_masks(
         num_per_unmasked: masks drawn per ``N``; fewer when ``comb(R, N)`` is smaller (all of
             them are then used).
         rng: the only source of randomness.
+        counts: the visible counts to draw for instead of the range (each ``0 <= N < R``).
 
     Returns:
         ``(K, C + R)`` bool, True = masked; ordered by ``N`` ascending, distinct rows, context
         columns all False, exactly ``N`` False among the last ``R`` columns of each row.
     """
-    _check_range(context_len, recon_len, min_unmasked, max_unmasked)
+    if counts is not None:
+        counts = sorted({int(n) for n in counts})
+        if not counts:
+            raise ConfigError("visible_counts is empty")
+        _check_range(context_len, recon_len, counts[0], counts[-1])
+    else:
+        _check_range(context_len, recon_len, min_unmasked, max_unmasked)
     if num_per_unmasked < 1:
         raise ConfigError(f"num_per_unmasked must be >= 1, got {num_per_unmasked}")
     rows: list[np.ndarray] = []
-    for n_vis in range(min_unmasked, max_unmasked + 1):
+    for n_vis in counts if counts is not None else range(min_unmasked, max_unmasked + 1):
         total = math.comb(recon_len, n_vis)
         want = min(num_per_unmasked, total)
         if total <= _ENUMERATE_LIMIT:
@@ -134,8 +142,14 @@ def select_masks(
     num_masks: int,
     pwr: float,
     context_len: int,
+    per_count: bool = False,
 ) -> MaskSelection:
     """Keep the ``num_masks`` candidates with the lowest ``ε_adj = N**pwr · ε``.
+
+    With ``per_count`` each visible count ``N`` among the candidates keeps its share of the
+    ``num_masks`` instead (as even as it goes, the counts with fewer visible steps first), its
+    lowest ``ε_adj`` ones: detectors at every horizon, since a long hidden stretch always
+    reconstructs worse than a short one yet sees changes that only build up over many steps.
 
     Args:
         candidates: ``(K, Δ)`` bool from :func:`candidate_masks`.
@@ -176,7 +190,21 @@ def select_masks(
         raise ValueError("errors_fn returned non-finite errors")
     eps = errs.mean(axis=0)  # (K,)
     eps_adj = visible.astype(np.float64) ** float(pwr) * eps  # 0**0 == 1: β = 0 leaves ε as is
-    order = np.argsort(eps_adj, kind="stable")[:num_masks]
+    if per_count:
+        groups = np.unique(visible)  # ascending N
+        base, extra = divmod(num_masks, len(groups))
+        picked = []
+        for g, n in enumerate(groups):
+            rows = np.flatnonzero(visible == n)
+            quota = base + (1 if g < extra else 0)
+            if quota > len(rows):
+                raise ConfigError(f"{quota} masks wanted with {n} visible steps but only {len(rows)} candidates; "
+                                  "raise num_per_unmasked or ask for fewer masks")
+            picked.append(rows[np.argsort(eps_adj[rows], kind="stable")[:quota]])
+        chosen = np.concatenate(picked)
+        order = chosen[np.argsort(eps_adj[chosen], kind="stable")]
+    else:
+        order = np.argsort(eps_adj, kind="stable")[:num_masks]
     return MaskSelection(
         masks=cand[order].copy(),
         visible_counts=visible[order].astype(np.int64),

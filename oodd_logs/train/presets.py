@@ -20,7 +20,7 @@ from oodd_logs.train.config import TrainConfig
 
 __all__ = [
     "FitDefaults", "Preset", "PRESETS", "get_preset", "preset_names", "default_preset_for", "fit_defaults_for",
-    "unmasked_range",
+    "unmasked_range", "training_visible_counts",
 ]
 
 
@@ -37,6 +37,9 @@ class FitDefaults:
     pwr: float  #: β in ε_adj = N^β · ε (0 = no adjustment)
     detection_err_rate: float  #: share of validation errors taken as low-density (OOD)
     min_error_dist: float  #: intervals narrower than this are dropped (error units)
+    #: candidates for exactly these visible counts, each keeping its share of the masks; None: the
+    #: min-max range. Resolved from the training masks where min/max are left open.
+    visible_counts: tuple[int, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -67,9 +70,11 @@ _GRID_FIT = FitDefaults(
     detection_err_rate=0.01, min_error_dist=0.05,
 )
 
-# CPU classic control: candidate masks hide as many steps as the training masks did (a few), so
-# each detector checks short stretches against the states around them, where a mild mass or force
-# change stands out of the noise (benchmarks/results/short_masks.md).
+# CPU classic control: candidate masks hide as many steps as the training masks did, and each
+# of those counts keeps its share of the detectors: short hidden stretches, checked against the
+# states around them, show a mild mass or force change in an unstable system (CartPole) within a
+# step; a long one shows a change that only builds up over many steps in a stable, noisy system
+# (MountainCar) (benchmarks/results/short_masks.md).
 _CPU_CLASSIC_FIT = dataclasses.replace(_CLASSIC_FIT, min_unmasked=None, max_unmasked=None)
 
 PRESETS: dict[str, Preset] = {
@@ -102,10 +107,10 @@ PRESETS: dict[str, Preset] = {
             "cpu-classic",
             "classic control sized to train 200 + 50 episodes in minutes on a CPU",
             TrainConfig(
-                # 1, 3 or 5 of 27 steps hidden: a hidden step between visible ones is pinned down to
-                # near the observation noise, a long hidden stretch is not (short_masks.md); 50
-                # epochs because the error kept falling towards that noise until then
-                context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.04, 0.1, 0.2),
+                # 1, 5 or 24 of 27 steps hidden: a hidden step between visible ones is pinned down
+                # to near the observation noise, while 24 hidden steps integrate a small change over
+                # half a second (short_masks.md); 50 epochs because the error kept falling until then
+                context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.04, 0.2, 0.9),
                 lr=4e-3, batch_size=128, epochs=50, stride=1, val_stride=4, max_epoch_snippets=12_000,
                 # the pushes as inputs, never hidden by a mask: a bang-bang controller's pushes cannot
                 # be told from the states, and hiding them left an error floor far above the noise
@@ -161,16 +166,20 @@ def default_preset_for(observation_space: SpaceSpec) -> str:
     return "cpu-grid" if observation_space.is_discrete else "cpu-classic"
 
 
-def unmasked_range(train: TrainConfig) -> tuple[int, int]:
-    """Visible reconstruction steps the training masks left: ``R - num_masked(r)`` over the
-    training ratios ``r``, as (fewest, most), kept within 1 and ``R - 1``."""
+def training_visible_counts(train: TrainConfig) -> tuple[int, ...]:
+    """Visible reconstruction steps the training masks left, ``R - num_masked(r)`` for each
+    training ratio ``r``, kept within 1 and ``R - 1``, ascending and distinct."""
     from oodd_logs.model.dynamics import num_masked  # torch: only when a range is resolved
 
     R = train.recon_len
-    visible = [R - num_masked(r, R) for r in train.mask_ratios]
-    lo, hi = min(visible), max(visible)
     top = max(1, R - 1)
-    return min(max(lo, 1), top), min(max(hi, 1), top)
+    return tuple(sorted({min(max(R - num_masked(r, R), 1), top) for r in train.mask_ratios}))
+
+
+def unmasked_range(train: TrainConfig) -> tuple[int, int]:
+    """(fewest, most) of :func:`training_visible_counts`."""
+    counts = training_visible_counts(train)
+    return counts[0], counts[-1]
 
 
 def fit_defaults_for(
@@ -187,10 +196,6 @@ def fit_defaults_for(
         return _CLASSIC_FIT
     fit = PRESETS[name].fit
     if fit.min_unmasked is None or fit.max_unmasked is None:
-        lo, hi = unmasked_range(train if train is not None else PRESETS[name].train)
-        fit = dataclasses.replace(
-            fit,
-            min_unmasked=lo if fit.min_unmasked is None else fit.min_unmasked,
-            max_unmasked=hi if fit.max_unmasked is None else fit.max_unmasked,
-        )
+        counts = training_visible_counts(train if train is not None else PRESETS[name].train)
+        fit = dataclasses.replace(fit, min_unmasked=counts[0], max_unmasked=counts[-1], visible_counts=counts)
     return fit
