@@ -65,6 +65,8 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
     then["onestep"] = (["benchmarks.experiments.onestep", "--smoke", "--out", str(d / "onestep.md")], d / "onestep.md")
     then["episode_starts"] = (["benchmarks.experiments.episode_starts", "--smoke", "--out", str(d / "starts.md")],
                               d / "starts.md")
+    then["shift_invariance"] = (["benchmarks.experiments.shift_invariance", "--smoke", "--out", str(d / "shift.md")],
+                                d / "shift.md")
     then["short_masks"] = (["benchmarks.experiments.short_masks", "--smoke", "--out", str(d / "short.md")],
                            d / "short.md")
     done: dict[str, tuple[subprocess.CompletedProcess, Path]] = {}
@@ -310,3 +312,12 @@ def test_short_masks(runs):
     assert len(noise) == 1 and all(_num(noise[0][n]) > 0 for n in names)  # above zero: errors include the noise
     assert [r["cell"] for r in cells] == ["length=3"]
     assert 0.5 < _num(cells[0]["smoke.fitted.pt"]) <= 1.0  # a pole three times longer is seen by a 1-epoch model
+
+
+def test_shift_invariance(runs):
+    t = _table(runs, "shift_invariance", ["offset", "snippets", "flagged", "alarms"], rows=2)
+    # the smoke model trains on CartPole logs, so it reads the cart position relative to the
+    # context: moving every position by 0.5 m leaves its errors, flags and alarms as they were
+    assert all(r["read relative"] == "cart position" for r in t)
+    assert abs(_num(t[0]["flagged"]) - _num(t[1]["flagged"])) <= 1.0
+    assert _num(t[0]["alarms"]) == _num(t[1]["alarms"])
