@@ -13,6 +13,8 @@ _PRESETS = ["auto", "thesis-classic", "thesis-grid", "cpu-classic", "cpu-grid", 
 def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, ...] | None:
     if value is None:
         return None
+    if value.strip().lower() == "none" and param.name == "short_mask_ratios":
+        return ()  # "never": stored as None below
     try:
         out = tuple(float(v) for v in value.split(",") if v.strip())
     except ValueError:
@@ -35,6 +37,9 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @click.option("--d-model", type=click.IntRange(min=1), help="Model width.")
 @click.option("--d-ffn", type=click.IntRange(min=2), help="FFN width (even).")
 @click.option("--mask-ratios", callback=_ratios, help="Training masking ratios, comma-separated, e.g. 0.9.")
+@click.option("--short-mask-ratios", callback=_ratios, help="Masking ratios used instead where the training dynamics are "
+              "unstable (a deviation more than doubles across the window), comma-separated; 'none' = always "
+              "--mask-ratios.")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Learning rate.")
 @click.option("--batch-size", type=click.IntRange(min=1), help="Snippets per step.")
 @click.option("--epochs", type=click.IntRange(min=1), help="Passes over the training snippets.")
@@ -83,6 +88,9 @@ def train(train_files, val_files, output, preset, as_json, quiet, force, log_spe
     if relative and no_relative:
         raise click.UsageError("give --relative or --no-relative, not both")
     overrides = {}
+    if options.get("short_mask_ratios") == ():
+        options.pop("short_mask_ratios")
+        overrides["short_mask_ratios"] = None
     if relative or no_relative:
         overrides["relative_features"] = tuple(relative)
     for key, value in options.items():

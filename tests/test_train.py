@@ -130,14 +130,17 @@ def test_presets_are_valid_and_carry_fit_defaults():
         p.train_config()  # validates
         fit = fit_defaults_for(p.name)
         assert 1 <= fit.min_unmasked <= fit.max_unmasked < p.train.recon_len
-    # the CPU classic preset's candidates hide as many steps as its training masks: 1, 5 or 24 of 27
+    # the CPU classic preset's candidates hide as many steps as its training masks: 24 of 27 where
+    # the dynamics are stable, else 1, 3 or 5
     cpu = get_preset("cpu-classic")
-    resolved = fit_defaults_for("cpu-classic")
-    assert cpu.fit.min_unmasked is None and (resolved.min_unmasked, resolved.max_unmasked) == (3, 26)
-    assert resolved.visible_counts == (3, 22, 26)
+    assert cpu.fit.min_unmasked is None and fit_defaults_for("cpu-classic").visible_counts == (3,)
+    short = cpu.train_config(mask_ratios=cpu.train.short_mask_ratios)
+    assert short.short_mask_ratios is None  # ratios given are the ratios used
+    resolved = fit_defaults_for("cpu-classic", None, short)
+    assert (resolved.min_unmasked, resolved.max_unmasked, resolved.visible_counts) == (22, 26, (22, 24, 26))
     assert unmasked_range(cpu.train_config(mask_ratios=(0.9,))) == (3, 3)
     assert unmasked_range(cpu.train_config(mask_ratios=(1.0,))) == (1, 1)  # never 0 visible
-    longer = cpu.train_config(recon_len=40)
+    longer = cpu.train_config(recon_len=40, mask_ratios=(0.04, 0.2, 0.9))
     lo_hi = fit_defaults_for("cpu-classic", None, longer)
     assert lo_hi.visible_counts == (40 - 36, 40 - 8, 40 - 2)  # 0.9·40, 0.2·40 and 0.04·40, rounded
     assert get_preset("thesis-classic").train.n_blocks == 24 and get_preset("thesis-classic").train.snippet_len == 32
@@ -205,7 +208,7 @@ def test_default_classic_preset_keeps_actions_visible_and_falls_back_without_the
     assert loaded.config.use_actions is False
     # the preset's noise levels are trained, stored and loaded with the weights
     assert loaded.config.noise_weighting and loaded.model.noise_weighting
-    assert torch.all(loaded.model.noise_var < 1.0) and torch.all(loaded.model.noise_var > 0)
+    assert torch.all(loaded.model.noise_var > 0) and not torch.equal(loaded.model.noise_var, torch.ones(2))  # trained
     res = CliRunner().invoke(main, [*args, "--no-noise-weighting", "--force"])
     assert res.exit_code == 0 and "noise_var" not in Artifact.load(out).model.state_dict()
     res = CliRunner().invoke(main, [*args, "--actions", "--force"])

@@ -5,8 +5,8 @@ model's own inference masks. Per state variable the table gives the median squar
 masked positions, in raw units, over the observation noise's variance ``σ²`` (1 is the floor of a
 hidden step seen only through its noisy observation; a hidden step between visible ones can come
 within about 1.5 of it). Then, per perturbed test log, the snippet AUROC of the model's combined
-error (the mean over its masks, as fitted) on snippets starting after the onset against the
-nominal snippets, and of each variable's error alone.
+score (the scan's: the highest of its detectors' error / threshold, default threshold method) on
+snippets starting after the onset against the nominal snippets, and of each variable's error alone.
 
     python -m benchmarks.experiments.short_masks --work $WORK/noise0.001 --noise 0.001 \\
         --model long=long.fitted.pt short=short.fitted.pt --cells masspole=2 length=1.2 \\
@@ -47,13 +47,13 @@ def _snippets(path: str, art: Any, episodes: int, stride: int, after_onset: bool
 
 
 def _errors(art: Any, snippets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(combined error per snippet, unweighted per-variable error in normalised units)."""
+    """(combined score per snippet, unweighted per-variable error in normalised units)."""
     from oodd_logs.model.dynamics import snippet_errors
 
     errors, per_var = snippet_errors(art.model, snippets, art.inference.masks, per_variable=True)
     if getattr(art.model, "noise_weighting", False):
         per_var = per_var * art.model.noise_var.double().numpy()
-    return errors.mean(axis=1), per_var
+    return art.inference.judge(errors).score, per_var
 
 
 def profile(art: Any, work: str, cells: Sequence[str], noise: float, episodes: int, stride: int) -> dict[str, Any]:
@@ -75,7 +75,7 @@ def profile(art: Any, work: str, cells: Sequence[str], noise: float, episodes: i
 
 
 def _markdown(rows: list[tuple[str, Any, dict[str, Any]]], cells: Sequence[str], args: Any, seconds: float) -> str:
-    names = rows[0][1].feature_names if rows else []
+    names = rows[0][1].feature_names[: rows[0][1].num_state_variables] if rows else []
     lines = [
         "# Reconstruction error against the observation noise, and detection",
         "",
@@ -93,7 +93,7 @@ def _markdown(rows: list[tuple[str, Any, dict[str, Any]]], cells: Sequence[str],
                      + " | ".join(f"{r:.1f}" for r in res["noise_ratio"]) + " |")
     lines += [
         "",
-        "**Snippet AUROC after the onset against nominal**: combined error (per variable in brackets, "
+        "**Snippet AUROC after the onset against nominal**: combined score (per variable in brackets, "
         + ", ".join(names) + "):",
         "",
         "| cell | " + " | ".join(label for label, _, _ in rows) + " |",

@@ -31,6 +31,13 @@ class TrainConfig:
     d_ffn: int = 256
     #: masking ratios drawn per snippet; the thesis found a single ratio best ((0.9,) / (0.8,)).
     mask_ratios: tuple[float, ...] = (0.9,)
+    #: masking ratios that replace ``mask_ratios`` when the training episodes' linearised dynamics
+    #: more than double a deviation across the reconstruction window
+    #: (:func:`oodd_logs.train.stability.window_growth`): there a long hidden stretch is
+    #: reconstructed far above the noise, so training (and the fit's candidates) hide a few steps
+    #: between visible ones. Resolved by the training run, which stores the ratios it used and
+    #: sets this to None; None: always ``mask_ratios``.
+    short_mask_ratios: tuple[float, ...] | None = None
     #: AdamW learning rate; chosen by measurement (docs/model.md).
     lr: float = 1e-3
     #: snippets per step; larger batches run faster per snippet on CPU, too large slows learning.
@@ -84,6 +91,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         self.mask_ratios = tuple(float(r) for r in self.mask_ratios)
+        if self.short_mask_ratios is not None:
+            self.short_mask_ratios = tuple(float(r) for r in self.short_mask_ratios)
         if self.relative_features is not None:
             self.relative_features = tuple(self.relative_features)
 
@@ -101,6 +110,8 @@ class TrainConfig:
             (self.d_model >= 1, "d_model must be >= 1"),
             (self.d_ffn >= 2 and self.d_ffn % 2 == 0, "d_ffn must be even and >= 2"),
             (len(self.mask_ratios) > 0 and all(0 < r <= 1 for r in self.mask_ratios), "mask_ratios must be in (0, 1]"),
+            (self.short_mask_ratios is None or (len(self.short_mask_ratios) > 0 and all(
+                0 < r <= 1 for r in self.short_mask_ratios)), "short_mask_ratios must be in (0, 1]"),
             (self.lr > 0, "lr must be > 0"),
             (self.batch_size >= 1, "batch_size must be >= 1"),
             (self.epochs >= 1, "epochs must be >= 1"),
@@ -120,6 +131,8 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["mask_ratios"] = list(self.mask_ratios)
+        if self.short_mask_ratios is not None:
+            d["short_mask_ratios"] = list(self.short_mask_ratios)
         if self.relative_features is not None:
             d["relative_features"] = list(self.relative_features)
         return d
@@ -131,5 +144,5 @@ class TrainConfig:
         known = {k: v for k, v in d.items() if k in names}
         # a model trained before relative features existed read every column as it is
         known.setdefault("relative_features", [])
-        return cls(**{k: (tuple(v) if k in ("mask_ratios", "relative_features") and v is not None else v)
+        return cls(**{k: (tuple(v) if k in ("mask_ratios", "short_mask_ratios", "relative_features") and v is not None else v)
                       for k, v in known.items()})

@@ -102,6 +102,7 @@ def train_model(
     config = resolve_relative(config.validate(), header)
     if not train_episodes:
         raise ConfigError("no training episodes")
+    config, growth = resolve_horizon(config, train_episodes, header)
     if not val_episodes:
         raise ConfigError("no validation episodes (validation picks the checkpoint to keep)")
     dev = resolve_device(config.device)
@@ -109,9 +110,24 @@ def train_model(
     if config.num_threads is not None:
         torch.set_num_threads(config.num_threads)
     try:
-        return _train(train_episodes, val_episodes, header, config, progress, preset, dev)
+        artifact = _train(train_episodes, val_episodes, header, config, progress, preset, dev)
     finally:
         torch.set_num_threads(old_threads)
+    if growth is not None:
+        artifact.summary["window_growth"] = growth  # what chose the masking ratios
+    return artifact
+
+
+def resolve_horizon(config: TrainConfig, episodes: Sequence[Episode], header: LogHeader) -> tuple[TrainConfig, float | None]:
+    """``config`` with its ``short_mask_ratios`` applied or dropped, and the window growth that
+    decided it (:func:`oodd_logs.train.stability.window_growth`; None when not measured)."""
+    from oodd_logs.train.stability import UNSTABLE_GROWTH, window_growth
+
+    if config.short_mask_ratios is None:
+        return config, None
+    growth = window_growth(episodes, header.observation_space, header.action_space, config.recon_len)
+    ratios = config.short_mask_ratios if growth is not None and growth > UNSTABLE_GROWTH else config.mask_ratios
+    return dataclasses.replace(config, mask_ratios=ratios, short_mask_ratios=None), growth
 
 
 def resolve_relative(config: TrainConfig, header: LogHeader) -> TrainConfig:

@@ -50,7 +50,10 @@ class Preset:
     fit: FitDefaults
 
     def train_config(self, **overrides: object) -> TrainConfig:
-        """A fresh, validated copy of the training config with ``overrides`` applied."""
+        """A fresh, validated copy of the training config with ``overrides`` applied; ratios given
+        as ``mask_ratios`` are the ratios used (the preset's ``short_mask_ratios`` are dropped)."""
+        if "mask_ratios" in overrides and "short_mask_ratios" not in overrides:
+            overrides = {**overrides, "short_mask_ratios": None}
         try:
             cfg = dataclasses.replace(self.train, **overrides)
         except TypeError as exc:
@@ -70,11 +73,9 @@ _GRID_FIT = FitDefaults(
     detection_err_rate=0.01, min_error_dist=0.05,
 )
 
-# CPU classic control: candidate masks hide as many steps as the training masks did, and each
-# of those counts keeps its share of the detectors: short hidden stretches, checked against the
-# states around them, show a mild mass or force change in an unstable system (CartPole) within a
-# step; a long one shows a change that only builds up over many steps in a stable, noisy system
-# (MountainCar) (benchmarks/results/short_masks.md).
+# CPU classic control: candidate masks hide as many steps as the training masks did (which the
+# training run chose by the dynamics' stability), each count keeping its share of the detectors
+# (benchmarks/results/short_masks.md).
 _CPU_CLASSIC_FIT = dataclasses.replace(_CLASSIC_FIT, min_unmasked=None, max_unmasked=None)
 
 PRESETS: dict[str, Preset] = {
@@ -107,10 +108,13 @@ PRESETS: dict[str, Preset] = {
             "cpu-classic",
             "classic control sized to train 200 + 50 episodes in minutes on a CPU",
             TrainConfig(
-                # 1, 5 or 24 of 27 steps hidden: a hidden step between visible ones is pinned down
-                # to near the observation noise, while 24 hidden steps integrate a small change over
-                # half a second (short_masks.md); 50 epochs because the error kept falling until then
-                context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.04, 0.2, 0.9),
+                # 24 of 27 steps hidden, as the thesis, where the dynamics are stable: a long hidden
+                # stretch integrates a small change (MountainCar). Where they more than double a
+                # deviation across the window (CartPole's pole), 1, 3 or 5 hidden between visible
+                # ones: a long stretch is reconstructed far above the noise there, a short one near
+                # it (short_masks.md). 50 epochs: the error kept falling until then.
+                context_len=5, recon_len=27, n_blocks=6, d_model=32, d_ffn=128, mask_ratios=(0.9,),
+                short_mask_ratios=(0.04, 0.1, 0.2),
                 lr=4e-3, batch_size=128, epochs=50, stride=1, val_stride=4, max_epoch_snippets=12_000,
                 # the pushes as inputs, never hidden by a mask: a bang-bang controller's pushes cannot
                 # be told from the states, and hiding them left an error floor far above the noise
