@@ -19,7 +19,7 @@ from oodd_logs.model.artifact import Artifact
 from oodd_logs.model.dynamics import snippet_errors, training_masks
 from oodd_logs.model.snippets import build_snippets
 from oodd_logs.train.loop import TrainConfig, resolve_relative, train_model
-from oodd_logs.train.presets import PRESETS, fit_defaults_for, get_preset, unmasked_range
+from oodd_logs.train.presets import PRESETS, fit_defaults_for, get_preset, training_visible_counts, unmasked_range
 
 torch.set_num_threads(1)
 
@@ -133,16 +133,18 @@ def test_presets_are_valid_and_carry_fit_defaults():
     # the CPU classic preset's candidates hide as many steps as its training masks: 24 of 27 where
     # the dynamics are stable, else 1, 3 or 5
     cpu = get_preset("cpu-classic")
-    assert cpu.fit.min_unmasked is None and fit_defaults_for("cpu-classic").visible_counts == (3,)
+    resolved = fit_defaults_for("cpu-classic")
+    assert cpu.fit.min_unmasked is None and (resolved.min_unmasked, resolved.max_unmasked) == (3, 3)
     short = cpu.train_config(mask_ratios=cpu.train.short_mask_ratios)
     assert short.short_mask_ratios is None  # ratios given are the ratios used
     resolved = fit_defaults_for("cpu-classic", None, short)
-    assert (resolved.min_unmasked, resolved.max_unmasked, resolved.visible_counts) == (22, 26, (22, 24, 26))
+    assert (resolved.min_unmasked, resolved.max_unmasked, resolved.visible_counts) == (22, 26, None)
     assert unmasked_range(cpu.train_config(mask_ratios=(0.9,))) == (3, 3)
     assert unmasked_range(cpu.train_config(mask_ratios=(1.0,))) == (1, 1)  # never 0 visible
     longer = cpu.train_config(recon_len=40, mask_ratios=(0.04, 0.2, 0.9))
+    assert training_visible_counts(longer) == (40 - 36, 40 - 8, 40 - 2)  # 0.9·40, 0.2·40 and 0.04·40, rounded
     lo_hi = fit_defaults_for("cpu-classic", None, longer)
-    assert lo_hi.visible_counts == (40 - 36, 40 - 8, 40 - 2)  # 0.9·40, 0.2·40 and 0.04·40, rounded
+    assert (lo_hi.min_unmasked, lo_hi.max_unmasked) == (4, 38)
     assert get_preset("thesis-classic").train.n_blocks == 24 and get_preset("thesis-classic").train.snippet_len == 32
     grid = get_preset("thesis-grid")
     assert (grid.train.n_blocks, grid.train.snippet_len, grid.train.mask_ratios) == (48, 13, (0.8,))

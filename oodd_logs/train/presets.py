@@ -38,7 +38,7 @@ class FitDefaults:
     detection_err_rate: float  #: share of validation errors taken as low-density (OOD)
     min_error_dist: float  #: intervals narrower than this are dropped (error units)
     #: candidates for exactly these visible counts, each keeping its share of the masks; None: the
-    #: min-max range. Resolved from the training masks where min/max are left open.
+    #: min-max range
     visible_counts: tuple[int, ...] | None = None
 
 
@@ -73,8 +73,8 @@ _GRID_FIT = FitDefaults(
     detection_err_rate=0.01, min_error_dist=0.05,
 )
 
-# CPU classic control: candidate masks hide as many steps as the training masks did (which the
-# training run chose by the dynamics' stability), each count keeping its share of the detectors
+# CPU classic control: candidate masks hide from the fewest to the most steps the training masks
+# did (which the training run chose by the dynamics' stability), the lowest-error ones kept
 # (benchmarks/results/short_masks.md).
 _CPU_CLASSIC_FIT = dataclasses.replace(_CLASSIC_FIT, min_unmasked=None, max_unmasked=None)
 
@@ -201,5 +201,5 @@ def fit_defaults_for(
     fit = PRESETS[name].fit
     if fit.min_unmasked is None or fit.max_unmasked is None:
         counts = training_visible_counts(train if train is not None else PRESETS[name].train)
-        fit = dataclasses.replace(fit, min_unmasked=counts[0], max_unmasked=counts[-1], visible_counts=counts)
+        fit = dataclasses.replace(fit, min_unmasked=counts[0], max_unmasked=counts[-1])
     return fit
