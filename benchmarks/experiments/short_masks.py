@@ -108,7 +108,7 @@ def _markdown(rows: list[tuple[str, Any, dict[str, Any]]], cells: Sequence[str],
     lines += ["", "Models:", ""]
     for label, art, _ in rows:
         cfg = art.config
-        lines.append(f"- {label}: `{art.path}`, preset {art.preset}, mask ratios {list(cfg.mask_ratios)}, "
+        lines.append(f"- {label}: `{os.path.basename(art.path or '')}`, preset {art.preset}, mask ratios {list(cfg.mask_ratios)}, "
                      f"{art.summary.get('epochs_run', cfg.epochs)} epochs, noise weighting "
                      f"{'on' if getattr(cfg, 'noise_weighting', False) else 'off'}, "
                      f"best validation loss {art.summary.get('best_val_loss', float('nan')):.5g}")
