@@ -19,25 +19,13 @@ from collections.abc import Sequence
 import numpy as np
 
 from oodd_logs.io.reader import Episode
-from oodd_logs.io.spaces import BOX, DISCRETE, SpaceSpec
+from oodd_logs.io.spaces import BOX, SpaceSpec
+from oodd_logs.model.snippets import FeatureEncoder
 
 __all__ = ["UNSTABLE_GROWTH", "spectral_radius", "window_growth"]
 
 #: a window over which the linearised dynamics more than double a deviation counts as unstable
 UNSTABLE_GROWTH = 2.0
-
-
-def _action_features(actions: np.ndarray | None, space: SpaceSpec | None, n: int) -> np.ndarray:
-    if actions is None or space is None:
-        return np.zeros((n, 0))
-    a = np.asarray(actions)
-    if space.kind == DISCRETE:
-        size = int(space.n)
-        idx = np.clip(a.reshape(-1).astype(np.int64) - int(space.start), 0, size - 1)
-        return np.eye(size)[idx]
-    if space.kind == BOX:
-        return a.reshape(len(a), -1).astype(np.float64)
-    return np.zeros((n, 0))  # MultiDiscrete actions: left out of the linear map
 
 
 def spectral_radius(episodes: Sequence[Episode], observation_space: SpaceSpec,
@@ -46,30 +34,28 @@ def spectral_radius(episodes: Sequence[Episode], observation_space: SpaceSpec,
     observations are not Box or there are too few transitions to fit it."""
     if observation_space.kind != BOX:
         return None
-    rows_x, rows_z, rows_y = [], [], []
-    for ep in episodes:
-        obs = np.asarray(ep.observations, dtype=np.float64).reshape(len(ep.observations), -1)
-        if len(obs) < 3 or not np.all(np.isfinite(obs)):
-            continue
-        u = _action_features(ep.actions, action_space, len(obs) - 1)  # (n, k): the action from each step
-        one = np.ones((len(obs) - 2, 1))
-        rows_x.append(np.hstack([obs[1:-1], u[1:], one]))  # regressors at step t
-        rows_z.append(np.hstack([obs[:-2], u[1:], u[:-1], one]))  # instruments: step t-1 in place of t
-        rows_y.append(obs[2:])
-    if not rows_x:
+    usable = [ep for ep in episodes if len(ep.observations) >= 3 and np.all(np.isfinite(ep.observations))
+              and (action_space is None or ep.actions is not None)]
+    if not usable:
         return None
+    # the model's own features: standardised states (better conditioned, same eigenvalues), then
+    # the actions one-hot or standardised
+    encoder = FeatureEncoder(observation_space, action_space, use_actions=action_space is not None).fit(usable)
+    lay = encoder.layout
+    rows_x, rows_z, rows_y = [], [], []
+    for ep in usable:
+        tokens = encoder.encode(ep).astype(np.float64)
+        states, actions = tokens[:, lay.state_slice], tokens[:-1, lay.action_slice]  # action t is taken from state t
+        one = np.ones((len(tokens) - 2, 1))
+        rows_x.append(np.hstack([states[1:-1], actions[1:], one]))  # regressors at step t
+        rows_z.append(np.hstack([states[:-2], actions[1:], actions[:-1], one]))  # instruments: step t-1 in place of t
+        rows_y.append(states[2:])
     X, Z, Y = np.vstack(rows_x), np.vstack(rows_z), np.vstack(rows_y)
-    d = Y.shape[1]
     if len(X) < 4 * X.shape[1]:
         return None
-    scale = X[:, :d].std(axis=0)
-    scale[scale == 0] = 1.0
-    X[:, :d] /= scale  # the same map in standard units: better conditioned, same eigenvalues
-    Z[:, :d] /= scale
-    Y = Y / scale
     fitted, *_ = np.linalg.lstsq(Z, X, rcond=None)
     W, *_ = np.linalg.lstsq(Z @ fitted, Y, rcond=None)
-    A = W[:d].T
+    A = W[: Y.shape[1]].T
     radius = float(np.abs(np.linalg.eigvals(A)).max())
     return radius if np.isfinite(radius) else None
 
