@@ -80,11 +80,9 @@ def known_names(env_id: str, space: SpaceSpec | None, role: str) -> list[str] | 
     return names if len(names) == num_components(space) else None
 
 
-def given_names(value: Any, space: SpaceSpec | None) -> list[str] | None:
-    """Names from a metadata value (a JSON list of strings, or the list itself) when they fit
-    ``space``, else None."""
-    if value is None or space is None:
-        return None
+def _name_list(value: Any) -> list[str] | None:
+    """A metadata value as a list of non-empty names (a JSON list of strings, or the list
+    itself), else None."""
     if isinstance(value, str):
         try:
             value = json.loads(value)
@@ -92,7 +90,16 @@ def given_names(value: Any, space: SpaceSpec | None) -> list[str] | None:
             return None
     if not isinstance(value, list) or not all(isinstance(n, str) and n for n in value):
         return None
-    return list(value) if len(value) == num_components(space) else None
+    return list(value)
+
+
+def given_names(value: Any, space: SpaceSpec | None) -> list[str] | None:
+    """Names from a metadata value (a JSON list of strings, or the list itself) when they fit
+    ``space``, else None."""
+    if space is None:
+        return None
+    names = _name_list(value)
+    return names if names is not None and len(names) == num_components(space) else None
 
 
 def component_names(
@@ -116,14 +123,9 @@ def invariant_components(
     none for non-Box observations."""
     if observation_space is None or observation_space.kind == DISCRETE:
         return []
-    declared: Any = metadata.get(INVARIANT_KEY)
-    if isinstance(declared, str):
-        try:
-            declared = json.loads(declared)
-        except ValueError:
-            declared = None
-    if not isinstance(declared, list) or not all(isinstance(n, str) for n in declared):
-        declared = KNOWN_INVARIANT.get(_base_id(env_id or ""), ())
+    declared = _name_list(metadata.get(INVARIANT_KEY))
+    if declared is None:
+        declared = list(KNOWN_INVARIANT.get(_base_id(env_id or ""), ()))
     return [n for n in declared if n in observation_names]
 
 
