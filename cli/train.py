@@ -13,8 +13,6 @@ _PRESETS = ["auto", "thesis-classic", "thesis-grid", "cpu-classic", "cpu-grid", 
 def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, ...] | None:
     if value is None:
         return None
-    if value.strip().lower() == "none" and param.name == "short_mask_ratios":
-        return ()  # "never": stored as None below
     try:
         out = tuple(float(v) for v in value.split(",") if v.strip())
     except ValueError:
@@ -22,6 +20,13 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
     if not out or any(not 0 < r <= 1 for r in out):
         raise click.BadParameter("ratios must be in (0, 1]")
     return out
+
+
+def _short_ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, ...] | None:
+    """As :func:`_ratios`, and ``none`` as ``()``: never use short ratios (stored as None below)."""
+    if value is not None and value.strip().lower() == "none":
+        return ()
+    return _ratios(ctx, param, value)
 
 
 @click.command()
@@ -37,7 +42,7 @@ def _ratios(ctx: click.Context, param: click.Parameter, value: str | None) -> tu
 @click.option("--d-model", type=click.IntRange(min=1), help="Model width.")
 @click.option("--d-ffn", type=click.IntRange(min=2), help="FFN width (even).")
 @click.option("--mask-ratios", callback=_ratios, help="Training masking ratios, comma-separated, e.g. 0.9.")
-@click.option("--short-mask-ratios", callback=_ratios, help="Masking ratios used instead where the training dynamics are "
+@click.option("--short-mask-ratios", callback=_short_ratios, help="Masking ratios used instead where the training dynamics are "
               "unstable (a deviation more than doubles across the window), comma-separated; 'none' = always "
               "--mask-ratios.")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Learning rate.")
