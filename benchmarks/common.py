@@ -55,6 +55,12 @@ def command_line(module: str) -> str:
     return f"python -m {module} " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
+def labelled(item: str, default: str = "") -> tuple[str, str]:
+    """``(label, path)`` of a ``LABEL=PATH`` argument; a bare ``PATH`` gets ``default``."""
+    label, sep, path = item.rpartition("=")
+    return (label, path) if sep else (default, item)
+
+
 # ------------------------------------------------------------------------ synthetic logs
 
 

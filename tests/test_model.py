@@ -107,13 +107,14 @@ def test_fused_kernels_are_the_plain_ops():
                                    torch.nn.functional.gelu(xb.float() @ wb.float().t() + bb.float()), rtol=0.02, atol=0.05)
 
 
-def test_forward_masked_is_forward_on_every_masked_input(kernels):
-    """The shared-token path gives, row i·M + j, what forward gives on snippet i under mask j."""
+def _masked_case() -> tuple[GMLP, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A network with non-trivial spatial weights, 6 snippets of 9 tokens (F = 4), 3 masks, and
+    every (snippet, mask) pair as the plain forward's input ``(6·3, 9, 5)``, row ``i·M + j``."""
     net = GMLP(d_in=5, d_out=4, seq_len=9, n_blocks=3, d_model=16, d_ffn=32, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
         for blk in net.blocks:
             blk.sgu.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(2))
-    tokens = torch.randn(6, 9, 4, generator=torch.Generator().manual_seed(5))  # b = 6 snippets, F = 4
+    tokens = torch.randn(6, 9, 4, generator=torch.Generator().manual_seed(5))
     masks = torch.zeros(3, 9, dtype=torch.bool)
     masks[0, 3:] = True
     masks[1, [2, 5, 8]] = True
@@ -121,8 +122,15 @@ def test_forward_masked_is_forward_on_every_masked_input(kernels):
     b, M = tokens.shape[0], masks.shape[0]
     x = tokens.unsqueeze(1).expand(b, M, 9, 4).reshape(b * M, 9, 4)
     m = masks.unsqueeze(0).expand(b, M, 9).reshape(b * M, 9, 1).float()
+    return net, tokens, masks, torch.cat([x * (1 - m), m], dim=-1)
+
+
+def test_forward_masked_is_forward_on_every_masked_input(kernels):
+    """The shared-token path gives, row i·M + j, what forward gives on snippet i under mask j."""
+    net, tokens, masks, inputs = _masked_case()
+    b, M = tokens.shape[0], masks.shape[0]
     with torch.enable_grad():
-        ref = net(torch.cat([x * (1 - m), m], dim=-1)).detach()
+        ref = net(inputs).detach()
     with torch.inference_mode():
         fast = net.forward_masked(tokens, masks)
     assert fast.shape == (b * M, 9, 4)
@@ -141,23 +149,11 @@ def test_the_bf16_copy_runs_the_same_formula_in_bf16(kernels):
     """bf16_copy: blocks in bf16 and the decoder in float32; its inference paths (plain and
     shared-token) agree with its own grad-mode formula to bf16 rounding, and with the float32
     network to a few percent."""
-    net = GMLP(d_in=5, d_out=4, seq_len=9, n_blocks=3, d_model=16, d_ffn=32, generator=torch.Generator().manual_seed(1))
-    with torch.no_grad():
-        for blk in net.blocks:
-            blk.sgu.weight.normal_(0, 0.3, generator=torch.Generator().manual_seed(2))
+    net, tokens, masks, inputs = _masked_case()
     low = net.bf16_copy()
     assert low.blocks[0].proj_in.weight.dtype == torch.bfloat16 and low.encoder.weight.dtype == torch.bfloat16
     assert low.decoder.weight.dtype == torch.float32 and low.norm.weight.dtype == torch.float32
     assert net.blocks[0].proj_in.weight.dtype == torch.float32  # a copy: the network itself is untouched
-    tokens = torch.randn(6, 9, 4, generator=torch.Generator().manual_seed(5))
-    masks = torch.zeros(3, 9, dtype=torch.bool)
-    masks[0, 3:] = True
-    masks[1, [2, 5, 8]] = True
-    masks[2, 4] = True
-    b, M = tokens.shape[0], masks.shape[0]
-    x = tokens.unsqueeze(1).expand(b, M, 9, 4).reshape(b * M, 9, 4)
-    m = masks.unsqueeze(0).expand(b, M, 9).reshape(b * M, 9, 1).float()
-    inputs = torch.cat([x * (1 - m), m], dim=-1)
     with torch.enable_grad():
         ref = low(inputs).detach()  # the grad-mode formula, in bf16
         full = net(inputs).detach()

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts, smoke_folder
+from benchmarks.common import command_line, emit, labelled, load_avg, machine, smoke_artifacts, smoke_folder
 
 #: first-step bins (inclusive lower, exclusive upper); the last bin is open-ended
 DEFAULT_EDGES = (0, 10, 20, 30, 60, 120)
@@ -107,7 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = []
     try:
         for item in args.model:
-            label, _, model = item.rpartition("=") if "=" in item else ("", "", item)
+            label, model = labelled(item)
             from oodd_logs.detect.inference import fitted_state
             from oodd_logs.model.artifact import Artifact
 

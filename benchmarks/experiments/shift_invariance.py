@@ -19,7 +19,7 @@ import tempfile
 import time
 from collections.abc import Sequence
 
-from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts, smoke_folder
+from benchmarks.common import command_line, emit, labelled, load_avg, machine, smoke_artifacts, smoke_folder
 
 
 def shifted_copy(src: str, dst: str, component: int, offset: float, episodes: int) -> int:
@@ -78,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             n = shifted_copy(args.log, copies[off], column, off, args.episodes)
         try:
             for item in args.model:
-                label, _, path = item.rpartition("=") if "=" in item else (os.path.basename(item), "", item)
+                label, path = labelled(item, os.path.basename(item))
                 det = Detector.load(path)
                 relative = det.artifact_.config.relative_features or ()
                 for off, copy in copies.items():

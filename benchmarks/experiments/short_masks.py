@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import command_line, emit, load_avg, machine, smoke_artifacts, smoke_folder
+from benchmarks.common import command_line, emit, labelled, load_avg, machine, smoke_artifacts, smoke_folder
 
 
 def _snippets(path: str, art: Any, episodes: int, stride: int, after_onset: bool) -> np.ndarray:
@@ -148,7 +148,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = []
     try:
         for item in args.model:
-            label, _, path = item.rpartition("=") if "=" in item else (os.path.basename(item), "", item)
+            label, path = labelled(item, os.path.basename(item))
             art = Artifact.load(path)
             if art.inference is None:
                 raise OoddError(f"{path}: not fitted; run `oodd-logs fit` on it first")
