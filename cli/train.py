@@ -60,6 +60,9 @@ def _short_ratios(ctx: click.Context, param: click.Parameter, value: str | None)
               help="Whether a masked step hides its action too (--keep-actions: actions are always visible).")
 @click.option("--noise-weighting/--no-noise-weighting", "noise_weighting", default=None,
               help="Weight each state variable's error by the inverse of its own error level.")
+@click.option("--linear-prior/--no-linear-prior", "linear_prior", default=None,
+              help="Predict states as a linear one-step model from the last visible step plus the network's "
+                   "correction, the network held to the training range (continuous states, visible actions).")
 @click.option("--relative", "relative_features", multiple=True, metavar="NAME",
               help="State component the dynamics do not depend on the absolute value of (repeat; a name "
                    "such as 'cart position', or an index), read relative to the last context step. "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -329,3 +331,68 @@ def test_relative_columns_are_checked():
         MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, relative=(2,))
     with pytest.raises(ConfigError, match="context step"):
         MaskedDynamics(enc, context_len=0, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, relative=(0,))
+
+
+def _prior_model(seed: int = 0, scale: float = 1.0) -> tuple[MaskedDynamics, torch.Tensor]:
+    """A linear-prior model fitted on the oscillator, and snippets of it with every state scaled
+    by ``scale`` (a linear system's scaled trajectory is one of the same system)."""
+    eps = oscillator_episodes(6, 40, seed=seed)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32, linear_prior=True,
+                           generator=torch.Generator().manual_seed(seed))
+    model.fit_prior(torch.from_numpy(build_snippets(eps, enc, D).snippets))
+    scaled = [dataclasses.replace(e, observations=e.observations * np.float32(scale)) for e in eps]
+    return model.eval(), torch.from_numpy(build_snippets(scaled, enc, D).snippets)
+
+
+def test_the_linear_prior_recovers_linear_dynamics_and_extrapolates_them():
+    """On a linear system the fitted prior rolls every hidden stretch forward exactly, also for
+    states three times beyond the training range, where the network only sees its range's edge."""
+    model, x = _prior_model()
+    assert model.fit_prior(x) > 0.9999
+    _, far = _prior_model(scale=3.0)
+    masks = torch.from_numpy(training_masks(6, C, R, (0.2, 0.5, 1.0), np.random.default_rng(1)))
+    with torch.no_grad():
+        model.net.decoder.weight.zero_()  # the network's correction is zero: what is left is the prior
+        model.net.decoder.bias.zero_()
+        for tokens in (x[:10], far[:10]):
+            assert model.masked_errors(tokens, masks).max() < 1e-6
+        # the network reads the scaled snippets at the training range's edge
+        held = model._held(far)
+        assert torch.all(held <= model.input_hi) and torch.all(held >= model.input_lo)
+        assert (held != far).any() and torch.equal(model._held(x), x)
+
+
+def test_the_linear_prior_never_reads_a_hidden_state():
+    model, x = _prior_model()
+    mask = torch.zeros(len(x), D, dtype=torch.bool)
+    mask[:, [4, 5, 8]] = True
+    changed = x.clone()
+    changed[:, [4, 5, 8]] = torch.randn(len(x), 3, 2) * 50
+    with torch.no_grad():
+        torch.testing.assert_close(model.prior(changed, mask), model.prior(x, mask), rtol=0, atol=0)
+        torch.testing.assert_close(model(changed, mask), model(x, mask), rtol=0, atol=0)
+        torch.testing.assert_close(model.prior(x, mask)[:, ~mask[0]], x[:, ~mask[0]])
+
+
+def test_the_linear_prior_fast_path_is_the_per_mask_loop():
+    model, _ = _prior_model(seed=3)
+    _, x = _prior_model(seed=3, scale=1.5)  # partly beyond the range, so the held inputs matter
+    x = x[:15]
+    masks = torch.from_numpy(training_masks(5, C, R, (0.2, 0.6, 0.9), np.random.default_rng(4)))
+    with torch.no_grad():
+        fast = model.masked_errors(x, masks, chunk_rows=8)
+    torch.testing.assert_close(fast, _loop_errors(model, x, masks), rtol=1e-5, atol=1e-6)
+    with torch.enable_grad():
+        plain = model.masked_errors(x, masks)
+    torch.testing.assert_close(plain.detach(), fast, rtol=1e-5, atol=1e-6)
+
+
+def test_the_linear_prior_is_checked():
+    model, _ = _grid_model(mask_actions=False)
+    with pytest.raises(ConfigError, match="continuous"):
+        MaskedDynamics(model.encoder, context_len=C, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, linear_prior=True)
+    eps = oscillator_episodes(2, 20, seed=0)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    with pytest.raises(ConfigError, match="context step"):
+        MaskedDynamics(enc, context_len=0, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, linear_prior=True)

@@ -56,3 +56,15 @@ def test_resolve_horizon_takes_the_short_ratios_only_where_unstable():
     assert slow.mask_ratios == (0.9,) and slow.short_mask_ratios is None and growth < 1
     plain, growth = resolve_horizon(TrainConfig(mask_ratios=(0.9,)), _episodes(1.06, 0.02), header)
     assert plain.mask_ratios == (0.9,) and growth is None
+
+
+def test_the_linear_prior_follows_the_short_masks_unless_given():
+    header = LogHeader("Toy-v0", BOX2, PUSH, 20_000_000, {})
+    auto = TrainConfig(mask_ratios=(0.9,), short_mask_ratios=(0.1,), linear_prior=None)
+    assert resolve_horizon(auto, _episodes(1.06, 0.02), header)[0].linear_prior is True
+    assert resolve_horizon(auto, _episodes(0.95, 0.02), header)[0].linear_prior is False
+    # without short ratios to apply, None resolves to off; a given value is kept as it is
+    assert resolve_horizon(TrainConfig(linear_prior=None), _episodes(1.06, 0.02), header)[0].linear_prior is False
+    for given in (True, False):
+        cfg = TrainConfig(mask_ratios=(0.9,), short_mask_ratios=(0.1,), linear_prior=given)
+        assert resolve_horizon(cfg, _episodes(0.95, 0.02), header)[0].linear_prior is given

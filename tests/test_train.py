@@ -256,3 +256,21 @@ def test_train_cli_relative_options(tmp_path):
     assert res.exit_code == 0 and Artifact.load(out).config.relative_features == ()
     res = CliRunner().invoke(main, [*base, "--relative", "nope"])
     assert res.exit_code == 1 and "'nope' is not an observation component" in res.stderr
+
+
+def test_the_linear_prior_is_fitted_stored_and_turned_off_where_it_cannot_apply(tmp_path):
+    """A linear system's prior explains every change; the artifact keeps it; a discrete walk,
+    whose states are cells, trains without it."""
+    art = train_model(oscillator_episodes(8, 40, 0), oscillator_episodes(2, 40, 1), OSC_HEADER,
+                      _tiny(epochs=1, linear_prior=True))
+    assert art.config.linear_prior and art.model.linear_prior and art.summary["prior_r2"] > 0.9999
+    test = build_snippets(oscillator_episodes(2, 40, 2), art.encoder, art.snippet_len).snippets
+    masks = training_masks(4, 3, 5, (0.4, 0.8), np.random.default_rng(0))
+    path = art.save(tmp_path / "prior.pt")
+    loaded = Artifact.load(path)
+    torch.testing.assert_close(loaded.model.prior_w, art.model.prior_w, rtol=0, atol=0)
+    np.testing.assert_array_equal(snippet_errors(loaded.model, test, masks), snippet_errors(art.model, test, masks))
+    grid = train_model(grid_episodes(6, 20, 0), grid_episodes(2, 20, 1), GRID_HEADER,
+                       _tiny(epochs=1, use_actions=True, mask_actions=False, linear_prior=True))
+    assert not grid.config.linear_prior and "prior_r2" not in grid.summary
+    assert TrainConfig.from_dict({"epochs": 2}).linear_prior is False  # a model stored before it existed

@@ -39,7 +39,19 @@ GPU_CHUNK_ROWS = 16384
 #: constant of 100 steps, about one epoch of the CPU presets)
 NOISE_MOMENTUM = 0.01
 
-__all__ = ["MaskedDynamics", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
+__all__ = ["MaskedDynamics", "linear_prior_unsupported", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
+
+
+def linear_prior_unsupported(layout: Any, mask_actions: bool, context_len: int) -> str | None:
+    """Why a model with this layout cannot use the linear prior, or None when it can: the prior
+    rolls continuous states forward from a visible step with the recorded actions."""
+    if layout.num_continuous == 0 or layout.groups:
+        return "needs continuous (Box) states only"
+    if mask_actions and layout.action_width:
+        return "needs actions that masks never hide (or no actions)"
+    if context_len < 1:
+        return "needs a context step (context_len >= 1) to roll forward from"
+    return None
 
 
 def cpu_chunk_rows(snippet_len: int, d_ffn: int, itemsize: int = 4) -> int:
@@ -115,6 +127,12 @@ class MaskedDynamics(nn.Module):
             cart's position on a flat track): the network reads them relative to the last context
             step and its predictions get that value back, so a position the training episodes
             never reached reads like any other.
+        linear_prior: predict each state as a least-squares linear one-step model rolled forward
+            from the last visible step (the buffer ``prior_w``, set by :meth:`fit_prior`) plus
+            the network's correction, and hold the network's inputs to the range the training
+            tokens spanned (``input_lo`` / ``input_hi``): a state beyond that range is then
+            extrapolated by the linear dynamics instead of by a network that never saw it. Needs
+            continuous states only, a context step, and actions that masks never hide.
         generator: seeds the initial weights.
     """
 
@@ -131,6 +149,7 @@ class MaskedDynamics(nn.Module):
             mask_actions=getattr(config, "mask_actions", True),
             noise_weighting=getattr(config, "noise_weighting", False),
             relative=tuple(getattr(config, "relative_features", None) or ()),
+            linear_prior=bool(getattr(config, "linear_prior", False)),
             generator=generator,
         )
 
@@ -146,6 +165,7 @@ class MaskedDynamics(nn.Module):
         mask_actions: bool = True,
         noise_weighting: bool = False,
         relative: Sequence[int] = (),
+        linear_prior: bool = False,
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -184,6 +204,14 @@ class MaskedDynamics(nn.Module):
             if self.context_len < 1:
                 raise ConfigError("relative features need a context step (context_len >= 1) to be relative to")
             self.register_buffer("_rel_cols", torch.zeros(lay.token_width), persistent=False)
+        self.linear_prior = bool(linear_prior)
+        if self.linear_prior:
+            why = linear_prior_unsupported(lay, self.mask_actions, self.context_len)
+            if why:
+                raise ConfigError(f"linear prior: {why}")
+            self.register_buffer("prior_w", torch.zeros(lay.token_width + 1, self._n_cont))
+            self.register_buffer("input_lo", torch.full((lay.token_width,), -torch.inf))
+            self.register_buffer("input_hi", torch.full((lay.token_width,), torch.inf))
         self.reset_column_buffers()
 
     def reset_column_buffers(self) -> None:
@@ -217,8 +245,64 @@ class MaskedDynamics(nn.Module):
         tokens, ref = self._relative(tokens)
         m = mask.to(tokens.dtype).unsqueeze(-1)  # (B, Δ, 1)
         keep = 1.0 - m if self.mask_actions else 1.0 - m * self._hidden_cols.to(tokens.dtype)  # (B, Δ, 1 or F)
-        x = torch.cat([tokens * keep, m], dim=-1)  # (B, Δ, F + 1): hidden columns are zero, the last channel is the mask bit
-        return self._absolute(net(x).float(), ref)  # (B, Δ, O); float so losses stay float32 under autocast
+        x = torch.cat([self._held(tokens) * keep, m], dim=-1)  # (B, Δ, F + 1): hidden columns are zero, the last channel is the mask bit
+        pred = net(x).float()  # (B, Δ, O); float so losses stay float32 under autocast
+        if self.linear_prior:
+            pred = self._add_prior(pred, self.prior(tokens, mask))
+        return self._absolute(pred, ref)
+
+    # ----------------------------------------------------------------- linear prior
+    def _held(self, tokens: torch.Tensor) -> torch.Tensor:
+        """The network's view of ``tokens``: with the linear prior, each column held to the range
+        the training tokens spanned; unchanged without it."""
+        if not self.linear_prior:
+            return tokens
+        return torch.clamp(tokens, self.input_lo.to(tokens.dtype), self.input_hi.to(tokens.dtype))
+
+    def _add_prior(self, pred: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        c = self._n_cont
+        return torch.cat([pred[..., :c] + prior, pred[..., c:]], dim=-1)
+
+    def prior(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The linear prior's state predictions ``(B, Δ, c)`` float32: a visible step's own state, a
+        masked step's state rolled forward by ``prior_w`` from the previous step's prediction
+        and action. ``tokens (B, Δ, F)`` in the network's frame (relative columns applied),
+        ``mask (B, Δ)`` bool."""
+        c = self._n_cont
+        w = self.prior_w
+        t32 = tokens.float()
+        B, D, Fw = t32.shape
+        drive = torch.addmm(w[-1], t32[..., c:].reshape(B * D, Fw - c), w[c:-1]).view(B, D, c)  # actions and intercept
+        a = w[:c]
+        hidden = mask.unsqueeze(-1)
+        states = [t32[:, 0, :c]]
+        for t in range(1, self.snippet_len):
+            step = torch.addmm(drive[:, t - 1], states[-1], a)  # (B, c)
+            states.append(torch.where(hidden[:, t], step, t32[:, t, :c]))
+        return torch.stack(states, dim=1)
+
+    @torch.no_grad()
+    def fit_prior(self, tokens: torch.Tensor, max_pairs: int = 200_000, ridge: float = 1e-6) -> float:
+        """Fit ``prior_w`` by ridge least squares of each step's state on the previous token, and
+        the network's input range, on training snippets ``(S, Δ, F)``. Returns the prior's
+        one-step R² over the state columns (1 = the linear dynamics explain every change)."""
+        t, _ = self._relative(tokens.float())
+        c = self._n_cont
+        x = t[:, :-1].reshape(-1, t.shape[-1]).double()
+        y = t[:, 1:, :c].reshape(-1, c).double()
+        if len(x) > max_pairs:
+            keep = torch.linspace(0, len(x) - 1, max_pairs, device=x.device).long()
+            x, y = x[keep], y[keep]
+        x1 = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype, device=x.device)], dim=1)
+        gram = x1.T @ x1 + ridge * len(x1) * torch.eye(x1.shape[1], dtype=x.dtype, device=x.device)
+        w = torch.linalg.solve(gram, x1.T @ y)  # (F + 1, c)
+        self.prior_w.copy_(w.float())
+        flat = t.reshape(-1, t.shape[-1])
+        self.input_lo.copy_(flat.min(dim=0).values)
+        self.input_hi.copy_(flat.max(dim=0).values)
+        resid = (y - x1 @ w).pow(2).sum()
+        total = (y - y.mean(dim=0)).pow(2).sum().clamp_min(1e-30)
+        return float(1.0 - resid / total)
 
     def _relative(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``tokens`` with the relative columns minus their value at the last context step, and
@@ -364,7 +448,10 @@ class MaskedDynamics(nn.Module):
             x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F): the targets
             if fast:  # the encoder and block 1's per-token half once per snippet, not per mask
                 t_in, ref = self._relative(t)
-                pred = net.forward_masked(t_in, masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
+                pred = net.forward_masked(self._held(t_in), masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
+                if self.linear_prior:
+                    x_in = t_in.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)
+                    pred = self._add_prior(pred, self.prior(x_in, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D)))
                 if ref is not None:  # (b, 1, F) -> (b·M, 1, F): each snippet's reference for each of its masks
                     pred = self._absolute(pred, ref.unsqueeze(1).expand(b, M, 1, Fw).reshape(b * M, 1, Fw))
             else:

@@ -73,6 +73,15 @@ class TrainConfig:
     #: None: the ones the training log declares or its environment is known to have (CartPole's
     #: cart position), see :func:`oodd_logs.io.names.invariant_components`.
     relative_features: tuple[int | str, ...] | None = None
+    #: predict each state as a least-squares linear one-step model rolled forward from the last
+    #: visible step plus the network's correction, with the network's inputs held to the range
+    #: of the training tokens, so states beyond every training episode are extrapolated by the
+    #: linear dynamics. Applies to logs with continuous states whose actions stay visible;
+    #: elsewhere training turns it off. None: exactly when the run trains with
+    #: ``short_mask_ratios`` (hidden stretches of a few steps, which a linear step model rolls
+    #: over near the noise; over a long stretch it drifts and the network must undo it). The
+    #: training run stores what it used.
+    linear_prior: bool | None = False
     #: seeds the weights, the shuffling and the training / validation masks.
     seed: int = 0
     #: "auto" (cuda when available), "cpu" or "cuda".
@@ -144,5 +153,6 @@ class TrainConfig:
         known = {k: v for k, v in d.items() if k in names}
         # a model trained before relative features existed read every column as it is
         known.setdefault("relative_features", [])
+        known.setdefault("linear_prior", False)
         return cls(**{k: (tuple(v) if k in ("mask_ratios", "short_mask_ratios", "relative_features") and v is not None else v)
                       for k, v in known.items()})

@@ -23,7 +23,7 @@ from oodd_logs.errors import ConfigError
 from oodd_logs.io.logformat import LogHeader
 from oodd_logs.io.reader import Episode
 from oodd_logs.model.artifact import Artifact
-from oodd_logs.model.dynamics import MaskedDynamics, autocast_context, training_masks
+from oodd_logs.model.dynamics import MaskedDynamics, autocast_context, linear_prior_unsupported, training_masks
 from oodd_logs.model.snippets import FeatureEncoder, build_snippets
 from oodd_logs.train.config import TrainConfig
 
@@ -119,15 +119,17 @@ def train_model(
 
 
 def resolve_horizon(config: TrainConfig, episodes: Sequence[Episode], header: LogHeader) -> tuple[TrainConfig, float | None]:
-    """``config`` with its ``short_mask_ratios`` applied or dropped, and the window growth that
-    decided it (:func:`oodd_logs.train.stability.window_growth`; None when not measured)."""
+    """``config`` with its ``short_mask_ratios`` applied or dropped and its ``linear_prior``
+    resolved, and the window growth that decided them (:func:`oodd_logs.train.stability.window_growth`; None when not measured)."""
     from oodd_logs.train.stability import UNSTABLE_GROWTH, window_growth
 
-    if config.short_mask_ratios is None:
+    if config.short_mask_ratios is None and config.linear_prior is not None:
         return config, None
     growth = window_growth(episodes, header.observation_space, header.action_space, config.recon_len)
-    ratios = config.short_mask_ratios if growth is not None and growth > UNSTABLE_GROWTH else config.mask_ratios
-    return dataclasses.replace(config, mask_ratios=ratios, short_mask_ratios=None), growth
+    short = growth is not None and growth > UNSTABLE_GROWTH and config.short_mask_ratios is not None
+    ratios = config.short_mask_ratios if short else config.mask_ratios
+    prior = short if config.linear_prior is None else config.linear_prior
+    return dataclasses.replace(config, mask_ratios=ratios, short_mask_ratios=None, linear_prior=prior), growth
 
 
 def resolve_relative(config: TrainConfig, header: LogHeader) -> TrainConfig:
@@ -188,7 +190,10 @@ def _train(
     mask_rng = np.random.default_rng(seeds[2])
     val_rng = np.random.default_rng(seeds[3])
 
+    if config.linear_prior and linear_prior_unsupported(encoder.layout, config.mask_actions, config.context_len):
+        config = replace(config, linear_prior=False)
     model = MaskedDynamics.from_config(encoder, config, generator=weight_gen).to(dev)
+    prior_r2 = model.fit_prior(torch.from_numpy(train_set.snippets).to(dev)) if model.linear_prior else None
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
 
     x_train = torch.from_numpy(train_set.snippets).to(dev)  # (S, Δ, F)
@@ -282,6 +287,7 @@ def _train(
             "seconds": time.perf_counter() - t_start,
             "device": str(dev),
             "parameters": model.num_parameters(),
+            **({"prior_r2": prior_r2} if prior_r2 is not None else {}),
         },
     )
 

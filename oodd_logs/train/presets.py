@@ -123,6 +123,12 @@ PRESETS: dict[str, Preset] = {
                 # CartPole's pole angle is noisy against its spread; unweighted, its noise was most
                 # of the error and hid the cart and pole rates (short_masks.md)
                 noise_weighting=True,
+                # with the short masks, each state is a linear one-step model rolled from the last
+                # visible step plus the network's correction, the network held to the training
+                # range: a push burst beyond every training episode then reconstructs near the
+                # noise instead of at 100-500x it (alarms.md); over MountainCar's long hidden
+                # stretches the rollout drifts and cost it detection (linear_prior.md)
+                linear_prior=None,
             ),
             _CPU_CLASSIC_FIT,
         ),
