@@ -51,8 +51,19 @@ def machine() -> str:
 
 
 def command_line(module: str) -> str:
-    """The command that is running, as a reader would type it (``python -m MODULE ARGS``)."""
-    return f"python -m {module} " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    """The command that is running, as a reader would type it (``python -m MODULE ARGS``); paths
+    under the scratch folder ``$WORK`` (when that variable is set) are written as ``$WORK/...``,
+    so a table names no folder of the machine it ran on."""
+    work = os.environ.get("WORK", "").rstrip("/")
+
+    def show(arg: str) -> str:
+        for prefix in ("", "--work=", "--results="):
+            if work and arg.startswith(prefix + work + "/"):
+                rest = arg[len(prefix) + len(work):]
+                return prefix + "$WORK" + (rest if shlex.quote(rest) == rest else f'"{rest}"')
+        return shlex.quote(arg)
+
+    return f"python -m {module} " + " ".join(show(a) for a in sys.argv[1:])
 
 
 def labelled(item: str, default: str = "") -> tuple[str, str]:

@@ -321,3 +321,14 @@ def test_shift_invariance(runs):
     assert all(r["read relative"] == "cart position" for r in t)
     assert abs(_num(t[0]["flagged"]) - _num(t[1]["flagged"])) <= 1.0
     assert _num(t[0]["alarms"]) == _num(t[1]["alarms"])
+
+
+def test_commands_in_tables_name_the_scratch_folder_not_the_machine_s(monkeypatch):
+    sys.path.insert(0, str(REPO))
+    from benchmarks.common import command_line
+
+    monkeypatch.setenv("WORK", "/scratch/run1/")
+    monkeypatch.setattr(sys, "argv", ["x", "--work", "/scratch/run1/exp", "--results=/scratch/run1/a b", "/other/log.mcap"])
+    assert command_line("m") == 'python -m m --work $WORK/exp --results=$WORK"/a b" /other/log.mcap'
+    monkeypatch.delenv("WORK")
+    assert command_line("m") == "python -m m --work /scratch/run1/exp '--results=/scratch/run1/a b' /other/log.mcap"
