@@ -281,6 +281,29 @@ class MaskedDynamics(nn.Module):
             states.append(torch.where(hidden[:, t], step, t32[:, t, :c]))
         return torch.stack(states, dim=1)
 
+    def prior_per_mask(self, tokens: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+        """:meth:`prior` of every snippet under every mask, ``(b·M, Δ, c)`` float32 (row ``i·M + j``
+        for snippet ``i`` under mask ``j``), for masks that leave the context visible: the
+        actions' part is computed once per snippet, and only steps some mask hides are rolled."""
+        c = self._n_cont
+        w = self.prior_w
+        t32 = tokens.float()
+        b, D, Fw = t32.shape
+        M = masks.shape[0]
+        drive = torch.addmm(w[-1], t32[..., c:].reshape(b * D, Fw - c), w[c:-1]).view(b, D, 1, c)
+        a = w[:c]
+        truth = t32[..., :c].unsqueeze(2)  # (b, Δ, 1, c)
+        hidden = masks.t().reshape(D, 1, M, 1)  # (Δ, 1, M, 1)
+        rolled = masks.any(dim=0).tolist()
+        states = [truth[:, t].expand(b, M, c) for t in range(self.context_len)]
+        for t in range(self.context_len, D):
+            if not rolled[t]:
+                states.append(truth[:, t].expand(b, M, c))
+                continue
+            step = torch.matmul(states[-1], a) + drive[:, t - 1]  # (b, M, c)
+            states.append(torch.where(hidden[t], step, truth[:, t]))
+        return torch.stack(states, dim=2).reshape(b * M, D, c)
+
     @torch.no_grad()
     def fit_prior(self, tokens: torch.Tensor, max_pairs: int = 200_000, ridge: float = 1e-6) -> float:
         """Fit ``prior_w`` by ridge least squares of each step's state on the previous token, and
@@ -450,8 +473,7 @@ class MaskedDynamics(nn.Module):
                 t_in, ref = self._relative(t)
                 pred = net.forward_masked(self._held(t_in), masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
                 if self.linear_prior:
-                    x_in = t_in.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)
-                    pred = self._add_prior(pred, self.prior(x_in, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D)))
+                    pred = self._add_prior(pred, self.prior_per_mask(t_in, masks))
                 if ref is not None:  # (b, 1, F) -> (b·M, 1, F): each snippet's reference for each of its masks
                     pred = self._absolute(pred, ref.unsqueeze(1).expand(b, M, 1, Fw).reshape(b * M, 1, Fw))
             else:
