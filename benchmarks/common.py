@@ -58,7 +58,7 @@ def command_line(module: str) -> str:
 
     def show(arg: str) -> str:
         for prefix in ("", "--work=", "--results="):
-            if work and arg.startswith(prefix + work + "/"):
+            if work and (arg == prefix + work or arg.startswith(prefix + work + "/")):
                 rest = arg[len(prefix) + len(work):]
                 return prefix + "$WORK" + (rest if shlex.quote(rest) == rest else f'"{rest}"')
         return shlex.quote(arg)

@@ -181,3 +181,32 @@ def test_command_reports_a_missing_log(tmp_path, capsys):
     assert main(["--train", missing, "--val", missing, "--test", missing]) == 1
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "missing.mcap" in err
+
+
+def test_family_evaluates_a_model_per_noise_and_seed_models(tmp_path, capsys):
+    """The family table runs oodd-logs with the model named for each σ and adds the seeds table."""
+    from benchmarks.experiments.onestep import main
+    from oodd_logs.detect.fitting import FitConfig, fit_inference
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.train.loop import train_model
+    from oodd_logs.train.presets import get_preset
+
+    work, out = tmp_path / "work", tmp_path / "family.md"
+    base = ["family", "--work", str(work), "--methods", "onestep", "--features", "linear", "--noise", "0.001",
+            "--perturb", "masspole=5", "--episodes", "3", "2", "2", "2", "--max-steps", "260"]
+    assert main([*base, "--out", str(out)]) == 0  # records the logs the models then train on
+    train, val = read_log(work / "noise0.001" / "train.mcap"), read_log(work / "noise0.001" / "val.mcap")
+    paths = []
+    for seed in (0, 1):
+        cfg = get_preset("tiny").train_config(num_threads=1, epochs=1, seed=seed)
+        art = train_model(train.episodes, val.episodes, train.header, cfg)
+        fit_inference(art, val.episodes, FitConfig.from_preset("tiny", num_threads=1, device="cpu"))
+        paths.append(art.save(tmp_path / f"seed{seed}.pt"))
+    args = [*base, "--methods", "onestep", "oodd", "--oodd-noise", "0.001", "--model", f"0.001={paths[0]}",
+            "--seed-models", f"0.001={paths[1]}", "--out", str(out)]
+    assert main(args) == 0
+    text = out.read_text()
+    assert "`seed0.pt` on σ = 0.001" in text and "## 2 training seeds (σ = 0.001)" in text
+    row = next(line for line in text.splitlines() if line.startswith("| masspole=5 |"))
+    assert row.count("±") == 2
+    assert Artifact.load(paths[1]).sha256() != Artifact.load(paths[0]).sha256()

@@ -432,7 +432,14 @@ def _family(argv: Sequence[str]) -> int:
     p.add_argument(
         "--oodd-noise", type=float, nargs="*", default=[0.001], help="noise levels the bundled model runs on"
     )
-    p.add_argument("--model", default=os.path.normpath(DEFAULT_MODEL), help="oodd-logs artifact to evaluate")
+    p.add_argument(
+        "--model", nargs="+", default=[os.path.normpath(DEFAULT_MODEL)], metavar="[SIGMA=]PATH",
+        help="oodd-logs artifact to evaluate: PATH for every --oodd-noise level, SIGMA=PATH for one",
+    )
+    p.add_argument(
+        "--seed-models", nargs="*", default=[], metavar="SIGMA=PATH",
+        help="more artifacts of the same recipe with other training seeds, for the mean ± std table of that σ",
+    )
     p.add_argument("--stride", type=int, default=8, help="snippet stride of the oodd-logs scan")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the env's 500)")
     p.add_argument(
@@ -450,24 +457,59 @@ def _family(argv: Sequence[str]) -> int:
     rows: list[dict[str, Any]] = []
     commands: list[str] = []
     timings: dict[str, float] = {}
-    art = None
+    seed_rows: dict[float, list[list[dict[str, Any]]]] = {}
     try:
-        if "oodd" in args.methods:
-            from oodd_logs.model.artifact import Artifact
-
-            art = Artifact.load(args.model)
-            snippet_len, context_len = int(art.snippet_len), int(art.context_len)
+        models, seeds = _family_models(args)
+        arts = {noise: _load(path) for noise, path in models.items()}
+        if arts:
+            first = next(iter(arts.values()))
+            snippet_len, context_len = int(first.snippet_len), int(first.context_len)
         for noise in args.noise:
             group = _Group(args, noise, snippet_len, context_len, timings)
             commands += group.record()
-            rows += [group.cell(pt, art) for pt in args.perturb]
+            rows += [group.cell(pt, arts.get(noise)) for pt in args.perturb]
+            if noise in seeds and noise in arts:
+                runs = [[r["oodd"] for r in rows if r["noise"] == noise]]
+                for path in seeds[noise]:
+                    art = _load(path)
+                    runs.append([group.oodd(pt, art) for pt in args.perturb])
+                seed_rows[noise] = runs
     except OoddError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     timings["total"] = time.perf_counter() - t_all
-    text = _family_markdown(rows, commands, args, snippet_len, context_len, timings)
+    text = _family_markdown(rows, commands, args, snippet_len, context_len, timings, models, seeds, seed_rows)
     emit(text, args.out)
     return 0
+
+
+def _family_models(args: argparse.Namespace) -> tuple[dict[float, str], dict[float, list[str]]]:
+    """The oodd-logs artifact of each σ it runs on, and each σ's extra seed artifacts."""
+    from benchmarks.common import labelled
+
+    if "oodd" not in args.methods:
+        return {}, {}
+    default, per = None, {}
+    for item in args.model:
+        label, path = labelled(item)
+        if label:
+            per[float(label)] = path
+        else:
+            default = path
+    models = {n: per.get(n, default) for n in args.oodd_noise if per.get(n, default)}
+    seeds: dict[float, list[str]] = {}
+    for item in args.seed_models:
+        label, path = labelled(item)
+        if not label:
+            raise SystemExit(f"--seed-models takes SIGMA=PATH, got {item!r}")
+        seeds.setdefault(float(label), []).append(path)
+    return models, seeds
+
+
+def _load(path: str) -> Any:
+    from oodd_logs.model.artifact import Artifact
+
+    return Artifact.load(path)
 
 
 class _Group:
@@ -546,6 +588,15 @@ class _Group:
         rep = evaluate_files(files, art, methods=["intervals"], stride=self.args.stride, device="cpu")["intervals"]
         return _metrics(rep, None)
 
+    def oodd(self, pt: str, art: Any) -> dict[str, Any]:
+        """oodd-logs' result on one perturbation, cached by the artifact's hash (another artifact
+        never reads this one's results)."""
+        res = os.path.join(self.gdir, "results")
+        test_file = os.path.join(self.gdir, f"test-{pt}.mcap")
+        return _cached(
+            os.path.join(res, f"oodd-{art.sha256()[:12]}-s{self.args.stride}_{pt}.json"), lambda: self._oodd(test_file, art)
+        )
+
     def cell(self, pt: str, art: Any) -> dict[str, Any]:
         """One perturbation's results for every method that runs at this noise level (cached in ``--work``)."""
         from oodd_logs.io.reader import read_log
@@ -568,15 +619,12 @@ class _Group:
         if "pedm" in args.methods and self.noise in args.pedm_noise:
             tag = f"e{args.pedm_epochs}-n{args.pedm_train_episodes}"
             row["pedm"] = _cached(os.path.join(res, f"pedm-{tag}_{pt}.json"), lambda: self._pedm(tests()))
-        if "oodd" in args.methods and self.noise in args.oodd_noise:
-            # keyed by the model's hash: another artifact never reads this one's results
-            row["oodd"] = _cached(
-                os.path.join(res, f"oodd-{art.sha256()[:12]}-s{args.stride}_{pt}.json"), lambda: self._oodd(test_file, art)
-            )
+        if "oodd" in args.methods and self.noise in args.oodd_noise and art is not None:
+            row["oodd"] = self.oodd(pt, art)
         _log(
             f"σ={self.noise:g} {pt}: "
             + ", ".join(
-                f"{k} {v['native_step_auroc'] or v['step_auroc']:.3f}/{v['ood_f1'] or 0:.3f}"
+                f"{k} {_f(v['native_step_auroc'] or v['step_auroc'])}/{_f(v['ood_f1'])}"
                 for k, v in row.items()
                 if isinstance(v, dict)
             )
@@ -588,7 +636,34 @@ def _f(x: Any) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"
 
 
-def _family_markdown(rows, commands, args, snippet_len, context_len, timings) -> str:
+def _seed_table(noise: float, runs: list[list[dict[str, Any]]], perturbations: Sequence[str]) -> list[str]:
+    """Mean ± std (population) over training seeds of oodd-logs' snippet-end AUROC and OOD F1."""
+    import statistics as st
+
+    n = len(runs)
+    names = " / ".join(str(i) for i in range(n))
+    lines = [
+        f"## {n} training seeds (σ = {noise:g})",
+        "",
+        f"The model above (seed 0) and {n - 1} more of the same recipe with other training seeds "
+        "(`--seed-models`), each fitted the same way; oodd-logs snippet-end AUROC and OOD F1, mean ± std over "
+        f"the {n} (population std).",
+        "",
+        f"| perturbation | AUROC seed {names} | AUROC mean ± std | F1 seed {names} | F1 mean ± std |",
+        "|---|---|---:|---|---:|",
+    ]
+    for i, pt in enumerate(perturbations):
+        a = [r[i]["step_auroc"] for r in runs]
+        f = [r[i]["ood_f1"] or 0.0 for r in runs]
+        lines.append(
+            f"| {pt} | {' / '.join(f'{x:.2f}' for x in a)} | {st.mean(a):.2f} ± {st.pstdev(a):.2f} | "
+            f"{' / '.join(f'{x:.2f}' for x in f)} | {st.mean(f):.2f} ± {st.pstdev(f):.2f} |"
+        )
+    return lines
+
+
+def _family_markdown(rows, commands, args, snippet_len, context_len, timings, models=None, seeds=None,
+                     seed_rows=None) -> str:
     from benchmarks.common import command_line, load_avg, machine
 
     feats = list(args.features) if "onestep" in args.methods else []
@@ -656,12 +731,13 @@ def _family_markdown(rows, commands, args, snippet_len, context_len, timings) ->
         f"- one-step: `OneStepConfig` defaults (ridge {OneStepConfig.ridge:g}, mean of the window's step scores); "
         f"PEDM: `PEDMConfig` defaults (5 x 3x200, K=20, patience 8), at most {args.pedm_epochs} epochs on "
         f"{args.pedm_train_episodes or n_train} of the {n_train} training episodes, on the σ in "
-        f"{', '.join(f'{x:g}' for x in args.pedm_noise) or 'none'}; oodd-logs: `{os.path.basename(args.model)}` "
-        f"(trained on σ = 0.001, this recorder policy), `intervals` method, scan stride {args.stride}, on the σ in "
-        f"{', '.join(f'{x:g}' for x in args.oodd_noise) or 'none'}.",
+        f"{', '.join(f'{x:g}' for x in args.pedm_noise) or 'none'}; oodd-logs: "
+        + ("; ".join(f"`{os.path.basename(p)}` on σ = {n:g}" for n, p in (models or {}).items()) or "not run")
+        + f" (each trained and fitted on that σ's train and val logs), `intervals` method, scan stride {args.stride}.",
         "",
         *lines,
         "",
+        *[line for n, runs in (seed_rows or {}).items() for line in [*_seed_table(n, runs, args.perturb), ""]],
         "Logs (in `--work`, the same bytes again for the same command):",
         "",
         "```",
