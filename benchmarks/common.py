@@ -57,10 +57,11 @@ def command_line(module: str) -> str:
     work = os.environ.get("WORK", "").rstrip("/")
 
     def show(arg: str) -> str:
-        for prefix in ("", "--work=", "--results="):
+        key, eq, value = arg.partition("=")
+        for prefix in ("", key + eq) if eq else ("",):
             if work and (arg == prefix + work or arg.startswith(prefix + work + "/")):
                 rest = arg[len(prefix) + len(work):]
-                return prefix + "$WORK" + (rest if shlex.quote(rest) == rest else f'"{rest}"')
+                return prefix + "$WORK" + (rest if not rest or shlex.quote(rest) == rest else f'"{rest}"')
         return shlex.quote(arg)
 
     return f"python -m {module} " + " ".join(show(a) for a in sys.argv[1:])

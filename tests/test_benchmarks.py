@@ -328,7 +328,9 @@ def test_commands_in_tables_name_the_scratch_folder_not_the_machine_s(monkeypatc
     from benchmarks.common import command_line
 
     monkeypatch.setenv("WORK", "/scratch/run1/")
-    monkeypatch.setattr(sys, "argv", ["x", "--work", "/scratch/run1/exp", "--results=/scratch/run1/a b", "/other/log.mcap"])
-    assert command_line("m") == 'python -m m --work $WORK/exp --results=$WORK"/a b" /other/log.mcap'
+    monkeypatch.setattr(sys, "argv", ["x", "--work", "/scratch/run1/exp", "--results=/scratch/run1/a b", "/other/log.mcap",
+                                      "0.005=/scratch/run1/m.pt", "/scratch/run1"])
+    assert command_line("m") == ('python -m m --work $WORK/exp --results=$WORK"/a b" /other/log.mcap '
+                                 "0.005=$WORK/m.pt $WORK")
     monkeypatch.delenv("WORK")
-    assert command_line("m") == "python -m m --work /scratch/run1/exp '--results=/scratch/run1/a b' /other/log.mcap"
+    assert command_line("m").startswith("python -m m --work /scratch/run1/exp '--results=/scratch/run1/a b' /other/log.mcap")

@@ -733,7 +733,10 @@ def _family_markdown(rows, commands, args, snippet_len, context_len, timings, mo
         f"{args.pedm_train_episodes or n_train} of the {n_train} training episodes, on the σ in "
         f"{', '.join(f'{x:g}' for x in args.pedm_noise) or 'none'}; oodd-logs: "
         + ("; ".join(f"`{os.path.basename(p)}` on σ = {n:g}" for n, p in (models or {}).items()) or "not run")
-        + f" (each trained and fitted on that σ's train and val logs), `intervals` method, scan stride {args.stride}.",
+        + f" (each trained and fitted on that σ's train and val logs: `oodd-logs train noiseS/train.mcap --val "
+        "noiseS/val.mcap -o M.pt --num-threads 1 [--seed K]`, `oodd-logs fit M.pt noiseS/val.mcap --false-alarm-rate "
+        f"0.05`; the bundled model's fit also calibrated its alarm rule, which these metrics do not use), "
+        f"`intervals` method, scan stride {args.stride}.",
         "",
         *lines,
         "",
