@@ -48,7 +48,7 @@ DEFAULT_WORK = os.path.join(tempfile.gettempdir(), "oodd-exp")
 DEFAULT_RESULTS = os.path.join(REPO, "docs", "results")
 
 #: seeds of the four logs of a group (docs/scenarios.md: different seeds share no episodes)
-SEED_TRAIN, SEED_VAL, SEED_TEST_OOD, SEED_TEST_ID = 0, 1, 2, 3
+SEED_TRAIN, SEED_VAL, SEED_TEST_OOD, SEED_TEST_ID, SEED_CALIB = 0, 1, 2, 3, 5
 
 #: PEDM snippet rules reported (aggregate of a window's step scores, threshold rule): PEDM's
 #: default, and the median, which benchmarks/results/pedm.md shows is robust to rare huge ID steps.
@@ -136,9 +136,13 @@ def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[s
             os.remove(fitted)
     fit_over = dict(spec.fit_overrides)
     fit_over["num_threads"] = args.threads
+    if getattr(args, "refit", False) and os.path.exists(fitted):
+        os.remove(fitted)
+    calib = os.path.join(gdir, "calib.mcap")
+    calibrate = [calib] if spec.n_calib and os.path.exists(calib) else None
     if not os.path.exists(fitted):
         t0 = time.perf_counter()
-        fr = fit_from_files(model, [val], fitted, overrides=fit_over)
+        fr = fit_from_files(model, [val], fitted, overrides=fit_over, calibrate_files=calibrate)
         log(f"fitted {fitted} in {time.perf_counter() - t0:.1f} s; validation flag share "
             + ", ".join(f"{m} {v['combined']:.3f}" for m, v in fr.val_flag_share.items()))
     art = Artifact.load(fitted)
@@ -350,7 +354,8 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
     gdir = group_dir(args.work, env, level)
     results = load_results(args.results, env)
     key = lambda p: f"{level_label(env, level)} {p}"  # noqa: E731
-    todo = [p for p in perts if args.redo or args.redo_pedm or key(p) not in results["cells"] or
+    refit = getattr(args, "refit", False)
+    todo = [p for p in perts if args.redo or refit or args.redo_pedm or key(p) not in results["cells"] or
             (not args.no_pedm and not results["cells"][key(p)].get("pedm"))]
     if not todo and not args.retrain:
         log(f"{env} {level_label(env, level)}: all {len(perts)} cell(s) done (use --redo to re-evaluate)")
@@ -361,6 +366,8 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
         "val": (SEED_VAL, spec.n_val, None),
         "test-id": (SEED_TEST_ID, spec.n_test_id, None),
     }
+    if spec.n_calib:
+        files["calib"] = (SEED_CALIB, spec.n_calib, None)
     for name, (seed, n, _p) in files.items():
         record(os.path.join(gdir, f"{name}.mcap"), spec, level, seed=seed, episodes=n)
     t0 = time.perf_counter()
@@ -396,6 +403,8 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
                 "train": record_command(spec, level, "train.mcap", seed=SEED_TRAIN, episodes=spec.n_train),
                 "val": record_command(spec, level, "val.mcap", seed=SEED_VAL, episodes=spec.n_val),
                 "test_id": record_command(spec, level, "test-id.mcap", seed=SEED_TEST_ID, episodes=spec.n_test_id),
+                **({"calib": record_command(spec, level, "calib.mcap", seed=SEED_CALIB, episodes=spec.n_calib)}
+                   if spec.n_calib else {}),
                 "test_ood": record_command(spec, level, f"test-{pert}.mcap", seed=SEED_TEST_OOD,
                                            episodes=spec.n_test_ood, perturb=pert),
             },
@@ -447,6 +456,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--redo", action="store_true", help="re-evaluate our method on cells already in the results")
     p.add_argument("--redo-pedm", action="store_true", help="also refit and re-evaluate PEDM on them")
     p.add_argument("--retrain", action="store_true", help="retrain and refit the models of the cells run")
+    p.add_argument("--refit", action="store_true", help="refit the models of the cells run (masks, detectors, alarm rule)")
     p.add_argument("--tables-only", action="store_true", help="only rebuild tables and figures from the results")
     p.add_argument("--smoke", action="store_true",
                    help="one grid-world cell at toy size (tiny preset, a handful of episodes) into --results")
@@ -464,7 +474,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def smoke_spec(spec: EnvSpec) -> EnvSpec:
     """``spec`` at toy size: the ``tiny`` preset for one epoch, a few episodes, PEDM for one epoch."""
-    return replace(spec, n_train=6, n_val=4, n_test_ood=3, n_test_id=3, preset="tiny", train_budget=None,
+    return replace(spec, n_train=6, n_val=4, n_test_ood=3, n_test_id=3, n_calib=3, preset="tiny", train_budget=None,
                    train_overrides={"epochs": 1}, fit_overrides={}, pedm_train_episodes=6,
                    pedm={"epochs": 1, "ensemble_size": 2, "hidden": 16, "layers": 1, "particles": 4})
 

@@ -45,6 +45,8 @@ class EnvSpec:
         n_train, n_val: episodes (thesis: 200 / 50 everywhere).
         n_test_ood: perturbed test episodes per cell.
         n_test_id: unperturbed test episodes per group (shared by its cells).
+        n_calib: more nominal episodes per group, another seed, that fit the alarm rule's
+            false-alarm budget (``fit --calibrate``); 0 = a held-out share of the validation ones.
         pool_id_in_snippet_metrics: the thesis's test set holds the unperturbed episodes too
             (MountainCar, grid world), so they enter the snippet metrics; for CartPole the thesis's
             test set is perturbed episodes only, so the unperturbed ones give the false-alarm
@@ -79,6 +81,7 @@ class EnvSpec:
     pedm: dict[str, Any] = field(default_factory=dict)
     pedm_train_episodes: int | None = None
     train_budget: int | None = None
+    n_calib: int = 200
 
 
 ENVS: dict[str, EnvSpec] = {

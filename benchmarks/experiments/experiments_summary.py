@@ -114,7 +114,7 @@ def main() -> None:
         "alarms per hour of nominal operation (before the onset, and whole unperturbed episodes), the",
         "perturbed episodes with an alarm at or after the onset, and the median steps from the onset",
         "to that alarm. CUSUM: the model's fitted alarm rule (`fit --alarms-per-hour`, default 1),",
-        "calibrated as a plain `fit` does, on the held-out quarter of the validation episodes;",
+        "calibrated on 200 more nominal episodes of another seed (`fit --calibrate calib.mcap`);",
         "thesis rule: every run of snippets flagged by any `intervals` detector is one alarm; PEDM:",
         "the same rule on its mean/quantile snippet verdicts. n/a: the cell ran before event metrics.",
         "",

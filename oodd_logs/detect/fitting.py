@@ -501,17 +501,19 @@ def fit_from_files(
     overrides: dict[str, Any] | None = None,
     warn: Callable[[str], None] | None = None,
     spec: Any = None,
+    calibrate_files: Sequence[str | os.PathLike[str]] | None = None,
 ) -> FitResult:
-    """Load a model, fit it on validation logs (:func:`fit_logs`), and write the fitted artifact
-    to a NEW file: ``output``, default :func:`default_output_path` (never ``model_path`` itself
-    unless given explicitly), written atomically."""
+    """Load a model, fit it on validation logs (:func:`fit_logs`; ``calibrate_files`` fit the
+    alarm budget), and write the fitted artifact to a NEW file: ``output``, default
+    :func:`default_output_path` (never ``model_path`` itself unless given explicitly), written
+    atomically."""
     from oodd_logs.model.artifact import Artifact
 
     if not val_files:
         raise ConfigError("no validation logs given")
     artifact = Artifact.load(model_path)
     out = os.fspath(output) if output is not None else default_output_path(model_path)
-    result = fit_logs(artifact, val_files, overrides=overrides, warn=warn, spec=spec)
+    result = fit_logs(artifact, val_files, overrides=overrides, warn=warn, spec=spec, calibrate_files=calibrate_files)
     artifact.save(out)
     result.output = out
     return result
