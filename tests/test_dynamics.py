@@ -389,10 +389,51 @@ def test_the_linear_prior_fast_path_is_the_per_mask_loop():
 
 
 def test_the_linear_prior_is_checked():
-    model, _ = _grid_model(mask_actions=False)
-    with pytest.raises(ConfigError, match="continuous"):
+    model, _ = _grid_model(mask_actions=True)
+    with pytest.raises(ConfigError, match="masks never hide"):
         MaskedDynamics(model.encoder, context_len=C, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, linear_prior=True)
+    two = FeatureEncoder(SpaceSpec.multi_discrete([4, 4]), None).fit(
+        [dataclasses.replace(e, observations=np.stack([e.observations % 4, e.observations // 4], axis=1), actions=None)
+         for e in grid_episodes(2, 10, seed=0)])
+    with pytest.raises(ConfigError, match="one discrete state"):
+        MaskedDynamics(two, context_len=C, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, linear_prior=True)
     eps = oscillator_episodes(2, 20, seed=0)
     enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
     with pytest.raises(ConfigError, match="context step"):
         MaskedDynamics(enc, context_len=0, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, linear_prior=True)
+
+
+def _grid_prior_model() -> tuple[MaskedDynamics, torch.Tensor]:
+    eps = grid_episodes(12, 40, seed=0)
+    enc = FeatureEncoder(SpaceSpec.discrete(16), SpaceSpec.discrete(4), use_actions=True).fit(eps)
+    model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32, mask_actions=False,
+                           linear_prior=True, generator=torch.Generator().manual_seed(0))
+    x = torch.from_numpy(build_snippets(eps, enc, D).snippets)
+    assert model.fit_prior(x) == 1.0  # the walk is deterministic given the cell and the move
+    return model.eval(), x
+
+
+def test_a_discrete_prior_rolls_the_transition_table_over_hidden_steps():
+    """On a deterministic walk the table predicts every hidden cell from the last visible one and
+    the moves: with the network's output zeroed the errors stay small for stretches of any
+    length (the table's smoothing only), a wrong move makes them large, and a hidden cell is
+    never read."""
+    model, x = _grid_prior_model()
+    test = torch.from_numpy(build_snippets(grid_episodes(3, 30, seed=5), model.encoder, D).snippets)
+    masks = torch.from_numpy(training_masks(6, C, R, (0.2, 0.5, 1.0), np.random.default_rng(1)))
+    with torch.no_grad():
+        model.net.decoder.weight.zero_()
+        model.net.decoder.bias.zero_()
+        errors = model.masked_errors(test, masks)
+        assert errors.mean() < 0.1 and errors.max() < 0.5  # against log(16) = 2.8 for a uniform guess
+        moved = test.clone()
+        acts = model.layout.action_slice
+        moved[:, :, acts] = torch.roll(test[:, :, acts], 1, dims=-1)  # every move turned: the cells no longer follow
+        assert model.masked_errors(moved, masks).mean() > 20 * errors.mean()
+        mask = torch.zeros(len(test), D, dtype=torch.bool)
+        mask[:, [4, 5, 8]] = True
+        hidden = test.clone()
+        hidden[:, [4, 5, 8], :16] = torch.roll(test[:, [4, 5, 8], :16], 3, dims=-1)
+        torch.testing.assert_close(model.prior(hidden, mask), model.prior(test, mask), rtol=0, atol=0)
+        torch.testing.assert_close(model.masked_errors(test, masks, chunk_rows=7), _loop_errors(model, test, masks),
+                                   rtol=1e-5, atol=1e-6)

@@ -259,8 +259,8 @@ def test_train_cli_relative_options(tmp_path):
 
 
 def test_the_linear_prior_is_fitted_stored_and_turned_off_where_it_cannot_apply(tmp_path):
-    """A linear system's prior explains every change; the artifact keeps it; a discrete walk,
-    whose states are cells, trains without it."""
+    """A linear system's prior explains every change; the artifact keeps it; a discrete walk gets
+    a transition table, unless its masks hide the moves."""
     art = train_model(oscillator_episodes(8, 40, 0), oscillator_episodes(2, 40, 1), OSC_HEADER,
                       _tiny(epochs=1, linear_prior=True))
     assert art.config.linear_prior and art.model.linear_prior and art.summary["prior_r2"] > 0.9999
@@ -272,5 +272,8 @@ def test_the_linear_prior_is_fitted_stored_and_turned_off_where_it_cannot_apply(
     np.testing.assert_array_equal(snippet_errors(loaded.model, test, masks), snippet_errors(art.model, test, masks))
     grid = train_model(grid_episodes(6, 20, 0), grid_episodes(2, 20, 1), GRID_HEADER,
                        _tiny(epochs=1, use_actions=True, mask_actions=False, linear_prior=True))
-    assert not grid.config.linear_prior and "prior_r2" not in grid.summary
+    assert grid.config.linear_prior and grid.summary["prior_accuracy"] == 1.0  # a deterministic walk's table
+    hiding = train_model(grid_episodes(6, 20, 0), grid_episodes(2, 20, 1), GRID_HEADER,
+                         _tiny(epochs=1, use_actions=True, mask_actions=True, linear_prior=True))
+    assert not hiding.config.linear_prior and "prior_accuracy" not in hiding.summary  # masks hide the moves
     assert TrainConfig.from_dict({"epochs": 2}).linear_prior is False  # a model stored before it existed

@@ -18,6 +18,7 @@ Shapes: ``B`` snippets, ``M`` masks, ``Δ`` snippet length, ``F`` token width, `
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -28,6 +29,7 @@ from torch import nn
 
 from oodd_logs.errors import ConfigError
 from oodd_logs.model.gmlp import GMLP
+from oodd_logs.io.spaces import DISCRETE
 from oodd_logs.model.snippets import FeatureEncoder
 
 #: Bytes of one chunk's widest activation (the ``U`` output, rows x Δ x d_ffn float32) that a CPU
@@ -42,12 +44,18 @@ NOISE_MOMENTUM = 0.01
 __all__ = ["MaskedDynamics", "linear_prior_unsupported", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
 
 
-def linear_prior_unsupported(layout: Any, mask_actions: bool, context_len: int) -> str | None:
-    """Why a model with this layout cannot use the linear prior, or None when it can: the prior
-    rolls continuous states forward from a visible step with the recorded actions."""
-    if layout.num_continuous == 0 or layout.groups:
-        return "needs continuous (Box) states only"
-    if mask_actions and layout.action_width:
+def linear_prior_unsupported(encoder: Any, mask_actions: bool, context_len: int) -> str | None:
+    """Why a model over ``encoder``'s features cannot use the one-step prior, or None when it
+    can: the prior rolls continuous states forward with a linear map, or one discrete state with
+    a transition table per action, from a visible step with the recorded actions."""
+    lay = encoder.layout
+    continuous = lay.num_continuous > 0 and not lay.groups
+    discrete = lay.num_continuous == 0 and len(lay.groups) == 1
+    if not (continuous or discrete):
+        return "needs continuous (Box) states or one discrete state"
+    if discrete and lay.action_width and (encoder.action_space is None or encoder.action_space.kind != DISCRETE):
+        return "needs a Discrete action (or none) for a discrete state's transition table"
+    if mask_actions and lay.action_width:
         return "needs actions that masks never hide (or no actions)"
     if context_len < 1:
         return "needs a context step (context_len >= 1) to roll forward from"
@@ -206,12 +214,16 @@ class MaskedDynamics(nn.Module):
             self.register_buffer("_rel_cols", torch.zeros(lay.token_width), persistent=False)
         self.linear_prior = bool(linear_prior)
         if self.linear_prior:
-            why = linear_prior_unsupported(lay, self.mask_actions, self.context_len)
+            why = linear_prior_unsupported(encoder, self.mask_actions, self.context_len)
             if why:
                 raise ConfigError(f"linear prior: {why}")
-            self.register_buffer("prior_w", torch.zeros(lay.token_width + 1, self._n_cont))
-            self.register_buffer("input_lo", torch.full((lay.token_width,), -torch.inf))
-            self.register_buffer("input_hi", torch.full((lay.token_width,), torch.inf))
+            if self._groups:  # log transition probabilities per action (the last row: no action)
+                size = self._groups[0][0][1]
+                self.register_buffer("prior_logp", torch.full((lay.action_width + 1, size, size), -math.log(size)))
+            else:
+                self.register_buffer("prior_w", torch.zeros(lay.token_width + 1, self._n_cont))
+                self.register_buffer("input_lo", torch.full((lay.token_width,), -torch.inf))
+                self.register_buffer("input_hi", torch.full((lay.token_width,), torch.inf))
         self.reset_column_buffers()
 
     def reset_column_buffers(self) -> None:
@@ -255,19 +267,47 @@ class MaskedDynamics(nn.Module):
     def _held(self, tokens: torch.Tensor) -> torch.Tensor:
         """The network's view of ``tokens``: with the linear prior, each column held to the range
         the training tokens spanned; unchanged without it."""
-        if not self.linear_prior:
+        if not self.linear_prior or self._groups:
             return tokens
         return torch.clamp(tokens, self.input_lo.to(tokens.dtype), self.input_hi.to(tokens.dtype))
 
     def _add_prior(self, pred: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """Predictions plus the prior: added to the continuous outputs, or as log probabilities to
+        the discrete state's logits (which follow the continuous outputs, none here)."""
+        if self._groups:
+            return pred + prior
         c = self._n_cont
         return torch.cat([pred[..., :c] + prior, pred[..., c:]], dim=-1)
+
+    def _discrete_prior(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The transition table rolled over hidden steps: ``(B, Δ, K)`` log probabilities of the
+        discrete state's cells (a visible step's own cell has probability 1)."""
+        (col, size), _ = self._groups[0]
+        t32 = tokens.float()
+        cells = t32[..., col : col + size]  # (B, Δ, K) one-hot
+        A = self.layout.action_width
+        if A:
+            act = t32[..., self.layout.action_slice]
+            a_idx = torch.where(act.sum(dim=-1) > 0, act.argmax(dim=-1), torch.full_like(act[..., 0], A, dtype=torch.long))
+        else:
+            a_idx = torch.zeros(t32.shape[:2], dtype=torch.long, device=t32.device)
+        table = self.prior_logp.exp()  # (A + 1, K, K): row = current cell, column = next cell
+        flat = table.permute(1, 0, 2).reshape(size, -1)  # (K, (A + 1)·K)
+        hidden = mask.unsqueeze(-1)
+        probs = [cells[:, 0]]
+        for t in range(1, self.snippet_len):
+            nxt = (probs[-1] @ flat).view(-1, A + 1, size)  # (B, A + 1, K): next-cell probabilities under each action
+            step = nxt.gather(1, a_idx[:, t - 1].view(-1, 1, 1).expand(-1, 1, size)).squeeze(1)
+            probs.append(torch.where(hidden[:, t], step, cells[:, t]))
+        return torch.stack(probs, dim=1).clamp_min(1e-6).log()
 
     def prior(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """The linear prior's state predictions ``(B, Δ, c)`` float32: a visible step's own state, a
         masked step's state rolled forward by ``prior_w`` from the previous step's prediction
         and action. ``tokens (B, Δ, F)`` in the network's frame (relative columns applied),
         ``mask (B, Δ)`` bool."""
+        if self._groups:
+            return self._discrete_prior(tokens, mask)
         c = self._n_cont
         w = self.prior_w
         t32 = tokens.float()
@@ -285,11 +325,14 @@ class MaskedDynamics(nn.Module):
         """:meth:`prior` of every snippet under every mask, ``(b·M, Δ, c)`` float32 (row ``i·M + j``
         for snippet ``i`` under mask ``j``), for masks that leave the context visible: the
         actions' part is computed once per snippet, and only steps some mask hides are rolled."""
+        b, D, Fw = tokens.shape
+        M = masks.shape[0]
+        if self._groups:
+            rows = tokens.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)
+            return self._discrete_prior(rows, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
         c = self._n_cont
         w = self.prior_w
         t32 = tokens.float()
-        b, D, Fw = t32.shape
-        M = masks.shape[0]
         drive = torch.addmm(w[-1], t32[..., c:].reshape(b * D, Fw - c), w[c:-1]).view(b, D, 1, c)
         a = w[:c]
         truth = t32[..., :c].unsqueeze(2)  # (b, Δ, 1, c)
@@ -305,10 +348,34 @@ class MaskedDynamics(nn.Module):
         return torch.stack(states, dim=2).reshape(b * M, D, c)
 
     @torch.no_grad()
+    def _fit_transition_table(self, tokens: torch.Tensor, pseudo_count: float = 1.0) -> float:
+        """``prior_logp`` from the training snippets' transition counts per action, each row
+        smoothed by ``pseudo_count`` spread evenly over the cells (a row never seen is uniform).
+        Returns the share of transitions whose most likely next cell is the one observed."""
+        (col, size), _ = self._groups[0]
+        A = self.layout.action_width
+        cur = tokens[:, :-1, col : col + size].argmax(dim=-1).reshape(-1)
+        nxt = tokens[:, 1:, col : col + size].argmax(dim=-1).reshape(-1)
+        if A:
+            act = tokens[:, :-1, self.layout.action_slice].reshape(-1, A)
+            a_idx = torch.where(act.sum(dim=-1) > 0, act.argmax(dim=-1), torch.full_like(cur, A))
+        else:
+            a_idx = torch.zeros_like(cur)
+        counts = torch.zeros(A + 1, size, size, dtype=torch.float64, device=tokens.device)
+        counts.index_put_((a_idx, cur, nxt), torch.ones_like(cur, dtype=torch.float64), accumulate=True)
+        counts += pseudo_count / size
+        probs = counts / counts.sum(dim=-1, keepdim=True)
+        self.prior_logp.copy_(probs.log().float())
+        return float((probs[a_idx, cur].argmax(dim=-1) == nxt).double().mean())
+
+    @torch.no_grad()
     def fit_prior(self, tokens: torch.Tensor, max_pairs: int = 200_000, ridge: float = 1e-6) -> float:
-        """Fit ``prior_w`` by ridge least squares of each step's state on the previous token, and
-        the network's input range, on training snippets ``(S, Δ, F)``. Returns the prior's
-        one-step R² over the state columns (1 = the linear dynamics explain every change)."""
+        """Fit the prior on training snippets ``(S, Δ, F)``: for continuous states ``prior_w`` by
+        ridge least squares of each step's state on the previous token, and the network's input
+        range, returning the one-step R² over the state columns; for a discrete state the
+        transition table (:meth:`_fit_transition_table`), returning its one-step accuracy."""
+        if self._groups:
+            return self._fit_transition_table(tokens.float())
         t, _ = self._relative(tokens.float())
         c = self._n_cont
         x = t[:, :-1].reshape(-1, t.shape[-1]).double()

@@ -190,10 +190,11 @@ def _train(
     mask_rng = np.random.default_rng(seeds[2])
     val_rng = np.random.default_rng(seeds[3])
 
-    if config.linear_prior and linear_prior_unsupported(encoder.layout, config.mask_actions, config.context_len):
+    if config.linear_prior and linear_prior_unsupported(encoder, config.mask_actions, config.context_len):
         config = replace(config, linear_prior=False)
     model = MaskedDynamics.from_config(encoder, config, generator=weight_gen).to(dev)
-    prior_r2 = model.fit_prior(torch.from_numpy(train_set.snippets).to(dev)) if model.linear_prior else None
+    prior_fit = model.fit_prior(torch.from_numpy(train_set.snippets).to(dev)) if model.linear_prior else None
+    prior_key = "prior_accuracy" if encoder.layout.groups else "prior_r2"
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
 
     x_train = torch.from_numpy(train_set.snippets).to(dev)  # (S, Δ, F)
@@ -287,7 +288,7 @@ def _train(
             "seconds": time.perf_counter() - t_start,
             "device": str(dev),
             "parameters": model.num_parameters(),
-            **({"prior_r2": prior_r2} if prior_r2 is not None else {}),
+            **({prior_key: prior_fit} if prior_fit is not None else {}),
         },
     )
 

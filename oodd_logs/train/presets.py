@@ -141,6 +141,11 @@ PRESETS: dict[str, Preset] = {
             TrainConfig(
                 context_len=5, recon_len=8, n_blocks=3, d_model=64, d_ffn=256, mask_ratios=(0.8,),
                 lr=1e-3, batch_size=128, epochs=30, early_stop_patience=8, stride=1, use_actions=True,
+                # the moves stay visible and each hidden cell starts from the training episodes'
+                # transition table rolled from the last visible cell: a turned move is then as
+                # improbable as a slip, where the network alone reconstructed 6 hidden cells
+                # near chance at p = 0.3 (linear_prior.md)
+                mask_actions=False, linear_prior=True,
             ),
             _GRID_FIT,
         ),
