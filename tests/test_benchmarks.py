@@ -69,6 +69,7 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
                                 d / "shift.md")
     then["short_masks"] = (["benchmarks.experiments.short_masks", "--smoke", "--out", str(d / "short.md")],
                            d / "short.md")
+    then["ensembles"] = (["benchmarks.experiments.ensembles", "--smoke", "--out", str(d / "ens.md")], d / "ens.md")
     done: dict[str, tuple[subprocess.CompletedProcess, Path]] = {}
     with ThreadPoolExecutor(max_workers=2) as pool:
         for stage in (first, then):
@@ -334,3 +335,18 @@ def test_commands_in_tables_name_the_scratch_folder_not_the_machine_s(monkeypatc
                                  "0.005=$WORK/m.pt $WORK")
     monkeypatch.delenv("WORK")
     assert command_line("m").startswith("python -m m --work /scratch/run1/exp '--results=/scratch/run1/a b' /other/log.mcap")
+
+
+def test_ensembles(runs):
+    t = _table(runs, "ensembles", ["model", "snippet-end AUROC", "OOD F1"], rows=3)
+    assert [r["model"] for r in t] == ["seed0.pt", "seed1.pt", "ensemble of 2"]
+    assert all(0.0 <= _num(r["snippet-end AUROC"]) <= 1.0 and 0.0 <= _num(r["OOD F1"]) <= 1.0 for r in t)
+
+
+def test_an_ensemble_score_is_the_geometric_mean_of_its_models():
+    sys.path.insert(0, str(REPO))
+    from benchmarks.experiments.ensembles import ensemble_scores
+
+    a, b = [1.0, 4.0, 0.5], [4.0, 1.0, 0.5]
+    assert ensemble_scores([a, b]).tolist() == pytest.approx([2.0, 2.0, 0.5])
+    assert ensemble_scores([a]).tolist() == pytest.approx(a)
