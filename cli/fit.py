@@ -22,6 +22,9 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--visible-counts", metavar="N,N,...",
               help="Draw candidates for exactly these visible counts, each keeping its share of the masks "
                    "(instead of the min-max range), e.g. 3,22,26.")
+@click.option("--masks", metavar="MASK,MASK,...",
+              help="Use exactly these inference masks instead of choosing them, written as info shows them "
+                   "(c context, . visible, # masked), e.g. prediction masks that hide only the last steps.")
 @click.option("--num-per-unmasked", type=click.IntRange(min=1), help="Candidate masks drawn per visible count.")
 @click.option("--pwr", type=click.FloatRange(min=0), help="β in eps_adj = N^β · eps (0 = no adjustment).")
 @click.option("--detection-err-rate", type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
@@ -82,6 +85,8 @@ def fit(model, val_files, output, as_json, force, calibrate_files, log_spec=None
         except ValueError:
             raise click.BadParameter(f"{overrides['visible_counts']!r} is not a comma-separated list of counts",
                                      param_hint="--visible-counts") from None
+    if "masks" in overrides:
+        overrides["masks"] = tuple(m.strip() for m in overrides["masks"].split(",") if m.strip())
     if overrides.get("num_threads") == 0:
         overrides["num_threads"] = None  # CLI 0 = leave torch's default (None in FitConfig)
 

@@ -20,7 +20,9 @@ def type_ok(value: Any, annotation: str) -> bool:
             return True
         if alt in ("bool", "str") and type(value).__name__ == alt:
             return True
-        if alt.startswith("tuple") and isinstance(value, (list, tuple)) and all(
+        if alt.startswith("tuple[str") and isinstance(value, (list, tuple)) and all(type(x) is str for x in value):
+            return True
+        if alt.startswith("tuple") and not alt.startswith("tuple[str") and isinstance(value, (list, tuple)) and all(
             type(x) in (int, float) and math.isfinite(x) for x in value
         ):
             return True

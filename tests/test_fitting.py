@@ -197,3 +197,19 @@ def test_fit_with_a_false_alarm_rate_calibrates_the_interval_detectors(trained):
                                   str(trained["dir"] / "cal.pt"), "--num-threads", "1", "--false-alarm-rate", "0.05"])
     assert r.exit_code == 0, r.output
     assert "calibrated for a false-alarm rate of 5.0%" in r.stdout
+
+
+def test_given_masks_are_the_inference_masks(trained, tmp_path):
+    """fit --masks uses exactly the masks given (here prediction masks hiding the last steps) and
+    refuses a mask that does not fit the model's snippets, in one line."""
+    given = ["ccc....#", "ccc...##", "ccc..###"]
+    out = tmp_path / "pred.pt"
+    r = CliRunner().invoke(main, ["fit", trained["model"], str(trained["val"]), "-o", str(out), "--num-threads", "1",
+                                  "--masks", ",".join(given)])
+    assert r.exit_code == 0, r.output
+    inf = Artifact.load(out).inference
+    assert inf.mask_strings == given and all(len(inf.detectors[m]) == 3 for m in METHODS)
+    for bad, why in (("cccc...#", "3 context steps"), ("ccc.....", "hides no step"), ("ccc..x.#", "use c for context")):
+        r = CliRunner().invoke(main, ["fit", trained["model"], str(trained["val"]), "-o", str(tmp_path / "b.pt"),
+                                      "--num-threads", "1", "--masks", bad])
+        assert r.exit_code == 1 and why in r.stderr and "Traceback" not in r.output, (bad, r.output)

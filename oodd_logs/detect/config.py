@@ -32,6 +32,10 @@ class FitConfig:
     #: its share of the M masks: detectors at several horizons (the CPU classic-control preset
     #: takes the counts its training masks left: short hidden stretches and a long one).
     visible_counts: tuple[int, ...] | None = None
+    #: when set, these masks (text as ``info`` shows them: context ``c``, visible ``.``, masked
+    #: ``#``) are the inference masks, one detector each, instead of the ones chosen from random
+    #: candidates: e.g. prediction masks that hide only the last steps of the window.
+    masks: tuple[str, ...] | None = None
     #: β in ε_adj = N**β · ε; > 0 makes masks with more visible steps earn their lower error.
     pwr: float = 0.27
     #: share of validation errors taken as lying in low-density regions, per detector.
@@ -87,6 +91,7 @@ class FitConfig:
             (self.num_per_unmasked >= 1, "num_per_unmasked must be >= 1"),
             (self.visible_counts is None or (len(self.visible_counts) > 0 and all(
                 isinstance(n, int) and n >= 0 for n in self.visible_counts)), "visible_counts must be counts >= 0"),
+            (self.masks is None or len(self.masks) > 0, "masks must name at least one mask"),
             (self.pwr >= 0, "pwr must be >= 0"),
             (0 < self.detection_err_rate < 1, "detection_err_rate must be in (0, 1)"),
             (self.false_alarm_rate is None or 0 < self.false_alarm_rate < 1, "false_alarm_rate must be in (0, 1)"),

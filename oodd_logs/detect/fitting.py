@@ -237,8 +237,11 @@ def fit_inference(
         )
 
     rng = np.random.default_rng(config.seed)
-    candidates = candidate_masks(C, R, config.min_unmasked, config.max_unmasked, config.num_per_unmasked, rng,
-                                 counts=config.visible_counts)
+    if config.masks:
+        candidates = given_masks(config.masks, C, D)
+    else:
+        candidates = candidate_masks(C, R, config.min_unmasked, config.max_unmasked, config.num_per_unmasked, rng,
+                                     counts=config.visible_counts)
     device = resolve_device(config.device)
     if config.precision == "bf16" and not bf16_units(device.type):
         raise ConfigError(f"this {device.type.upper()} has no bf16 units (AMX or AVX-512-bf16 on CPU, or CUDA), so it "
@@ -258,8 +261,9 @@ def fit_inference(
         return errs
 
     with _torch_threads(config.num_threads):
-        selection = select_masks(candidates, errors_fn, config.num_inf_masks, config.pwr, C,
-                                 per_count=config.visible_counts is not None)
+        num = len(candidates) if config.masks else config.num_inf_masks
+        selection = select_masks(candidates, errors_fn, num, config.pwr, C,
+                                 per_count=config.visible_counts is not None and not config.masks)
 
     errors = selection.errors  # (S, M)
     calibration = None
@@ -318,6 +322,26 @@ def fit_inference(
         error_seconds=timing["errors"],
         alarms=alarms,
     )
+
+
+def given_masks(texts: Sequence[str], context_len: int, snippet_len: int) -> np.ndarray:
+    """Masks given as text (``ccccc...#``) as ``(M, Δ)`` bool, or a ConfigError naming the bad one:
+    each must be Δ steps long, with the model's C context steps, and hide at least one step."""
+    from oodd_logs.detect.masks import mask_from_string
+
+    rows = []
+    for text in texts:
+        try:
+            mask, ctx = mask_from_string(text)
+        except ValueError:
+            raise ConfigError(f"mask {text!r}: use c for context, . for visible and # for masked steps") from None
+        if len(mask) != snippet_len or ctx != context_len:
+            raise ConfigError(f"mask {text!r}: the model's snippets have {context_len} context steps and "
+                              f"{snippet_len} steps in all (e.g. {'c' * context_len + '.' * (snippet_len - context_len - 1) + '#'})")
+        if not mask.any():
+            raise ConfigError(f"mask {text!r} hides no step; a detector judges the error on hidden steps")
+        rows.append(mask)
+    return np.stack(rows)
 
 
 @contextlib.contextmanager
