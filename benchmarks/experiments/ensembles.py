@@ -132,13 +132,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.stride = 4
     if not args.models or not args.test:
         p.error("give --models and --test, or --smoke")
+    from oodd_logs.errors import OoddError
+
     try:
         rows = evaluate(args.models, args.test, args.stride)
-    except Exception as exc:  # a clear line, never a traceback, for a bad model or log
-        from oodd_logs.errors import OoddError
-
-        if not isinstance(exc, OoddError):
-            raise
+    except OoddError as exc:  # a clear line, never a traceback, for a bad model or log
         print(f"error: {exc}", file=sys.stderr)
         return 1
     emit(_markdown(args.label or "labelled", rows, args), args.out)

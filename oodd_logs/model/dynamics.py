@@ -279,6 +279,16 @@ class MaskedDynamics(nn.Module):
         c = self._n_cont
         return torch.cat([pred[..., :c] + prior, pred[..., c:]], dim=-1)
 
+    def _action_index(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Each token's action as an index of the transition table, ``tokens.shape[:-1]`` long:
+        its one-hot action column, or the last row where it has none (an episode's final step,
+        or a log without actions)."""
+        A = self.layout.action_width
+        if not A:
+            return torch.zeros(tokens.shape[:-1], dtype=torch.long, device=tokens.device)
+        act = tokens[..., self.layout.action_slice]
+        return torch.where(act.sum(dim=-1) > 0, act.argmax(dim=-1), torch.full_like(act[..., 0], A, dtype=torch.long))
+
     def _discrete_prior(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """The transition table rolled over hidden steps: ``(B, Δ, K)`` log probabilities of the
         discrete state's cells (a visible step's own cell has probability 1)."""
@@ -286,11 +296,7 @@ class MaskedDynamics(nn.Module):
         t32 = tokens.float()
         cells = t32[..., col : col + size]  # (B, Δ, K) one-hot
         A = self.layout.action_width
-        if A:
-            act = t32[..., self.layout.action_slice]
-            a_idx = torch.where(act.sum(dim=-1) > 0, act.argmax(dim=-1), torch.full_like(act[..., 0], A, dtype=torch.long))
-        else:
-            a_idx = torch.zeros(t32.shape[:2], dtype=torch.long, device=t32.device)
+        a_idx = self._action_index(t32)  # (B, Δ)
         table = self.prior_logp.exp()  # (A + 1, K, K): row = current cell, column = next cell
         flat = table.permute(1, 0, 2).reshape(size, -1)  # (K, (A + 1)·K)
         hidden = mask.unsqueeze(-1)
@@ -308,44 +314,48 @@ class MaskedDynamics(nn.Module):
         ``mask (B, Δ)`` bool."""
         if self._groups:
             return self._discrete_prior(tokens, mask)
-        c = self._n_cont
-        w = self.prior_w
         t32 = tokens.float()
-        B, D, Fw = t32.shape
-        drive = torch.addmm(w[-1], t32[..., c:].reshape(B * D, Fw - c), w[c:-1]).view(B, D, c)  # actions and intercept
-        a = w[:c]
-        hidden = mask.unsqueeze(-1)
-        states = [t32[:, 0, :c]]
-        for t in range(1, self.snippet_len):
-            step = torch.addmm(drive[:, t - 1], states[-1], a)  # (B, c)
-            states.append(torch.where(hidden[:, t], step, t32[:, t, :c]))
-        return torch.stack(states, dim=1)
+        truth = t32[..., : self._n_cont].transpose(0, 1)  # (Δ, B, c)
+        drive = self._drive(t32).transpose(0, 1)
+        return self._roll(truth, drive, mask.t().unsqueeze(-1), mask.any(dim=0)).transpose(0, 1)
 
     def prior_per_mask(self, tokens: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         """:meth:`prior` of every snippet under every mask, ``(b·M, Δ, c)`` float32 (row ``i·M + j``
-        for snippet ``i`` under mask ``j``), for masks that leave the context visible: the
-        actions' part is computed once per snippet, and only steps some mask hides are rolled."""
+        for snippet ``i`` under mask ``j``): the actions' part is computed once per snippet, not
+        once per mask."""
         b, D, Fw = tokens.shape
         M = masks.shape[0]
         if self._groups:
             rows = tokens.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)
             return self._discrete_prior(rows, masks.unsqueeze(0).expand(b, M, D).reshape(b * M, D))
         c = self._n_cont
-        w = self.prior_w
         t32 = tokens.float()
-        drive = torch.addmm(w[-1], t32[..., c:].reshape(b * D, Fw - c), w[c:-1]).view(b, D, 1, c)
-        a = w[:c]
-        truth = t32[..., :c].unsqueeze(2)  # (b, Δ, 1, c)
-        hidden = masks.t().reshape(D, 1, M, 1)  # (Δ, 1, M, 1)
-        rolled = masks.any(dim=0).tolist()
-        states = [truth[:, t].expand(b, M, c) for t in range(self.context_len)]
-        for t in range(self.context_len, D):
-            if not rolled[t]:
-                states.append(truth[:, t].expand(b, M, c))
+        truth = t32[..., :c].transpose(0, 1).unsqueeze(2)  # (Δ, b, 1, c)
+        drive = self._drive(t32).transpose(0, 1).unsqueeze(2)  # (Δ, b, 1, c)
+        states = self._roll(truth, drive, masks.t().reshape(D, 1, M, 1), masks.any(dim=0))  # (Δ, b, M, c)
+        return states.permute(1, 2, 0, 3).reshape(b * M, D, c)
+
+    def _drive(self, tokens: torch.Tensor) -> torch.Tensor:
+        """The linear prior's action and intercept term of every step, ``(B, Δ, c)``."""
+        w = self.prior_w
+        B, D, Fw = tokens.shape
+        c = self._n_cont
+        return torch.addmm(w[-1], tokens[..., c:].reshape(B * D, Fw - c), w[c:-1]).view(B, D, c)
+
+    def _roll(self, truth: torch.Tensor, drive: torch.Tensor, hidden: torch.Tensor, rolled: torch.Tensor) -> torch.Tensor:
+        """The linear rollout, time first: ``truth`` and ``drive`` ``(Δ, ..., c)``, ``hidden``
+        ``(Δ, ..., 1)`` broadcasting against them, ``rolled (Δ,)`` whether any row hides that step
+        (the others are their own truth). Returns ``(Δ, *broadcast shape, c)``."""
+        a = self.prior_w[:self._n_cont]
+        shape = torch.broadcast_shapes(truth.shape[1:], hidden.shape[1:])
+        states = [truth[0].expand(shape)]
+        for t, roll in enumerate(rolled.tolist()[1:], start=1):
+            if not roll:
+                states.append(truth[t].expand(shape))
                 continue
-            step = torch.matmul(states[-1], a) + drive[:, t - 1]  # (b, M, c)
-            states.append(torch.where(hidden[t], step, truth[:, t]))
-        return torch.stack(states, dim=2).reshape(b * M, D, c)
+            step = torch.matmul(states[-1], a) + drive[t - 1]
+            states.append(torch.where(hidden[t], step, truth[t]))
+        return torch.stack(states)
 
     @torch.no_grad()
     def _fit_transition_table(self, tokens: torch.Tensor, pseudo_count: float = 1.0) -> float:
@@ -356,11 +366,7 @@ class MaskedDynamics(nn.Module):
         A = self.layout.action_width
         cur = tokens[:, :-1, col : col + size].argmax(dim=-1).reshape(-1)
         nxt = tokens[:, 1:, col : col + size].argmax(dim=-1).reshape(-1)
-        if A:
-            act = tokens[:, :-1, self.layout.action_slice].reshape(-1, A)
-            a_idx = torch.where(act.sum(dim=-1) > 0, act.argmax(dim=-1), torch.full_like(cur, A))
-        else:
-            a_idx = torch.zeros_like(cur)
+        a_idx = self._action_index(tokens[:, :-1]).reshape(-1)
         counts = torch.zeros(A + 1, size, size, dtype=torch.float64, device=tokens.device)
         counts.index_put_((a_idx, cur, nxt), torch.ones_like(cur, dtype=torch.float64), accumulate=True)
         counts += pseudo_count / size

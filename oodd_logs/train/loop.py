@@ -123,10 +123,10 @@ def resolve_horizon(config: TrainConfig, episodes: Sequence[Episode], header: Lo
     resolved, and the window growth that decided them (:func:`oodd_logs.train.stability.window_growth`; None when not measured)."""
     from oodd_logs.train.stability import UNSTABLE_GROWTH, window_growth
 
-    if config.short_mask_ratios is None and config.linear_prior is not None:
-        return config, None
+    if config.short_mask_ratios is None:  # nothing to choose: None follows the (absent) short masks
+        return dataclasses.replace(config, linear_prior=bool(config.linear_prior)), None
     growth = window_growth(episodes, header.observation_space, header.action_space, config.recon_len)
-    short = growth is not None and growth > UNSTABLE_GROWTH and config.short_mask_ratios is not None
+    short = growth is not None and growth > UNSTABLE_GROWTH
     ratios = config.short_mask_ratios if short else config.mask_ratios
     prior = short if config.linear_prior is None else config.linear_prior
     return dataclasses.replace(config, mask_ratios=ratios, short_mask_ratios=None, linear_prior=prior), growth
