@@ -231,9 +231,40 @@ def test_experiments_cell_end_to_end(runs):
     for rep in events.values():
         assert rep["num_perturbed_episodes"] == 3 and 0 <= rep["num_detected"] <= 3
         assert rep["false_alarms_per_hour"] == pytest.approx(rep["false_alarms"] / rep["nominal_hours"])
+    # the one-step peer beside PEDM: the same windows, both snippet rules, the thesis rule's events
+    onestep = cell["onestep"]
+    assert onestep["config"]["features"] == "poly"
+    assert onestep["config"]["snippet_len"] == cell["pedm"]["config"]["snippet_len"]
+    assert 0.0 <= onestep["native_step_auroc"] <= 1.0
+    assert set(onestep["rules"]) == {"mean/quantile", "median/quantile"}
+    for rule in onestep["rules"].values():
+        assert rule["events"]["num_perturbed_episodes"] == 3 and 0 <= rule["events"]["num_detected"] <= 3
     tables = _tables(md.read_text())
     assert tables[0][0]["perturbation"] == "rotation=90"
+    assert tables[0][0]["one-step OOD F1"] != "not run" and 0.0 <= _num(tables[0][0]["one-step per-step AUROC native"]) <= 1
+    assert {"one-step mean", "one-step median"} <= {r["method"] for r in tables[1]}
     assert (md.parent / "gridworld.png").stat().st_size > 0
+
+
+def test_experiments_runs_a_missing_peer_only(runs, tmp_path):
+    """A cell that has our results and PEDM's but not the one-step peer's gets the peer only: ours
+    is not re-evaluated (nor the model retrained or refitted), PEDM not refitted."""
+    md = _output(runs, "experiments")
+    work = md.parent / "work"
+    before = json.loads((md.parent / "gridworld.json").read_text())
+    doc = json.loads(json.dumps(before))
+    del doc["cells"]["p=0.1 rotation=90"]["onestep"]
+    (tmp_path / "gridworld.json").write_text(json.dumps(doc))
+    stamps = {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()}
+    proc, _ = _run(["benchmarks.experiments.experiments", "--smoke", "--results", str(tmp_path), "--work", str(work)])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "one-step (poly) fitted" in proc.stderr
+    for line in (": ours ", "PEDM fitted", "model.pt in", "model.fitted.pt in"):  # ours evaluated, PEDM or ours fitted
+        assert line not in proc.stderr, line
+    assert {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()} == stamps
+    old, new = before["cells"]["p=0.1 rotation=90"], json.loads((tmp_path / "gridworld.json").read_text())["cells"]
+    new = new["p=0.1 rotation=90"]
+    assert {k for k in old if old[k] != new.get(k)} == {"updated"}  # the peer's results come out the same
 
 
 def test_experiments_analysis(runs):
@@ -251,9 +282,12 @@ def test_experiments_summary(runs):
     assert (f1[0]["experiment"], f1[0]["level"], f1[0]["perturbation"]) == ("GridWorld", "p=0.1", "rotation=90")
     assert _num(f1[0]["ID FA (intervals)"]) >= 0
     # every rule's events: "FA/h · detected/perturbed · median delay", the cell's 3 perturbed episodes
-    for col in ("ours, CUSUM", "ours, thesis rule", "PEDM, thesis rule"):
+    for col in ("ours, CUSUM", "ours, thesis rule", "PEDM, thesis rule", "one-step, thesis rule"):
         fa_h, detected, _delay = alarms[0][col].split(" · ")
         assert float(fa_h) >= 0 and detected.endswith("/3"), col
+    # the one-step peer beside PEDM: its per-step AUROC and its two rules' OOD F1
+    assert 0.0 <= _num(f1[0]["one-step per-step AUROC"]) <= 1.0
+    assert all(0.0 <= float(x) <= 1.0 for x in f1[0]["one-step OOD F1 mean / median"].split(" / "))
 
 
 def test_model_quality(runs):

@@ -1,4 +1,4 @@
-"""The thesis's three experiments at CPU scale: record, train, fit, evaluate (ours and PEDM), tabulate.
+"""The thesis's three experiments at CPU scale: record, train, fit, evaluate (ours and the peers), tabulate.
 
 One command runs one cell or a whole grid (run from the repository root)::
 
@@ -13,9 +13,11 @@ For each group (env, noise level or slip p) it records seeded logs (train seed 0
 test 2, unperturbed test 3) under ``--work`` (default ``oodd-exp`` in the temporary folder, never the repository),
 trains ONE model and fits it once (all three threshold methods), then for each perturbation of the
 group records the perturbed test set, scans it once and judges it with every threshold method
-(:func:`oodd_logs.evaluation.evaluate.scan_for_evaluation`), and runs the PEDM baseline
-(:mod:`benchmarks.experiments.pedm`) on the same logs. Everything cached is reused: a second run only
-re-evaluates what is missing (``--redo`` re-evaluates, ``--retrain`` retrains).
+(:func:`oodd_logs.evaluation.evaluate.scan_for_evaluation`), and runs the two peers on the same logs:
+the PEDM baseline (:mod:`benchmarks.experiments.pedm`) and the one-step least-squares baseline
+(:mod:`benchmarks.experiments.onestep`, the floor ours must clear). Everything cached is reused: a
+second run only evaluates what is missing, and only for the method that misses it (``--redo``
+re-evaluates ours, ``--redo-pedm`` / ``--redo-onestep`` a peer, ``--retrain`` retrains).
 
 Results go to ``docs/results/<env>.json`` (one entry per cell, updated atomically after each
 cell) and from there to ``docs/results/<env>.md`` and ``docs/results/<env>.png``
@@ -53,6 +55,8 @@ SEED_TRAIN, SEED_VAL, SEED_TEST_OOD, SEED_TEST_ID, SEED_CALIB = 0, 1, 2, 3, 5
 #: PEDM snippet rules reported (aggregate of a window's step scores, threshold rule): PEDM's
 #: default, and the median, which benchmarks/results/pedm.md shows is robust to rare huge ID steps.
 PEDM_RULES = (("mean", "quantile"), ("median", "quantile"))
+#: the one-step peer's snippet rules: PEDM's two, so the peers compare rule by rule
+ONESTEP_RULES = PEDM_RULES
 
 _T0 = time.perf_counter()
 
@@ -314,24 +318,27 @@ def fit_pedm(gdir: str, spec: EnvSpec, snippet_len: int, context_len: int, args:
     return model, val.episodes, info
 
 
-def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, spec: EnvSpec, info: dict) -> dict[str, Any]:
-    from benchmarks.experiments.pedm import evaluate_pedm
-    from benchmarks.experiments.peers import peer_events
+def evaluate_peer_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, spec: EnvSpec, info: dict,
+                       rules: Sequence[tuple[str, str]]) -> dict[str, Any]:
+    """A fitted peer's results on one cell: per snippet rule its threshold, snippet metrics, false
+    alarms and thesis-rule events, and its native per-step AUROC (judged as ours is: the same
+    test episodes, the unperturbed ones pooled where the experiment pools them)."""
+    from benchmarks.experiments.peers import evaluate_peer, peer_events
     from oodd_logs.io.reader import read_log
 
     ood_eps = read_log(ood_file).episodes
     id_eps = read_log(id_file).episodes
     comp = ood_eps + id_eps if spec.pool_id_in_snippet_metrics else ood_eps
     cfg = model.config
-    rules: dict[str, Any] = {}
+    out: dict[str, Any] = {}
     native = None
-    for agg, thr in PEDM_RULES:
+    for agg, thr in rules:
         model.config = replace(cfg, snippet_aggregate=agg, threshold=thr)
         model.fit_threshold(val_eps)
-        report, nat = evaluate_pedm(model, comp)
-        clean, _ = evaluate_pedm(model, ood_eps + id_eps)
+        report, nat = evaluate_peer(model, comp)
+        clean, _ = evaluate_peer(model, ood_eps + id_eps)
         native = _nan_none(nat)
-        rules[f"{agg}/{thr}"] = {
+        out[f"{agg}/{thr}"] = {
             "threshold": float(model.threshold_),
             "metrics": report.to_dict(episodes=False),
             "false_alarms": {
@@ -342,12 +349,38 @@ def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, sp
             "events": peer_events(model, ood_eps + id_eps).to_dict(),
         }
     model.config = cfg
-    return {**info, "native_step_auroc": native, "rules": rules}
+    return {**info, "native_step_auroc": native, "rules": out}
+
+
+def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, spec: EnvSpec, info: dict) -> dict[str, Any]:
+    """PEDM's results on one cell under :data:`PEDM_RULES`."""
+    return evaluate_peer_cell(model, val_eps, ood_file, id_file, spec, info, PEDM_RULES)
+
+
+# --------------------------------------------------------------------------- one-step
+def fit_onestep(gdir: str, snippet_len: int, context_len: int) -> tuple[Any, Any, dict]:
+    """Fit the one-step least-squares peer (``poly`` features) on the group's whole training log,
+    its residual scales and threshold on the validation log (not cached: it fits in seconds)."""
+    from benchmarks.experiments.onestep import OneStep, OneStepConfig
+    from oodd_logs.io.reader import read_log
+
+    train, val = read_log(os.path.join(gdir, "train.mcap")), read_log(os.path.join(gdir, "val.mcap"))
+    cfg = OneStepConfig(snippet_len=snippet_len, context_len=context_len)
+    t0 = time.perf_counter()
+    model = OneStep(cfg).fit(train.episodes, val.episodes, observation_space=train.header.observation_space,
+                             action_space=train.header.action_space)
+    seconds = time.perf_counter() - t0
+    log(f"one-step ({cfg.features}) fitted on {len(train.episodes)} episodes in {seconds:.1f} s "
+        f"({model.num_features_} features)")
+    info = {"config": asdict(cfg), "fit_seconds": round(seconds, 1), "train_episodes": len(train.episodes),
+            "num_features": model.num_features_, "train_transitions": model.num_train_transitions_}
+    return model, val.episodes, info
 
 
 # --------------------------------------------------------------------------- driver
 def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Namespace) -> None:
-    """One model: record, train, fit, then every requested perturbation cell (ours + PEDM)."""
+    """One model: record, train, fit, then every requested perturbation cell (ours and each peer,
+    each only where its results are missing or asked for again)."""
     from oodd_logs.evaluation.evaluate import rejudge, scan_for_evaluation
 
     spec = ENVS[env]
@@ -355,9 +388,16 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
     results = load_results(args.results, env)
     key = lambda p: f"{level_label(env, level)} {p}"  # noqa: E731
     refit = getattr(args, "refit", False)
-    todo = [p for p in perts if args.redo or refit or args.redo_pedm or key(p) not in results["cells"] or
-            (not args.no_pedm and not results["cells"][key(p)].get("pedm"))]
-    if not todo and not args.retrain:
+    redo_ours = args.redo or refit or args.retrain
+    stored = lambda p, what: bool(results["cells"].get(key(p), {}).get(what))  # noqa: E731
+    # what each cell needs, method by method: a cell missing only a peer runs that peer only
+    need = {p: {"ours": redo_ours or not stored(p, "ours"),
+                "pedm": not args.no_pedm and (args.redo_pedm or not stored(p, "pedm")),
+                "onestep": not getattr(args, "no_onestep", False)
+                           and (getattr(args, "redo_onestep", False) or not stored(p, "onestep"))}
+            for p in perts}
+    todo = [p for p in perts if any(need[p].values())]
+    if not todo:
         log(f"{env} {level_label(env, level)}: all {len(perts)} cell(s) done (use --redo to re-evaluate)")
         return
     log(f"== {env} {level_label(env, level)}: cells {', '.join(todo)} (work dir {gdir})")
@@ -370,60 +410,48 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
         files["calib"] = (SEED_CALIB, spec.n_calib, None)
     for name, (seed, n, _p) in files.items():
         record(os.path.join(gdir, f"{name}.mcap"), spec, level, seed=seed, episodes=n)
-    t0 = time.perf_counter()
-    fitted, model_info = train_and_fit(gdir, spec, args)
-    model_info["seconds_train_and_fit_this_run"] = round(time.perf_counter() - t0, 1)
-    id_file = os.path.join(gdir, "test-id.mcap")
     from oodd_logs.model.artifact import Artifact
 
-    art = Artifact.load(fitted)
-    id_scans = scan_for_evaluation([id_file], art, stride=spec.scan_stride, batch_size=args.batch_size)
-    cal_dets, cal_info = calibrated_detectors(art)
-    model_info["calibration"] = cal_info
-    log(f"validation calibration: per-detector rate {cal_info['rate']} (combined held-out target {cal_info['target']})")
-    id_scans[CALIBRATED] = [rejudge(id_scans["intervals"][0], CALIBRATED, cal_dets, rule="any-detector")]
+    id_file = os.path.join(gdir, "test-id.mcap")
+    run_ours = any(need[p]["ours"] for p in todo)
+    # the peers judge the snippets ours judges: Δ and C of the model stored with the cells, so a
+    # run of the peers alone needs no model (and never trains one)
+    windows = None if run_ours else _stored_windows([results["cells"][key(p)] for p in todo])
+    if windows is None:
+        t0 = time.perf_counter()
+        fitted, model_info = train_and_fit(gdir, spec, args)
+        model_info["seconds_train_and_fit_this_run"] = round(time.perf_counter() - t0, 1)
+        art = Artifact.load(fitted)
+        windows = (art.snippet_len, art.context_len)
+    if run_ours:
+        id_scans = scan_for_evaluation([id_file], art, stride=spec.scan_stride, batch_size=args.batch_size)
+        cal_dets, cal_info = calibrated_detectors(art)
+        model_info["calibration"] = cal_info
+        log(f"validation calibration: per-detector rate {cal_info['rate']} (combined held-out target {cal_info['target']})")
+        id_scans[CALIBRATED] = [rejudge(id_scans["intervals"][0], CALIBRATED, cal_dets, rule="any-detector")]
     pedm_model = pedm_val = pedm_info = None
+    onestep_model = onestep_val = onestep_info = None
     for pert in todo:
         ood_file = record(os.path.join(gdir, f"test-{pert}.mcap"), spec, level, seed=SEED_TEST_OOD,
                           episodes=spec.n_test_ood, perturb=pert)
-        t0 = time.perf_counter()
         cell = dict(results["cells"].get(key(pert), {}))
-        ours = evaluate_ours(fitted, ood_file, id_scans, spec, args, cal_dets)
-        cell.update({
-            "env": env,
-            "level_name": spec.level_name,
-            "level": level,
-            "perturbation": pert,
-            "test": {
-                "ood_file": ood_file, "id_file": id_file, "n_test_ood": spec.n_test_ood, "n_test_id": spec.n_test_id,
-                "onset": list(spec.onset), "stride": spec.scan_stride,
-                "id_episodes_in_snippet_metrics": spec.pool_id_in_snippet_metrics,
-            },
-            "commands": {
-                "train": record_command(spec, level, "train.mcap", seed=SEED_TRAIN, episodes=spec.n_train),
-                "val": record_command(spec, level, "val.mcap", seed=SEED_VAL, episodes=spec.n_val),
-                "test_id": record_command(spec, level, "test-id.mcap", seed=SEED_TEST_ID, episodes=spec.n_test_id),
-                **({"calib": record_command(spec, level, "calib.mcap", seed=SEED_CALIB, episodes=spec.n_calib)}
-                   if spec.n_calib else {}),
-                "test_ood": record_command(spec, level, f"test-{pert}.mcap", seed=SEED_TEST_OOD,
-                                           episodes=spec.n_test_ood, perturb=pert),
-            },
-            "thesis": {k: asdict(v) for k, v in thesis_value(env, level, pert).items()},
-            "model": model_info,
-            **ours,
-        })
-        log(f"{env} {level_label(env, level)} {pert}: ours "
-            + ", ".join(f"{m} F1 {r['ood']['f1'] if r['ood']['f1'] is not None else float('nan'):.3f}"
-                        for m, r in ours["ours"].items())
-            + f" ({time.perf_counter() - t0:.1f} s)")
-        if not args.no_pedm and (args.redo_pedm or not cell.get("pedm")):
+        if need[pert]["ours"]:
+            _evaluate_ours_cell(cell, env, level, pert, spec, fitted, ood_file, id_file, id_scans, cal_dets,
+                                model_info, args)
+        if need[pert]["pedm"]:
             if pedm_model is None:
-                pedm_model, pedm_val, pedm_info = fit_pedm(gdir, spec, art.snippet_len, art.context_len, args)
+                pedm_model, pedm_val, pedm_info = fit_pedm(gdir, spec, *windows, args)
             cell["pedm"] = evaluate_pedm_cell(pedm_model, pedm_val, ood_file, id_file, spec, pedm_info)
-        if cell.get("pedm"):
-            r = cell["pedm"]["rules"]
-            log("  PEDM " + ", ".join(f"{k} F1 {v['metrics']['ood']['f1']}" for k, v in r.items())
-                + f", native step AUROC {cell['pedm']['native_step_auroc']}")
+        if need[pert]["onestep"]:
+            if onestep_model is None:
+                onestep_model, onestep_val, onestep_info = fit_onestep(gdir, *windows)
+            cell["onestep"] = evaluate_peer_cell(onestep_model, onestep_val, ood_file, id_file, spec, onestep_info,
+                                                 ONESTEP_RULES)
+        for name, peer in (("PEDM", "pedm"), ("one-step", "onestep")):
+            if cell.get(peer):
+                r = cell[peer]["rules"]
+                log(f"  {name} " + ", ".join(f"{k} F1 {v['metrics']['ood']['f1']}" for k, v in r.items())
+                    + f", native step AUROC {cell[peer]['native_step_auroc']}")
         cell["updated"] = time.strftime("%Y-%m-%d %H:%M:%S")
         results["cells"][key(pert)] = cell
         results["machine"] = f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, torch threads {args.threads}"
@@ -433,6 +461,53 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
             results["commands"].append(cmd)
         save_results(args.results, env, results)
         write_reports(args.results, [env])
+
+
+def _stored_windows(cells: Sequence[dict[str, Any]]) -> tuple[int, int] | None:
+    """``(Δ, C)`` of the model whose results the stored cells hold (from its training config), or
+    None when a cell lacks it or the cells disagree."""
+    found = set()
+    for c in cells:
+        tc = (c.get("model") or {}).get("train_config") or {}
+        if "context_len" not in tc or "recon_len" not in tc:
+            return None
+        found.add((int(tc["context_len"]) + int(tc["recon_len"]), int(tc["context_len"])))
+    return found.pop() if len(found) == 1 else None
+
+
+def _evaluate_ours_cell(cell: dict[str, Any], env: str, level: float, pert: str, spec: EnvSpec, fitted: str,
+                        ood_file: str, id_file: str, id_scans: dict[str, list[Any]], cal_dets: list[Any],
+                        model_info: dict[str, Any], args: argparse.Namespace) -> None:
+    """Evaluate our model on one cell and write its results, set-up and commands into ``cell``."""
+    t0 = time.perf_counter()
+    ours = evaluate_ours(fitted, ood_file, id_scans, spec, args, cal_dets)
+    cell.update({
+        "env": env,
+        "level_name": spec.level_name,
+        "level": level,
+        "perturbation": pert,
+        "test": {
+            "ood_file": ood_file, "id_file": id_file, "n_test_ood": spec.n_test_ood, "n_test_id": spec.n_test_id,
+            "onset": list(spec.onset), "stride": spec.scan_stride,
+            "id_episodes_in_snippet_metrics": spec.pool_id_in_snippet_metrics,
+        },
+        "commands": {
+            "train": record_command(spec, level, "train.mcap", seed=SEED_TRAIN, episodes=spec.n_train),
+            "val": record_command(spec, level, "val.mcap", seed=SEED_VAL, episodes=spec.n_val),
+            "test_id": record_command(spec, level, "test-id.mcap", seed=SEED_TEST_ID, episodes=spec.n_test_id),
+            **({"calib": record_command(spec, level, "calib.mcap", seed=SEED_CALIB, episodes=spec.n_calib)}
+               if spec.n_calib else {}),
+            "test_ood": record_command(spec, level, f"test-{pert}.mcap", seed=SEED_TEST_OOD,
+                                       episodes=spec.n_test_ood, perturb=pert),
+        },
+        "thesis": {k: asdict(v) for k, v in thesis_value(env, level, pert).items()},
+        "model": model_info,
+        **ours,
+    })
+    log(f"{env} {level_label(env, level)} {pert}: ours "
+        + ", ".join(f"{m} F1 {r['ood']['f1'] if r['ood']['f1'] is not None else float('nan'):.3f}"
+                    for m, r in ours["ours"].items())
+        + f" ({time.perf_counter() - t0:.1f} s)")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -451,10 +526,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="a TrainConfig field over the preset and the experiment's overrides, e.g. n_blocks=6 (repeatable)")
     p.add_argument("--pedm-epochs", type=int, help="PEDM epochs (default: experiments_spec)")
     p.add_argument("--no-pedm", action="store_true", help="skip the PEDM baseline")
+    p.add_argument("--no-onestep", action="store_true", help="skip the one-step least-squares baseline")
     p.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
     p.add_argument("--batch-size", type=int, default=512, help="snippets per forward pass when scanning")
     p.add_argument("--redo", action="store_true", help="re-evaluate our method on cells already in the results")
-    p.add_argument("--redo-pedm", action="store_true", help="also refit and re-evaluate PEDM on them")
+    p.add_argument("--redo-pedm", action="store_true", help="refit and re-evaluate PEDM on cells already in the results")
+    p.add_argument("--redo-onestep", action="store_true",
+                   help="refit and re-evaluate the one-step baseline on cells already in the results")
     p.add_argument("--retrain", action="store_true", help="retrain and refit the models of the cells run")
     p.add_argument("--refit", action="store_true", help="refit the models of the cells run (masks, detectors, alarm rule)")
     p.add_argument("--tables-only", action="store_true", help="only rebuild tables and figures from the results")

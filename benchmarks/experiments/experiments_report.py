@@ -2,7 +2,7 @@
 
 ``docs/results/<env>.json`` holds one entry per cell (written by :mod:`benchmarks.experiments.experiments`);
 this module turns it into ``docs/results/<env>.md`` (thesis beside ours, every metric per threshold
-method, PEDM beside both, error diagnostics) and ``docs/results/<env>.png`` (the thesis's figure
+method, the peers PEDM and one-step beside both, error diagnostics) and ``docs/results/<env>.png`` (the thesis's figure
 style: a metric against the perturbation multiplier, a line per noise level).
 """
 
@@ -78,6 +78,16 @@ def _pedm_rule(cell: dict, rule: str) -> dict | None:
     return _get(cell, f"pedm.rules.{rule}")
 
 
+def _peer_rule(cell: dict, peer: str, rule: str) -> dict | None:
+    """One snippet rule's results of a peer (``pedm``, ``onestep``), or None where it has not run."""
+    return _get(cell, f"{peer}.rules.{rule}")
+
+
+#: the peers' snippet rules and the peers, as the tables name them
+PEER_RULES = ("mean/quantile", "median/quantile")
+PEERS = (("pedm", "PEDM"), ("onestep", "one-step"))
+
+
 # --------------------------------------------------------------------------- markdown
 def render_markdown(env: str, doc: dict) -> str:
     spec = ENVS[env]
@@ -111,13 +121,16 @@ def render_markdown(env: str, doc: dict) -> str:
         "",
         "Ours: `intervals / intervals val-cal. / μ+3σ / max`: the thesis's low-density intervals at the preset's",
         "rate, the same with the rate calibrated on validation data so that the M detectors TOGETHER flag",
-        "that share (docs/experiments.md), then the two baselines the thesis argues against. PEDM: snippet score = mean / median of the window's step scores, threshold = 0.99",
-        "quantile of validation snippet scores. Thesis values are those its text states (its figures are",
-        "missing from our copy); `-` where it gives none.",
+        "that share (docs/experiments.md), then the two baselines the thesis argues against. The peers:",
+        "PEDM (a probabilistic ensemble) and one-step (least squares of the state change on a `poly` feature",
+        "library, the floor ours must clear); snippet score = mean / median of the window's step scores,",
+        "threshold = 0.99 quantile of validation snippet scores. Thesis values are those its text states (its",
+        "figures are missing from our copy); `-` where it gives none.",
         "",
         "| " + spec.level_name + " | perturbation | OOD F1 thesis | OOD F1 ours | ID precision thesis | ID precision ours "
-        "| ID recall thesis | ID recall ours | PEDM OOD F1 | per-step AUROC ours / PEDM native |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| ID recall thesis | ID recall ours | PEDM OOD F1 | per-step AUROC ours / PEDM native "
+        "| one-step OOD F1 | one-step per-step AUROC native |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
         th = c.get("thesis", {})
@@ -126,12 +139,17 @@ def render_markdown(env: str, doc: dict) -> str:
         def three(metric: str, ours: dict = ours) -> str:
             return " / ".join(_f(_get(ours.get(m, {}), metric), 2) for m in METHODS)
 
-        pedm_f1 = " / ".join(_f(_get(_pedm_rule(c, r) or {}, "metrics.ood.f1"), 2) for r in ("mean/quantile", "median/quantile"))
+        def peer_f1(peer: str, c: dict = c) -> str:
+            if not c.get(peer):
+                return "not run"
+            return " / ".join(_f(_get(_peer_rule(c, peer, r) or {}, "metrics.ood.f1"), 2) for r in PEER_RULES)
+
         auc = f"{_f(_get(ours.get('intervals', {}), 'step_auroc'), 2)} / {_f(_get(c, 'pedm.native_step_auroc'), 2)}"
         lines.append(
             f"| {c['level']:g} | {c['perturbation']} | {th.get('ood_f1', {}).get('text', '-')} | {three('ood.f1')} "
             f"| {th.get('id_precision', {}).get('text', '-')} | {three('id.precision')} "
-            f"| {th.get('id_recall', {}).get('text', '-')} | {three('id.recall')} | {pedm_f1 if c.get('pedm') else 'not run'} | {auc} |"
+            f"| {th.get('id_recall', {}).get('text', '-')} | {three('id.recall')} | {peer_f1('pedm')} | {auc} "
+            f"| {peer_f1('onestep')} | {_f(_get(c, 'onestep.native_step_auroc'), 2)} |"
         )
     lines.append("")
 
@@ -150,10 +168,11 @@ def render_markdown(env: str, doc: dict) -> str:
     for c in cells:
         vfa = _get(c, "model.val_flag_share") or {}
         rows = [(METHOD_LABEL[m], c["ours"][m], c["false_alarms"][m], vfa.get(m)) for m in METHODS if m in c.get("ours", {})]
-        for rule in ("mean/quantile", "median/quantile"):
-            r = _pedm_rule(c, rule)
-            if r:
-                rows.append((f"PEDM {rule.split('/')[0]}", r["metrics"], r["false_alarms"], None))
+        for peer, label in PEERS:
+            for rule in PEER_RULES:
+                r = _peer_rule(c, peer, rule)
+                if r:
+                    rows.append((f"{label} {rule.split('/')[0]}", r["metrics"], r["false_alarms"], None))
         for name, r, fa, v in rows:
             lines.append(
                 f"| {c['level']:g} | {c['perturbation']} | {name} | {_f(r['ood']['precision'])} | {_f(r['ood']['recall'])} "
@@ -198,7 +217,8 @@ def render_markdown(env: str, doc: dict) -> str:
 
     # --- models
     lines += ["## Models", "", "| " + spec.level_name + " | preset | blocks | d_model | epochs (best) | stride | train s "
-              "| masks (visible steps) | detection_err_rate | PEDM fit s (epochs) |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "| masks (visible steps) | detection_err_rate | PEDM fit s (epochs) | one-step fit s (features) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     seen = set()
     for c in cells:
         if c["level"] in seen:
@@ -211,11 +231,13 @@ def render_markdown(env: str, doc: dict) -> str:
         masks = m.get("masks") or []
         vis = ",".join(str(s.count(".")) for s in masks) if masks and isinstance(masks[0], str) else "?"
         pedm = c.get("pedm") or {}
+        one = c.get("onestep") or {}
         lines.append(
             f"| {c['level']:g} | {m.get('preset', '?')} | {tc.get('n_blocks', '?')} | {tc.get('d_model', '?')} "
             f"| {ts.get('epochs_run', tc.get('epochs', '?'))} ({ts.get('best_epoch', '?')}) | {tc.get('stride', '?')} "
             f"| {_f(ts.get('seconds'), 0)} | {len(masks)} ({vis}) | {fc.get('detection_err_rate', '?')} "
-            f"| {_f(pedm.get('fit_seconds'), 0) if pedm else 'n/a'} ({pedm.get('epochs_run', '-')}) |"
+            f"| {_f(pedm.get('fit_seconds'), 0) if pedm else 'n/a'} ({pedm.get('epochs_run', '-')}) "
+            f"| {_f(one.get('fit_seconds'), 1) if one else 'n/a'} ({one.get('num_features', '-')}) |"
         )
     lines.append("")
     return "\n".join(lines)

@@ -18,6 +18,7 @@ from benchmarks.experiments.experiments_spec import ENVS, level_label
 
 RESULTS = os.path.join(REPO, "docs", "results")
 METHODS = ("intervals", "intervals_cal", "mean_std", "max")
+PEER_RULES = ("mean/quantile", "median/quantile")
 TITLES = {"gridworld": "GridWorld", "mountaincar": "MountainCar", "cartpole": "CartPole"}
 
 
@@ -46,15 +47,26 @@ def _event(ev: dict | None) -> str:
     return f"{_f(ev.get('false_alarms_per_hour'), 1)} · {det} · {_f(ev.get('delay_steps_median'), 0)}"
 
 
+def _rule(c: dict, peer: str, rule: str = "mean/quantile") -> dict:
+    """One snippet rule's results of a peer (``pedm``, ``onestep``) in a cell; empty if it has not run."""
+    return ((c.get(peer) or {}).get("rules") or {}).get(rule, {})
+
+
+def _peer_f1(c: dict, peer: str) -> str:
+    """``mean / median`` snippet OOD F1 of a peer's two rules, or ``n/a``."""
+    rules = (c.get(peer) or {}).get("rules", {})
+    return " / ".join(_f(rules[k]["metrics"]["ood"]["f1"]) for k in PEER_RULES if k in rules) or "n/a"
+
+
 def event_rows(results_dir: str) -> list[str]:
-    """One row per cell: the alarms of our fitted CUSUM rule, of the thesis's rule, and of PEDM's."""
+    """One row per cell: the alarms of our fitted CUSUM rule, of the thesis's rule, and of the peers'."""
     out = []
     for env, c in _cells(results_dir):
         ev = (c.get("events") or {}).get("intervals", {})
-        pedm = ((c.get("pedm") or {}).get("rules") or {}).get("mean/quantile", {})
         f1 = c["ours"]["intervals"]["ood"]["f1"]
         out.append(f"| {TITLES[env]} | {level_label(env, c['level'])} | {c['perturbation']} | {_f(f1)} | "
-                   f"{_event(ev.get('cusum'))} | {_event(ev.get('any-detector'))} | {_event(pedm.get('events'))} |")
+                   f"{_event(ev.get('cusum'))} | {_event(ev.get('any-detector'))} | "
+                   f"{_event(_rule(c, 'pedm').get('events'))} | {_event(_rule(c, 'onestep').get('events'))} |")
     return out
 
 
@@ -65,8 +77,6 @@ def rows(results_dir: str) -> list[str]:
         f1 = " / ".join(_f(ours[m]["ood"]["f1"]) if m in ours else "n/a" for m in METHODS)
         thesis = c.get("thesis", {}).get("ood_f1", {}).get("text", "-")
         pedm = c.get("pedm") or {}
-        rules = pedm.get("rules", {})
-        pf1 = " / ".join(_f(rules[k]["metrics"]["ood"]["f1"]) for k in ("mean/quantile", "median/quantile") if k in rules)
         ts = c["model"].get("train_summary", {})
         cal = (c["model"].get("calibration") or {}).get("rate")
         # CartPole keeps its unperturbed episodes out of the snippet metrics: their false
@@ -77,7 +87,8 @@ def rows(results_dir: str) -> list[str]:
         out.append(
             f"| {TITLES[env]} | {level_label(env, c['level'])} | {c['perturbation']} | {thesis} | {f1} | "
             f"{_f(ours['intervals']['step_auroc'])} / {_f(pedm.get('native_step_auroc'))} | "
-            f"{pf1 or 'n/a'} | {_f(fa)} | "
+            f"{_peer_f1(c, 'pedm')} | {_f((c.get('onestep') or {}).get('native_step_auroc'))} | "
+            f"{_peer_f1(c, 'onestep')} | {_f(fa)} | "
             f"{ts.get('best_epoch', '?')}/{ts.get('epochs_run', '?')} | {cal if cal is not None else 'n/a'} |"
         )
     return out
@@ -98,14 +109,17 @@ def main() -> None:
         "OOD F1 of the four threshold methods: `intervals` (the thesis's low-density intervals at the",
         "preset's per-detector rate), `intervals_cal` (the same, rate calibrated on validation data so",
         "all M detectors together flag the preset's rate: `fit --false-alarm-rate`), `μ+3σ`, `max`.",
-        "PEDM: snippet score = mean / median of the window's per-step scores. Per-step AUROC: ours",
-        "(max score of the snippets ending at a step) / PEDM's own. ID FA: share of the unperturbed",
-        "test episodes' snippets flagged by `intervals`. Epochs: best / run. Cal. rate: the",
-        "per-detector rate `intervals_cal` chose.",
+        "The peers: PEDM (a probabilistic ensemble) and one-step (least squares of the state change on a",
+        "`poly` feature library, the floor ours must clear); snippet score = mean / median of the",
+        "window's per-step scores, threshold = the 0.99 quantile of validation snippet scores.",
+        "Per-step AUROC: ours (max score of the snippets ending at a step) / PEDM's own; one-step's",
+        "own beside it. ID FA: share of the unperturbed test episodes' snippets flagged by",
+        "`intervals`. Epochs: best / run. Cal. rate: the per-detector rate `intervals_cal` chose.",
         "",
         "| experiment | level | perturbation | OOD F1 thesis | OOD F1 ours: intervals / cal. / μ+3σ / max "
-        "| per-step AUROC ours / PEDM | PEDM OOD F1 mean / median | ID FA (intervals) | epochs | cal. rate |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| per-step AUROC ours / PEDM | PEDM OOD F1 mean / median | one-step per-step AUROC "
+        "| one-step OOD F1 mean / median | ID FA (intervals) | epochs | cal. rate |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
         *rows(args.results),
         "",
         "## Alarms: false alarms per hour · perturbed episodes detected · median delay (steps)",
@@ -115,11 +129,13 @@ def main() -> None:
         "perturbed episodes with an alarm at or after the onset, and the median steps from the onset",
         "to that alarm. CUSUM: the model's fitted alarm rule (`fit --alarms-per-hour`, default 1),",
         "calibrated on 200 more nominal episodes of another seed (`fit --calibrate calib.mcap`);",
-        "thesis rule: every run of snippets flagged by any `intervals` detector is one alarm; PEDM:",
-        "the same rule on its mean/quantile snippet verdicts. n/a: the cell ran before event metrics.",
+        "thesis rule: every run of snippets flagged by any `intervals` detector is one alarm; PEDM and",
+        "one-step: the same rule on their mean/quantile snippet verdicts. n/a: the cell ran before",
+        "event metrics.",
         "",
-        "| experiment | level | perturbation | OOD F1 (intervals) | ours, CUSUM | ours, thesis rule | PEDM, thesis rule |",
-        "|---|---|---|---|---|---|---|",
+        "| experiment | level | perturbation | OOD F1 (intervals) | ours, CUSUM | ours, thesis rule | PEDM, thesis rule "
+        "| one-step, thesis rule |",
+        "|---|---|---|---|---|---|---|---|",
         *event_rows(args.results),
         "",
     ]
