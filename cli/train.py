@@ -63,6 +63,9 @@ def _short_ratios(ctx: click.Context, param: click.Parameter, value: str | None)
 @click.option("--linear-prior/--no-linear-prior", "linear_prior", default=None,
               help="Predict states as a linear one-step model from the last visible step plus the network's "
                    "correction, the network held to the training range (continuous states, visible actions).")
+@click.option("--prior-features", type=click.Choice(["linear", "poly"]),
+              help="The prior's regressors: linear, or poly (state, sin/cos, squares and their products, "
+                   "each also times each action) for nonlinear physics.")
 @click.option("--relative", "relative_features", multiple=True, metavar="NAME",
               help="State component the dynamics do not depend on the absolute value of (repeat; a name "
                    "such as 'cart position', or an index), read relative to the last context step. "

@@ -37,6 +37,25 @@ def oscillator_episodes(num: int, steps: int, seed: int, omega: float = 0.3, dam
     return out
 
 
+def pendulum_episodes(num: int, steps: int, seed: int, gravity: float = 9.8, dt: float = 0.05) -> list[Episode]:
+    """A pushed pendulum: ω' = ω + dt (u - g sin θ), θ' = θ + dt ω' with a random push u = ±1
+    (Discrete(2) actions): Box(2,) states whose change is nonlinear in the angle."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for e in range(num):
+        theta, omega = rng.uniform(-1.5, 1.5), rng.uniform(-1.0, 1.0)
+        obs, acts = [(theta, omega)], []
+        for _ in range(steps):
+            a = int(rng.integers(2))
+            omega = omega + dt * ((2 * a - 1) - gravity * np.sin(theta))
+            theta = theta + dt * omega
+            obs.append((theta, omega))
+            acts.append(a)
+        out.append(make_episode(e, np.asarray(obs, dtype=np.float32), np.asarray(acts, dtype=np.int64)))
+    return out
+
+
+PENDULUM_HEADER = LogHeader("Pendulum-v0", SpaceSpec.box([-9, -9], [9, 9]), SpaceSpec.discrete(2), 1_000_000, {})
 OSC_HEADER = LogHeader("Oscillator-v0", SpaceSpec.box([-10, -10], [10, 10]), None, 1_000_000, {})
 
 GRID = 4

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from _dynamics_data import grid_episodes, oscillator_episodes
+from _dynamics_data import grid_episodes, oscillator_episodes, pendulum_episodes
 
 from oodd_logs.errors import ConfigError
 from oodd_logs.io.spaces import SpaceSpec
@@ -401,6 +401,58 @@ def test_the_linear_prior_is_checked():
     enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
     with pytest.raises(ConfigError, match="context step"):
         MaskedDynamics(enc, context_len=0, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, linear_prior=True)
+
+
+def _pendulum_prior(features: str, seed: int = 0, gravity: float = 9.8) -> tuple[MaskedDynamics, torch.Tensor, float]:
+    """A prior model with ``features`` fitted on the pushed pendulum, snippets of a pendulum with
+    ``gravity``, and the prior's one-step R²."""
+    eps = pendulum_episodes(12, 60, seed=seed)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), SpaceSpec.discrete(2), use_actions=True).fit(eps)
+    model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32, mask_actions=False,
+                           linear_prior=True, prior_features=features, generator=torch.Generator().manual_seed(seed))
+    r2 = model.fit_prior(torch.from_numpy(build_snippets(eps, enc, D).snippets))
+    test = pendulum_episodes(4, 60, seed=seed + 100, gravity=gravity)
+    with torch.no_grad():
+        model.net.decoder.weight.zero_()  # the network's correction is zero: what is left is the prior
+        model.net.decoder.bias.zero_()
+    return model.eval(), torch.from_numpy(build_snippets(test, enc, D).snippets), r2
+
+
+def test_the_poly_prior_rolls_nonlinear_physics_where_the_linear_one_drifts():
+    """A pendulum's sin θ is in the poly library: its prior rolls every hidden stretch forward
+    near exactly where the linear prior's error is orders of magnitude larger; a changed gravity
+    stands out of it."""
+    masks = torch.from_numpy(training_masks(6, C, R, (0.5, 1.0), np.random.default_rng(1)))
+    poly, x, r2_poly = _pendulum_prior("poly")
+    lin, _, r2_lin = _pendulum_prior("linear")
+    assert poly.prior_features == "poly" and r2_poly > 0.999999 and r2_lin < r2_poly
+    with torch.no_grad():
+        e_poly, e_lin = poly.masked_errors(x, masks), lin.masked_errors(x, masks)
+        _, heavy, _ = _pendulum_prior("poly", gravity=12.0)
+        e_heavy = poly.masked_errors(heavy, masks)
+    inside = ((x[..., :2] <= poly.input_hi[:2]) & (x[..., :2] >= poly.input_lo[:2])).all(-1).all(-1)
+    assert inside.sum() > len(x) / 2  # beyond the training range the sine reads the range's edge
+    assert e_poly[inside].max() < 1e-5 and e_lin.median() > 1e3 * e_poly.median()
+    assert e_heavy.median() > 1e3 * e_poly.median()
+
+
+def test_the_poly_prior_never_reads_a_hidden_state_and_its_fast_path_is_the_loop():
+    model, x, _ = _pendulum_prior("poly", seed=2)
+    with torch.no_grad():
+        model.net.decoder.weight.normal_(0, 0.1)  # a network correction, so both parts are compared
+    x = x[:15]
+    mask = torch.zeros(len(x), D, dtype=torch.bool)
+    mask[:, [4, 5, 8]] = True
+    changed = x.clone()
+    changed[:, [4, 5, 8], :2] = torch.randn(len(x), 3, 2) * 50
+    masks = torch.from_numpy(training_masks(5, C, R, (0.2, 0.6, 0.9), np.random.default_rng(4)))
+    with torch.no_grad():
+        torch.testing.assert_close(model(changed, mask), model(x, mask), rtol=0, atol=0)
+        fast = model.masked_errors(x, masks, chunk_rows=8)
+    torch.testing.assert_close(fast, _loop_errors(model, x, masks), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ConfigError, match="prior features"):
+        MaskedDynamics(model.encoder, context_len=C, recon_len=R, n_blocks=1, d_model=8, d_ffn=16, mask_actions=False,
+                       linear_prior=True, prior_features="cubic")
 
 
 def _grid_prior_model() -> tuple[MaskedDynamics, torch.Tensor]:

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from _dynamics_data import GRID_HEADER, OSC_HEADER, grid_episodes, oscillator_episodes
+from _dynamics_data import GRID_HEADER, OSC_HEADER, PENDULUM_HEADER, grid_episodes, oscillator_episodes, pendulum_episodes
 from click.testing import CliRunner
 from conftest import write_toy_log
 
@@ -256,6 +256,9 @@ def test_train_cli_relative_options(tmp_path):
     assert res.exit_code == 0 and Artifact.load(out).config.relative_features == ()
     res = CliRunner().invoke(main, [*base, "--relative", "nope"])
     assert res.exit_code == 1 and "'nope' is not an observation component" in res.stderr
+    res = CliRunner().invoke(main, [*base, "--linear-prior", "--prior-features", "poly"])
+    assert res.exit_code == 0, res.output
+    assert Artifact.load(out).model.prior_features == "poly"
 
 
 def test_the_linear_prior_is_fitted_stored_and_turned_off_where_it_cannot_apply(tmp_path):
@@ -277,3 +280,23 @@ def test_the_linear_prior_is_fitted_stored_and_turned_off_where_it_cannot_apply(
                          _tiny(epochs=1, use_actions=True, mask_actions=True, linear_prior=True))
     assert not hiding.config.linear_prior and "prior_accuracy" not in hiding.summary  # masks hide the moves
     assert TrainConfig.from_dict({"epochs": 2}).linear_prior is False  # a model stored before it existed
+
+
+def test_the_poly_prior_is_fitted_stored_and_loaded(tmp_path):
+    """The poly prior explains a pushed pendulum's changes, which a linear map cannot; the
+    artifact keeps its weights and feature statistics, and errors survive the round trip."""
+    cfg = dict(epochs=1, use_actions=True, mask_actions=False, linear_prior=True)
+    train, val = pendulum_episodes(10, 50, 0), pendulum_episodes(2, 50, 1)
+    poly = train_model(train, val, PENDULUM_HEADER, _tiny(prior_features="poly", **cfg))
+    linear = train_model(train, val, PENDULUM_HEADER, _tiny(**cfg))
+    assert poly.config.prior_features == "poly" and poly.model.prior_features == "poly"
+    assert 1 - poly.summary["prior_r2"] < 1e-3 * (1 - linear.summary["prior_r2"])
+    loaded = Artifact.load(poly.save(tmp_path / "poly.pt"))
+    assert loaded.model.prior_features == "poly"
+    for name in ("prior_w", "prior_mu", "prior_sd", "prior_raw", "input_lo"):
+        torch.testing.assert_close(getattr(loaded.model, name), getattr(poly.model, name), rtol=0, atol=0)
+    test = build_snippets(pendulum_episodes(2, 50, 2), poly.encoder, poly.snippet_len).snippets
+    masks = training_masks(4, 3, 5, (0.4, 0.8), np.random.default_rng(0))
+    np.testing.assert_array_equal(snippet_errors(loaded.model, test, masks), snippet_errors(poly.model, test, masks))
+    with pytest.raises(ConfigError, match="prior_features"):
+        _tiny(prior_features="cubic").validate()

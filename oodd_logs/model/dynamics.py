@@ -41,7 +41,13 @@ GPU_CHUNK_ROWS = 16384
 #: constant of 100 steps, about one epoch of the CPU presets)
 NOISE_MOMENTUM = 0.01
 
-__all__ = ["MaskedDynamics", "linear_prior_unsupported", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
+#: one-step prior feature maps: ``linear`` (state, action, 1) or ``poly`` (a closed library of
+#: products of state, sin / cos of the raw state and squares, each also times each action)
+PRIOR_FEATURES = ("linear", "poly")
+#: ``poly`` leaves out the pairwise products above this many base columns (4 per state)
+_MAX_PAIR_BASE = 48
+
+__all__ = ["MaskedDynamics", "PRIOR_FEATURES", "linear_prior_unsupported", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
 
 
 def linear_prior_unsupported(encoder: Any, mask_actions: bool, context_len: int) -> str | None:
@@ -141,6 +147,12 @@ class MaskedDynamics(nn.Module):
             tokens spanned (``input_lo`` / ``input_hi``): a state beyond that range is then
             extrapolated by the linear dynamics instead of by a network that never saw it. Needs
             continuous states only, a context step, and actions that masks never hide.
+        prior_features: the continuous prior's regressors: ``linear`` (the previous token and 1)
+            or ``poly`` (of the previous state ``s``: ``s``, ``sin``/``cos`` of its raw value,
+            ``s²`` and their pairwise products, each also times each action column), which holds
+            smooth nonlinear physics such as a pendulum's ``sin θ`` or a hill's slope, so a long
+            hidden stretch rolls forward without the drift of a linear map. Its nonlinear terms
+            read the state held to the training range; the linear term extrapolates beyond it.
         generator: seeds the initial weights.
     """
 
@@ -158,6 +170,7 @@ class MaskedDynamics(nn.Module):
             noise_weighting=getattr(config, "noise_weighting", False),
             relative=tuple(getattr(config, "relative_features", None) or ()),
             linear_prior=bool(getattr(config, "linear_prior", False)),
+            prior_features=getattr(config, "prior_features", "linear"),
             generator=generator,
         )
 
@@ -174,6 +187,7 @@ class MaskedDynamics(nn.Module):
         noise_weighting: bool = False,
         relative: Sequence[int] = (),
         linear_prior: bool = False,
+        prior_features: str = "linear",
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -221,10 +235,31 @@ class MaskedDynamics(nn.Module):
                 size = self._groups[0][0][1]
                 self.register_buffer("prior_logp", torch.full((lay.action_width + 1, size, size), -math.log(size)))
             else:
-                self.register_buffer("prior_w", torch.zeros(lay.token_width + 1, self._n_cont))
                 self.register_buffer("input_lo", torch.full((lay.token_width,), -torch.inf))
                 self.register_buffer("input_hi", torch.full((lay.token_width,), torch.inf))
+        if prior_features not in PRIOR_FEATURES:
+            raise ConfigError(f"prior features must be one of {', '.join(PRIOR_FEATURES)}, got {prior_features!r}")
+        self.prior_features = prior_features if self.linear_prior and not self._groups else "linear"
+        if self.linear_prior and not self._groups:
+            if self.prior_features == "linear":
+                self.register_buffer("prior_w", torch.zeros(lay.token_width + 1, self._n_cont))
+            else:
+                c, A = self._n_cont, lay.action_width
+                n_feat = self._poly_width(c)
+                self.register_buffer("prior_w", torch.zeros(n_feat + 1, (A + 1) * c))  # (1, φ) x (1, actions) x state
+                self.register_buffer("prior_mu", torch.zeros(n_feat))
+                self.register_buffer("prior_sd", torch.ones(n_feat))
+                self.register_buffer("prior_raw", torch.tensor(np.stack([encoder.obs_std_[:c], encoder.obs_mean_[:c]]), dtype=torch.float32))
+                iu, ju = torch.triu_indices(4 * c, 4 * c) if 4 * c <= _MAX_PAIR_BASE else torch.zeros(2, 0, dtype=torch.long)
+                self.register_buffer("_pair_i", iu, persistent=False)
+                self.register_buffer("_pair_j", ju, persistent=False)
         self.reset_column_buffers()
+
+    @staticmethod
+    def _poly_width(c: int) -> int:
+        """Columns of the ``poly`` feature map of ``c`` continuous states (without the constant)."""
+        base = 4 * c
+        return base + (base * (base + 1) // 2 if base <= _MAX_PAIR_BASE else 0)
 
     def reset_column_buffers(self) -> None:
         """Fill the column buffers that follow from the layout (not stored in the state dict): call
@@ -237,6 +272,11 @@ class MaskedDynamics(nn.Module):
             if self.relative:
                 self._rel_cols.zero_()
                 self._rel_cols[list(self.relative)] = 1.0
+            if self.prior_features == "poly":
+                base = 4 * self._n_cont
+                iu, ju = torch.triu_indices(base, base) if base <= _MAX_PAIR_BASE else torch.zeros(2, 0, dtype=torch.long)
+                self._pair_i.copy_(iu)
+                self._pair_j.copy_(ju)
 
     # ----------------------------------------------------------------- core
     @property
@@ -336,24 +376,46 @@ class MaskedDynamics(nn.Module):
         return states.permute(1, 2, 0, 3).reshape(b * M, D, c)
 
     def _drive(self, tokens: torch.Tensor) -> torch.Tensor:
-        """The linear prior's action and intercept term of every step, ``(B, Δ, c)``."""
-        w = self.prior_w
+        """What every step's prediction of the next state takes from its action, computed once
+        per snippet: for ``linear`` the action and intercept term ``(B, Δ, c)``, for ``poly`` the
+        weights ``(1, action columns)`` ``(B, Δ, A + 1)`` of the per-action maps."""
         B, D, Fw = tokens.shape
         c = self._n_cont
+        if self.prior_features == "poly":
+            return torch.cat([tokens.new_ones(B, D, 1), tokens[..., c:]], dim=-1)
+        w = self.prior_w
         return torch.addmm(w[-1], tokens[..., c:].reshape(B * D, Fw - c), w[c:-1]).view(B, D, c)
 
+    def _poly(self, states: torch.Tensor) -> torch.Tensor:
+        """The ``poly`` feature map of states ``(..., c)`` in the network's frame, standardised with
+        the training statistics and led by a constant column: ``(..., 1 + width)``."""
+        held = torch.clamp(states, self.input_lo[: self._n_cont], self.input_hi[: self._n_cont])
+        raw = held * self.prior_raw[0] + self.prior_raw[1]
+        base = torch.cat([held, torch.sin(raw), torch.cos(raw), held * held], dim=-1)
+        feats = torch.cat([states, base[..., self._n_cont :], base[..., self._pair_i] * base[..., self._pair_j]], dim=-1)
+        feats = (feats - self.prior_mu) / self.prior_sd
+        return torch.cat([feats.new_ones(*feats.shape[:-1], 1), feats], dim=-1)
+
+    def _step(self, states: torch.Tensor, drive: torch.Tensor) -> torch.Tensor:
+        """One step of the prior from ``states (..., c)`` with that step's ``drive`` (:meth:`_drive`)."""
+        c = self._n_cont
+        if self.prior_features == "linear":
+            return torch.matmul(states, self.prior_w[:c]) + drive
+        per_action = torch.matmul(self._poly(states), self.prior_w)  # (..., (A + 1)·c)
+        per_action = per_action.unflatten(-1, (-1, c))
+        return (per_action * drive.unsqueeze(-1)).sum(dim=-2)
+
     def _roll(self, truth: torch.Tensor, drive: torch.Tensor, hidden: torch.Tensor, rolled: torch.Tensor) -> torch.Tensor:
-        """The linear rollout, time first: ``truth`` and ``drive`` ``(Δ, ..., c)``, ``hidden``
+        """The prior's rollout, time first: ``truth (Δ, ..., c)`` and ``drive`` (:meth:`_drive`), ``hidden``
         ``(Δ, ..., 1)`` broadcasting against them, ``rolled (Δ,)`` whether any row hides that step
         (the others are their own truth). Returns ``(Δ, *broadcast shape, c)``."""
-        a = self.prior_w[:self._n_cont]
         shape = torch.broadcast_shapes(truth.shape[1:], hidden.shape[1:])
         states = [truth[0].expand(shape)]
         for t, roll in enumerate(rolled.tolist()[1:], start=1):
             if not roll:
                 states.append(truth[t].expand(shape))
                 continue
-            step = torch.matmul(states[-1], a) + drive[t - 1]
+            step = self._step(states[-1], drive[t - 1])
             states.append(torch.where(hidden[t], step, truth[t]))
         return torch.stack(states)
 
@@ -384,21 +446,52 @@ class MaskedDynamics(nn.Module):
             return self._fit_transition_table(tokens.float())
         t, _ = self._relative(tokens.float())
         c = self._n_cont
-        x = t[:, :-1].reshape(-1, t.shape[-1]).double()
+        flat = t.reshape(-1, t.shape[-1])
+        self.input_lo.copy_(flat.min(dim=0).values)
+        self.input_hi.copy_(flat.max(dim=0).values)
+        x = t[:, :-1].reshape(-1, t.shape[-1])
         y = t[:, 1:, :c].reshape(-1, c).double()
         if len(x) > max_pairs:
             keep = torch.linspace(0, len(x) - 1, max_pairs, device=x.device).long()
             x, y = x[keep], y[keep]
-        x1 = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype, device=x.device)], dim=1)
-        gram = x1.T @ x1 + ridge * len(x1) * torch.eye(x1.shape[1], dtype=x.dtype, device=x.device)
-        w = torch.linalg.solve(gram, x1.T @ y)  # (F + 1, c)
-        self.prior_w.copy_(w.float())
-        flat = t.reshape(-1, t.shape[-1])
-        self.input_lo.copy_(flat.min(dim=0).values)
-        self.input_hi.copy_(flat.max(dim=0).values)
-        resid = (y - x1 @ w).pow(2).sum()
-        total = (y - y.mean(dim=0)).pow(2).sum().clamp_min(1e-30)
-        return float(1.0 - resid / total)
+        design = self._design(x)
+        n, width = len(y), self.prior_w.shape[0] * (1 if self.prior_features == "linear" else x.shape[1] - c + 1)
+        gram = torch.zeros(width, width, dtype=torch.float64, device=x.device)
+        rhs = torch.zeros(width, c, dtype=torch.float64, device=x.device)
+        for i in range(0, n, 16_384):
+            d = design(i, i + 16_384)
+            gram += d.T @ d
+            rhs += d.T @ y[i : i + 16_384]
+        gram += ridge * n * torch.eye(width, dtype=torch.float64, device=x.device)
+        w = torch.linalg.solve(gram, rhs)  # (width, c)
+        if self.prior_features == "linear":
+            self.prior_w.copy_(w.float())
+        else:  # rows: (feature, action weight) pairs -> columns: (action weight, state)
+            self.prior_w.copy_(w.view(-1, x.shape[1] - c + 1, c).reshape(self.prior_w.shape).float())
+        resid = sum(float((y[i : i + 16_384] - design(i, i + 16_384) @ w).pow(2).sum()) for i in range(0, n, 16_384))
+        total = float((y - y.mean(dim=0)).pow(2).sum().clamp_min(1e-30))
+        return 1.0 - resid / total
+
+    def _design(self, x: torch.Tensor) -> Callable[[int, int], torch.Tensor]:
+        """The prior's least-squares design over previous tokens ``x (N, F)``, as a function of a
+        row range (float64): ``(token, 1)`` for ``linear``; for ``poly`` every standardised
+        feature times every action weight ``(1, action columns)``, whose statistics it sets."""
+        c = self._n_cont
+        if self.prior_features == "linear":
+            return lambda i, j: torch.cat([x[i:j], x.new_ones(len(x[i:j]), 1)], dim=1).double()
+        self.prior_mu.zero_()
+        self.prior_sd.fill_(1.0)
+        sample = self._poly(x[:, :c])[:, 1:].double()
+        mu, sd = sample.mean(dim=0), sample.std(dim=0)
+        self.prior_mu.copy_(mu.float())
+        self.prior_sd.copy_(torch.where(sd > 1e-6 * mu.abs().clamp_min(1.0), sd, torch.ones_like(sd)).float())
+        drive = torch.cat([x.new_ones(len(x), 1), x[:, c:]], dim=1)
+
+        def rows(i: int, j: int) -> torch.Tensor:
+            f = self._poly(x[i:j, :c]).double()
+            return (f.unsqueeze(-1) * drive[i:j].double().unsqueeze(1)).flatten(1)
+
+        return rows
 
     def _relative(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``tokens`` with the relative columns minus their value at the last context step, and

@@ -82,6 +82,10 @@ class TrainConfig:
     #: over near the noise; over a long stretch it drifts and the network must undo it). The
     #: training run stores what it used.
     linear_prior: bool | None = False
+    #: the continuous prior's regressors: "linear" (the previous token and 1) or "poly" (state,
+    #: sin / cos of its raw value, squares and their pairwise products, each also times each
+    #: action), which follows smooth nonlinear physics over long hidden stretches.
+    prior_features: str = "linear"
     #: seeds the weights, the shuffling and the training / validation masks.
     seed: int = 0
     #: "auto" (cuda when available), "cpu" or "cuda".
@@ -131,6 +135,7 @@ class TrainConfig:
             (self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda"),
             (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
             (self.grad_clip is None or self.grad_clip > 0, "grad_clip must be > 0"),
+            (self.prior_features in ("linear", "poly"), "prior_features must be linear or poly"),
         ]
         for ok, msg in checks:
             if not ok:
