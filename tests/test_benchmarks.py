@@ -239,6 +239,23 @@ def test_experiments_cell_end_to_end(runs):
     assert set(onestep["rules"]) == {"mean/quantile", "median/quantile"}
     for rule in onestep["rules"].values():
         assert rule["events"]["num_perturbed_episodes"] == 3 and 0 <= rule["events"]["num_detected"] <= 3
+    # the group's nominal hour (five episodes at toy size): only false alarms, every rule, each method
+    work = md.parent / "work" / "gridworld" / "p0.1"
+    nominal = cell["nominal_hour"]
+    assert nominal["file"] == str(work / "nominal-hour.mcap") and (work / "nominal-hour.mcap").exists()
+    assert (nominal["episodes"], nominal["seed"], nominal["stride"]) == (5, 7, 1)
+    assert cell["commands"]["nominal_hour"].endswith("-o nominal-hour.mcap --episodes 5 --seed 7 --stochasticity 0.1")
+    assert list(nominal["ours"]["events"]["intervals"]) == ["cusum", "any-detector"]
+    peer_events = [r["events"] for peer in ("pedm", "onestep") for r in nominal[peer]["rules"].values()]
+    assert set(nominal["pedm"]["rules"]) == set(nominal["onestep"]["rules"]) == {"mean/quantile", "median/quantile"}
+    for rep in [*nominal["ours"]["events"]["intervals"].values(), *peer_events]:
+        assert rep["num_perturbed_episodes"] == 0 and rep["num_nominal_episodes"] == 5
+        assert 0 <= rep["nominal_episodes_alarmed"] <= 5 and rep["nominal_hours"] > 0
+        assert rep["false_alarms_per_hour"] == pytest.approx(rep["false_alarms"] / rep["nominal_hours"])
+    # the peers judge it at the thresholds they have in the cell
+    for peer in ("pedm", "onestep"):
+        for rule, r in nominal[peer]["rules"].items():
+            assert r["threshold"] == cell[peer]["rules"][rule]["threshold"]
     tables = _tables(md.read_text())
     assert tables[0][0]["perturbation"] == "rotation=90"
     assert tables[0][0]["one-step OOD F1"] != "not run" and 0.0 <= _num(tables[0][0]["one-step per-step AUROC native"]) <= 1
@@ -264,7 +281,38 @@ def test_experiments_runs_a_missing_peer_only(runs, tmp_path):
     assert {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()} == stamps
     old, new = before["cells"]["p=0.1 rotation=90"], json.loads((tmp_path / "gridworld.json").read_text())["cells"]
     new = new["p=0.1 rotation=90"]
-    assert {k for k in old if old[k] != new.get(k)} == {"updated"}  # the peer's results come out the same
+    # the peer's results come out the same, its nominal hour (judged again with it) too, but for its wall time
+    assert {k for k in old if old[k] != new.get(k)} <= {"updated", "nominal_hour"}
+    assert _figures(new["nominal_hour"]) == _figures(old["nominal_hour"])
+
+
+def _figures(nominal: dict) -> dict:
+    """A cell's nominal-hour results without the wall times."""
+    return {k: ({kk: vv for kk, vv in v.items() if kk != "seconds"} if isinstance(v, dict) else v)
+            for k, v in nominal.items()}
+
+
+def test_experiments_judges_a_missing_nominal_hour_only(runs, tmp_path):
+    """A cell with every result but the nominal hour gets that only: the stored model judges the
+    cached log (nothing trained, refitted or recorded), the peers refit to the same thresholds."""
+    md = _output(runs, "experiments")
+    work = md.parent / "work"
+    before = json.loads((md.parent / "gridworld.json").read_text())
+    doc = json.loads(json.dumps(before))
+    del doc["cells"]["p=0.1 rotation=90"]["nominal_hour"]
+    (tmp_path / "gridworld.json").write_text(json.dumps(doc))
+    stamps = {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()}
+    proc, _ = _run(["benchmarks.experiments.experiments", "--smoke", "--results", str(tmp_path), "--work", str(work)])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for line in ("nominal hour, ours", "nominal hour, PEDM", "nominal hour, one-step"):
+        assert line in proc.stderr, line
+    for line in (": ours ", "model.pt in", "model.fitted.pt in", "recorded "):
+        assert line not in proc.stderr, line
+    assert {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()} == stamps
+    old = before["cells"]["p=0.1 rotation=90"]
+    new = json.loads((tmp_path / "gridworld.json").read_text())["cells"]["p=0.1 rotation=90"]
+    assert {k for k in old if old[k] != new.get(k)} <= {"updated", "nominal_hour"}
+    assert _figures(new["nominal_hour"]) == _figures(old["nominal_hour"])
 
 
 def test_experiments_analysis(runs):
@@ -285,6 +333,11 @@ def test_experiments_summary(runs):
     for col in ("ours, CUSUM", "ours, thesis rule", "PEDM, thesis rule", "one-step, thesis rule"):
         fa_h, detected, _delay = alarms[0][col].split(" · ")
         assert float(fa_h) >= 0 and detected.endswith("/3"), col
+    # the group's nominal hour: "FA/h (count in hours h)"; zero alarms read as a rate of zero
+    for col in ("ours, CUSUM", "ours, thesis rule", "PEDM", "one-step"):
+        m = re.fullmatch(r"(\d+\.\d) \((\d+) in (\d+\.\d\d) h\)", alarms[0][f"nominal hour: {col}"])
+        assert m, (col, alarms[0][f"nominal hour: {col}"])
+        assert (float(m.group(1)) == 0) == (int(m.group(2)) == 0), col
     # the one-step peer beside PEDM: its per-step AUROC and its two rules' OOD F1
     assert 0.0 <= _num(f1[0]["one-step per-step AUROC"]) <= 1.0
     assert all(0.0 <= float(x) <= 1.0 for x in f1[0]["one-step OOD F1 mean / median"].split(" / "))

@@ -10,14 +10,18 @@ One command runs one cell or a whole grid (run from the repository root)::
     python -m benchmarks.experiments.experiments --smoke --results "$WORK"   # one toy cell, end to end
 
 For each group (env, noise level or slip p) it records seeded logs (train seed 0, val 1, perturbed
-test 2, unperturbed test 3) under ``--work`` (default ``oodd-exp`` in the temporary folder, never the repository),
-trains ONE model and fits it once (all three threshold methods), then for each perturbation of the
-group records the perturbed test set, scans it once and judges it with every threshold method
+test 2, unperturbed test 3, alarm-rule calibration 5, and ``nominal-hour.mcap``, seed 7: over an
+hour of unperturbed operation, where a false-alarm rate near 1 per hour is measurable) under
+``--work`` (default ``oodd-exp`` in the temporary folder, never the repository), trains ONE model
+and fits it once (all three threshold methods), then for each perturbation of the group records
+the perturbed test set, scans it once and judges it with every threshold method
 (:func:`oodd_logs.evaluation.evaluate.scan_for_evaluation`), and runs the two peers on the same logs:
 the PEDM baseline (:mod:`benchmarks.experiments.pedm`) and the one-step least-squares baseline
-(:mod:`benchmarks.experiments.onestep`, the floor ours must clear). Everything cached is reused: a
-second run only evaluates what is missing, and only for the method that misses it (``--redo``
-re-evaluates ours, ``--redo-pedm`` / ``--redo-onestep`` a peer, ``--retrain`` retrains).
+(:mod:`benchmarks.experiments.onestep`, the floor ours must clear). Ours and each peer also judge
+the group's nominal hour once, stored in every cell as ``nominal_hour``. Everything cached is
+reused: a second run only evaluates what is missing, and only for the method that misses it
+(``--redo`` re-evaluates ours, ``--redo-pedm`` / ``--redo-onestep`` a peer, ``--redo-nominal-hour``
+every method's nominal hour, ``--retrain`` retrains).
 
 Results go to ``docs/results/<env>.json`` (one entry per cell, updated atomically after each
 cell) and from there to ``docs/results/<env>.md`` and ``docs/results/<env>.png``
@@ -49,8 +53,10 @@ from benchmarks.experiments.experiments_spec import ENVS, EnvSpec, cells_of_grid
 DEFAULT_WORK = os.path.join(tempfile.gettempdir(), "oodd-exp")
 DEFAULT_RESULTS = os.path.join(REPO, "docs", "results")
 
-#: seeds of the four logs of a group (docs/scenarios.md: different seeds share no episodes)
-SEED_TRAIN, SEED_VAL, SEED_TEST_OOD, SEED_TEST_ID, SEED_CALIB = 0, 1, 2, 3, 5
+#: seeds of the logs of a group (docs/scenarios.md: different seeds share no episodes)
+SEED_TRAIN, SEED_VAL, SEED_TEST_OOD, SEED_TEST_ID, SEED_CALIB, SEED_NOMINAL_HOUR = 0, 1, 2, 3, 5, 7
+#: the group's long unperturbed log, judged for false alarms per hour only
+NOMINAL_HOUR = "nominal-hour.mcap"
 
 #: PEDM snippet rules reported (aggregate of a window's step scores, threshold rule): PEDM's
 #: default, and the median, which benchmarks/results/pedm.md shows is robust to rare huge ID steps.
@@ -293,6 +299,53 @@ def evaluate_ours(fitted: str, ood_file: str, id_scans: dict[str, list[Any]], sp
     return {"ours": ours, "false_alarms": fa, "events": events, "diagnostics": diag, "scan_seconds": seconds}
 
 
+# --------------------------------------------------------------------------- the nominal hour
+def nominal_hour_ours(fitted: str, path: str, spec: EnvSpec, args: argparse.Namespace) -> dict[str, Any]:
+    """Our model's alarms on the group's nominal hour: per threshold method, each alarm rule's
+    event report (false alarms, nominal hours, episodes alarmed), scanned at the cells' stride."""
+    from oodd_logs.evaluation.evaluate import evaluate_events, scan_for_evaluation
+    from oodd_logs.model.artifact import Artifact
+
+    art = Artifact.load(fitted)
+    t0 = time.perf_counter()
+    scans = scan_for_evaluation([path], art, stride=spec.scan_stride, batch_size=args.batch_size)
+    events = {m: {rule: rep.to_dict() for rule, rep in by_rule.items()}
+              for m, by_rule in evaluate_events(scans, art, stride=spec.scan_stride).items()}
+    return {"events": events, "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def nominal_hour_peer(model: Any, val_eps: Any, path: str, rules: Sequence[tuple[str, str]]) -> dict[str, Any]:
+    """A fitted peer's thesis-rule alarms on the group's nominal hour, per snippet rule, with the
+    threshold each rule has in the cells (refitted on the validation episodes)."""
+    from benchmarks.experiments.peers import peer_events
+    from oodd_logs.io.reader import read_log
+
+    t0 = time.perf_counter()
+    eps = read_log(path).episodes
+    cfg = model.config
+    out: dict[str, Any] = {}
+    try:
+        for agg, thr in rules:
+            model.config = replace(cfg, snippet_aggregate=agg, threshold=thr)
+            model.fit_threshold(val_eps)
+            out[f"{agg}/{thr}"] = {"threshold": float(model.threshold_), "events": peer_events(model, eps).to_dict()}
+    finally:
+        model.config = cfg
+    return {"rules": out, "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def _per_hour(ev: dict[str, Any]) -> str:
+    r = ev.get("false_alarms_per_hour")
+    return "n/a per hour" if r is None else f"{r:.2f} per hour"
+
+
+def _log_nominal_hour(name: str, events: dict[str, Any]) -> None:
+    log(f"  nominal hour, {name}: " + ", ".join(
+        f"{rule} {ev['false_alarms']} false alarm(s) in {ev['nominal_hours']:.2f} h "
+        f"({_per_hour(ev)}, {ev['nominal_episodes_alarmed']}/{ev['num_nominal_episodes']} episodes alarmed)"
+        for rule, ev in events.items()))
+
+
 # --------------------------------------------------------------------------- PEDM
 def fit_pedm(gdir: str, spec: EnvSpec, snippet_len: int, context_len: int, args: argparse.Namespace) -> tuple[Any, Any, dict]:
     """Fit the PEDM baseline on the group's training log (not cached: it has no file format)."""
@@ -381,6 +434,7 @@ def fit_onestep(gdir: str, snippet_len: int, context_len: int) -> tuple[Any, Any
 def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Namespace) -> None:
     """One model: record, train, fit, then every requested perturbation cell (ours and each peer,
     each only where its results are missing or asked for again)."""
+    from oodd_logs.errors import ConfigError
     from oodd_logs.evaluation.evaluate import rejudge, scan_for_evaluation
 
     spec = ENVS[env]
@@ -396,6 +450,13 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
                 "onestep": not getattr(args, "no_onestep", False)
                            and (getattr(args, "redo_onestep", False) or not stored(p, "onestep"))}
             for p in perts}
+    # the group's nominal hour, method by method: judged again with the method it belongs to
+    redo_nominal = getattr(args, "redo_nominal_hour", False)
+    skip = {"ours": False, "pedm": args.no_pedm, "onestep": getattr(args, "no_onestep", False)}
+    for p in perts if spec.n_nominal_hour else ():
+        have = results["cells"].get(key(p), {}).get("nominal_hour") or {}
+        for m in ("ours", "pedm", "onestep"):
+            need[p][f"nominal_{m}"] = not skip[m] and (need[p][m] or redo_nominal or not have.get(m))
     todo = [p for p in perts if any(need[p].values())]
     if not todo:
         log(f"{env} {level_label(env, level)}: all {len(perts)} cell(s) done (use --redo to re-evaluate)")
@@ -408,6 +469,8 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
     }
     if spec.n_calib:
         files["calib"] = (SEED_CALIB, spec.n_calib, None)
+    if spec.n_nominal_hour:
+        files[NOMINAL_HOUR.removesuffix(".mcap")] = (SEED_NOMINAL_HOUR, spec.n_nominal_hour, None)
     for name, (seed, n, _p) in files.items():
         record(os.path.join(gdir, f"{name}.mcap"), spec, level, seed=seed, episodes=n)
     from oodd_logs.model.artifact import Artifact
@@ -417,12 +480,17 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
     # the peers judge the snippets ours judges: Δ and C of the model stored with the cells, so a
     # run of the peers alone needs no model (and never trains one)
     windows = None if run_ours else _stored_windows([results["cells"][key(p)] for p in todo])
+    fitted = os.path.join(gdir, "model.fitted.pt")
     if windows is None:
         t0 = time.perf_counter()
         fitted, model_info = train_and_fit(gdir, spec, args)
         model_info["seconds_train_and_fit_this_run"] = round(time.perf_counter() - t0, 1)
         art = Artifact.load(fitted)
         windows = (art.snippet_len, art.context_len)
+    elif any(need[p].get("nominal_ours") for p in todo) and not os.path.exists(fitted):
+        # the stored cells' model is gone: a new one would not be the model they report
+        raise ConfigError(f"{fitted}: the fitted model of the stored cells is missing; run with --redo "
+                          "to train, fit and evaluate it again")
     if run_ours:
         id_scans = scan_for_evaluation([id_file], art, stride=spec.scan_stride, batch_size=args.batch_size)
         cal_dets, cal_info = calibrated_detectors(art)
@@ -431,6 +499,7 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
         id_scans[CALIBRATED] = [rejudge(id_scans["intervals"][0], CALIBRATED, cal_dets, rule="any-detector")]
     pedm_model = pedm_val = pedm_info = None
     onestep_model = onestep_val = onestep_info = None
+    nominal: dict[str, Any] = {}  # method -> the group's nominal-hour results, judged once per run
     for pert in todo:
         ood_file = record(os.path.join(gdir, f"test-{pert}.mcap"), spec, level, seed=SEED_TEST_OOD,
                           episodes=spec.n_test_ood, perturb=pert)
@@ -447,6 +516,27 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
                 onestep_model, onestep_val, onestep_info = fit_onestep(gdir, *windows)
             cell["onestep"] = evaluate_peer_cell(onestep_model, onestep_val, ood_file, id_file, spec, onestep_info,
                                                  ONESTEP_RULES)
+        if any(need[pert].get(f"nominal_{m}") for m in ("ours", "pedm", "onestep")):
+            nominal_path = os.path.join(gdir, NOMINAL_HOUR)
+            if need[pert]["nominal_ours"] and "ours" not in nominal:
+                nominal["ours"] = nominal_hour_ours(fitted, nominal_path, spec, args)
+                _log_nominal_hour("ours (intervals)", nominal["ours"]["events"]["intervals"])
+            if need[pert]["nominal_pedm"] and "pedm" not in nominal:
+                if pedm_model is None:
+                    pedm_model, pedm_val, pedm_info = fit_pedm(gdir, spec, *windows, args)
+                nominal["pedm"] = nominal_hour_peer(pedm_model, pedm_val, nominal_path, PEDM_RULES)
+                _log_nominal_hour("PEDM", {k: v["events"] for k, v in nominal["pedm"]["rules"].items()})
+            if need[pert]["nominal_onestep"] and "onestep" not in nominal:
+                if onestep_model is None:
+                    onestep_model, onestep_val, onestep_info = fit_onestep(gdir, *windows)
+                nominal["onestep"] = nominal_hour_peer(onestep_model, onestep_val, nominal_path, ONESTEP_RULES)
+                _log_nominal_hour("one-step", {k: v["events"] for k, v in nominal["onestep"]["rules"].items()})
+            nh = dict(cell.get("nominal_hour") or {})
+            nh.update({"file": nominal_path, "episodes": spec.n_nominal_hour, "seed": SEED_NOMINAL_HOUR,
+                       "stride": spec.scan_stride})
+            nh.update({m: nominal[m] for m in ("ours", "pedm", "onestep") if need[pert][f"nominal_{m}"]})
+            cell["nominal_hour"] = nh
+            cell.setdefault("commands", {})["nominal_hour"] = _nominal_hour_command(spec, level)
         for name, peer in (("PEDM", "pedm"), ("one-step", "onestep")):
             if cell.get(peer):
                 r = cell[peer]["rules"]
@@ -461,6 +551,10 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
             results["commands"].append(cmd)
         save_results(args.results, env, results)
         write_reports(args.results, [env])
+
+
+def _nominal_hour_command(spec: EnvSpec, level: float) -> str:
+    return record_command(spec, level, NOMINAL_HOUR, seed=SEED_NOMINAL_HOUR, episodes=spec.n_nominal_hour)
 
 
 def _stored_windows(cells: Sequence[dict[str, Any]]) -> tuple[int, int] | None:
@@ -497,6 +591,7 @@ def _evaluate_ours_cell(cell: dict[str, Any], env: str, level: float, pert: str,
             "test_id": record_command(spec, level, "test-id.mcap", seed=SEED_TEST_ID, episodes=spec.n_test_id),
             **({"calib": record_command(spec, level, "calib.mcap", seed=SEED_CALIB, episodes=spec.n_calib)}
                if spec.n_calib else {}),
+            **({"nominal_hour": _nominal_hour_command(spec, level)} if spec.n_nominal_hour else {}),
             "test_ood": record_command(spec, level, f"test-{pert}.mcap", seed=SEED_TEST_OOD,
                                        episodes=spec.n_test_ood, perturb=pert),
         },
@@ -533,6 +628,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--redo-pedm", action="store_true", help="refit and re-evaluate PEDM on cells already in the results")
     p.add_argument("--redo-onestep", action="store_true",
                    help="refit and re-evaluate the one-step baseline on cells already in the results")
+    p.add_argument("--redo-nominal-hour", action="store_true",
+                   help="judge the nominal hour again (ours and each peer run) on cells already in the results")
     p.add_argument("--retrain", action="store_true", help="retrain and refit the models of the cells run")
     p.add_argument("--refit", action="store_true", help="refit the models of the cells run (masks, detectors, alarm rule)")
     p.add_argument("--tables-only", action="store_true", help="only rebuild tables and figures from the results")
@@ -551,8 +648,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 
 def smoke_spec(spec: EnvSpec) -> EnvSpec:
-    """``spec`` at toy size: the ``tiny`` preset for one epoch, a few episodes, PEDM for one epoch."""
-    return replace(spec, n_train=6, n_val=4, n_test_ood=3, n_test_id=3, n_calib=3, preset="tiny", train_budget=None,
+    """``spec`` at toy size: the ``tiny`` preset for one epoch, a few episodes (a nominal "hour" of
+    five), PEDM for one epoch."""
+    return replace(spec, n_train=6, n_val=4, n_test_ood=3, n_test_id=3, n_calib=3, n_nominal_hour=5, preset="tiny",
+                   train_budget=None,
                    train_overrides={"epochs": 1}, fit_overrides={}, pedm_train_episodes=6,
                    pedm={"epochs": 1, "ensemble_size": 2, "hidden": 16, "layers": 1, "particles": 4})
 

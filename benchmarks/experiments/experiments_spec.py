@@ -47,6 +47,9 @@ class EnvSpec:
         n_test_id: unperturbed test episodes per group (shared by its cells).
         n_calib: more nominal episodes per group, another seed, that fit the alarm rule's
             false-alarm budget (``fit --calibrate``); 0 = a held-out share of the validation ones.
+        n_nominal_hour: unperturbed episodes of the group's nominal-hour log (another seed),
+            enough for over an hour at the log's step rate at every level, so that a false-alarm
+            rate near 1 per hour can be measured; 0 = none.
         pool_id_in_snippet_metrics: the thesis's test set holds the unperturbed episodes too
             (MountainCar, grid world), so they enter the snippet metrics; for CartPole the thesis's
             test set is perturbed episodes only, so the unperturbed ones give the false-alarm
@@ -82,6 +85,7 @@ class EnvSpec:
     pedm_train_episodes: int | None = None
     train_budget: int | None = None
     n_calib: int = 200
+    n_nominal_hour: int = 0
 
 
 ENVS: dict[str, EnvSpec] = {
@@ -98,6 +102,9 @@ ENVS: dict[str, EnvSpec] = {
         n_test_ood=50,
         n_test_id=50,
         pool_id_in_snippet_metrics=True,
+        # 4 steps per second; the shortest episodes (p = 0.1, ~26 observations, 6.5 s) make 650
+        # episodes 1.2 h, p = 0.4 (~71 observations) 3.3 h.
+        n_nominal_hour=650,
         preset="cpu-grid",
         # 250k snippet passes: all of cpu-grid's 30 epochs (early stopping after 8 without a better
         # validation loss) at every p (p = 0.4 has ~3x longer episodes, ~8k snippets an epoch).
@@ -125,6 +132,8 @@ ENVS: dict[str, EnvSpec] = {
         n_test_ood=50,
         n_test_id=50,
         pool_id_in_snippet_metrics=True,
+        # 30 steps per second, ~122 observations (4.1 s) an episode at every σ: 1000 episodes, 1.1 h
+        n_nominal_hour=1000,
         preset="cpu-classic",
         # 480k snippet passes: 40 epochs of 12k snippets each (a fresh random subset per epoch;
         # the thesis trained 100 epochs over all ~18k): a few minutes on 1 idle thread; with
@@ -153,6 +162,8 @@ ENVS: dict[str, EnvSpec] = {
         n_test_ood=40,
         n_test_id=20,
         pool_id_in_snippet_metrics=False,
+        # 50 steps per second, 501 observations (10 s) an episode: 400 episodes, 1.1 h
+        n_nominal_hour=400,
         preset="cpu-classic",
         # 600k snippet passes: 50 epochs of 12k snippets, each epoch a fresh random subset of the
         # ~100k stride-1 windows (the thesis: 30 epochs of all of them, 3M passes). A 100k budget

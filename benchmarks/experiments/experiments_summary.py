@@ -47,6 +47,18 @@ def _event(ev: dict | None) -> str:
     return f"{_f(ev.get('false_alarms_per_hour'), 1)} · {det} · {_f(ev.get('delay_steps_median'), 0)}"
 
 
+def _nominal(ev: dict | None) -> str:
+    """``FA/h (count in hours)`` of one rule's event report on the group's nominal hour."""
+    if not ev or ev.get("false_alarms_per_hour") is None:
+        return "n/a"
+    return f"{ev['false_alarms_per_hour']:.1f} ({ev['false_alarms']} in {ev['nominal_hours']:.2f} h)"
+
+
+def _nominal_peer(c: dict, peer: str, rule: str = "mean/quantile") -> dict | None:
+    """A peer's thesis-rule events on the group's nominal hour, or None where it has not run."""
+    return ((((c.get("nominal_hour") or {}).get(peer) or {}).get("rules") or {}).get(rule) or {}).get("events")
+
+
 def _rule(c: dict, peer: str, rule: str = "mean/quantile") -> dict:
     """One snippet rule's results of a peer (``pedm``, ``onestep``) in a cell; empty if it has not run."""
     return ((c.get(peer) or {}).get("rules") or {}).get(rule, {})
@@ -59,14 +71,18 @@ def _peer_f1(c: dict, peer: str) -> str:
 
 
 def event_rows(results_dir: str) -> list[str]:
-    """One row per cell: the alarms of our fitted CUSUM rule, of the thesis's rule, and of the peers'."""
+    """One row per cell: the alarms of our fitted CUSUM rule, of the thesis's rule, and of the peers',
+    then the same rules' false alarms on the group's nominal hour."""
     out = []
     for env, c in _cells(results_dir):
         ev = (c.get("events") or {}).get("intervals", {})
+        nh = ((((c.get("nominal_hour") or {}).get("ours") or {}).get("events")) or {}).get("intervals", {})
         f1 = c["ours"]["intervals"]["ood"]["f1"]
         out.append(f"| {TITLES[env]} | {level_label(env, c['level'])} | {c['perturbation']} | {_f(f1)} | "
                    f"{_event(ev.get('cusum'))} | {_event(ev.get('any-detector'))} | "
-                   f"{_event(_rule(c, 'pedm').get('events'))} | {_event(_rule(c, 'onestep').get('events'))} |")
+                   f"{_event(_rule(c, 'pedm').get('events'))} | {_event(_rule(c, 'onestep').get('events'))} | "
+                   f"{_nominal(nh.get('cusum'))} | {_nominal(nh.get('any-detector'))} | "
+                   f"{_nominal(_nominal_peer(c, 'pedm'))} | {_nominal(_nominal_peer(c, 'onestep'))} |")
     return out
 
 
@@ -131,11 +147,15 @@ def main() -> None:
         "calibrated on 200 more nominal episodes of another seed (`fit --calibrate calib.mcap`);",
         "thesis rule: every run of snippets flagged by any `intervals` detector is one alarm; PEDM and",
         "one-step: the same rule on their mean/quantile snippet verdicts. n/a: the cell ran before",
-        "event metrics.",
+        "event metrics. Nominal hour: false alarms per hour (count in nominal hours) of the same rules on",
+        "`nominal-hour.mcap`, one more unperturbed log per group (seed 7, over an hour at the log's step",
+        "rate; the same for every cell of the group), long enough to tell a rate of 1 per hour from 0:",
+        "the cells' own nominal time is a fraction of an hour, where one false alarm reads as several.",
         "",
         "| experiment | level | perturbation | OOD F1 (intervals) | ours, CUSUM | ours, thesis rule | PEDM, thesis rule "
-        "| one-step, thesis rule |",
-        "|---|---|---|---|---|---|---|---|",
+        "| one-step, thesis rule | nominal hour: ours, CUSUM | nominal hour: ours, thesis rule "
+        "| nominal hour: PEDM | nominal hour: one-step |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
         *event_rows(args.results),
         "",
     ]
