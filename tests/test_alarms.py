@@ -146,3 +146,33 @@ def test_stride_reweighting_keeps_the_detection_delay():
     at_full = [e.detected_at for e in full if e.detected_at >= 200]
     at_half = [e.detected_at for e in half if e.detected_at >= 200]
     assert at_full and at_half and abs(at_half[0] - at_full[0]) <= 6
+
+
+def _spiky(rng, n):
+    """Nominal scores with rare isolated windows far above them (a push burst, a contact)."""
+    s = _nominal(rng, n)
+    hit = rng.random(n) < 0.004
+    s[hit] *= np.exp(rng.normal(2.5, 0.5, size=hit.sum()))
+    return s
+
+
+def test_a_coarser_scan_gets_its_own_threshold_and_keeps_the_budget():
+    """Fitted on every snippet, the rule judges a stride-4 scan with the stride-4 threshold: its
+    false alarms stay near the budget, where the stride-1 threshold with 4 steps' weight per
+    snippet would raise several times as many."""
+    rng = np.random.default_rng(5)
+    cal = [_spiky(rng, 500) for _ in range(90)]
+    rule = CusumRule(alarms_per_hour=5.0).fit(cal, _hours(cal))
+    assert set(rule.h_by_stride_) >= {2, 4, 8} and rule.threshold(4) > rule.threshold(1) == rule.h_
+    assert rule.threshold(7) == rule.h_by_stride_[6]  # between fitted strides: the one below
+    plain = CusumRule.from_dict(rule.to_dict() | {"h_by_stride": []})  # as a rule fitted before strides
+    test = [_spiky(rng, 500) for _ in range(1800)]
+    hours = _hours(test)
+
+    def rate(r):
+        return sum(len(r.events(0, np.arange(0, len(s), 4), s[::4], D, 0, np.arange(len(s) + D), stride=4))
+                   for s in test) / hours
+
+    assert 0.2 < rate(rule) / 5.0 < 4.0, rate(rule)
+    assert rate(plain) > 3 * rate(rule)
+    assert CusumRule.from_dict(rule.to_dict()).to_dict() == rule.to_dict()

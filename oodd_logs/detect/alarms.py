@@ -38,6 +38,11 @@ RULES = ("cusum", "any-detector")
 #: scores are clipped here before the log: a zero score is "as normal as it gets", not -inf.
 _MIN_SCORE = 1e-6
 
+#: scan strides a rule fitted on every snippet also gets its own threshold for: judging every
+#: s-th snippet with s steps' worth of evidence each turns one high window into an excursion s
+#: times as tall, so the stride-1 threshold would raise far more alarms than its budget
+FITTED_STRIDES = (2, 3, 4, 5, 6, 8, 10, 12, 16)
+
 
 def _fired(verdicts: np.ndarray | None, sel: np.ndarray, names: Sequence[str]) -> tuple[str, ...]:
     if verdicts is None or not len(names):
@@ -191,6 +196,8 @@ class CusumRule:
         expected_per_hour_: false alarms per hour the tail model predicts at ``h_`` (NaN where the
             calibration episodes had too few excursions to model the tail).
         predicted_delay_: snippets from the change to the alarm at ``design_score``.
+        h_by_stride_: the threshold for scans at another stride (:data:`FITTED_STRIDES`), fitted
+            to the same budget on every offset of the calibration snippets taken at that stride.
     """
 
     alarms_per_hour: float = 1.0
@@ -203,6 +210,7 @@ class CusumRule:
     calibration_alarms_: int = field(default=0, init=False)
     expected_per_hour_: float = field(default=math.nan, init=False)
     predicted_delay_: float = field(default=math.nan, init=False)
+    h_by_stride_: dict[int, float] = field(default_factory=dict, init=False)
 
     def _check_params(self) -> None:
         if not (math.isfinite(self.alarms_per_hour) and self.alarms_per_hour > 0):
@@ -262,7 +270,32 @@ class CusumRule:
         self.stride_ = int(stride)
         self.calibration_hours_ = float(hours)
         self.calibration_alarms_ = int(sum(1 for p in excursion_peaks(scores, self.k_) if p > self.h_))
+        self.h_by_stride_ = self._fit_strides(scores, hours) if self.stride_ == 1 else {}
         return self
+
+    def _fit_strides(self, scores: Sequence[np.ndarray], hours: float) -> dict[int, float]:
+        """``h`` per scan stride ``s``: the snippets at each of the ``s`` offsets are one pass over
+        the calibration hours, judged with ``s`` steps' evidence each, as a scan at ``s`` judges them."""
+        out = {}
+        for s in FITTED_STRIDES:
+            parts = [sc[o::s] for sc in scores for o in range(s) if len(sc) > o]
+            peaks = []
+            for x in parts:
+                path = cusum_path(x, self.k_, float(s))
+                peaks.extend(float(path[a : b + 1].max()) for a, b in _excursions(path))
+            if len(peaks) >= 5:
+                out[s] = float(self._threshold(np.asarray(peaks), hours * s)[0])
+            else:
+                out[s] = max(float(max(peaks)) * 1.5 if peaks else self.h_ * s, self.h_)
+        return out
+
+    def threshold(self, stride: int | None = None) -> float:
+        """The decision threshold for a scan at ``stride``: its own where fitted, else the nearest
+        fitted stride below it (``h_`` at the calibration stride)."""
+        self._check_fitted()
+        s = int(stride or self.stride_)
+        below = [k for k in self.h_by_stride_ if k <= s]
+        return self.h_by_stride_[max(below)] if below and s != self.stride_ else self.h_
 
     def _check_fitted(self) -> None:
         if not math.isfinite(self.h_):
@@ -293,9 +326,10 @@ class CusumRule:
         returned; it is detected at the first window past ``h_``.
         """
         path = self.statistic(score, stride)
+        h = self.threshold(stride)
         out = []
         for a, b in _excursions(path):
-            over = np.flatnonzero(path[a : b + 1] > self.h_)
+            over = np.flatnonzero(path[a : b + 1] > h)
             if over.size == 0:
                 continue
             idx = np.arange(a, b + 1)
@@ -319,6 +353,7 @@ class CusumRule:
             # None where the tail was not modelled: stored artifacts hold no NaN
             "expected_per_hour": None if math.isnan(self.expected_per_hour_) else self.expected_per_hour_,
             "predicted_delay": self.predicted_delay_,
+            "h_by_stride": [[int(k), float(v)] for k, v in sorted(self.h_by_stride_.items())],
         }
 
     @classmethod
@@ -333,7 +368,9 @@ class CusumRule:
         rule.calibration_alarms_ = int(d["calibration_alarms"])
         rule.expected_per_hour_ = math.nan if d["expected_per_hour"] is None else float(d["expected_per_hour"])
         rule.predicted_delay_ = float(d["predicted_delay"])
-        if not (math.isfinite(rule.k_) and math.isfinite(rule.h_) and rule.h_ > 0 and rule.stride_ >= 1):
+        rule.h_by_stride_ = {int(k): float(v) for k, v in d.get("h_by_stride", [])}  # none in rules fitted before it
+        if not (math.isfinite(rule.k_) and math.isfinite(rule.h_) and rule.h_ > 0 and rule.stride_ >= 1
+                and all(k >= 1 and math.isfinite(v) and v > 0 for k, v in rule.h_by_stride_.items())):
             raise ValueError(f"CUSUM rule with k={rule.k_}, h={rule.h_}, stride={rule.stride_}")
         return rule
 
