@@ -94,6 +94,12 @@ def _space(d: dict) -> str:
     return f"MultiDiscrete({d['nvec']})"
 
 
+def _strides(pairs: list) -> str:
+    """The per-stride thresholds of a CUSUM rule, for a few common strides."""
+    shown = [f"{int(k)}: {float(v):.3g}" for k, v in pairs if int(k) in (2, 4, 8)]
+    return f"; h at stride {', '.join(shown)}" if shown else ""
+
+
 def _num(x, fmt: str = ".4g") -> str:
     return "-" if x is None else (x if isinstance(x, str) else format(x, fmt))
 
@@ -149,7 +155,8 @@ def _model_table(r: dict) -> None:
                 t.add_row(f"alarm rule ({meth})", f"CUSUM k={_num(rule['k'], '.3g')}, h={_num(rule['h'], '.3g')}; "
                                                   f"budget {_num(rule['alarms_per_hour'], 'g')}/h, expected "
                                                   f"{_num(rule['expected_per_hour'], '.2g')}/h, "
-                                                  f"{rule['calibration_alarms']} on the calibration data")
+                                                  f"{rule['calibration_alarms']} on the calibration data"
+                                                  + _strides(rule.get("h_by_stride") or []))
             t.add_row("alarm calibration", f"{al['calibration_source']}: {al['calibration_episodes']} episode(s), "
                                            f"{_num(al['calibration_hours'], '.3g')} h; default rule {al['rule']}")
         else:
