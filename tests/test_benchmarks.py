@@ -437,3 +437,28 @@ def test_an_ensemble_score_is_the_geometric_mean_of_its_models():
     a, b = [1.0, 4.0, 0.5], [4.0, 1.0, 0.5]
     assert ensemble_scores([a, b]).tolist() == pytest.approx([2.0, 2.0, 0.5])
     assert ensemble_scores([a]).tolist() == pytest.approx(a)
+
+
+def test_ceiling_smoke(tmp_path):
+    """The known-physics reference detectors on a tiny recorded CartPole set (their own run: the
+    shared fixture would start every script)."""
+    out = tmp_path / "ceiling.md"
+    proc, _ = _run(["benchmarks.experiments.ceiling", "--smoke", "--out", str(out)])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    check, auc, effect, sweep = _tables(out.read_text())
+    # the step function is the logs' physics: the nominal one-step residual is two noise draws, σ√2 each
+    std = next(r for r in check if "residual std" in r[""])
+    assert all(abs(_num(std[c]) / (0.005 * math.sqrt(2)) - 1) < 0.1 for c in ("x", "ẋ", "θ", "θ̇"))
+    assert len(auc) == 5 and all(0.0 <= _num(r[c]) <= 1.0 for r in auc for c in r if c != "detector")
+    ekf = next(r for r in auc if r["detector"].startswith("EKF LR"))
+    assert _num(ekf["masspole=2 clean"]) > 0.9  # the true physics sees a doubled pole mass in every window
+    assert [r["change"] for r in effect] == [r["change"] for r in sweep] == ["masspole=2", "gravity=1.25"]
+    assert list(sweep[0]) == ["change", "8 obs", "16 obs", "32 obs"]
+    assert "Command: `python -m benchmarks.experiments.ceiling --smoke --out" in out.read_text()
+
+
+def test_ceiling_names_the_command_that_records_a_missing_log(tmp_path):
+    proc, _ = _run(["benchmarks.experiments.ceiling", "--work", str(tmp_path), "--changes", "length=1.2"])
+    assert proc.returncode == 1
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("error: ")
+    assert f"--work {tmp_path} --noise 0.005 --perturb length=1.2 --methods onestep" in proc.stderr
