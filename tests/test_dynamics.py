@@ -489,3 +489,13 @@ def test_a_discrete_prior_rolls_the_transition_table_over_hidden_steps():
         torch.testing.assert_close(model.prior(hidden, mask), model.prior(test, mask), rtol=0, atol=0)
         torch.testing.assert_close(model.masked_errors(test, masks, chunk_rows=7), _loop_errors(model, test, masks),
                                    rtol=1e-5, atol=1e-6)
+
+
+def test_whitened_errors_need_continuous_states():
+    from oodd_logs.model.dynamics import fit_whitening
+
+    model, x = _grid_model(mask_actions=True)
+    masks = np.zeros((1, D), bool)
+    masks[0, C:] = True
+    with pytest.raises(ConfigError, match="continuous"):
+        fit_whitening(model, x.numpy(), masks)

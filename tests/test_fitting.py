@@ -213,3 +213,41 @@ def test_given_masks_are_the_inference_masks(trained, tmp_path):
         r = CliRunner().invoke(main, ["fit", trained["model"], str(trained["val"]), "-o", str(tmp_path / "b.pt"),
                                       "--num-threads", "1", "--masks", bad])
         assert r.exit_code == 1 and why in r.stderr and "Traceback" not in r.output, (bad, r.output)
+
+
+def test_whitened_errors_are_the_residuals_mahalanobis_norm(trained, tmp_path):
+    """fit --whiten stores each mask's nominal residual mean and precision; a mask's error is then
+    the Mahalanobis norm per dimension of its residuals, the same in one process, in the scan's
+    worker pool and after a save and load; a damaged precision is refused in one line."""
+    from oodd_logs.detect.inference import InferenceState
+    from oodd_logs.errors import ArtifactError
+    from oodd_logs.model.dynamics import mask_residuals
+    from oodd_logs.scan.errorpool import ErrorPool
+
+    given = ["ccc#####", "ccc##.##"]
+    out = tmp_path / "white.pt"
+    r = CliRunner().invoke(main, ["fit", trained["model"], str(trained["val"]), "-o", str(out), "--num-threads", "1",
+                                  "--masks", ",".join(given), "--whiten", "--pwr", "0"])
+    assert r.exit_code == 0, r.output
+    art = Artifact.load(out)
+    inf = art.inference
+    c = art.model.layout.num_continuous
+    assert inf.fit_config["whiten"] and sorted(mu.shape for mu, _ in inf.whitening) == [(4 * c,), (5 * c,)]
+    assert [mu.shape[0] for mu, _ in inf.whitening] == [int(m.sum()) * c for m in inf.masks]
+    snippets = build_snippets(trained["val_episodes"], art.encoder, art.snippet_len, 2).snippets
+    white = snippet_errors(art.model, snippets, inf.masks, whitening=inf.whitening)
+    plain = snippet_errors(art.model, snippets, inf.masks)
+    with torch.no_grad():
+        for j, (mu, prec) in enumerate(inf.whitening):
+            res = mask_residuals(art.model, torch.from_numpy(snippets), torch.from_numpy(inf.masks[j])).double().numpy()
+            d = res - mu
+            np.testing.assert_allclose(white[:, j], np.einsum("ij,jk,ik->i", d, prec, d) / d.shape[1], rtol=1e-4)
+    assert not np.allclose(white, plain)
+    with ErrorPool(art.model, inf.masks, workers=2, whitening=inf.whitening) as pool:
+        np.testing.assert_allclose(pool.submit(snippets).get(), white, rtol=1e-5)
+    stored = inf.to_dict()
+    back = InferenceState.from_dict(stored, context_len=inf.context_len, snippet_len=inf.snippet_len)
+    assert back == inf
+    stored["whitening"][1]["precision"] = torch.zeros(3, 3)
+    with pytest.raises(ArtifactError, match="whitening entry 1 does not fit mask 1"):
+        InferenceState.from_dict(stored, context_len=inf.context_len, snippet_len=inf.snippet_len, source="m.pt")

@@ -36,6 +36,12 @@ class FitConfig:
     #: ``#``) are the inference masks, one detector each, instead of the ones chosen from random
     #: candidates: e.g. prediction masks that hide only the last steps of the window.
     masks: tuple[str, ...] | None = None
+    #: judge each mask's residuals by their Mahalanobis norm under the covariance of the
+    #: validation windows' residuals instead of by their mean square: the offset a noisy last
+    #: visible step gives a whole hidden stretch, which nominal windows share, then counts little.
+    #: Meant for masks that hide a long stretch (``masks``, e.g. every step after the context);
+    #: continuous states only.
+    whiten: bool = False
     #: β in ε_adj = N**β · ε; > 0 makes masks with more visible steps earn their lower error.
     pwr: float = 0.27
     #: share of validation errors taken as lying in low-density regions, per detector.

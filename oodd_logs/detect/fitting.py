@@ -266,6 +266,17 @@ def fit_inference(
                                  per_count=config.visible_counts is not None and not config.masks)
 
     errors = selection.errors  # (S, M)
+    whitening = None
+    if config.whiten:
+        from oodd_logs.model.dynamics import fit_whitening
+
+        t0 = time.perf_counter()
+        final = np.asarray(selection.masks, dtype=bool)
+        with _torch_threads(config.num_threads):
+            whitening = fit_whitening(artifact.model, val.snippets, final, device=device, precision=config.precision)
+            errors = snippet_errors(artifact.model, val.snippets, final, batch_size=config.batch_size, device=device,
+                                    precision=config.precision, whitening=whitening)
+        timing["errors"] += time.perf_counter() - t0
     calibration = None
     if config.false_alarm_rate is not None:
         rate, sweep = calibrate_rate(
@@ -287,7 +298,8 @@ def fit_inference(
 
     with _torch_threads(config.num_threads):
         rules, alarms, feature_scale = _fit_alarm_rules(artifact, np.asarray(selection.masks, dtype=bool), detectors,
-                                                        calibration_episodes, calibration_source, config, device)
+                                                        calibration_episodes, calibration_source, config, device,
+                                                        whitening)
     artifact.model.to("cpu")  # the artifact is saved from CPU tensors; leave it where load puts it
 
     inference = InferenceState(
@@ -306,6 +318,7 @@ def fit_inference(
         calibration=calibration,
         rules=rules,
         feature_scale=feature_scale,
+        whitening=whitening,
         source=artifact.path,
     )
     artifact.inference = inference
@@ -392,6 +405,7 @@ def _fit_alarm_rules(
     source: str,
     config: FitConfig,
     device: str,
+    whitening: Any = None,
 ) -> tuple[dict[str, Any], dict[str, Any], list[float]]:
     """Fit the CUSUM rule of every threshold method on the calibration episodes' combined scores
     (snippets at stride 1, as a scan makes them), to the budget ``config.alarms_per_hour``.
@@ -413,7 +427,8 @@ def _fit_alarm_rules(
             continue
         tokens = make_snippets(artifact.encoder.encode(ep), D, 1)
         errors, per_var = snippet_errors(artifact.model, tokens, masks, batch_size=max(1, config.batch_size // len(masks)),
-                                         device=device, per_variable=True, precision=config.precision)
+                                         device=device, per_variable=True, precision=config.precision,
+                                         whitening=whitening)
         var_sum += per_var.sum(axis=0)
         var_count += len(per_var)
         for method, dets in detectors.items():

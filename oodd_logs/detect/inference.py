@@ -82,6 +82,9 @@ class InferenceState:
             masks) on nominal snippets; a variable's error divided by it is its level against
             normal, which makes attribution shares comparable across variables. None in models
             fitted before it was stored: every variable then has scale 1.
+        whitening: per mask the mean and precision of nominal residual vectors
+            (:func:`~oodd_logs.model.dynamics.fit_whitening`) when the errors are whitened
+            (``fit --whiten``), else None.
         version: :data:`INFERENCE_VERSION`.
         source: the model file, which error messages start with (not stored).
     """
@@ -100,6 +103,7 @@ class InferenceState:
     calibration: dict[str, Any] | None = None
     rules: dict[str, dict[str, Any]] | None = None
     feature_scale: list[float] | None = None
+    whitening: list[tuple[np.ndarray, np.ndarray]] | None = None
     version: int = INFERENCE_VERSION
     source: str | None = field(default=None, compare=False)
 
@@ -200,6 +204,10 @@ class InferenceState:
             d["rules"] = self.rules
         if self.feature_scale is not None:
             d["feature_scale"] = [float(x) for x in self.feature_scale]
+        if self.whitening is not None:
+            d["whitening"] = [{"mean": torch.from_numpy(np.ascontiguousarray(mu, dtype=np.float32)),
+                               "precision": torch.from_numpy(np.ascontiguousarray(prec, dtype=np.float32))}
+                              for mu, prec in self.whitening]
         return d
 
     def scale_for(self, num_variables: int) -> np.ndarray:
@@ -242,6 +250,7 @@ class InferenceState:
                 calibration=d.get("calibration"),
                 rules=d.get("rules"),
                 feature_scale=None if d.get("feature_scale") is None else [float(x) for x in d["feature_scale"]],
+                whitening=_whitening(d.get("whitening"), masks, context_len),
                 version=d["version"],
                 source=source,
             )
@@ -255,7 +264,10 @@ class InferenceState:
         ta, tb = a.pop("val_errors", None), b.pop("val_errors", None)
         same_errors = (ta is None and tb is None) or (ta is not None and tb is not None and bool((ta == tb).all())
                                                       and ta.shape == tb.shape)
-        return a == b and same_errors
+        wa, wb = a.pop("whitening", None), b.pop("whitening", None)
+        same_white = (wa is None) == (wb is None) and (wa is None or (len(wa) == len(wb) and all(
+            x[k].shape == y[k].shape and bool((x[k] == y[k]).all()) for x, y in zip(wa, wb) for k in x)))
+        return a == b and same_errors and same_white
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -280,6 +292,32 @@ def _first_line(exc: BaseException) -> str:
     if isinstance(exc, KeyError) or not text:
         return f"damaged inference section ({type(exc).__name__}: {text[:200]})"
     return text.splitlines()[0][:300]
+
+
+def _whitening(value: Any, masks: np.ndarray, context_len: int) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """The stored whitening checked against the masks: per mask a finite mean of ``H·c`` values
+    and an ``(H·c, H·c)`` precision, ``H`` its hidden steps and ``c`` the same for every mask."""
+    import torch
+
+    if value is None:
+        return None
+    if not isinstance(value, list) or len(value) != len(masks):
+        raise ValueError(f"inference whitening must hold one entry per mask ({len(masks)})")
+    out, width = [], None
+    for j, entry in enumerate(value):
+        if not isinstance(entry, dict) or not all(isinstance(entry.get(k), torch.Tensor) for k in ("mean", "precision")):
+            raise ValueError(f"inference whitening entry {j} is not a mean and a precision tensor")
+        mu = entry["mean"].detach().cpu().float().numpy()
+        prec = entry["precision"].detach().cpu().float().numpy()
+        hidden = int(masks[j].sum())
+        d = mu.shape[0] if mu.ndim == 1 else -1
+        if d <= 0 or d % hidden or prec.shape != (d, d) or not (np.isfinite(mu).all() and np.isfinite(prec).all()):
+            raise ValueError(f"inference whitening entry {j} does not fit mask {j} ({hidden} hidden steps)")
+        if width is not None and d // hidden != width:
+            raise ValueError(f"inference whitening entry {j} has {d // hidden} variables per step, entry 0 {width}")
+        width = d // hidden
+        out.append((mu, prec))
+    return out
 
 
 def _masks(value: Any) -> np.ndarray:

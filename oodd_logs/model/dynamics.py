@@ -47,7 +47,8 @@ PRIOR_FEATURES = ("linear", "poly")
 #: ``poly`` leaves out the pairwise products above this many base columns (4 per state)
 _MAX_PAIR_BASE = 48
 
-__all__ = ["MaskedDynamics", "PRIOR_FEATURES", "linear_prior_unsupported", "snippet_errors", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
+__all__ = ["MaskedDynamics", "PRIOR_FEATURES", "linear_prior_unsupported", "snippet_errors", "mask_residuals",
+           "fit_whitening", "cpu_chunk_rows", "training_masks", "num_masked", "check_masks", "autocast_context"]
 
 
 def linear_prior_unsupported(encoder: Any, mask_actions: bool, context_len: int) -> str | None:
@@ -692,8 +693,13 @@ def snippet_errors(
     progress: Callable[[int], None] | None = None,
     per_variable: bool = False,
     precision: str = "fp32",
+    whitening: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Any:
     """Error of every snippet under every mask (masked positions only): ``(S, M)`` float64.
+
+    With ``whitening`` (per mask the mean and precision of nominal residual vectors,
+    :func:`fit_whitening`) a mask's error is instead the Mahalanobis norm per dimension of its
+    residuals (:func:`mask_residuals`), from one forward pass per mask.
 
     With ``per_variable`` it returns ``(errors, variable_errors)``, the second ``(S, V)`` float64:
     each state variable's error, averaged over masked positions and masks, from the same forward
@@ -723,6 +729,8 @@ def snippet_errors(
         model = model.to(dev)
     model.eval()
     M = masks_np.shape[0]
+    if whitening is not None:
+        return _whitened_errors(model, snippets, masks_np, whitening, dev, batch_size, precision, per_variable, progress)
     out = np.zeros((len(snippets), M), dtype=np.float64)
     var_out = np.zeros((len(snippets), model.num_state_variables), dtype=np.float64) if per_variable else None
     m = torch.from_numpy(masks_np).to(dev)
@@ -738,3 +746,69 @@ def snippet_errors(
             if progress is not None:
                 progress(i + len(t))
     return out if var_out is None else (out, var_out)
+
+
+def mask_residuals(model: MaskedDynamics, tokens: torch.Tensor, mask: torch.Tensor, precision: str = "fp32") -> torch.Tensor:
+    """``(B, H·c)`` float32 residuals (prediction minus observation) of the continuous states at
+    the ``H`` hidden steps of ``mask (Δ,)``, step by step, each variable in units of its error
+    level (``noise_var`` where the model weights by it)."""
+    if model._groups:
+        raise ConfigError("whitened errors need continuous (Box) states only")
+    c = model._n_cont
+    pred = model._predict(model.inference_net(precision), tokens, mask.expand(len(tokens), -1))[..., :c]
+    r = (pred - tokens[..., :c].float())[:, mask]
+    if model.noise_weighting:
+        r = r / model.noise_var.sqrt()
+    return r.reshape(len(tokens), -1)
+
+
+def _whitened_errors(model: MaskedDynamics, snippets: np.ndarray, masks: np.ndarray,
+                     whitening: Sequence[tuple[np.ndarray, np.ndarray]], dev: torch.device, batch_size: int,
+                     precision: str, per_variable: bool, progress: Callable[[int], None] | None) -> Any:
+    """:func:`snippet_errors` with whitening: per mask the residuals' Mahalanobis norm per
+    dimension; the per-variable errors are the plain mean squares of the same residuals."""
+    if len(whitening) != len(masks):
+        raise ConfigError(f"whitening has {len(whitening)} entries for {len(masks)} masks")
+    c = model._n_cont
+    stats = [(torch.as_tensor(np.asarray(mu), dtype=torch.float32, device=dev),
+              torch.as_tensor(np.asarray(prec), dtype=torch.float32, device=dev)) for mu, prec in whitening]
+    m = torch.from_numpy(masks).to(dev)
+    out = np.zeros((len(snippets), len(masks)), dtype=np.float64)
+    var_out = np.zeros((len(snippets), c), dtype=np.float64) if per_variable else None
+    with torch.inference_mode():
+        for i in range(0, len(snippets), batch_size):
+            t = torch.from_numpy(snippets[i : i + batch_size]).to(dev)
+            for j, (mu, prec) in enumerate(stats):
+                r = mask_residuals(model, t, m[j], precision)
+                d = r - mu
+                out[i : i + len(t), j] = ((d @ prec) * d).sum(dim=1).double().cpu().numpy() / max(r.shape[1], 1)
+                if var_out is not None:
+                    var_out[i : i + len(t)] += r.view(len(t), -1, c).pow(2).mean(dim=1).double().cpu().numpy() / len(stats)
+            if progress is not None:
+                progress(i + len(t))
+    return out if var_out is None else (out, var_out)
+
+
+def fit_whitening(model: MaskedDynamics, snippets: np.ndarray, masks: np.ndarray, *, shrink: float = 0.05,
+                  batch_size: int = 512, device: str | torch.device | None = None,
+                  precision: str = "fp32") -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per mask, the mean ``(H·c,)`` and precision ``(H·c, H·c)`` float32 of the residual vectors
+    of nominal ``snippets``, the covariance shrunk by ``shrink`` times its mean variance on the
+    diagonal: the directions nominal windows share (a rollout's offset from a noisy start) then
+    count little, what no nominal window shows counts fully."""
+    dev = torch.device(device) if device is not None else model.device
+    model = model.to(dev).eval()
+    m = torch.from_numpy(np.asarray(masks, dtype=bool)).to(dev)
+    out = []
+    with torch.inference_mode():
+        for j in range(len(m)):
+            r = torch.cat([mask_residuals(model, torch.from_numpy(np.asarray(snippets[i : i + batch_size], dtype=np.float32)).to(dev),
+                                          m[j], precision).double()
+                           for i in range(0, len(snippets), batch_size)])
+            if len(r) < 2:
+                raise ConfigError(f"whitening needs at least 2 validation snippets, got {len(r)}")
+            mu = r.mean(dim=0)
+            cov = torch.cov((r - mu).T).reshape(r.shape[1], r.shape[1])
+            cov += shrink * cov.diagonal().mean().clamp_min(1e-12) * torch.eye(len(cov), dtype=cov.dtype, device=dev)
+            out.append((mu.float().cpu().numpy(), torch.linalg.inv(cov).float().cpu().numpy()))
+    return out

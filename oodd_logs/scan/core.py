@@ -255,6 +255,7 @@ class _Scanner:
             precision=self.precision,
             progress=progress,
             per_variable=True,
+            whitening=self.state.whitening,
         )
 
     def judge(
@@ -415,6 +416,7 @@ def scan_file(
         pool = ErrorPool(
             artifact.model, scanner.masks, workers=error_workers, threads=error_threads,
             batch_size=config.batch_size, precision=scanner.precision, per_variable=True,
+            whitening=scanner.state.whitening,
         )
     # episodes whose errors the pool is computing, oldest first: (episode, pending errors)
     waiting: deque[tuple[Episode, Any]] = deque()

@@ -46,12 +46,12 @@ def _result(part: Future) -> np.ndarray:
             "a worker process computing snippet errors died (killed for memory?); scan with fewer --workers"
         ) from None
 
-# Per-worker state, set once by _init: (model, masks, batch_size, precision, per_variable)
-_state: tuple[Any, np.ndarray, int, str, bool] | None = None
+# Per-worker state, set once by _init: (model, masks, batch_size, precision, per_variable, whitening)
+_state: tuple[Any, np.ndarray, int, str, bool, Any] | None = None
 
 
 def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int, precision: str,
-          per_variable: bool = False) -> None:
+          per_variable: bool = False, whitening: Any = None) -> None:
     global _state
     from oodd_logs.runtime.allocator import tune_allocator
     from oodd_logs.runtime.termination import die_with_parent
@@ -63,16 +63,16 @@ def _init(model_pickle: bytes, masks: np.ndarray, threads: int, batch_size: int,
     torch.set_num_threads(threads)
     model = pickle.loads(model_pickle)
     model.eval()
-    _state = (model, masks, batch_size, precision, per_variable)
+    _state = (model, masks, batch_size, precision, per_variable, whitening)
 
 
 def _errors(snippets: np.ndarray) -> Any:
     from oodd_logs.model.dynamics import snippet_errors
 
     assert _state is not None, "worker not initialised"
-    model, masks, batch_size, precision, per_variable = _state
+    model, masks, batch_size, precision, per_variable, whitening = _state
     return snippet_errors(model, snippets, masks, batch_size=batch_size, device="cpu", precision=precision,
-                          per_variable=per_variable)
+                          per_variable=per_variable, whitening=whitening)
 
 
 class PendingErrors:
@@ -115,6 +115,7 @@ class ErrorPool:
         block: snippets per task; a 500-step episode at stride 1 is two tasks of ~235.
         max_pending: blocks in flight before :meth:`submit` waits (default ``4 x workers``).
         per_variable: also compute each state variable's errors (:meth:`PendingErrors.results`).
+        whitening: the inference state's whitening, when its errors are whitened.
 
     Use as a context manager; leaving it on an exception terminates the workers at once.
     """
@@ -131,6 +132,7 @@ class ErrorPool:
         block: int = 256,
         max_pending: int | None = None,
         per_variable: bool = False,
+        whitening: Any = None,
     ) -> None:
         if workers < 1 or threads < 1 or block < 1:
             raise ValueError(f"workers, threads and block must be >= 1, got {workers}, {threads}, {block}")
@@ -146,7 +148,7 @@ class ErrorPool:
         blob = pickle.dumps(model.cpu())
         self._pool = ProcessPoolExecutor(
             workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init,
-            initargs=(blob, np.asarray(masks, dtype=bool), threads, batch_size, precision, per_variable),
+            initargs=(blob, np.asarray(masks, dtype=bool), threads, batch_size, precision, per_variable, whitening),
         )
 
     def submit(self, snippets: np.ndarray) -> PendingErrors:
