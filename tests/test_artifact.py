@@ -143,10 +143,10 @@ def test_loaded_models_rebuild_their_column_buffers(tmp_path):
     """Buffers that follow from the layout are not stored; a loaded model must refill them rather
     than keep the uninitialised memory the meta-device build leaves."""
     import torch
+    from _dynamics_data import OSC_HEADER, oscillator_episodes
 
     from oodd_logs.model.artifact import Artifact
     from oodd_logs.train.loop import TrainConfig, train_model
-    from _dynamics_data import OSC_HEADER, oscillator_episodes
 
     cfg = TrainConfig(context_len=2, recon_len=4, n_blocks=1, d_model=8, d_ffn=16, epochs=1, relative_features=(1,),
                       noise_weighting=True, num_threads=1)

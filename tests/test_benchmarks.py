@@ -464,27 +464,16 @@ def test_ceiling_names_the_command_that_records_a_missing_log(tmp_path):
     assert f"--work {tmp_path} --noise 0.005 --perturb length=1.2 --methods onestep" in proc.stderr
 
 
-def test_whitened_forecast_discounts_what_nominal_windows_share(tmp_path):
-    """The whitened norm discounts a residual along the direction nominal windows vary in (a
-    noisy start shifts every step alike) and keeps one that no nominal window shows; the script
-    runs end to end on a toy model."""
-    import numpy as np
+def test_whitened_forecast_smoke(tmp_path):
+    """The four scores of a toy model on a toy change, each an AUROC in [0, 1], and the forecast
+    mask hides every step after the context."""
+    from benchmarks.experiments.whitened_forecast import forecast_mask
 
-    from benchmarks.experiments.whitened_forecast import forecast_mask, whitened_norm, whitening
-
-    rng = np.random.default_rng(0)
-    common = rng.normal(size=(4000, 1)) * 3.0  # one shared offset per window
-    nominal = common + rng.normal(size=(4000, 6)) * 0.1
-    mu, prec = whitening(nominal, shrink=0.01)
-    shared = np.full((1, 6), 3.0)  # a typical nominal offset
-    odd = np.array([[0.3, -0.3, 0.3, -0.3, 0.3, -0.3]])  # small, but unlike any nominal window
-    assert (shared**2).mean() > 50 * (odd**2).mean()
-    assert whitened_norm(odd, mu, prec)[0] > 5 * whitened_norm(shared, mu, prec)[0]
     assert forecast_mask(8, 3).tolist() == [False] * 3 + [True] * 5
     out = tmp_path / "whiten.md"
     proc, _ = _run(["benchmarks.experiments.whitened_forecast", "--smoke", "--out", str(out)])
     assert proc.returncode == 0, proc.stderr[-3000:]
     (table,) = _tables(out.read_text())
-    assert len(table) == 1 and table[0]["change"] == "length=2"
+    assert len(table) == 1 and table[0]["change"] == "length=2" and len(table[0]) == 6
     for col in list(table[0])[2:]:
         assert all(0.0 <= float(x) <= 1.0 for x in table[0][col].split(" / "))

@@ -7,7 +7,14 @@ import json
 import numpy as np
 import pytest
 import torch
-from _dynamics_data import GRID_HEADER, OSC_HEADER, PENDULUM_HEADER, grid_episodes, oscillator_episodes, pendulum_episodes
+from _dynamics_data import (
+    GRID_HEADER,
+    OSC_HEADER,
+    PENDULUM_HEADER,
+    grid_episodes,
+    oscillator_episodes,
+    pendulum_episodes,
+)
 from click.testing import CliRunner
 from conftest import write_toy_log
 

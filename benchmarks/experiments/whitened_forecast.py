@@ -13,7 +13,8 @@ clean AUROC (windows wholly after the onset against nominal windows) of
 
 * ``chosen``: the model's inference masks, each error's validation quantile, the largest of them;
 * ``forecast``: one mask hiding every step after the context, mean squared (weighted) residual;
-* ``forecast, whitened``: the same residuals' Mahalanobis norm per dimension, covariance from the
+* ``..., whitened``: the same masks' residuals judged by their Mahalanobis norm per dimension
+  (``fit --whiten``, :func:`oodd_logs.model.dynamics.fit_whitening`), covariance from the
   validation log with shrinkage ``--shrink`` (share of the mean variance added to the diagonal).
 
 Command::
@@ -40,7 +41,7 @@ import numpy as np
 
 from benchmarks.common import command_line, emit, labelled, load_avg, machine
 
-__all__ = ["forecast_mask", "whitening", "whitened_norm", "main"]
+__all__ = ["forecast_mask", "main"]
 
 
 def forecast_mask(snippet_len: int, context_len: int) -> np.ndarray:
@@ -48,39 +49,6 @@ def forecast_mask(snippet_len: int, context_len: int) -> np.ndarray:
     m = np.zeros(snippet_len, dtype=bool)
     m[context_len:] = True
     return m
-
-
-def residuals(model: Any, snippets: np.ndarray, mask: np.ndarray, batch: int = 2048) -> np.ndarray:
-    """``(S, H·c)`` residuals of the continuous states at the hidden steps of ``mask``, each
-    variable in units of its noise level (the model's ``noise_var`` where it has one)."""
-    import torch
-
-    c = model.layout.num_continuous
-    scale = model.noise_var.sqrt().numpy() if getattr(model, "noise_weighting", False) else np.ones(c)
-    m = torch.from_numpy(mask)
-    out = []
-    model.eval()
-    with torch.inference_mode():
-        for i in range(0, len(snippets), batch):
-            x = torch.from_numpy(np.ascontiguousarray(snippets[i : i + batch], dtype=np.float32))
-            pred = model(x, m.expand(len(x), len(mask)))[..., :c]
-            out.append(((pred - x[..., :c])[:, m]).numpy() / scale)
-    return np.concatenate(out).reshape(len(snippets), -1) if out else np.zeros((0, int(mask.sum()) * c))
-
-
-def whitening(r: np.ndarray, shrink: float) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and precision of nominal residual vectors ``r (S, d)``, the covariance shrunk by
-    ``shrink`` times its mean variance on the diagonal (a few thousand windows for d ~ 100)."""
-    mu = r.mean(axis=0)
-    cov = np.cov(r - mu, rowvar=False)
-    cov += shrink * np.trace(cov) / len(cov) * np.eye(len(cov))
-    return mu, np.linalg.inv(cov)
-
-
-def whitened_norm(r: np.ndarray, mu: np.ndarray, prec: np.ndarray) -> np.ndarray:
-    """``(S,)`` Mahalanobis norm of each residual vector per dimension."""
-    d = r - mu
-    return np.einsum("ij,jk,ik->i", d, prec, d) / max(r.shape[1], 1)
 
 
 def _windows(path: str, art: Any, stride: int) -> tuple[list[Any], Any]:
@@ -105,27 +73,24 @@ def evaluate_model(art: Any, folder: str, cells: Sequence[str], *, stride: int, 
                    shrink: float) -> list[dict[str, Any]]:
     """Rows of AUROCs per cell and score for one fitted model on ``folder``'s logs."""
     from oodd_logs.evaluation.metrics import auroc, evaluate_arrays
-    from oodd_logs.model.dynamics import snippet_errors
+    from oodd_logs.model.dynamics import fit_whitening, snippet_errors
 
     model, D, C = art.model, art.snippet_len, art.context_len
-    chosen = art.inference.masks
-    fc = forecast_mask(D, C)
     _, val = _windows(os.path.join(folder, "val.mcap"), art, val_stride)
-    val_chosen = np.sort(snippet_errors(model, val.snippets, chosen), axis=0)
-    rv = residuals(model, val.snippets, fc)
-    mu, prec = whitening(rv, shrink)
-    val_plain = np.sort((rv**2).mean(axis=1))
-    val_white = np.sort(whitened_norm(rv, mu, prec))
+    kinds = {"chosen": art.inference.masks, "forecast": forecast_mask(D, C)[None]}
+    setups = {}
+    for name, masks in kinds.items():
+        white = fit_whitening(model, val.snippets, masks, shrink=shrink)
+        for label, w in ((name, None), (f"{name}, whitened", white)):
+            setups[label] = (masks, w, np.sort(snippet_errors(model, val.snippets, masks, whitening=w), axis=0))
 
     def scores(snippets: np.ndarray) -> dict[str, np.ndarray]:
-        e = snippet_errors(model, snippets, chosen)
-        q = np.stack([np.searchsorted(val_chosen[:, j], e[:, j]) for j in range(e.shape[1])], axis=1)
-        r = residuals(model, snippets, fc)
-        return {
-            "chosen": q.max(axis=1) / len(val_chosen),
-            "forecast": np.searchsorted(val_plain, (r**2).mean(axis=1)) / len(val_plain),
-            "forecast, whitened": np.searchsorted(val_white, whitened_norm(r, mu, prec)) / len(val_white),
-        }
+        out = {}
+        for label, (masks, w, ref) in setups.items():
+            e = snippet_errors(model, snippets, masks, whitening=w)
+            q = np.stack([np.searchsorted(ref[:, j], e[:, j]) for j in range(e.shape[1])], axis=1)
+            out[label] = q.max(axis=1) / len(ref)
+        return out
 
     id_eps, id_ss = _windows(os.path.join(folder, "test-id.mcap"), art, stride)
     id_scores = scores(id_ss.snippets)
@@ -149,14 +114,15 @@ def evaluate_model(art: Any, folder: str, cells: Sequence[str], *, stride: int, 
 
 
 def _table(results: dict[str, list[dict[str, Any]]]) -> str:
-    lines = ["| model | change | chosen masks: snippet-end / clean | forecast: snippet-end / clean | "
-             "forecast, whitened: snippet-end / clean |", "|---|---|---|---|---|"]
+    names = ("chosen", "chosen, whitened", "forecast", "forecast, whitened")
+    lines = ["| model | change | " + " | ".join(f"{n}: snippet-end / clean" for n in names) + " |",
+             "|---|---|" + "---|" * len(names)]
     for label, rows in results.items():
         by_cell: dict[str, dict[str, dict[str, float]]] = {}
         for r in rows:
             by_cell.setdefault(r["cell"], {})[r["score"]] = r
         for cell, s in by_cell.items():
-            cols = [f"{s[k]['snippet_end']:.3f} / {s[k]['clean']:.3f}" for k in ("chosen", "forecast", "forecast, whitened")]
+            cols = [f"{s[k]['snippet_end']:.3f} / {s[k]['clean']:.3f}" for k in names]
             lines.append(f"| {label} | {cell} | " + " | ".join(cols) + " |")
     return "\n".join(lines)
 

@@ -266,7 +266,7 @@ class InferenceState:
                                                       and ta.shape == tb.shape)
         wa, wb = a.pop("whitening", None), b.pop("whitening", None)
         same_white = (wa is None) == (wb is None) and (wa is None or (len(wa) == len(wb) and all(
-            x[k].shape == y[k].shape and bool((x[k] == y[k]).all()) for x, y in zip(wa, wb) for k in x)))
+            x[k].shape == y[k].shape and bool((x[k] == y[k]).all()) for x, y in zip(wa, wb, strict=True) for k in x)))
         return a == b and same_errors and same_white
 
     __hash__ = None  # type: ignore[assignment]

@@ -28,8 +28,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from oodd_logs.errors import ConfigError
-from oodd_logs.model.gmlp import GMLP
 from oodd_logs.io.spaces import DISCRETE
+from oodd_logs.model.gmlp import GMLP
 from oodd_logs.model.snippets import FeatureEncoder
 
 #: Bytes of one chunk's widest activation (the ``U`` output, rows x Δ x d_ffn float32) that a CPU
