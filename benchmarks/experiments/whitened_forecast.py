@@ -196,7 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "# Whitened forecast errors against the chosen masks",
         "",
         "Per-step AUROC (snippet-end: a step's score is the largest of the windows ending there) and clean "
-        "AUROC (windows wholly after the onset against nominal windows) of three scores of the same fitted "
+        "AUROC (windows wholly after the onset against nominal windows) of four scores of the same fitted "
         f"model; each score is its validation quantile. Test windows at stride {args.stride}, covariance from "
         f"validation windows at stride {args.val_stride}, shrinkage {args.shrink}.",
         "",
