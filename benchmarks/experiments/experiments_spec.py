@@ -140,9 +140,9 @@ ENVS: dict[str, EnvSpec] = {
         # 100k (8 epochs) the models' validation loss was still falling.
         train_overrides={"epochs": 40},
         train_budget=480_000,
-        # stride 2: halves the test scan (~10k snippets x 10 masks per cell at stride 1 took too
-        # long on the shared machine); delay resolution 2 steps.
-        scan_stride=2,
+        # stride 1: the scan a user runs, so the alarms' rates and delays are the default
+        # command's (a coarser scan judges with its own fitted threshold, whose tail fit differs)
+        scan_stride=1,
         pedm={"epochs": 20},
     ),
     "cartpole": EnvSpec(
@@ -171,9 +171,9 @@ ENVS: dict[str, EnvSpec] = {
         # at the last epoch and length x1.4 at F1 0.79 (docs/experiments.md). ~7 min idle.
         train_overrides={"stride": 1, "epochs": 50},
         train_budget=600_000,
-        # stride 4: a quarter of the test scan; the labels, F1 and AUROC are per snippet and need
-        # no stride 1, the delay resolution becomes 4 steps.
-        scan_stride=4,
+        # stride 1: the scan a user runs, so the alarms' rates and delays are the default
+        # command's (a coarser scan judges with its own fitted threshold, whose tail fit differs)
+        scan_stride=1,
         # CartPole has 100k training transitions; PEDM (5 x 3x200 MLPs) on all of them for 20 epochs
         # would take ~10 min here, so it trains on the first 100 episodes for 10 epochs.
         pedm={"epochs": 10},
