@@ -263,24 +263,34 @@ def test_experiments_cell_end_to_end(runs):
     assert (md.parent / "gridworld.png").stat().st_size > 0
 
 
-def test_experiments_runs_a_missing_peer_only(runs, tmp_path):
-    """A cell that has our results and PEDM's but not the one-step peer's gets the peer only: ours
-    is not re-evaluated (nor the model retrained or refitted), PEDM not refitted."""
+_CELL = "p=0.1 rotation=90"
+
+
+def _rerun_without(runs, tmp_path, key: str):
+    """The smoke harness run again on its results with ``key`` taken out of one cell: the run,
+    that cell before and after, and whether the work folder's files were left untouched."""
     md = _output(runs, "experiments")
     work = md.parent / "work"
     before = json.loads((md.parent / "gridworld.json").read_text())
     doc = json.loads(json.dumps(before))
-    del doc["cells"]["p=0.1 rotation=90"]["onestep"]
+    del doc["cells"][_CELL][key]
     (tmp_path / "gridworld.json").write_text(json.dumps(doc))
     stamps = {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()}
     proc, _ = _run(["benchmarks.experiments.experiments", "--smoke", "--results", str(tmp_path), "--work", str(work)])
     assert proc.returncode == 0, proc.stderr[-3000:]
+    untouched = {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()} == stamps
+    new = json.loads((tmp_path / "gridworld.json").read_text())["cells"][_CELL]
+    return proc, before["cells"][_CELL], new, untouched
+
+
+def test_experiments_runs_a_missing_peer_only(runs, tmp_path):
+    """A cell that has our results and PEDM's but not the one-step peer's gets the peer only: ours
+    is not re-evaluated (nor the model retrained or refitted), PEDM not refitted."""
+    proc, old, new, untouched = _rerun_without(runs, tmp_path, "onestep")
     assert "one-step (poly) fitted" in proc.stderr
     for line in (": ours ", "PEDM fitted", "model.pt in", "model.fitted.pt in"):  # ours evaluated, PEDM or ours fitted
         assert line not in proc.stderr, line
-    assert {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()} == stamps
-    old, new = before["cells"]["p=0.1 rotation=90"], json.loads((tmp_path / "gridworld.json").read_text())["cells"]
-    new = new["p=0.1 rotation=90"]
+    assert untouched
     # the peer's results come out the same, its nominal hour (judged again with it) too, but for its wall time
     assert {k for k in old if old[k] != new.get(k)} <= {"updated", "nominal_hour"}
     assert _figures(new["nominal_hour"]) == _figures(old["nominal_hour"])
@@ -295,22 +305,12 @@ def _figures(nominal: dict) -> dict:
 def test_experiments_judges_a_missing_nominal_hour_only(runs, tmp_path):
     """A cell with every result but the nominal hour gets that only: the stored model judges the
     cached log (nothing trained, refitted or recorded), the peers refit to the same thresholds."""
-    md = _output(runs, "experiments")
-    work = md.parent / "work"
-    before = json.loads((md.parent / "gridworld.json").read_text())
-    doc = json.loads(json.dumps(before))
-    del doc["cells"]["p=0.1 rotation=90"]["nominal_hour"]
-    (tmp_path / "gridworld.json").write_text(json.dumps(doc))
-    stamps = {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()}
-    proc, _ = _run(["benchmarks.experiments.experiments", "--smoke", "--results", str(tmp_path), "--work", str(work)])
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc, old, new, untouched = _rerun_without(runs, tmp_path, "nominal_hour")
     for line in ("nominal hour, ours", "nominal hour, PEDM", "nominal hour, one-step"):
         assert line in proc.stderr, line
     for line in (": ours ", "model.pt in", "model.fitted.pt in", "recorded "):
         assert line not in proc.stderr, line
-    assert {f: f.stat().st_mtime_ns for f in work.rglob("*") if f.is_file()} == stamps
-    old = before["cells"]["p=0.1 rotation=90"]
-    new = json.loads((tmp_path / "gridworld.json").read_text())["cells"]["p=0.1 rotation=90"]
+    assert untouched
     assert {k for k in old if old[k] != new.get(k)} <= {"updated", "nominal_hour"}
     assert _figures(new["nominal_hour"]) == _figures(old["nominal_hour"])
 

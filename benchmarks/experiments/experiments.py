@@ -63,6 +63,9 @@ NOMINAL_HOUR = "nominal-hour.mcap"
 PEDM_RULES = (("mean", "quantile"), ("median", "quantile"))
 #: the one-step peer's snippet rules: PEDM's two, so the peers compare rule by rule
 ONESTEP_RULES = PEDM_RULES
+#: the peers run beside ours (key in a cell -> name in the log) and their snippet rules
+PEERS = {"pedm": "PEDM", "onestep": "one-step"}
+PEER_RULES = {"pedm": PEDM_RULES, "onestep": ONESTEP_RULES}
 
 _T0 = time.perf_counter()
 
@@ -405,11 +408,6 @@ def evaluate_peer_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, sp
     return {**info, "native_step_auroc": native, "rules": out}
 
 
-def evaluate_pedm_cell(model: Any, val_eps: Any, ood_file: str, id_file: str, spec: EnvSpec, info: dict) -> dict[str, Any]:
-    """PEDM's results on one cell under :data:`PEDM_RULES`."""
-    return evaluate_peer_cell(model, val_eps, ood_file, id_file, spec, info, PEDM_RULES)
-
-
 # --------------------------------------------------------------------------- one-step
 def fit_onestep(gdir: str, snippet_len: int, context_len: int) -> tuple[Any, Any, dict]:
     """Fit the one-step least-squares peer (``poly`` features) on the group's whole training log,
@@ -497,8 +495,14 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
         model_info["calibration"] = cal_info
         log(f"validation calibration: per-detector rate {cal_info['rate']} (combined held-out target {cal_info['target']})")
         id_scans[CALIBRATED] = [rejudge(id_scans["intervals"][0], CALIBRATED, cal_dets, rule="any-detector")]
-    pedm_model = pedm_val = pedm_info = None
-    onestep_model = onestep_val = onestep_info = None
+    # the peers, each fitted once and only when a cell or the nominal hour needs it
+    fitted_peers: dict[str, tuple[Any, Any, dict]] = {}
+
+    def peer(name: str) -> tuple[Any, Any, dict]:
+        if name not in fitted_peers:
+            fitted_peers[name] = fit_pedm(gdir, spec, *windows, args) if name == "pedm" else fit_onestep(gdir, *windows)
+        return fitted_peers[name]
+
     nominal: dict[str, Any] = {}  # method -> the group's nominal-hour results, judged once per run
     for pert in todo:
         ood_file = record(os.path.join(gdir, f"test-{pert}.mcap"), spec, level, seed=SEED_TEST_OOD,
@@ -507,41 +511,31 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
         if need[pert]["ours"]:
             _evaluate_ours_cell(cell, env, level, pert, spec, fitted, ood_file, id_file, id_scans, cal_dets,
                                 model_info, args)
-        if need[pert]["pedm"]:
-            if pedm_model is None:
-                pedm_model, pedm_val, pedm_info = fit_pedm(gdir, spec, *windows, args)
-            cell["pedm"] = evaluate_pedm_cell(pedm_model, pedm_val, ood_file, id_file, spec, pedm_info)
-        if need[pert]["onestep"]:
-            if onestep_model is None:
-                onestep_model, onestep_val, onestep_info = fit_onestep(gdir, *windows)
-            cell["onestep"] = evaluate_peer_cell(onestep_model, onestep_val, ood_file, id_file, spec, onestep_info,
-                                                 ONESTEP_RULES)
-        if any(need[pert].get(f"nominal_{m}") for m in ("ours", "pedm", "onestep")):
+        for name in PEERS:
+            if need[pert][name]:
+                model, val_eps, info = peer(name)
+                cell[name] = evaluate_peer_cell(model, val_eps, ood_file, id_file, spec, info, PEER_RULES[name])
+        if any(need[pert].get(f"nominal_{m}") for m in ("ours", *PEERS)):
             nominal_path = os.path.join(gdir, NOMINAL_HOUR)
             if need[pert]["nominal_ours"] and "ours" not in nominal:
                 nominal["ours"] = nominal_hour_ours(fitted, nominal_path, spec, args)
                 _log_nominal_hour("ours (intervals)", nominal["ours"]["events"]["intervals"])
-            if need[pert]["nominal_pedm"] and "pedm" not in nominal:
-                if pedm_model is None:
-                    pedm_model, pedm_val, pedm_info = fit_pedm(gdir, spec, *windows, args)
-                nominal["pedm"] = nominal_hour_peer(pedm_model, pedm_val, nominal_path, PEDM_RULES)
-                _log_nominal_hour("PEDM", {k: v["events"] for k, v in nominal["pedm"]["rules"].items()})
-            if need[pert]["nominal_onestep"] and "onestep" not in nominal:
-                if onestep_model is None:
-                    onestep_model, onestep_val, onestep_info = fit_onestep(gdir, *windows)
-                nominal["onestep"] = nominal_hour_peer(onestep_model, onestep_val, nominal_path, ONESTEP_RULES)
-                _log_nominal_hour("one-step", {k: v["events"] for k, v in nominal["onestep"]["rules"].items()})
+            for name in PEERS:
+                if need[pert][f"nominal_{name}"] and name not in nominal:
+                    model, val_eps, _ = peer(name)
+                    nominal[name] = nominal_hour_peer(model, val_eps, nominal_path, PEER_RULES[name])
+                    _log_nominal_hour(PEERS[name], {k: v["events"] for k, v in nominal[name]["rules"].items()})
             nh = dict(cell.get("nominal_hour") or {})
             nh.update({"file": nominal_path, "episodes": spec.n_nominal_hour, "seed": SEED_NOMINAL_HOUR,
                        "stride": spec.scan_stride})
-            nh.update({m: nominal[m] for m in ("ours", "pedm", "onestep") if need[pert][f"nominal_{m}"]})
+            nh.update({m: nominal[m] for m in ("ours", *PEERS) if need[pert][f"nominal_{m}"]})
             cell["nominal_hour"] = nh
             cell.setdefault("commands", {})["nominal_hour"] = _nominal_hour_command(spec, level)
-        for name, peer in (("PEDM", "pedm"), ("one-step", "onestep")):
-            if cell.get(peer):
-                r = cell[peer]["rules"]
-                log(f"  {name} " + ", ".join(f"{k} F1 {v['metrics']['ood']['f1']}" for k, v in r.items())
-                    + f", native step AUROC {cell[peer]['native_step_auroc']}")
+        for name, label in PEERS.items():
+            if cell.get(name):
+                r = cell[name]["rules"]
+                log(f"  {label} " + ", ".join(f"{k} F1 {v['metrics']['ood']['f1']}" for k, v in r.items())
+                    + f", native step AUROC {cell[name]['native_step_auroc']}")
         cell["updated"] = time.strftime("%Y-%m-%d %H:%M:%S")
         results["cells"][key(pert)] = cell
         results["machine"] = f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, torch threads {args.threads}"

@@ -251,9 +251,9 @@ class MaskedDynamics(nn.Module):
                 self.register_buffer("prior_mu", torch.zeros(n_feat))
                 self.register_buffer("prior_sd", torch.ones(n_feat))
                 self.register_buffer("prior_raw", torch.tensor(np.stack([encoder.obs_std_[:c], encoder.obs_mean_[:c]]), dtype=torch.float32))
-                iu, ju = torch.triu_indices(4 * c, 4 * c) if 4 * c <= _MAX_PAIR_BASE else torch.zeros(2, 0, dtype=torch.long)
-                self.register_buffer("_pair_i", iu, persistent=False)
-                self.register_buffer("_pair_j", ju, persistent=False)
+                pairs = n_feat - 4 * c  # filled by reset_column_buffers
+                self.register_buffer("_pair_i", torch.zeros(pairs, dtype=torch.long), persistent=False)
+                self.register_buffer("_pair_j", torch.zeros(pairs, dtype=torch.long), persistent=False)
         self.reset_column_buffers()
 
     @staticmethod
@@ -273,9 +273,8 @@ class MaskedDynamics(nn.Module):
             if self.relative:
                 self._rel_cols.zero_()
                 self._rel_cols[list(self.relative)] = 1.0
-            if self.prior_features == "poly":
-                base = 4 * self._n_cont
-                iu, ju = torch.triu_indices(base, base) if base <= _MAX_PAIR_BASE else torch.zeros(2, 0, dtype=torch.long)
+            if self.prior_features == "poly" and len(self._pair_i):
+                iu, ju = torch.triu_indices(4 * self._n_cont, 4 * self._n_cont)
                 self._pair_i.copy_(iu)
                 self._pair_j.copy_(ju)
 
@@ -456,22 +455,22 @@ class MaskedDynamics(nn.Module):
             keep = torch.linspace(0, len(x) - 1, max_pairs, device=x.device).long()
             x, y = x[keep], y[keep]
         design = self._design(x)
-        n, width = len(y), self.prior_w.shape[0] * (1 if self.prior_features == "linear" else x.shape[1] - c + 1)
+        n, width = len(y), design(0, 1).shape[1]
         gram = torch.zeros(width, width, dtype=torch.float64, device=x.device)
         rhs = torch.zeros(width, c, dtype=torch.float64, device=x.device)
         for i in range(0, n, 16_384):
             d = design(i, i + 16_384)
             gram += d.T @ d
             rhs += d.T @ y[i : i + 16_384]
-        gram += ridge * n * torch.eye(width, dtype=torch.float64, device=x.device)
-        w = torch.linalg.solve(gram, rhs)  # (width, c)
+        w = torch.linalg.solve(gram + ridge * n * torch.eye(width, dtype=torch.float64, device=x.device), rhs)  # (width, c)
         if self.prior_features == "linear":
             self.prior_w.copy_(w.float())
         else:  # rows: (feature, action weight) pairs -> columns: (action weight, state)
             self.prior_w.copy_(w.view(-1, x.shape[1] - c + 1, c).reshape(self.prior_w.shape).float())
-        resid = sum(float((y[i : i + 16_384] - design(i, i + 16_384) @ w).pow(2).sum()) for i in range(0, n, 16_384))
+        # the residual sum of squares from the same sums: |y - Dw|² = y·y - 2 w·Dᵀy + wᵀ DᵀD w
+        resid = float((y * y).sum() - 2 * (w * rhs).sum() + (w * (gram @ w)).sum())
         total = float((y - y.mean(dim=0)).pow(2).sum().clamp_min(1e-30))
-        return 1.0 - resid / total
+        return 1.0 - max(resid, 0.0) / total
 
     def _design(self, x: torch.Tensor) -> Callable[[int, int], torch.Tensor]:
         """The prior's least-squares design over previous tokens ``x (N, F)``, as a function of a
