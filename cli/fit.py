@@ -48,6 +48,9 @@ _METHODS = ["intervals", "mean_std", "max"]
               help="Default alarm rule for scan.  [default: cusum]")
 @click.option("--alarm-design-score", type=click.FloatRange(min=1, min_open=True),
               help="Combined score (error / threshold) of the change the CUSUM rule catches fastest.  [default: 2]")
+@click.option("--region-baseline/--no-region-baseline", default=None,
+              help="Let the CUSUM rule judge each snippet against nominal snippets of the same state region, "
+                   "where that explains the calibration scores.  [default: on]")
 @click.option("--min-error-dist", type=click.FloatRange(min=0), help="Narrowest finite OOD interval kept.")
 @click.option("--min-error-dist-mode", type=click.Choice(["relative", "absolute"]),
               help="relative: fraction of the errors' central 90% range; absolute: error units.  [default: relative]")
@@ -167,6 +170,16 @@ def _print_tables(doc: dict) -> None:
             f"{hours:.3g} h, {alarms['source']}",
             markup=False, highlight=False,
         )
+        base = rule.get("baseline")
+        if base is not None:
+            out.print(
+                f"region baseline: each snippet judged against the nominal snippets of its state region "
+                f"(held-out R² {base['r2']:.2f}, weight {base['weight']:.2f}, {base['windows']} nominal windows)",
+                markup=False, highlight=False,
+            )
+        elif rule.get("baseline_r2") is not None:
+            out.print(f"region baseline: not used (it explained {max(rule['baseline_r2'], 0.0):.0%} of the held-out "
+                      "nominal scores)", markup=False, highlight=False)
         if hours * rule["alarms_per_hour"] < 3:
             out.print(
                 f"note: {hours:.3g} h of calibration data cannot show a rate of {rule['alarms_per_hour']:g}/h "

@@ -100,6 +100,14 @@ def _strides(pairs: list) -> str:
     return f"; h at stride {', '.join(shown)}" if shown else ""
 
 
+def _baseline(b: dict | None) -> str:
+    """The region baseline of a CUSUM rule, if it has one."""
+    if not b:
+        return ""
+    return (f"; judged against the state region's nominal level (held-out R² {_num(b['r2'], '.2f')}, "
+            f"{b['windows']} nominal windows)")
+
+
 def _num(x, fmt: str = ".4g") -> str:
     return "-" if x is None else (x if isinstance(x, str) else format(x, fmt))
 
@@ -156,7 +164,8 @@ def _model_table(r: dict) -> None:
                                                   f"budget {_num(rule['alarms_per_hour'], 'g')}/h, expected "
                                                   f"{_num(rule['expected_per_hour'], '.2g')}/h, "
                                                   f"{rule['calibration_alarms']} on the calibration data"
-                                                  + _strides(rule.get("h_by_stride") or []))
+                                                  + _strides(rule.get("h_by_stride") or [])
+                                                  + _baseline(rule.get("baseline")))
             t.add_row("alarm calibration", f"{al['calibration_source']}: {al['calibration_episodes']} episode(s), "
                                            f"{_num(al['calibration_hours'], '.3g')} h; default rule {al['rule']}")
         else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 
 import numpy as np
@@ -70,8 +71,37 @@ def test_the_rule_survives_save_and_load_and_scan_uses_it(fitted, tiny_model):
     for a, b in zip(cusum.episodes, thesis.episodes, strict=True):
         np.testing.assert_array_equal(a.flagged, b.flagged)  # the snippet verdicts do not depend on the rule
         assert a.spans == rule.events(a.episode_id, a.snippet_start, a.score, cusum.snippet_len, a.first_step,
-                                      a.log_times_ns, verdicts=a.verdicts, detector_names=cusum.detector_names)
+                                      a.log_times_ns, verdicts=a.verdicts, detector_names=cusum.detector_names,
+                                      features=a.region)
         assert all(s.rule == "cusum" for s in a.spans) and all(s.rule == "any-detector" for s in b.spans)
+
+
+def test_a_region_baseline_is_stored_and_the_scan_and_evaluation_judge_with_it(tiny_model, monkeypatch, tmp_path):
+    import oodd_logs.detect.alarms as alarms
+    from oodd_logs.detect.baseline import episode_region_features
+    from oodd_logs.evaluation.evaluate import evaluate_events, scan_for_evaluation
+    from oodd_logs.scan.core import ScanConfig, scan_file
+
+    art = Artifact.load(tiny_model.model)
+    val = read_log(tiny_model.val).episodes
+    train = read_log(tiny_model.train).episodes
+    monkeypatch.setattr(alarms, "MIN_BASELINE_R2", -math.inf)  # keep it whatever the tiny model's scores say
+    res = fit_inference(art, val, _config(alarms_per_hour=50.0), calibration_episodes=train, calibration_source="train")
+    art.save(tmp_path / "m.pt")
+    back = Artifact.load(tmp_path / "m.pt")
+    rule = back.inference.cusum_rule()
+    assert rule.baseline_ is not None and res.alarms["cusum"]["intervals"]["baseline"]["windows"] > 0
+    np.testing.assert_array_equal(rule.baseline_.reference_, art.inference.cusum_rule().baseline_.reference_)
+    scan = scan_file(tiny_model.val, back, ScanConfig(device="cpu", keep_arrays=True)).scan
+    D = scan.snippet_len
+    for es, ep in zip(scan.episodes, val, strict=True):
+        np.testing.assert_array_equal(es.region, episode_region_features(back.encoder, ep, D, es.snippet_start - ep.first_step))
+        assert es.spans == rule.events(es.episode_id, es.snippet_start, es.score, D, es.first_step, es.log_times_ns,
+                                       verdicts=es.verdicts, detector_names=scan.detector_names, features=es.region)
+    # evaluation re-judges every method with its own rule, from the regions the scan kept
+    scans = scan_for_evaluation([tiny_model.val], back, methods=["intervals", "max"])
+    events = evaluate_events(scans, back)
+    assert set(events) == {"intervals", "max"} and "cusum" in events["max"]
 
 
 def test_a_damaged_rule_is_refused_on_load(fitted, tmp_path):

@@ -6,7 +6,9 @@ Two decision rules turn a scanned episode's per-snippet results into alarm event
   windows that overlap or touch merge into one event.
 - ``cusum``: a one-sided CUSUM on the log of the combined snippet score, ``S_t = max(0,
   S_{t-1} + log(score_t) - k)``, alarming once per excursion when ``S_t > h``. :class:`CusumRule`
-  chooses ``k`` and ``h`` on nominal episodes to meet a false-alarm budget per hour.
+  chooses ``k`` and ``h`` on nominal episodes to meet a false-alarm budget per hour. Where the
+  nominal score depends on the region of the state space a window visits, the rule first divides
+  each score by its region's nominal level (:class:`~oodd_logs.detect.baseline.RegionBaseline`).
 
 A snippet starting at step ``s`` covers steps ``s .. s + Δ - 1``; its evidence exists once step
 ``s + Δ - 1`` has been observed, so an event is *detected at* the last step of the snippet that
@@ -24,12 +26,13 @@ from typing import Any
 
 import numpy as np
 
+from oodd_logs.detect.baseline import RegionBaseline
 from oodd_logs.errors import ConfigError
 from oodd_logs.scan.results import Span
 
 __all__ = [
     "RULES", "alarm_groups", "events_any_detector", "onset_delay", "CusumRule", "cusum_path", "excursion_peaks",
-    "step_seconds", "nominal_hours", "fit_cusum_rules", "alarm_spans",
+    "step_seconds", "nominal_hours", "fit_cusum_rules", "alarm_spans", "MIN_BASELINE_R2",
 ]
 
 #: decision rules, in the order tables show them.
@@ -42,6 +45,10 @@ _MIN_SCORE = 1e-6
 #: s-th snippet with s steps' worth of evidence each turns one high window into an excursion s
 #: times as tall, so the stride-1 threshold would raise far more alarms than its budget
 FITTED_STRIDES = (2, 3, 4, 5, 6, 8, 10, 12, 16)
+
+#: a region baseline is kept only where it explains at least this share of the variance of
+#: held-out nominal log scores; below it the baseline would add its own noise and nothing else
+MIN_BASELINE_R2 = 0.1
 
 
 def _fired(verdicts: np.ndarray | None, sel: np.ndarray, names: Sequence[str]) -> tuple[str, ...]:
@@ -198,6 +205,9 @@ class CusumRule:
         predicted_delay_: snippets from the change to the alarm at ``design_score``.
         h_by_stride_: the threshold for scans at another stride (:data:`FITTED_STRIDES`), fitted
             to the same budget on every offset of the calibration snippets taken at that stride.
+        baseline_: the region baseline the scores are divided by before the CUSUM, or None where
+            the calibration data showed none worth applying (:data:`MIN_BASELINE_R2`).
+        baseline_r2_: the held-out R² of the region baseline the fit tried (NaN if it tried none).
     """
 
     alarms_per_hour: float = 1.0
@@ -211,6 +221,8 @@ class CusumRule:
     expected_per_hour_: float = field(default=math.nan, init=False)
     predicted_delay_: float = field(default=math.nan, init=False)
     h_by_stride_: dict[int, float] = field(default_factory=dict, init=False)
+    baseline_: RegionBaseline | None = field(default=None, init=False, repr=False)
+    baseline_r2_: float = field(default=math.nan, init=False)
 
     def _check_params(self) -> None:
         if not (math.isfinite(self.alarms_per_hour) and self.alarms_per_hour > 0):
@@ -236,15 +248,29 @@ class CusumRule:
         expected = rate_u * math.exp(-(h - u) / scale) if h > u else float((p > h).sum() / hours)
         return h, expected
 
-    def fit(self, scores: Sequence[np.ndarray], hours: float, stride: int = 1) -> CusumRule:
+    def fit(
+        self, scores: Sequence[np.ndarray], hours: float, stride: int = 1, features: Sequence[np.ndarray] | None = None,
+    ) -> CusumRule:
         """Fit on the combined scores of nominal episodes.
 
         Args:
             scores: per episode, ``(S_i,)`` combined snippet scores in snippet order.
             hours: hours of nominal operation those episodes cover.
             stride: steps between the snippets' starts.
+            features: per episode, ``(S_i, G)`` region features of the same snippets
+                (:func:`~oodd_logs.detect.baseline.region_features`): the rule then tries a region
+                baseline and keeps it where it explains the held-out nominal scores.
         """
         self._check_params()
+        self.baseline_, self.baseline_r2_ = None, math.nan
+        if features is not None:
+            kept = [(np.asarray(s, dtype=np.float64), f) for s, f in zip(scores, features, strict=True) if len(s)]
+            if len(kept) >= 2 and sum(len(s) for s, _ in kept) >= 64:
+                base = RegionBaseline().fit([f for _, f in kept], [s for s, _ in kept])
+                self.baseline_r2_ = base.r2_
+                if base.r2_ >= MIN_BASELINE_R2:
+                    self.baseline_ = base
+                    scores = base.held_out_  # each episode judged against the others' regions
         scores = [np.asarray(s, dtype=np.float64) for s in scores if len(s)]
         if not scores or not (hours > 0):
             raise ConfigError("the alarm budget needs nominal episodes with at least one snippet to fit on")
@@ -301,11 +327,25 @@ class CusumRule:
         if not math.isfinite(self.h_):
             raise ConfigError("the CUSUM rule is not fitted")
 
-    def statistic(self, score: np.ndarray, stride: int | None = None) -> np.ndarray:
-        """``(S,)`` CUSUM statistic of one episode's combined scores at the scan's ``stride``."""
+    def alarm_score(self, score: np.ndarray, features: np.ndarray | None = None, stride: int | None = None) -> np.ndarray:
+        """The scores the CUSUM accumulates: one episode's combined scores over their region's
+        baseline where the rule has one (then ``features``, the snippets' region features, are
+        needed), looked up every :data:`~oodd_logs.detect.baseline.LOOKUP_STEPS` steps."""
+        from oodd_logs.detect.baseline import LOOKUP_STEPS
+
+        if self.baseline_ is None:
+            return np.asarray(score, dtype=np.float64)
+        if features is None:
+            raise ConfigError("this CUSUM rule judges each snippet against its state region; "
+                              "it needs the snippets' region features")
+        return self.baseline_.adjust(score, features, every=max(1, LOOKUP_STEPS // int(stride or self.stride_)))
+
+    def statistic(self, score: np.ndarray, stride: int | None = None, features: np.ndarray | None = None) -> np.ndarray:
+        """``(S,)`` CUSUM statistic of one episode's combined scores at the scan's ``stride``
+        (``features``: the snippets' region features, for a rule with a region baseline)."""
         self._check_fitted()
         weight = (stride or self.stride_) / self.stride_
-        return cusum_path(score, self.k_, weight)
+        return cusum_path(self.alarm_score(score, features, stride), self.k_, weight)
 
     def events(
         self,
@@ -319,13 +359,15 @@ class CusumRule:
         stride: int | None = None,
         verdicts: np.ndarray | None = None,
         detector_names: Sequence[str] = (),
+        features: np.ndarray | None = None,
     ) -> list[Span]:
         """The alarms of one episode: one per excursion whose statistic passes ``h_``.
 
         An event's windows are those of its excursion from where the statistic left 0 to where it
-        returned; it is detected at the first window past ``h_``.
+        returned; it is detected at the first window past ``h_``. ``features``: the snippets'
+        region features, needed by a rule with a region baseline.
         """
-        path = self.statistic(score, stride)
+        path = self.statistic(score, stride, features)
         h = self.threshold(stride)
         out = []
         for a, b in _excursions(path):
@@ -354,7 +396,18 @@ class CusumRule:
             "expected_per_hour": None if math.isnan(self.expected_per_hour_) else self.expected_per_hour_,
             "predicted_delay": self.predicted_delay_,
             "h_by_stride": [[int(k), float(v)] for k, v in sorted(self.h_by_stride_.items())],
+            "baseline": None if self.baseline_ is None else self.baseline_.to_dict(),
+            "baseline_r2": None if math.isnan(self.baseline_r2_) else self.baseline_r2_,
         }
+
+    def summary(self) -> dict[str, Any]:
+        """:meth:`to_dict` with the region baseline as its figures (held-out R², weight, windows
+        kept) instead of its arrays: what reports and ``--json`` show."""
+        d = self.to_dict()
+        b = self.baseline_
+        d["baseline"] = None if b is None else {
+            "r2": b.r2_, "weight": b.weight_, "windows": len(b.log_score_), "neighbours": b.neighbours_}
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CusumRule:
@@ -369,6 +422,9 @@ class CusumRule:
         rule.expected_per_hour_ = math.nan if d["expected_per_hour"] is None else float(d["expected_per_hour"])
         rule.predicted_delay_ = float(d["predicted_delay"])
         rule.h_by_stride_ = {int(k): float(v) for k, v in d.get("h_by_stride", [])}  # none in rules fitted before it
+        if d.get("baseline") is not None:
+            rule.baseline_ = RegionBaseline.from_dict(d["baseline"])
+        rule.baseline_r2_ = math.nan if d.get("baseline_r2") is None else float(d["baseline_r2"])
         if not (math.isfinite(rule.k_) and math.isfinite(rule.h_) and rule.h_ > 0 and rule.stride_ >= 1
                 and all(k >= 1 and math.isfinite(v) and v > 0 for k, v in rule.h_by_stride_.items())):
             raise ValueError(f"CUSUM rule with k={rule.k_}, h={rule.h_}, stride={rule.stride_}")
@@ -393,11 +449,13 @@ def fit_cusum_rules(
     alarms_per_hour: float,
     design_score: float,
     stride: int = 1,
+    features: Sequence[np.ndarray] | None = None,
 ) -> dict[str, CusumRule]:
     """One fitted :class:`CusumRule` per threshold method, from each method's combined scores of
-    the same nominal calibration episodes (``scores[method]``: one ``(S_i,)`` array per episode)."""
+    the same nominal calibration episodes (``scores[method]``: one ``(S_i,)`` array per episode;
+    ``features``: their snippets' region features, to try a region baseline)."""
     return {
-        method: CusumRule(alarms_per_hour=alarms_per_hour, design_score=design_score).fit(s, hours, stride)
+        method: CusumRule(alarms_per_hour=alarms_per_hour, design_score=design_score).fit(s, hours, stride, features)
         for method, s in scores.items()
     }
 
@@ -416,8 +474,10 @@ def alarm_spans(
     stride: int = 1,
     verdicts: np.ndarray | None = None,
     detector_names: Sequence[str] = (),
+    features: np.ndarray | None = None,
 ) -> list[Span]:
-    """The alarms of one judged episode under ``rule`` (``cusum`` needs its fitted ``cusum``)."""
+    """The alarms of one judged episode under ``rule`` (``cusum`` needs its fitted ``cusum``, and
+    ``features``, the snippets' region features, where that rule has a region baseline)."""
     if rule == "any-detector":
         return events_any_detector(episode_id, snippet_start, flagged, score, snippet_len, first_step,
                                    log_times_ns, verdicts, detector_names)
@@ -426,4 +486,4 @@ def alarm_spans(
     if cusum is None:
         raise ConfigError("the model has no fitted CUSUM alarm rule; refit it or use --alarm-rule any-detector")
     return cusum.events(episode_id, snippet_start, score, snippet_len, first_step, log_times_ns,
-                        stride=stride, verdicts=verdicts, detector_names=detector_names)
+                        stride=stride, verdicts=verdicts, detector_names=detector_names, features=features)

@@ -70,6 +70,11 @@ class FitConfig:
     alarms_per_hour: float = 1.0
     #: combined score (error / threshold) of the change the CUSUM rule is tuned to catch fastest.
     alarm_design_score: float = 2.0
+    #: let the CUSUM rule judge each snippet against nominal snippets of the same state region
+    #: (:class:`~oodd_logs.detect.baseline.RegionBaseline`), kept only where that explains the
+    #: held-out nominal scores: where a model errs more in thinly covered regions, their nominal
+    #: runs no longer set the threshold for everything else.
+    region_baseline: bool = True
     #: share of the validation episodes (the last ones, in file order) held out to fit the alarm
     #: budget when no calibration episodes are given: the budget must be met on episodes that did
     #: not choose the masks. 0 calibrates on the fitting episodes themselves (optimistic).

@@ -414,11 +414,13 @@ def _fit_alarm_rules(
     the scale that attribution divides by (:attr:`InferenceState.feature_scale`); returned third.
     """
     from oodd_logs.detect.alarms import fit_cusum_rules, nominal_hours
+    from oodd_logs.detect.baseline import episode_region_features
     from oodd_logs.model.dynamics import snippet_errors
-    from oodd_logs.model.snippets import make_snippets
+    from oodd_logs.model.snippets import make_snippets, snippet_starts
 
     D = int(artifact.config.context_len + artifact.config.recon_len)
     scores: dict[str, list[np.ndarray]] = {m: [] for m in detectors}
+    regions: list[np.ndarray] = []
     times = []
     var_sum = np.zeros(artifact.model.num_state_variables, dtype=np.float64)
     var_count = 0
@@ -426,6 +428,8 @@ def _fit_alarm_rules(
         if ep.num_observations < D:
             continue
         tokens = make_snippets(artifact.encoder.encode(ep), D, 1)
+        if config.region_baseline:
+            regions.append(episode_region_features(artifact.encoder, ep, D, snippet_starts(ep.num_observations, D, 1)))
         errors, per_var = snippet_errors(artifact.model, tokens, masks, batch_size=max(1, config.batch_size // len(masks)),
                                          device=device, per_variable=True, precision=config.precision,
                                          whitening=whitening)
@@ -438,15 +442,17 @@ def _fit_alarm_rules(
     if not times or hours <= 0:
         raise ConfigError(f"{source}: no calibration episode is long enough for a snippet ({D} observations)")
     rules = fit_cusum_rules(scores, hours, alarms_per_hour=config.alarms_per_hour,
-                            design_score=config.alarm_design_score, stride=1)
+                            design_score=config.alarm_design_score, stride=1,
+                            features=regions if config.region_baseline else None)
     by_method = {m: r.to_dict() for m, r in rules.items()}
     stored = {"cusum": {"by_method": by_method, "source": source, "episodes": len(times), "hours": hours}}
+    shown = {m: r.summary() for m, r in rules.items()}
     scale = var_sum / max(var_count, 1)
     if not np.all(np.isfinite(scale)):
         where = artifact.path or "the model"
         raise ArtifactError(f"{where}: the model gives non-finite errors on {source}; retrain it")
     return stored, {"rule": config.alarm_rule, "source": source, "episodes": len(times), "hours": hours,
-                    "cusum": by_method}, [float(x) for x in scale]
+                    "cusum": shown}, [float(x) for x in scale]
 
 
 def default_output_path(model_path: str | os.PathLike[str]) -> str:

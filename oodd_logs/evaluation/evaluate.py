@@ -79,7 +79,7 @@ def rejudge(
         spans = alarm_spans(
             rule, cusum, es.episode_id, es.snippet_start, judged.flagged, judged.score, scan.snippet_len,
             es.first_step, es.log_times_ns, stride=stride, verdicts=judged.verdicts,
-            detector_names=scan.detector_names,
+            detector_names=scan.detector_names, features=es.region,
         )
         if es.feature_errors is not None:  # the attribution follows the new spans
             spans = [replace(sp, attribution=span_attribution(scan.feature_names, es.feature_errors, es.snippet_start,
@@ -258,7 +258,7 @@ def evaluate_events(
                     return es.spans
                 return alarm_spans(rule, cusum, es.episode_id, es.snippet_start, es.flagged, es.score, length,
                                    es.first_step, es.log_times_ns, stride=stride, verdicts=es.verdicts,
-                                   detector_names=names)
+                                   detector_names=names, features=es.region)
 
             out[method][rule] = event_report(episodes, length, rule, spans_of)
     return out

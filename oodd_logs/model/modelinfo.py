@@ -82,8 +82,9 @@ def _inference(inf: Any) -> dict[str, Any]:
             "calibration_episodes": cusum.get("episodes"),
             "calibration_hours": cusum.get("hours"),
             "cusum": {
-                meth: {k: r.get(k) for k in ("k", "h", "alarms_per_hour", "expected_per_hour", "calibration_alarms",
-                                             "design_score", "predicted_delay", "stride", "h_by_stride")}
+                meth: {**{k: r.get(k) for k in ("k", "h", "alarms_per_hour", "expected_per_hour", "calibration_alarms",
+                                                "design_score", "predicted_delay", "stride", "h_by_stride")},
+                       "baseline": _baseline_summary(r.get("baseline"))}
                 for meth, r in cusum.get("by_method", {}).items()
             },
         }
@@ -128,3 +129,11 @@ def describe_model(path: str | os.PathLike[str]) -> dict[str, Any]:
         "log_spec": a.log_spec,
         "inference": _inference(a.inference) if a.inference is not None else None,
     }
+
+
+def _baseline_summary(stored: Any) -> dict[str, Any] | None:
+    """A stored region baseline as its figures (held-out R², weight, nominal windows kept)."""
+    if not stored:
+        return None
+    return {"r2": stored.get("r2"), "weight": stored.get("weight"), "windows": len(stored.get("log_score", ())),
+            "neighbours": stored.get("neighbours_kept")}

@@ -224,6 +224,10 @@ class _Scanner:
                 f"{self.state.source or 'the model'}: no fitted CUSUM alarm rule; refit it "
                 "(`oodd-logs fit`) or scan with --alarm-rule any-detector"
             )
+        # region features are computed where any method's CUSUM rule judges against state regions:
+        # evaluation re-judges the same scan with every method
+        self.needs_region = any(
+            getattr(self.state.cusum_rule(m), "baseline_", None) is not None for m in self.state.methods)
         self.device = _device(config.device)
         # the intervals were fitted on errors of one precision: run at it unless told otherwise
         self.precision, self.precision_warning = resolve_precision(config.precision, self.state.precision, self.device)
@@ -279,9 +283,14 @@ class _Scanner:
         judged = self.state.judge(errors, self.method)
         flagged, score = judged.flagged, judged.score
         n_obs = ep.num_observations
+        region = None
+        if self.needs_region:
+            from oodd_logs.detect.baseline import episode_region_features
+
+            region = episode_region_features(self.artifact.encoder, ep, self.snippet_len, starts - ep.first_step)
         spans = alarm_spans(self.rule, self.cusum, ep.episode_id, starts, flagged, score, self.snippet_len,
                             ep.first_step, ep.log_times_ns, stride=self.config.stride, verdicts=judged.verdicts,
-                            detector_names=[f"mask{m}" for m in range(len(self.detectors))])
+                            detector_names=[f"mask{m}" for m in range(len(self.detectors))], features=region)
         features = None
         if variable_errors is not None:
             features = normalised_feature_errors(variable_errors, self.scale, len(self.feature_names))
@@ -303,6 +312,7 @@ class _Scanner:
             spans=spans,
             observation_perturbed=ep.observation_perturbed,
             feature_errors=features,
+            region=region,
         )
 
 

@@ -115,6 +115,9 @@ class EpisodeScan:
             error divided by its nominal level (:func:`normalised_feature_errors`); NaN for
             action components, which the model takes as inputs and does not reconstruct. None
             when the scan did not compute them.
+        region: ``(S, G)`` float32 region features of the snippets
+            (:func:`~oodd_logs.detect.baseline.region_features`), which a CUSUM rule with a region
+            baseline judges against; None where the model's rules have none.
     """
 
     episode_id: int
@@ -131,6 +134,7 @@ class EpisodeScan:
     spans: list[Span] = field(default_factory=list)
     observation_perturbed: np.ndarray | None = None
     feature_errors: np.ndarray | None = None
+    region: np.ndarray | None = None
 
     @property
     def num_snippets(self) -> int:

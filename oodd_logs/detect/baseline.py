@@ -1,0 +1,221 @@
+"""The nominal score level of a window's region of the state space, so that the alarm rule judges
+each window against nominal windows that visited the same states.
+
+A learned model's error is not the same everywhere: where the training logs are thin (a car's
+rare second swing at its speed limit, say) nominal windows score far above the rest, in runs as
+long as the visit. A false-alarm budget fitted on the raw scores then needs a threshold high
+enough to pass those runs, and real changes elsewhere stay below it for a long time. The
+baseline is the mean log combined score of the ``neighbours`` nearest nominal windows in a
+summary of the window's tokens (each feature's minimum, maximum and mean over the window); the
+alarm rule accumulates the score over that baseline instead of the raw score.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from oodd_logs.errors import ConfigError
+
+__all__ = ["RegionBaseline", "region_features", "episode_region_features"]
+
+#: queries per distance block: bounds the ``(block, reference)`` distance matrix's memory
+_BLOCK = 1024
+
+#: steps between the windows whose baseline is looked up; the windows between are interpolated.
+#: Windows a few steps apart share almost all their steps, and the look-up is the cost.
+LOOKUP_STEPS = 4
+
+
+def region_features(tokens: np.ndarray, length: int, starts: np.ndarray) -> np.ndarray:
+    """``(S, 3F)`` summary of each window ``tokens[s : s + length]``: per token feature its
+    minimum, maximum and mean, for the windows starting at ``starts`` (token indices)."""
+    tokens = np.asarray(tokens, dtype=np.float32)
+    starts = np.asarray(starts, dtype=np.int64)
+    if starts.size == 0:
+        return np.zeros((0, 3 * tokens.shape[1]), dtype=np.float32)
+    win = np.lib.stride_tricks.sliding_window_view(tokens, length, axis=0)[starts]  # (S, F, Δ)
+    return np.concatenate([win.min(axis=2), win.max(axis=2), win.mean(axis=2, dtype=np.float64)], axis=1).astype(np.float32)
+
+
+def episode_region_features(encoder: Any, episode: Any, length: int, starts: np.ndarray) -> np.ndarray:
+    """:func:`region_features` of one episode's state tokens (actions left out: a region is where
+    the system was, not what the policy chose there), for snippets starting at token ``starts``."""
+    tokens = encoder.encode(episode)[:, encoder.layout.state_slice]
+    return region_features(tokens, length, starts)
+
+
+def _array(value: Any, dtype: Any) -> np.ndarray:
+    import torch
+
+    if isinstance(value, torch.Tensor):
+        value = value.numpy()
+    return np.asarray(value, dtype=dtype)
+
+
+def _log_scores(score: np.ndarray) -> np.ndarray:
+    s = np.nan_to_num(np.asarray(score, dtype=np.float64), nan=np.inf, posinf=1e300)
+    return np.log(np.clip(s, 1e-12, None))
+
+
+@dataclass
+class RegionBaseline:
+    """Expected nominal log score of a window from the windows nearest to it in region features.
+
+    Args:
+        neighbours: nominal windows averaged per query.
+        max_reference: nominal windows kept (an even subsample of those given): bounds the
+            artifact's size and the scan's cost, about ``12 · F`` bytes a window.
+
+    Attributes:
+        mean_, scale_: the standardisation of the region features (per feature).
+        reference_: ``(R, G)`` standardised features of the kept nominal windows.
+        log_score_: ``(R,)`` their log combined scores.
+        episode_: ``(R,)`` the episode each came from (to leave it out when judging it).
+        neighbours_: neighbours averaged over the kept windows.
+        centre_: the median nominal log score: a window at its region's baseline scores this.
+        weight_: share of the baseline applied, fitted on held-out episodes.
+        r2_: share of the nominal log scores' variance the baseline explains on held-out episodes.
+        held_out_: after :meth:`fit`, the given episodes' scores over baselines of the other
+            episodes (what a scan of new nominal logs sees); not stored.
+    """
+
+    neighbours: int = 32
+    max_reference: int = 4096
+    mean_: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), init=False, repr=False)
+    scale_: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), init=False, repr=False)
+    reference_: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32), init=False, repr=False)
+    log_score_: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), init=False, repr=False)
+    episode_: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32), init=False, repr=False)
+    neighbours_: int = field(default=0, init=False)
+    centre_: float = field(default=math.nan, init=False)
+    weight_: float = field(default=1.0, init=False)
+    r2_: float = field(default=math.nan, init=False)
+    held_out_: list[np.ndarray] = field(default_factory=list, init=False, repr=False, compare=False)
+
+    def fit(self, features: Sequence[np.ndarray], scores: Sequence[np.ndarray]) -> RegionBaseline:
+        """Fit on nominal episodes: per episode ``(S_i, G)`` region features and ``(S_i,)`` combined scores.
+
+        Each given window is then judged against the other episodes' windows (:attr:`held_out_`),
+        which measures how much of the nominal score the region predicts (:attr:`r2_`) and sets
+        :attr:`weight_`, the least-squares share of the baseline applied (in ``[0, 1]``).
+        """
+        if int(self.neighbours) < 1 or int(self.max_reference) < 2 * int(self.neighbours):
+            raise ConfigError(f"a region baseline needs 1 <= neighbours <= max_reference / 2, got {self.neighbours}, {self.max_reference}")
+        feats = [np.asarray(f, np.float32) for f in features]
+        logs = [_log_scores(s) for s in scores]
+        if len(feats) != len(logs) or any(len(f) != len(y) for f, y in zip(feats, logs, strict=True)):
+            raise ConfigError("region features and scores must come one per snippet of the same episodes")
+        x = np.concatenate(feats) if feats else np.zeros((0, 0), np.float32)
+        y = np.concatenate(logs) if logs else np.zeros(0)
+        ep = np.concatenate([np.full(len(v), i, dtype=np.int32) for i, v in enumerate(logs)]) if logs else np.zeros(0, np.int32)
+        if len(y) < 2 * int(self.neighbours) or len({int(e) for e in ep}) < 2:
+            raise ConfigError(f"the region baseline needs two nominal episodes and {2 * int(self.neighbours)} snippets, got {len(y)}")
+        self.mean_ = x.mean(axis=0, dtype=np.float64).astype(np.float32)
+        sd = x.std(axis=0, dtype=np.float64)
+        self.scale_ = np.where(sd > 1e-9, sd, 1.0).astype(np.float32)  # a constant feature tells no region apart
+        # an even subsample; neighbours shrink with it, so a query still averages the same stretch
+        # of nominal data (thin regions are only a few windows deep)
+        every = max(1, math.ceil(len(y) / int(self.max_reference)))
+        self.neighbours_ = max(4, round(int(self.neighbours) / every))
+        self.reference_ = ((x[::every] - self.mean_) / self.scale_).astype(np.float32)
+        self.log_score_ = y[::every].astype(np.float32)
+        self.episode_ = ep[::every]
+        self.centre_ = float(np.median(y))
+        self.weight_ = 1.0
+        expected = [self.expected(f, exclude_episode=i, every=LOOKUP_STEPS) for i, f in enumerate(feats)]
+        e = np.concatenate(expected) - self.centre_
+        r = y - self.centre_
+        ee = float(np.dot(e, e))
+        self.weight_ = float(np.clip(np.dot(r, e) / ee, 0.0, 1.0)) if ee > 0 else 0.0
+        var = float(np.dot(r, r))
+        self.r2_ = 1.0 - float(np.dot(r - self.weight_ * e, r - self.weight_ * e)) / var if var > 0 else 0.0
+        self.held_out_ = [np.exp(v - self.weight_ * (ex - self.centre_)) for v, ex in zip(logs, expected, strict=True)]
+        return self
+
+    def _check_fitted(self) -> None:
+        if not math.isfinite(self.centre_):
+            raise ConfigError("the region baseline is not fitted")
+
+    def expected(self, features: np.ndarray, exclude_episode: int | None = None, every: int = 1) -> np.ndarray:
+        """``(S,)`` mean log score of each window's nearest nominal windows, for one episode's
+        windows in order; ``exclude_episode`` leaves that reference episode's windows out (a window
+        is not its own neighbour); ``every``: look up every so many windows and interpolate."""
+        import torch
+
+        self._check_fitted()
+        q = (np.asarray(features, np.float32) - self.mean_) / self.scale_
+        if q.ndim != 2 or q.shape[1] != self.reference_.shape[1]:
+            raise ConfigError(f"region features must be (S, {self.reference_.shape[1]}), got {q.shape}")
+        n = len(q)
+        at = np.unique(np.r_[np.arange(0, n, max(1, int(every))), n - 1]) if n else np.zeros(0, np.int64)
+        q = np.ascontiguousarray(q[at])
+        ref = torch.from_numpy(self.reference_)
+        vals = torch.from_numpy(self.log_score_)
+        if exclude_episode is not None:
+            keep = torch.from_numpy(self.episode_ != exclude_episode)
+            ref, vals = ref[keep], vals[keep]
+        k = min(int(self.neighbours_), len(vals))
+        out = np.empty(len(q), dtype=np.float64)
+        with torch.inference_mode():
+            for i in range(0, len(q), _BLOCK):
+                d = torch.cdist(torch.from_numpy(q[i : i + _BLOCK]), ref)
+                idx = d.topk(k, dim=1, largest=False).indices
+                out[i : i + _BLOCK] = vals[idx].double().mean(dim=1).numpy()
+        return out if len(at) == n else np.interp(np.arange(n), at, out)
+
+    def adjust(self, score: np.ndarray, features: np.ndarray, exclude_episode: int | None = None, every: int = 1) -> np.ndarray:
+        """``score`` over its region's baseline (to the fitted :attr:`weight_`), on the scale of
+        the raw scores: a window of a typical region keeps its score."""
+        score = np.asarray(score, dtype=np.float64)
+        if len(score) == 0:
+            return score
+        base = self.expected(features, exclude_episode, every)
+        return np.exp(_log_scores(score) - self.weight_ * (base - self.centre_))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types and tensors only: safe inside a ``weights_only`` checkpoint."""
+        import torch
+
+        self._check_fitted()
+        return {
+            "kind": "region-knn",
+            "neighbours": int(self.neighbours),
+            "max_reference": int(self.max_reference),
+            "mean": torch.from_numpy(np.ascontiguousarray(self.mean_)),
+            "scale": torch.from_numpy(np.ascontiguousarray(self.scale_)),
+            "reference": torch.from_numpy(np.ascontiguousarray(self.reference_)),
+            "log_score": torch.from_numpy(np.ascontiguousarray(self.log_score_)),
+            "episode": torch.from_numpy(np.ascontiguousarray(self.episode_)),
+            "neighbours_kept": int(self.neighbours_),
+            "centre": self.centre_,
+            "weight": self.weight_,
+            "r2": self.r2_,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RegionBaseline:
+        """Inverse of :meth:`to_dict`; raises ``ValueError`` on values that cannot be a fitted baseline."""
+        if d.get("kind") != "region-knn":
+            raise ValueError(f"not a region baseline: kind {d.get('kind')!r}")
+        b = cls(int(d["neighbours"]), int(d["max_reference"]))
+        b.mean_ = _array(d["mean"], np.float32)
+        b.scale_ = _array(d["scale"], np.float32)
+        b.reference_ = _array(d["reference"], np.float32)
+        b.log_score_ = _array(d["log_score"], np.float32)
+        b.episode_ = _array(d["episode"], np.int32)
+        b.neighbours_ = int(d["neighbours_kept"])
+        b.centre_ = float(d["centre"])
+        b.weight_ = float(d["weight"])
+        b.r2_ = float(d["r2"])
+        g = b.mean_.shape
+        r = len(b.log_score_)
+        if not (b.scale_.shape == g and b.reference_.shape == (r, g[0]) and b.episode_.shape == (r,)
+                and r >= b.neighbours_ >= 1 and math.isfinite(b.centre_) and 0.0 <= b.weight_ <= 1.0 and np.all(b.scale_ > 0)
+                and np.all(np.isfinite(b.reference_)) and np.all(np.isfinite(b.log_score_))):
+            raise ValueError(f"region baseline with {r} reference windows of shapes {b.reference_.shape}, {b.scale_.shape}")
+        return b
