@@ -70,6 +70,13 @@ PEER_RULES = {"pedm": PEDM_RULES, "onestep": ONESTEP_RULES}
 _T0 = time.perf_counter()
 
 
+def _shown(path: str, work: str) -> str:
+    """A work-dir file as the result tables show it: relative to ``$WORK``, the folder the
+    commands' ``--work`` names, so results name no machine's paths."""
+    rel = os.path.relpath(path, os.path.dirname(os.path.abspath(work)))
+    return path if rel.startswith("..") else f"$WORK/{rel}"
+
+
 def log(msg: str) -> None:
     print(f"[{time.perf_counter() - _T0:7.1f}s] {msg}", file=sys.stderr, flush=True)
 
@@ -526,7 +533,7 @@ def run_group(env: str, level: float, perts: Sequence[str], args: argparse.Names
                     nominal[name] = nominal_hour_peer(model, val_eps, nominal_path, PEER_RULES[name])
                     _log_nominal_hour(PEERS[name], {k: v["events"] for k, v in nominal[name]["rules"].items()})
             nh = dict(cell.get("nominal_hour") or {})
-            nh.update({"file": nominal_path, "episodes": spec.n_nominal_hour, "seed": SEED_NOMINAL_HOUR,
+            nh.update({"file": _shown(nominal_path, args.work), "episodes": spec.n_nominal_hour, "seed": SEED_NOMINAL_HOUR,
                        "stride": spec.scan_stride})
             nh.update({m: nominal[m] for m in ("ours", *PEERS) if need[pert][f"nominal_{m}"]})
             cell["nominal_hour"] = nh
@@ -575,7 +582,7 @@ def _evaluate_ours_cell(cell: dict[str, Any], env: str, level: float, pert: str,
         "level": level,
         "perturbation": pert,
         "test": {
-            "ood_file": ood_file, "id_file": id_file, "n_test_ood": spec.n_test_ood, "n_test_id": spec.n_test_id,
+            "ood_file": _shown(ood_file, args.work), "id_file": _shown(id_file, args.work), "n_test_ood": spec.n_test_ood, "n_test_id": spec.n_test_id,
             "onset": list(spec.onset), "stride": spec.scan_stride,
             "id_episodes_in_snippet_metrics": spec.pool_id_in_snippet_metrics,
         },
