@@ -28,6 +28,9 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--whiten", is_flag=True, default=None,
               help="Judge each mask's residuals by their Mahalanobis norm under the validation windows' covariance "
                    "(with --masks that hide a long stretch; continuous states only).")
+@click.option("--forecast-detector", is_flag=True, default=None,
+              help="Add a detector whose mask hides every step after the context, judged by its whitened "
+                   "residuals (continuous states only).")
 @click.option("--num-per-unmasked", type=click.IntRange(min=1), help="Candidate masks drawn per visible count.")
 @click.option("--pwr", type=click.FloatRange(min=0), help="β in eps_adj = N^β · eps (0 = no adjustment).")
 @click.option("--detection-err-rate", type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),

@@ -251,3 +251,33 @@ def test_whitened_errors_are_the_residuals_mahalanobis_norm(trained, tmp_path):
     stored["whitening"][1]["precision"] = torch.zeros(3, 3)
     with pytest.raises(ArtifactError, match="whitening entry 1 does not fit mask 1"):
         InferenceState.from_dict(stored, context_len=inf.context_len, snippet_len=inf.snippet_len, source="m.pt")
+
+
+def test_a_forecast_detector_joins_the_chosen_masks_whitened_alone(trained, tmp_path):
+    """fit --forecast-detector adds one mask that hides every step after the context, whitened,
+    while the chosen masks keep their plain errors: the same errors as each path on its own, in
+    one process, in the worker pool and after a save and load, with a detector per method."""
+    from oodd_logs.detect.inference import InferenceState
+    from oodd_logs.scan.errorpool import ErrorPool
+
+    out = tmp_path / "fd.pt"
+    r = CliRunner().invoke(main, ["fit", trained["model"], str(trained["val"]), "-o", str(out), "--num-threads", "1",
+                                  "--forecast-detector"])
+    assert r.exit_code == 0, r.output
+    art = Artifact.load(out)
+    inf = art.inference
+    C, D = inf.context_len, inf.snippet_len
+    M = len(inf.masks)
+    assert inf.fit_config["forecast_detector"] and inf.mask_strings[-1] == "c" * C + "#" * (D - C)
+    assert all(w is None for w in inf.whitening[:-1]) and inf.whitening[-1] is not None
+    assert all(len(inf.detectors[m]) == M for m in METHODS) and inf.val_errors.shape[1] == M
+    snippets = build_snippets(trained["val_episodes"], art.encoder, art.snippet_len, 2).snippets
+    mixed, per_var = snippet_errors(art.model, snippets, inf.masks, whitening=inf.whitening, per_variable=True)
+    np.testing.assert_allclose(mixed[:, :-1], snippet_errors(art.model, snippets, inf.masks[:-1]), rtol=1e-6)
+    np.testing.assert_allclose(mixed[:, -1:], snippet_errors(art.model, snippets, inf.masks[-1:],
+                                                             whitening=inf.whitening[-1:]), rtol=1e-6)
+    assert per_var.shape == (len(snippets), art.model.num_state_variables) and np.all(per_var > 0)
+    with ErrorPool(art.model, inf.masks, workers=2, whitening=inf.whitening) as pool:
+        np.testing.assert_allclose(pool.submit(snippets).get(), mixed, rtol=1e-5)
+    back = InferenceState.from_dict(inf.to_dict(), context_len=C, snippet_len=D)
+    assert back == inf and back.whitening[0] is None

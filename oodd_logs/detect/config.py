@@ -42,6 +42,11 @@ class FitConfig:
     #: Meant for masks that hide a long stretch (``masks``, e.g. every step after the context);
     #: continuous states only.
     whiten: bool = False
+    #: add one more detector whose mask hides every step after the context (a forecast from the
+    #: context alone), judged by its whitened residuals while the chosen masks keep their plain
+    #: errors: a long open-loop stretch sees a slow drift that a few hidden steps cannot, and
+    #: whitening keeps the offset a noisy start gives it from counting. Continuous states only.
+    forecast_detector: bool = False
     #: β in ε_adj = N**β · ε; > 0 makes masks with more visible steps earn their lower error.
     pwr: float = 0.27
     #: share of validation errors taken as lying in low-density regions, per detector.

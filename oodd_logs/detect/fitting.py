@@ -277,6 +277,12 @@ def fit_inference(
             errors = snippet_errors(artifact.model, val.snippets, final, batch_size=config.batch_size, device=device,
                                     precision=config.precision, whitening=whitening)
         timing["errors"] += time.perf_counter() - t0
+    if config.forecast_detector:
+        t0 = time.perf_counter()
+        with _torch_threads(config.num_threads):
+            selection, errors, whitening = _add_forecast_detector(artifact, val.snippets, selection, errors, whitening,
+                                                                  config, device)
+        timing["errors"] += time.perf_counter() - t0
     calibration = None
     if config.false_alarm_rate is not None:
         rate, sweep = calibrate_rate(
@@ -335,6 +341,38 @@ def fit_inference(
         error_seconds=timing["errors"],
         alarms=alarms,
     )
+
+
+def _add_forecast_detector(
+    artifact: Artifact, snippets: np.ndarray, selection: Any, errors: np.ndarray, whitening: Any,
+    config: FitConfig, device: Any,
+) -> tuple[Any, np.ndarray, list[Any]]:
+    """The selection, errors and whitening with one more mask that hides every step after the
+    context, its error the whitened norm of its residuals (the chosen masks keep theirs)."""
+    from dataclasses import replace
+
+    from oodd_logs.model.dynamics import fit_whitening, snippet_errors
+
+    if artifact.model._groups:
+        raise ConfigError("--forecast-detector judges whitened residuals: it needs continuous (Box) states only")
+    C, D = int(artifact.config.context_len), int(artifact.config.context_len + artifact.config.recon_len)
+    forecast = np.zeros((1, D), dtype=bool)
+    forecast[0, C:] = True
+    masks = np.asarray(selection.masks, dtype=bool)
+    w = fit_whitening(artifact.model, snippets, forecast, device=device, precision=config.precision)
+    err = snippet_errors(artifact.model, snippets, forecast, batch_size=config.batch_size, device=device,
+                         precision=config.precision, whitening=w)  # (S, 1)
+    eps = float(err.mean())
+    selection = replace(
+        selection,
+        masks=np.concatenate([masks, forecast]),
+        visible_counts=np.concatenate([np.asarray(selection.visible_counts), [0]]),
+        eps=np.concatenate([np.asarray(selection.eps, dtype=np.float64), [eps]]),
+        eps_adj=np.concatenate([np.asarray(selection.eps_adj, dtype=np.float64), [eps]]),
+        errors=np.concatenate([selection.errors, err], axis=1),
+        index=np.concatenate([np.asarray(selection.index), [-1]]),
+    )
+    return selection, np.concatenate([errors, err], axis=1), list(whitening or [None] * len(masks)) + [w[0]]
 
 
 def given_masks(texts: Sequence[str], context_len: int, snippet_len: int) -> np.ndarray:

@@ -84,6 +84,7 @@ class InferenceState:
             fitted before it was stored: every variable then has scale 1.
         whitening: per mask the mean and precision of nominal residual vectors
             (:func:`~oodd_logs.model.dynamics.fit_whitening`) when the errors are whitened
+            (None for a mask whose error stays the plain mean square)
             (``fit --whiten``), else None.
         version: :data:`INFERENCE_VERSION`.
         source: the model file, which error messages start with (not stored).
@@ -103,7 +104,7 @@ class InferenceState:
     calibration: dict[str, Any] | None = None
     rules: dict[str, dict[str, Any]] | None = None
     feature_scale: list[float] | None = None
-    whitening: list[tuple[np.ndarray, np.ndarray]] | None = None
+    whitening: list[tuple[np.ndarray, np.ndarray] | None] | None = None
     version: int = INFERENCE_VERSION
     source: str | None = field(default=None, compare=False)
 
@@ -205,9 +206,10 @@ class InferenceState:
         if self.feature_scale is not None:
             d["feature_scale"] = [float(x) for x in self.feature_scale]
         if self.whitening is not None:
-            d["whitening"] = [{"mean": torch.from_numpy(np.ascontiguousarray(mu, dtype=np.float32)),
-                               "precision": torch.from_numpy(np.ascontiguousarray(prec, dtype=np.float32))}
-                              for mu, prec in self.whitening]
+            d["whitening"] = [None if w is None else
+                              {"mean": torch.from_numpy(np.ascontiguousarray(w[0], dtype=np.float32)),
+                               "precision": torch.from_numpy(np.ascontiguousarray(w[1], dtype=np.float32))}
+                              for w in self.whitening]
         return d
 
     def scale_for(self, num_variables: int) -> np.ndarray:
@@ -266,7 +268,9 @@ class InferenceState:
                                                       and ta.shape == tb.shape)
         wa, wb = a.pop("whitening", None), b.pop("whitening", None)
         same_white = (wa is None) == (wb is None) and (wa is None or (len(wa) == len(wb) and all(
-            x[k].shape == y[k].shape and bool((x[k] == y[k]).all()) for x, y in zip(wa, wb, strict=True) for k in x)))
+            (x is None) == (y is None) and (x is None or all(x[k].shape == y[k].shape and bool((x[k] == y[k]).all())
+                                                             for k in x))
+            for x, y in zip(wa, wb, strict=True))))
         return a == b and same_errors and same_white
 
     __hash__ = None  # type: ignore[assignment]
@@ -294,9 +298,10 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0][:300]
 
 
-def _whitening(value: Any, masks: np.ndarray, context_len: int) -> list[tuple[np.ndarray, np.ndarray]] | None:
+def _whitening(value: Any, masks: np.ndarray, context_len: int) -> list[tuple[np.ndarray, np.ndarray] | None] | None:
     """The stored whitening checked against the masks: per mask a finite mean of ``H·c`` values
-    and an ``(H·c, H·c)`` precision, ``H`` its hidden steps and ``c`` the same for every mask."""
+    and an ``(H·c, H·c)`` precision, ``H`` its hidden steps and ``c`` the same for every mask, or
+    None for a mask judged by its plain mean square."""
     import torch
 
     if value is None:
@@ -305,6 +310,9 @@ def _whitening(value: Any, masks: np.ndarray, context_len: int) -> list[tuple[np
         raise ValueError(f"inference whitening must hold one entry per mask ({len(masks)})")
     out, width = [], None
     for j, entry in enumerate(value):
+        if entry is None:
+            out.append(None)
+            continue
         if not isinstance(entry, dict) or not all(isinstance(entry.get(k), torch.Tensor) for k in ("mean", "precision")):
             raise ValueError(f"inference whitening entry {j} is not a mean and a precision tensor")
         mu = entry["mean"].detach().cpu().float().numpy()

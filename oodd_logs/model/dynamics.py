@@ -692,13 +692,14 @@ def snippet_errors(
     progress: Callable[[int], None] | None = None,
     per_variable: bool = False,
     precision: str = "fp32",
-    whitening: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+    whitening: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
 ) -> Any:
     """Error of every snippet under every mask (masked positions only): ``(S, M)`` float64.
 
     With ``whitening`` (per mask the mean and precision of nominal residual vectors,
-    :func:`fit_whitening`) a mask's error is instead the Mahalanobis norm per dimension of its
-    residuals (:func:`mask_residuals`), from one forward pass per mask.
+    :func:`fit_whitening`; None for a mask that keeps its plain error) a mask's error is instead
+    the Mahalanobis norm per dimension of its residuals (:func:`mask_residuals`), from one forward
+    pass per whitened mask.
 
     With ``per_variable`` it returns ``(errors, variable_errors)``, the second ``(S, V)`` float64:
     each state variable's error, averaged over masked positions and masks, from the same forward
@@ -762,27 +763,41 @@ def mask_residuals(model: MaskedDynamics, tokens: torch.Tensor, mask: torch.Tens
 
 
 def _whitened_errors(model: MaskedDynamics, snippets: np.ndarray, masks: np.ndarray,
-                     whitening: Sequence[tuple[np.ndarray, np.ndarray]], dev: torch.device, batch_size: int,
+                     whitening: Sequence[tuple[np.ndarray, np.ndarray] | None], dev: torch.device, batch_size: int,
                      precision: str, per_variable: bool, progress: Callable[[int], None] | None) -> Any:
-    """:func:`snippet_errors` with whitening: per mask the residuals' Mahalanobis norm per
-    dimension; the per-variable errors are the plain mean squares of the same residuals."""
+    """:func:`snippet_errors` with whitening: per whitened mask the residuals' Mahalanobis norm
+    per dimension; a mask without an entry keeps its plain error (all such masks in one call of
+    the shared-pass path). The per-variable errors are the plain mean squares of every mask's
+    residuals, averaged over masks."""
     if len(whitening) != len(masks):
         raise ConfigError(f"whitening has {len(whitening)} entries for {len(masks)} masks")
+    plain = [j for j, w in enumerate(whitening) if w is None]
+    white = [j for j, w in enumerate(whitening) if w is not None]
     c = model._n_cont
-    stats = [(torch.as_tensor(np.asarray(mu), dtype=torch.float32, device=dev),
-              torch.as_tensor(np.asarray(prec), dtype=torch.float32, device=dev)) for mu, prec in whitening]
-    m = torch.from_numpy(masks).to(dev)
     out = np.zeros((len(snippets), len(masks)), dtype=np.float64)
-    var_out = np.zeros((len(snippets), c), dtype=np.float64) if per_variable else None
+    var_out = np.zeros((len(snippets), model.num_state_variables), dtype=np.float64) if per_variable else None
+    if plain:
+        res = snippet_errors(model, snippets, masks[plain], batch_size=batch_size, device=dev,
+                             per_variable=per_variable, precision=precision,
+                             progress=None if white else progress)
+        e, v = res if per_variable else (res, None)
+        out[:, plain] = e
+        if var_out is not None:
+            var_out += v * (len(plain) / len(masks))
+    if not white:
+        return out if var_out is None else (out, var_out)
+    stats = [(j, torch.as_tensor(np.asarray(whitening[j][0]), dtype=torch.float32, device=dev),
+              torch.as_tensor(np.asarray(whitening[j][1]), dtype=torch.float32, device=dev)) for j in white]
+    m = torch.from_numpy(masks).to(dev)
     with torch.inference_mode():
         for i in range(0, len(snippets), batch_size):
             t = torch.from_numpy(snippets[i : i + batch_size]).to(dev)
-            for j, (mu, prec) in enumerate(stats):
+            for j, mu, prec in stats:
                 r = mask_residuals(model, t, m[j], precision)
                 d = r - mu
                 out[i : i + len(t), j] = ((d @ prec) * d).sum(dim=1).double().cpu().numpy() / max(r.shape[1], 1)
                 if var_out is not None:
-                    var_out[i : i + len(t)] += r.view(len(t), -1, c).pow(2).mean(dim=1).double().cpu().numpy() / len(stats)
+                    var_out[i : i + len(t), :c] += r.view(len(t), -1, c).pow(2).mean(dim=1).double().cpu().numpy() / len(masks)
             if progress is not None:
                 progress(i + len(t))
     return out if var_out is None else (out, var_out)
