@@ -122,6 +122,7 @@ def test_fit_and_scan_commands(fitted, tiny_model, tmp_path):
     r = run_cli(["fit", d / "m.pt", tiny_model.val, "--calibrate", tiny_model.train, "--alarms-per-hour", "20",
                  "--num-threads", "1", "--device", "cpu"])
     assert "alarm rule (cusum by default)" in r.output and "(budget 20/h)" in r.output
+    assert "region baseline:" in r.output  # used or not, fit says which
     assert str(tiny_model.train) in r.output
     # the calibration log is an input of the run: fit refuses to write over it
     r = run_cli(["fit", d / "m.pt", tiny_model.val, "--calibrate", tiny_model.train, "-o", tiny_model.train,
