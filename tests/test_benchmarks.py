@@ -242,7 +242,9 @@ def test_experiments_cell_end_to_end(runs):
     # the group's nominal hour (five episodes at toy size): only false alarms, every rule, each method
     work = md.parent / "work" / "gridworld" / "p0.1"
     nominal = cell["nominal_hour"]
-    assert nominal["file"] == str(work / "nominal-hour.mcap") and (work / "nominal-hour.mcap").exists()
+    # results name the file relative to $WORK, the parent of --work, not by this machine's path
+    assert nominal["file"] == "$WORK/work/gridworld/p0.1/nominal-hour.mcap" and (work / "nominal-hour.mcap").exists()
+    assert cell["test"]["id_file"] == "$WORK/work/gridworld/p0.1/test-id.mcap"
     assert (nominal["episodes"], nominal["seed"], nominal["stride"]) == (5, 7, 1)
     assert cell["commands"]["nominal_hour"].endswith("-o nominal-hour.mcap --episodes 5 --seed 7 --stochasticity 0.1")
     assert list(nominal["ours"]["events"]["intervals"]) == ["cusum", "any-detector"]
