@@ -145,27 +145,27 @@ class RegionBaseline:
         """``(S,)`` mean log score of each window's nearest nominal windows, for one episode's
         windows in order; ``exclude_episode`` leaves that reference episode's windows out (a window
         is not its own neighbour); ``every``: look up every so many windows and interpolate."""
-        import torch
-
         self._check_fitted()
         q = (np.asarray(features, np.float32) - self.mean_) / self.scale_
         if q.ndim != 2 or q.shape[1] != self.reference_.shape[1]:
             raise ConfigError(f"region features must be (S, {self.reference_.shape[1]}), got {q.shape}")
         n = len(q)
         at = np.unique(np.r_[np.arange(0, n, max(1, int(every))), n - 1]) if n else np.zeros(0, np.int64)
-        q = np.ascontiguousarray(q[at])
-        ref = torch.from_numpy(self.reference_)
-        vals = torch.from_numpy(self.log_score_)
+        q = q[at].astype(np.float64)
+        ref, vals = self.reference_.astype(np.float64), self.log_score_.astype(np.float64)
         if exclude_episode is not None:
-            keep = torch.from_numpy(self.episode_ != exclude_episode)
+            keep = self.episode_ != exclude_episode
             ref, vals = ref[keep], vals[keep]
         k = min(int(self.neighbours_), len(vals))
+        # numpy, not torch: a scan calls this between the worker processes' forward passes, and
+        # torch's thread pool would spin on the cores they need
+        ref_sq = (ref * ref).sum(axis=1)
         out = np.empty(len(q), dtype=np.float64)
-        with torch.inference_mode():
-            for i in range(0, len(q), _BLOCK):
-                d = torch.cdist(torch.from_numpy(q[i : i + _BLOCK]), ref)
-                idx = d.topk(k, dim=1, largest=False).indices
-                out[i : i + _BLOCK] = vals[idx].double().mean(dim=1).numpy()
+        for i in range(0, len(q), _BLOCK):
+            block = q[i : i + _BLOCK]
+            d = ref_sq[None, :] - 2.0 * (block @ ref.T)  # squared distance less |q|², the same order per row
+            idx = np.argpartition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else np.broadcast_to(np.arange(d.shape[1]), d.shape)
+            out[i : i + _BLOCK] = vals[idx].mean(axis=1)
         return out if len(at) == n else np.interp(np.arange(n), at, out)
 
     def adjust(self, score: np.ndarray, features: np.ndarray, exclude_episode: int | None = None, every: int = 1) -> np.ndarray:
