@@ -23,8 +23,8 @@ from oodd_logs.errors import ConfigError
 
 __all__ = ["RegionBaseline", "region_features", "episode_region_features"]
 
-#: queries per distance block: bounds the ``(block, reference)`` distance matrix's memory
-_BLOCK = 1024
+#: queries per distance block: bounds the ``(block, reference, features)`` differences' memory
+_BLOCK = 64
 
 #: steps between the windows whose baseline is looked up; the windows between are interpolated.
 #: Windows a few steps apart share almost all their steps, and the look-up is the cost.
@@ -151,19 +151,18 @@ class RegionBaseline:
             raise ConfigError(f"region features must be (S, {self.reference_.shape[1]}), got {q.shape}")
         n = len(q)
         at = np.unique(np.r_[np.arange(0, n, max(1, int(every))), n - 1]) if n else np.zeros(0, np.int64)
-        q = q[at].astype(np.float64)
-        ref, vals = self.reference_.astype(np.float64), self.log_score_.astype(np.float64)
+        q = q[at]
+        ref, vals = self.reference_, self.log_score_.astype(np.float64)
         if exclude_episode is not None:
             keep = self.episode_ != exclude_episode
             ref, vals = ref[keep], vals[keep]
         k = min(int(self.neighbours_), len(vals))
-        # numpy, not torch: a scan calls this between the worker processes' forward passes, and
-        # torch's thread pool would spin on the cores they need
-        ref_sq = (ref * ref).sum(axis=1)
+        # plain numpy broadcasting, no BLAS or torch thread pool: a scan calls this between the
+        # worker processes' forward passes, and a pool's idle threads would spin on their cores
         out = np.empty(len(q), dtype=np.float64)
         for i in range(0, len(q), _BLOCK):
-            block = q[i : i + _BLOCK]
-            d = ref_sq[None, :] - 2.0 * (block @ ref.T)  # squared distance less |q|², the same order per row
+            diff = q[i : i + _BLOCK, None, :] - ref[None, :, :]
+            d = np.einsum("qrg,qrg->qr", diff, diff)  # (block, R) squared distances
             idx = np.argpartition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else np.broadcast_to(np.arange(d.shape[1]), d.shape)
             out[i : i + _BLOCK] = vals[idx].mean(axis=1)
         return out if len(at) == n else np.interp(np.arange(n), at, out)
