@@ -265,8 +265,9 @@ class CusumRule:
         self.baseline_, self.baseline_r2_ = None, math.nan
         if features is not None:
             kept = [(np.asarray(s, dtype=np.float64), f) for s, f in zip(scores, features, strict=True) if len(s)]
-            if len(kept) >= 2 and sum(len(s) for s, _ in kept) >= 64:
-                base = RegionBaseline().fit([f for _, f in kept], [s for s, _ in kept])
+            base = RegionBaseline()
+            if len(kept) >= 2 and sum(len(s) for s, _ in kept) >= 2 * base.neighbours:  # what its fit needs
+                base.fit([f for _, f in kept], [s for s, _ in kept])
                 self.baseline_r2_ = base.r2_
                 if base.r2_ >= MIN_BASELINE_R2:
                     self.baseline_ = base
@@ -404,9 +405,7 @@ class CusumRule:
         """:meth:`to_dict` with the region baseline as its figures (held-out R², weight, windows
         kept) instead of its arrays: what reports and ``--json`` show."""
         d = self.to_dict()
-        b = self.baseline_
-        d["baseline"] = None if b is None else {
-            "r2": b.r2_, "weight": b.weight_, "windows": len(b.log_score_), "neighbours": b.neighbours_}
+        d["baseline"] = None if self.baseline_ is None else self.baseline_.summary()
         return d
 
     @classmethod

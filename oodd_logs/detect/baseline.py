@@ -42,19 +42,14 @@ def region_features(tokens: np.ndarray, length: int, starts: np.ndarray) -> np.n
     return np.concatenate([win.min(axis=2), win.max(axis=2), win.mean(axis=2, dtype=np.float64)], axis=1).astype(np.float32)
 
 
-def episode_region_features(encoder: Any, episode: Any, length: int, starts: np.ndarray) -> np.ndarray:
+def episode_region_features(
+    encoder: Any, episode: Any, length: int, starts: np.ndarray, tokens: np.ndarray | None = None,
+) -> np.ndarray:
     """:func:`region_features` of one episode's state tokens (actions left out: a region is where
-    the system was, not what the policy chose there), for snippets starting at token ``starts``."""
-    tokens = encoder.encode(episode)[:, encoder.layout.state_slice]
-    return region_features(tokens, length, starts)
-
-
-def _array(value: Any, dtype: Any) -> np.ndarray:
-    import torch
-
-    if isinstance(value, torch.Tensor):
-        value = value.numpy()
-    return np.asarray(value, dtype=dtype)
+    the system was, not what the policy chose there), for snippets starting at token ``starts``;
+    ``tokens``: the episode's ``encoder.encode`` where the caller has it already."""
+    tokens = encoder.encode(episode) if tokens is None else tokens
+    return region_features(tokens[:, encoder.layout.state_slice], length, starts)
 
 
 def _log_scores(score: np.ndarray) -> np.ndarray:
@@ -126,7 +121,6 @@ class RegionBaseline:
         self.log_score_ = y[::every].astype(np.float32)
         self.episode_ = ep[::every]
         self.centre_ = float(np.median(y))
-        self.weight_ = 1.0
         expected = [self.expected(f, exclude_episode=i, every=LOOKUP_STEPS) for i, f in enumerate(feats)]
         e = np.concatenate(expected) - self.centre_
         r = y - self.centre_
@@ -176,6 +170,10 @@ class RegionBaseline:
         base = self.expected(features, exclude_episode, every)
         return np.exp(_log_scores(score) - self.weight_ * (base - self.centre_))
 
+    def summary(self) -> dict[str, Any]:
+        """Its figures, for reports and ``--json``: held-out R², weight, windows and neighbours kept."""
+        return {"r2": self.r2_, "weight": self.weight_, "windows": len(self.log_score_), "neighbours": self.neighbours_}
+
     def to_dict(self) -> dict[str, Any]:
         """Plain types and tensors only: safe inside a ``weights_only`` checkpoint."""
         import torch
@@ -202,11 +200,11 @@ class RegionBaseline:
         if d.get("kind") != "region-knn":
             raise ValueError(f"not a region baseline: kind {d.get('kind')!r}")
         b = cls(int(d["neighbours"]), int(d["max_reference"]))
-        b.mean_ = _array(d["mean"], np.float32)
-        b.scale_ = _array(d["scale"], np.float32)
-        b.reference_ = _array(d["reference"], np.float32)
-        b.log_score_ = _array(d["log_score"], np.float32)
-        b.episode_ = _array(d["episode"], np.int32)
+        b.mean_ = np.asarray(d["mean"], dtype=np.float32)
+        b.scale_ = np.asarray(d["scale"], dtype=np.float32)
+        b.reference_ = np.asarray(d["reference"], dtype=np.float32)
+        b.log_score_ = np.asarray(d["log_score"], dtype=np.float32)
+        b.episode_ = np.asarray(d["episode"], dtype=np.int32)
         b.neighbours_ = int(d["neighbours_kept"])
         b.centre_ = float(d["centre"])
         b.weight_ = float(d["weight"])

@@ -465,9 +465,11 @@ def _fit_alarm_rules(
     for ep in episodes:
         if ep.num_observations < D:
             continue
-        tokens = make_snippets(artifact.encoder.encode(ep), D, 1)
+        encoded = artifact.encoder.encode(ep)
+        tokens = make_snippets(encoded, D, 1)
         if config.region_baseline:
-            regions.append(episode_region_features(artifact.encoder, ep, D, snippet_starts(ep.num_observations, D, 1)))
+            regions.append(episode_region_features(artifact.encoder, ep, D, snippet_starts(ep.num_observations, D, 1),
+                                                   tokens=encoded))
         errors, per_var = snippet_errors(artifact.model, tokens, masks, batch_size=max(1, config.batch_size // len(masks)),
                                          device=device, per_variable=True, precision=config.precision,
                                          whitening=whitening)

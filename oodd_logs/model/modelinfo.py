@@ -131,9 +131,9 @@ def describe_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     }
 
 
+
 def _baseline_summary(stored: Any) -> dict[str, Any] | None:
-    """A stored region baseline as its figures (held-out R², weight, nominal windows kept)."""
-    if not stored:
-        return None
-    return {"r2": stored.get("r2"), "weight": stored.get("weight"), "windows": len(stored.get("log_score", ())),
-            "neighbours": stored.get("neighbours_kept")}
+    """A stored region baseline as its figures (:meth:`~oodd_logs.detect.baseline.RegionBaseline.summary`)."""
+    from oodd_logs.detect.baseline import RegionBaseline
+
+    return RegionBaseline.from_dict(stored).summary() if stored else None

@@ -236,11 +236,13 @@ class _Scanner:
         self.feature_names = list(artifact.feature_names)
         self.scale = self.state.scale_for(artifact.model.num_state_variables)  # (V,)
 
-    def snippets(self, ep: Episode) -> np.ndarray:
-        """The episode's snippets at the scan's stride: ``(S, Δ, F)`` float32 tokens."""
+    def snippets(self, ep: Episode, encoded: np.ndarray | None = None) -> np.ndarray:
+        """The episode's snippets at the scan's stride: ``(S, Δ, F)`` float32 tokens (from
+        ``encoded``, its ``encoder.encode``, where the caller has it)."""
         from oodd_logs.model.snippets import make_snippets
 
-        return make_snippets(self.artifact.encoder.encode(ep), self.snippet_len, self.config.stride)
+        tokens = self.artifact.encoder.encode(ep) if encoded is None else encoded
+        return make_snippets(tokens, self.snippet_len, self.config.stride)
 
     def errors(
         self, snippets: np.ndarray, progress: Callable[[int], None] | None = None
@@ -274,8 +276,10 @@ class _Scanner:
         from oodd_logs.scan.results import normalised_feature_errors, span_attribution
 
         starts = snippet_starts(ep.num_observations, self.snippet_len, self.config.stride) + ep.first_step
+        # the episode's tokens, encoded once for the snippets made here and the region features
+        encoded = self.artifact.encoder.encode(ep) if errors is None or self.needs_region else None
         if errors is None:
-            snips = self.snippets(ep)
+            snips = self.snippets(ep, encoded)
             total = len(snips)
             errors, variable_errors = self.errors(
                 snips, None if progress is None else (lambda done: progress(done, total))
@@ -287,7 +291,8 @@ class _Scanner:
         if self.needs_region:
             from oodd_logs.detect.baseline import episode_region_features
 
-            region = episode_region_features(self.artifact.encoder, ep, self.snippet_len, starts - ep.first_step)
+            region = episode_region_features(self.artifact.encoder, ep, self.snippet_len, starts - ep.first_step,
+                                             tokens=encoded)
         spans = alarm_spans(self.rule, self.cusum, ep.episode_id, starts, flagged, score, self.snippet_len,
                             ep.first_step, ep.log_times_ns, stride=self.config.stride, verdicts=judged.verdicts,
                             detector_names=[f"mask{m}" for m in range(len(self.detectors))], features=region)
