@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import click
 
 from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
@@ -173,6 +175,13 @@ def _print_tables(doc: dict) -> None:
             f"{hours:.3g} h, {alarms['source']}",
             markup=False, highlight=False,
         )
+        if rule.get("tail_h") is not None and rule["h"] > rule["tail_h"]:
+            allowed = math.floor(rule["alarms_per_hour"] * hours + 1e-9)
+            out.print(
+                f"h raised from the tail model's {rule['tail_h']:.3g} so that the calibration data raise at most "
+                f"{allowed} alarm(s), the budget over their {hours:.3g} h",
+                markup=False, highlight=False,
+            )
         base = rule.get("baseline")
         if base is not None:
             out.print(

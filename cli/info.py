@@ -100,6 +100,13 @@ def _strides(pairs: list) -> str:
     return f"; h at stride {', '.join(shown)}" if shown else ""
 
 
+def _tail(rule: dict) -> str:
+    """Where the calibration data's own alarms raised ``h`` above the tail model's."""
+    t = rule.get("tail_h")
+    return f" (h raised from the tail model's {float(t):.3g} to hold the calibration data to the budget)" \
+        if t is not None and rule["h"] > t else ""
+
+
 def _baseline(b: dict | None) -> str:
     """The region baseline of a CUSUM rule, if it has one."""
     if not b:
@@ -164,6 +171,7 @@ def _model_table(r: dict) -> None:
                                                   f"budget {_num(rule['alarms_per_hour'], 'g')}/h, expected "
                                                   f"{_num(rule['expected_per_hour'], '.2g')}/h, "
                                                   f"{rule['calibration_alarms']} on the calibration data"
+                                                  + _tail(rule)
                                                   + _strides(rule.get("h_by_stride") or [])
                                                   + _baseline(rule.get("baseline")))
             t.add_row("alarm calibration", f"{al['calibration_source']}: {al['calibration_episodes']} episode(s), "

@@ -123,6 +123,10 @@ def test_fit_and_scan_commands(fitted, tiny_model, tmp_path):
                  "--num-threads", "1", "--device", "cpu"])
     assert "alarm rule (cusum by default)" in r.output and "(budget 20/h)" in r.output
     assert "region baseline:" in r.output  # used or not, fit says which
+    rule = Artifact.load(d / "m.fitted.pt").inference.cusum_rule()
+    assert rule.tail_h_ <= rule.h_ and rule.calibration_alarms_ <= math.floor(20 * rule.calibration_hours_)
+    # fit says when the calibration data's own alarms, not the tail model, set h
+    assert ("h raised from the tail model's" in r.output) == (rule.h_ > rule.tail_h_)
     assert str(tiny_model.train) in r.output
     # the calibration log is an input of the run: fit refuses to write over it
     r = run_cli(["fit", d / "m.pt", tiny_model.val, "--calibrate", tiny_model.train, "-o", tiny_model.train,

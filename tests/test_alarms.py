@@ -93,12 +93,39 @@ def test_cusum_meets_its_budget_far_beyond_the_calibration_data():
         rng = np.random.default_rng(seed)
         cal = [_nominal(rng, 500) for _ in range(90)]  # 0.25 h at 50 Hz
         rule = CusumRule(alarms_per_hour=5.0).fit(cal, _hours(cal))
-        assert rule.expected_per_hour_ == pytest.approx(5.0)
+        # the tail model's rate is the budget, or below it where the floor raised h
+        assert rule.expected_per_hour_ <= 5.0 + 1e-9 and rule.calibration_alarms_ <= math.floor(5.0 * _hours(cal))
         test = [_nominal(rng, 500) for _ in range(1800)]
         alarms = sum(len(rule.events(0, np.arange(len(s)), s, D, 0, np.arange(len(s) + D))) for s in test)
         ratios.append(alarms / _hours(test) / 5.0)
     assert 0.25 < np.median(ratios) < 4.0, ratios
     assert max(ratios) < 6.0, ratios
+
+
+def test_the_calibration_episodes_never_alarm_above_the_budget():
+    """A few nominal windows far above the rest (heavier than the exponential tail): the tail model
+    alone would put h below them; the fitted rule raises no more alarms on its own calibration
+    episodes than the budget times their hours, rounded down, at every fitted stride."""
+    rng = np.random.default_rng(7)
+    cal = [_nominal(rng, 500) for _ in range(90)]  # 0.25 h at 50 Hz
+    for i in (3, 40, 77):
+        cal[i][250] = math.exp(30.0)
+    hours = _hours(cal)
+    for budget in (1.0, 8.0, 20.0):
+        rule = CusumRule(alarms_per_hour=budget).fit(cal, hours)
+        allowed = math.floor(budget * hours)
+        assert rule.calibration_alarms_ <= allowed
+        raised = sum(len(rule.events(0, np.arange(len(s)), s, D, 0, np.arange(len(s) + D))) for s in cal)
+        assert raised == rule.calibration_alarms_
+        for s, h in rule.h_by_stride_.items():
+            over = sum(len(rule.events(0, np.arange(o, len(x), s), x[o::s], D, 0, np.arange(len(x) + D), stride=s))
+                       for x in cal for o in range(s))
+            assert over <= math.floor(budget * hours * s), (s, h, over)
+    # at a budget of 1 per hour the 0.25 h allow none, so the three outliers cannot alarm; the tail
+    # model alone put h below them, and the rule keeps that figure to say why h is where it is
+    rule = CusumRule(alarms_per_hour=1.0).fit(cal, hours)
+    assert rule.calibration_alarms_ == 0 and rule.tail_h_ < rule.h_
+    assert CusumRule.from_dict(rule.to_dict()).tail_h_ == rule.tail_h_
 
 
 def test_cusum_detects_a_shift_after_it_and_quickly():

@@ -38,7 +38,8 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, Path]
     d = tmp_path_factory.mktemp("bench")
     exp = d / "exp"
     first = {
-        "experiments": (["benchmarks.experiments.experiments", "--smoke", "--results", str(exp)], exp / "gridworld.md"),
+        "experiments": (["benchmarks.experiments.experiments", "--smoke", "--results", str(exp),
+                         "--fit-override", "alarms_per_hour=2.0"], exp / "gridworld.md"),
         "scan_speed single": (["benchmarks.speed.scan_speed", "single", "--smoke", "--out", str(d / "single.md")],
                               d / "single.md"),
     }
@@ -223,6 +224,8 @@ def test_experiments_cell_end_to_end(runs):
     doc = json.loads((md.parent / "gridworld.json").read_text())
     cell = doc["cells"]["p=0.1 rotation=90"]
     assert cell["model"]["preset"] == "tiny"
+    # a fit override reaches the fit and is recorded with the model
+    assert cell["model"]["fit_overrides"]["alarms_per_hour"] == 2.0 == cell["model"]["fit_config"]["alarms_per_hour"]
     for method in ("intervals", "intervals_cal", "mean_std", "max"):
         assert 0.0 <= cell["ours"][method]["ood"]["f1"] <= 1.0
     assert set(cell["pedm"]["rules"]) == {"mean/quantile", "median/quantile"}

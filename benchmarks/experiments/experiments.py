@@ -124,6 +124,15 @@ def record_command(spec: EnvSpec, level: float, out: str, *, seed: int, episodes
 
 
 # --------------------------------------------------------------------------- ours
+def _overrides(items: Sequence[str] | None) -> dict[str, Any]:
+    """``KEY=JSON`` command-line items as a dict of config fields."""
+    out = {}
+    for item in items or ():
+        k, _, v = item.partition("=")
+        out[k] = json.loads(v)
+    return out
+
+
 def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     """Train (cached) and fit (cached) the group's model; returns the fitted artifact's path and
     a summary of both stages."""
@@ -136,9 +145,7 @@ def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[s
     info_path = os.path.join(gdir, "model.json")
     overrides = dict(spec.train_overrides)
     overrides["num_threads"] = args.threads
-    for item in getattr(args, "train_override", None) or ():  # callers with their own Namespace have none
-        k, _, v = item.partition("=")
-        overrides[k] = json.loads(v)
+    overrides.update(_overrides(getattr(args, "train_override", None)))  # callers with their own Namespace have none
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
     elif spec.train_budget is not None:
@@ -156,6 +163,7 @@ def train_and_fit(gdir: str, spec: EnvSpec, args: argparse.Namespace) -> tuple[s
             os.remove(fitted)
     fit_over = dict(spec.fit_overrides)
     fit_over["num_threads"] = args.threads
+    fit_over.update(_overrides(getattr(args, "fit_override", None)))
     if getattr(args, "refit", False) and os.path.exists(fitted):
         os.remove(fitted)
     calib = os.path.join(gdir, "calib.mcap")
@@ -620,6 +628,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
     p.add_argument("--train-override", action="append", metavar="KEY=JSON",
                    help="a TrainConfig field over the preset and the experiment's overrides, e.g. n_blocks=6 (repeatable)")
+    p.add_argument("--fit-override", action="append", metavar="KEY=JSON",
+                   help="a FitConfig field over the experiment's fit overrides, e.g. forecast_detector=true (repeatable)")
     p.add_argument("--pedm-epochs", type=int, help="PEDM epochs (default: experiments_spec)")
     p.add_argument("--no-pedm", action="store_true", help="skip the PEDM baseline")
     p.add_argument("--no-onestep", action="store_true", help="skip the one-step least-squares baseline")

@@ -186,8 +186,10 @@ class CusumRule:
     counted and the tail of their peaks is modelled as exponential above the ``tail_peaks``-th
     largest (a CUSUM's excursion maxima have an exponential tail), which gives the threshold ``h``
     whose expected alarms per hour equal the budget even where the calibration data cover far less
-    than an hour. The ``k`` kept is the one with the shortest predicted delay
-    ``h / (log(design_score) - k)`` for windows whose score stays at ``design_score``.
+    than an hour. ``h`` is never below the level at which the calibration episodes themselves would
+    raise more alarms than the budget times their hours, rounded down. The ``k`` kept is the one
+    with the shortest predicted delay ``h / (log(design_score) - k)`` for windows whose score stays
+    at ``design_score``.
 
     Args:
         alarms_per_hour: the false-alarm budget per hour of nominal operation.
@@ -200,6 +202,8 @@ class CusumRule:
         stride_: stride of the calibration snippets (scans at another stride are re-weighted).
         calibration_hours_: hours of nominal operation the rule was fitted on.
         calibration_alarms_: alarms the fitted rule raises on those episodes.
+        tail_h_: the threshold the tail model alone gave; ``h_`` is above it where the calibration
+            episodes would otherwise raise more alarms than the budget allows them.
         expected_per_hour_: false alarms per hour the tail model predicts at ``h_`` (NaN where the
             calibration episodes had too few excursions to model the tail).
         predicted_delay_: snippets from the change to the alarm at ``design_score``.
@@ -218,6 +222,7 @@ class CusumRule:
     stride_: int = field(default=1, init=False)
     calibration_hours_: float = field(default=math.nan, init=False)
     calibration_alarms_: int = field(default=0, init=False)
+    tail_h_: float = field(default=math.nan, init=False)
     expected_per_hour_: float = field(default=math.nan, init=False)
     predicted_delay_: float = field(default=math.nan, init=False)
     h_by_stride_: dict[int, float] = field(default_factory=dict, init=False)
@@ -232,8 +237,8 @@ class CusumRule:
         if int(self.tail_peaks) < 5:
             raise ConfigError(f"the CUSUM tail needs at least 5 peaks, got {self.tail_peaks}")
 
-    def _threshold(self, peaks: np.ndarray, hours: float) -> tuple[float, float]:
-        """``(h, expected alarms per hour at h)`` for these excursion peaks."""
+    def _threshold(self, peaks: np.ndarray, hours: float) -> tuple[float, float, float]:
+        """``(h, expected alarms per hour at h, the h of the tail model alone)`` for these excursion peaks."""
         p = np.sort(peaks)[::-1]
         n_u = min(int(self.tail_peaks), len(p))
         u = float(p[n_u - 1])
@@ -244,9 +249,14 @@ class CusumRule:
         scale *= 1.0 + 1.2816 / math.sqrt(max(excess.size, 1))
         rate_u = n_u / hours  # excursions per hour reaching u
         h = u + scale * math.log(rate_u / self.alarms_per_hour) if rate_u > self.alarms_per_hour else u
-        h = max(h, 1e-9)
+        h = tail_h = max(h, 1e-9)
+        # the floor: the fitted rule's own calibration episodes raise no more alarms than the
+        # budget allows over their hours; a tail model that says otherwise is too light there
+        allowed = int(math.floor(self.alarms_per_hour * hours + 1e-9))
+        if len(p) > allowed and p[allowed] > h:
+            h = float(p[allowed])
         expected = rate_u * math.exp(-(h - u) / scale) if h > u else float((p > h).sum() / hours)
-        return h, expected
+        return h, expected, tail_h
 
     def fit(
         self, scores: Sequence[np.ndarray], hours: float, stride: int = 1, features: Sequence[np.ndarray] | None = None,
@@ -284,16 +294,16 @@ class CusumRule:
             peaks = excursion_peaks(scores, k)
             if len(peaks) < 5:
                 continue
-            h, expected = self._threshold(peaks, hours)
+            h, expected, tail_h = self._threshold(peaks, hours)
             delay = h / (top - k)
             if best is None or delay < best[2]:
-                best = (k, h, delay, expected)
+                best = (k, h, delay, expected, tail_h)
         if best is None:  # too few excursions to model a tail: half again above the largest one seen
             k = float(np.quantile(x, 0.5))
             peaks = excursion_peaks(scores, k)
             h = float(peaks.max()) * 1.5 if len(peaks) else 1.0
-            best = (k, h, h / max(top - k, 1e-9), math.nan)
-        self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_ = (float(v) for v in best)
+            best = (k, h, h / max(top - k, 1e-9), math.nan, h)
+        self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_, self.tail_h_ = (float(v) for v in best)
         self.stride_ = int(stride)
         self.calibration_hours_ = float(hours)
         self.calibration_alarms_ = int(sum(1 for p in excursion_peaks(scores, self.k_) if p > self.h_))
@@ -393,6 +403,7 @@ class CusumRule:
             "stride": self.stride_,
             "calibration_hours": self.calibration_hours_,
             "calibration_alarms": self.calibration_alarms_,
+            "tail_h": None if math.isnan(self.tail_h_) else self.tail_h_,
             # None where the tail was not modelled: stored artifacts hold no NaN
             "expected_per_hour": None if math.isnan(self.expected_per_hour_) else self.expected_per_hour_,
             "predicted_delay": self.predicted_delay_,
@@ -418,6 +429,7 @@ class CusumRule:
         rule.stride_ = int(d["stride"])
         rule.calibration_hours_ = float(d["calibration_hours"])
         rule.calibration_alarms_ = int(d["calibration_alarms"])
+        rule.tail_h_ = math.nan if d.get("tail_h") is None else float(d["tail_h"])  # none in rules fitted before it
         rule.expected_per_hour_ = math.nan if d["expected_per_hour"] is None else float(d["expected_per_hour"])
         rule.predicted_delay_ = float(d["predicted_delay"])
         rule.h_by_stride_ = {int(k): float(v) for k, v in d.get("h_by_stride", [])}  # none in rules fitted before it
