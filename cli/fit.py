@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import click
 
 from oodd_logs.cli.logspec import INPUT_FILE, logspec_options
@@ -176,10 +174,12 @@ def _print_tables(doc: dict) -> None:
             markup=False, highlight=False,
         )
         if rule.get("tail_h") is not None and rule["h"] > rule["tail_h"]:
-            allowed = math.floor(rule["alarms_per_hour"] * hours + 1e-9)
+            from oodd_logs.detect.alarms import calibration_allowance
+
+            allowed = calibration_allowance(rule["alarms_per_hour"], hours)
             out.print(
                 f"h raised from the tail model's {rule['tail_h']:.3g} so that the calibration data raise at most "
-                f"{allowed} alarm(s), the budget over their {hours:.3g} h",
+                f"{allowed} alarm(s), the budget's count over their {hours:.3g} h rounded up",
                 markup=False, highlight=False,
             )
         base = rule.get("baseline")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from oodd_logs.detect.alarms import CusumRule
+from oodd_logs.detect.alarms import CusumRule, calibration_allowance
 from oodd_logs.detect.fitting import FitConfig, fit_inference
 from oodd_logs.errors import ArtifactError
 from oodd_logs.io.reader import read_log
@@ -124,7 +124,7 @@ def test_fit_and_scan_commands(fitted, tiny_model, tmp_path):
     assert "alarm rule (cusum by default)" in r.output and "(budget 20/h)" in r.output
     assert "region baseline:" in r.output  # used or not, fit says which
     rule = Artifact.load(d / "m.fitted.pt").inference.cusum_rule()
-    assert rule.tail_h_ <= rule.h_ and rule.calibration_alarms_ <= math.floor(20 * rule.calibration_hours_)
+    assert rule.tail_h_ <= rule.h_ and rule.calibration_alarms_ <= calibration_allowance(20, rule.calibration_hours_)
     # fit says when the calibration data's own alarms, not the tail model, set h
     assert ("h raised from the tail model's" in r.output) == (rule.h_ > rule.tail_h_)
     assert str(tiny_model.train) in r.output

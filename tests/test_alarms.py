@@ -5,7 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from oodd_logs.detect.alarms import CusumRule, alarm_groups, cusum_path, events_any_detector, onset_delay
+from oodd_logs.detect.alarms import (
+    CusumRule,
+    alarm_groups,
+    calibration_allowance,
+    cusum_path,
+    events_any_detector,
+    onset_delay,
+)
 from oodd_logs.errors import ConfigError
 from oodd_logs.scan.results import Span
 
@@ -94,7 +101,7 @@ def test_cusum_meets_its_budget_far_beyond_the_calibration_data():
         cal = [_nominal(rng, 500) for _ in range(90)]  # 0.25 h at 50 Hz
         rule = CusumRule(alarms_per_hour=5.0).fit(cal, _hours(cal))
         # the tail model's rate is the budget, or below it where the floor raised h
-        assert rule.expected_per_hour_ <= 5.0 + 1e-9 and rule.calibration_alarms_ <= math.floor(5.0 * _hours(cal))
+        assert rule.expected_per_hour_ <= 5.0 + 1e-9 and rule.calibration_alarms_ <= calibration_allowance(5.0, _hours(cal))
         test = [_nominal(rng, 500) for _ in range(1800)]
         alarms = sum(len(rule.events(0, np.arange(len(s)), s, D, 0, np.arange(len(s) + D))) for s in test)
         ratios.append(alarms / _hours(test) / 5.0)
@@ -105,26 +112,29 @@ def test_cusum_meets_its_budget_far_beyond_the_calibration_data():
 def test_the_calibration_episodes_never_alarm_above_the_budget():
     """A few nominal windows far above the rest (heavier than the exponential tail): the tail model
     alone would put h below them; the fitted rule raises no more alarms on its own calibration
-    episodes than the budget times their hours, rounded down, at every fitted stride."""
+    episodes than the budget's expected count there, rounded up, at every fitted stride."""
+    assert [calibration_allowance(1.0, h) for h in (0.05, 0.557, 1.0, 2.13)] == [1, 1, 1, 3]
     rng = np.random.default_rng(7)
     cal = [_nominal(rng, 500) for _ in range(90)]  # 0.25 h at 50 Hz
-    for i in (3, 40, 77):
+    for i in range(0, 90, 3):  # moderate nominal spikes that shape the tail ...
+        cal[i][100] = math.exp(5.0)
+    for i in (4, 40, 77):  # ... and three far beyond it
         cal[i][250] = math.exp(30.0)
     hours = _hours(cal)
     for budget in (1.0, 8.0, 20.0):
         rule = CusumRule(alarms_per_hour=budget).fit(cal, hours)
-        allowed = math.floor(budget * hours)
-        assert rule.calibration_alarms_ <= allowed
+        assert rule.calibration_alarms_ <= calibration_allowance(budget, hours)
         raised = sum(len(rule.events(0, np.arange(len(s)), s, D, 0, np.arange(len(s) + D))) for s in cal)
         assert raised == rule.calibration_alarms_
         for s, h in rule.h_by_stride_.items():
             over = sum(len(rule.events(0, np.arange(o, len(x), s), x[o::s], D, 0, np.arange(len(x) + D), stride=s))
                        for x in cal for o in range(s))
-            assert over <= math.floor(budget * hours * s), (s, h, over)
-    # at a budget of 1 per hour the 0.25 h allow none, so the three outliers cannot alarm; the tail
-    # model alone put h below them, and the rule keeps that figure to say why h is where it is
+            assert over <= calibration_allowance(budget, hours * s), (s, h, over)
+    # at a budget of 1 per hour the 0.25 h allow one alarm, so at most one of the three outliers
+    # alarms; the tail model alone put h below them, and the rule keeps that figure to say
+    # why h is where it is
     rule = CusumRule(alarms_per_hour=1.0).fit(cal, hours)
-    assert rule.calibration_alarms_ == 0 and rule.tail_h_ < rule.h_
+    assert rule.calibration_alarms_ == 1 and rule.tail_h_ < rule.h_
     assert CusumRule.from_dict(rule.to_dict()).tail_h_ == rule.tail_h_
 
 

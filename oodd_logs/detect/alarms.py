@@ -32,7 +32,7 @@ from oodd_logs.scan.results import Span
 
 __all__ = [
     "RULES", "alarm_groups", "events_any_detector", "onset_delay", "CusumRule", "cusum_path", "excursion_peaks",
-    "step_seconds", "nominal_hours", "fit_cusum_rules", "alarm_spans", "MIN_BASELINE_R2",
+    "step_seconds", "nominal_hours", "fit_cusum_rules", "alarm_spans", "MIN_BASELINE_R2", "calibration_allowance",
 ]
 
 #: decision rules, in the order tables show them.
@@ -49,6 +49,13 @@ FITTED_STRIDES = (2, 3, 4, 5, 6, 8, 10, 12, 16)
 #: a region baseline is kept only where it explains at least this share of the variance of
 #: held-out nominal log scores; below it the baseline would add its own noise and nothing else
 MIN_BASELINE_R2 = 0.1
+
+
+def calibration_allowance(alarms_per_hour: float, hours: float) -> int:
+    """The most alarms a rule fitted to ``alarms_per_hour`` may raise on the ``hours`` of nominal
+    operation it was fitted on: the budget's expected count there, rounded up (at least one, so
+    that under an hour of data no single nominal outlier alone sets the threshold)."""
+    return max(1, math.ceil(alarms_per_hour * hours - 1e-9))
 
 
 def _fired(verdicts: np.ndarray | None, sel: np.ndarray, names: Sequence[str]) -> tuple[str, ...]:
@@ -187,7 +194,8 @@ class CusumRule:
     largest (a CUSUM's excursion maxima have an exponential tail), which gives the threshold ``h``
     whose expected alarms per hour equal the budget even where the calibration data cover far less
     than an hour. ``h`` is never below the level at which the calibration episodes themselves would
-    raise more alarms than the budget times their hours, rounded down. The ``k`` kept is the one
+    raise more alarms than the budget's expected count over their hours, rounded up
+    (:func:`calibration_allowance`). The ``k`` kept is the one
     with the shortest predicted delay ``h / (log(design_score) - k)`` for windows whose score stays
     at ``design_score``.
 
@@ -252,7 +260,7 @@ class CusumRule:
         h = tail_h = max(h, 1e-9)
         # the floor: the fitted rule's own calibration episodes raise no more alarms than the
         # budget allows over their hours; a tail model that says otherwise is too light there
-        allowed = int(math.floor(self.alarms_per_hour * hours + 1e-9))
+        allowed = calibration_allowance(self.alarms_per_hour, hours)
         if len(p) > allowed and p[allowed] > h:
             h = float(p[allowed])
         expected = rate_u * math.exp(-(h - u) / scale) if h > u else float((p > h).sum() / hours)
