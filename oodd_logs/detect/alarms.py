@@ -47,8 +47,9 @@ _MIN_SCORE = 1e-6
 FITTED_STRIDES = (2, 3, 4, 5, 6, 8, 10, 12, 16)
 
 #: a region baseline is kept only where it explains at least this share of the variance of
-#: held-out nominal log scores; below it the baseline would add its own noise and nothing else
-MIN_BASELINE_R2 = 0.1
+#: held-out nominal log scores; a weaker one lowers the threshold little, adds its own noise and
+#: can discount a change that carries the trajectory into regions where the model errs more
+MIN_BASELINE_R2 = 0.25
 
 
 def calibration_allowance(alarms_per_hour: float, hours: float) -> int:
