@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from oodd_logs.detect.baseline import RegionBaseline
+from oodd_logs.detect.baseline import RegionBaseline, log_scores
 from oodd_logs.errors import ConfigError
 from oodd_logs.scan.results import Span
 
@@ -37,9 +37,6 @@ __all__ = [
 
 #: decision rules, in the order tables show them.
 RULES = ("cusum", "any-detector")
-
-#: scores are clipped here before the log: a zero score is "as normal as it gets", not -inf.
-_MIN_SCORE = 1e-6
 
 #: scan strides a rule fitted on every snippet also gets its own threshold for: judging every
 #: s-th snippet with s steps' worth of evidence each turns one high window into an excursion s
@@ -151,18 +148,13 @@ def events_any_detector(
     ]
 
 
-def _log_score(score: np.ndarray) -> np.ndarray:
-    s = np.asarray(score, dtype=np.float64)
-    return np.log(np.clip(np.nan_to_num(s, nan=np.inf), _MIN_SCORE, None))
-
-
 def cusum_path(score: np.ndarray, k: float, weight: float = 1.0) -> np.ndarray:
     """``(S,)`` CUSUM statistic ``S_t = max(0, S_{t-1} + weight · (log(score_t) - k))``, ``S_{-1} = 0``.
 
     ``weight`` is the scan's stride over the stride the rule was fitted at: a scan that judges
     every fourth step adds four steps' worth of evidence per snippet.
     """
-    x = weight * (_log_score(score) - k)
+    x = weight * (log_scores(score) - k)
     # Lindley's recursion in closed form: S_t = C_t - min(0, min_{j <= t} C_j), C the running sum;
     # S_t is exactly 0 wherever C_t is a new minimum
     c = np.cumsum(x)
@@ -294,7 +286,7 @@ class CusumRule:
         scores = [np.asarray(s, dtype=np.float64) for s in scores if len(s)]
         if not scores or not (hours > 0):
             raise ConfigError("the alarm budget needs nominal episodes with at least one snippet to fit on")
-        x = np.concatenate([_log_score(s) for s in scores])
+        x = np.concatenate([log_scores(s) for s in scores])
         top = math.log(self.design_score)
         grid = sorted({float(q) for q in np.quantile(x, [0.95, 0.98, 0.99]) if q < top})
         grid += [top - d for d in (0.5, 0.25, 0.1) if top - d > x.min()]

@@ -21,7 +21,7 @@ import numpy as np
 
 from oodd_logs.errors import ConfigError
 
-__all__ = ["RegionBaseline", "region_features", "episode_region_features"]
+__all__ = ["RegionBaseline", "region_features", "episode_region_features", "log_scores", "MIN_SCORE"]
 
 #: queries per distance block: bounds the ``(block, reference, features)`` differences' memory
 _BLOCK = 64
@@ -52,9 +52,15 @@ def episode_region_features(
     return region_features(tokens[:, encoder.layout.state_slice], length, starts)
 
 
-def _log_scores(score: np.ndarray) -> np.ndarray:
+#: scores are clipped here before the log: a zero score is "as normal as it gets", not -inf
+MIN_SCORE = 1e-6
+
+
+def log_scores(score: np.ndarray) -> np.ndarray:
+    """``log(score)`` as the alarm rule and the baseline read it: NaN as the worst score, and
+    clipped to ``[MIN_SCORE, 1e300]`` so that every value is finite."""
     s = np.nan_to_num(np.asarray(score, dtype=np.float64), nan=np.inf, posinf=1e300)
-    return np.log(np.clip(s, 1e-12, None))
+    return np.log(np.clip(s, MIN_SCORE, None))
 
 
 @dataclass
@@ -102,7 +108,7 @@ class RegionBaseline:
         if int(self.neighbours) < 1 or int(self.max_reference) < 2 * int(self.neighbours):
             raise ConfigError(f"a region baseline needs 1 <= neighbours <= max_reference / 2, got {self.neighbours}, {self.max_reference}")
         feats = [np.asarray(f, np.float32) for f in features]
-        logs = [_log_scores(s) for s in scores]
+        logs = [log_scores(s) for s in scores]
         if len(feats) != len(logs) or any(len(f) != len(y) for f, y in zip(feats, logs, strict=True)):
             raise ConfigError("region features and scores must come one per snippet of the same episodes")
         x = np.concatenate(feats) if feats else np.zeros((0, 0), np.float32)
@@ -168,7 +174,7 @@ class RegionBaseline:
         if len(score) == 0:
             return score
         base = self.expected(features, exclude_episode, every)
-        return np.exp(_log_scores(score) - self.weight_ * (base - self.centre_))
+        return np.exp(log_scores(score) - self.weight_ * (base - self.centre_))
 
     def summary(self) -> dict[str, Any]:
         """Its figures, for reports and ``--json``: held-out R², weight, windows and neighbours kept."""

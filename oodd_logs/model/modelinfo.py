@@ -131,7 +131,6 @@ def describe_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     }
 
 
-
 def _baseline_summary(stored: Any) -> dict[str, Any] | None:
     """A stored region baseline as its figures (:meth:`~oodd_logs.detect.baseline.RegionBaseline.summary`)."""
     from oodd_logs.detect.baseline import RegionBaseline
