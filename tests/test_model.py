@@ -145,6 +145,26 @@ def test_forward_masked_is_forward_on_every_masked_input(kernels):
         net.forward_masked(tokens[:, :8], masks[:, :8])
 
 
+@pytest.mark.parametrize("n_blocks", [1, 3])
+def test_forward_masked_at_the_masked_positions_only(kernels, n_blocks):
+    """masked_only: forward's predictions at every masked position, zeros at the visible ones,
+    also when the only block is the one that mixes masked rows only."""
+    net, tokens, masks, inputs = _masked_case()
+    if n_blocks == 1:
+        net.blocks = net.blocks[:1]
+    b, M = tokens.shape[0], masks.shape[0]
+    with torch.enable_grad():
+        ref = net(inputs).detach()
+    with torch.inference_mode():
+        only = net.forward_masked(tokens, masks, masked_only=True)
+        low = net.bf16_copy().forward_masked(tokens, masks, masked_only=True)
+    hidden = masks.unsqueeze(0).expand(b, M, 9).reshape(b * M, 9)
+    assert only.shape == ref.shape
+    torch.testing.assert_close(only[hidden], ref[hidden], rtol=1e-5, atol=1e-5)
+    assert (only[~hidden] == 0).all() and (only[hidden].abs() > 0).any()
+    torch.testing.assert_close(low[hidden], ref[hidden], rtol=0.1, atol=0.1)
+
+
 def test_the_bf16_copy_runs_the_same_formula_in_bf16(kernels):
     """bf16_copy: blocks in bf16 and the decoder in float32; its inference paths (plain and
     shared-token) agree with its own grad-mode formula to bf16 rounding, and with the float32

@@ -637,7 +637,8 @@ class MaskedDynamics(nn.Module):
             x = t.unsqueeze(1).expand(b, M, D, Fw).reshape(b * M, D, Fw)  # (b·M, Δ, F): the targets
             if fast:  # the encoder and block 1's per-token half once per snippet, not per mask
                 t_in, ref = self._relative(t)
-                pred = net.forward_masked(self._held(t_in), masks, visible_cols=self._visible_cols()).float()  # (b·M, Δ, O)
+                pred = net.forward_masked(self._held(t_in), masks, visible_cols=self._visible_cols(),
+                                          masked_only=True).float()  # (b·M, Δ, O), zeros where visible
                 if self.linear_prior:
                     pred = self._add_prior(pred, self.prior_per_mask(t_in, masks))
                 if ref is not None:  # (b, 1, F) -> (b·M, 1, F): each snippet's reference for each of its masks

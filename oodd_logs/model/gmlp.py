@@ -213,7 +213,9 @@ class GMLP(nn.Module):
         net.decoder.float()
         return net
 
-    def forward_masked(self, tokens: torch.Tensor, masks: torch.Tensor, *, visible_cols: int = 0) -> torch.Tensor:
+    def forward_masked(
+        self, tokens: torch.Tensor, masks: torch.Tensor, *, visible_cols: int = 0, masked_only: bool = False,
+    ) -> torch.Tensor:
         """Predictions for every (snippet, mask) pair, inference only: ``tokens (b, Δ, F)`` and
         ``masks (M, Δ)`` bool -> ``(b·M, Δ, d_out)``, row ``i·M + j`` for snippet ``i`` under mask
         ``j``; the same map as :meth:`forward` on the masked inputs ``[token·keep, m]``, where a
@@ -226,6 +228,9 @@ class GMLP(nn.Module):
         That saves about (M-1)/M of the first block's work and as many allocations
         (benchmarks/results/inference_levers.md); results agree with :meth:`forward` to float32
         rounding (tests/test_model.py).
+
+        With ``masked_only`` only the masked positions are predicted (zeros elsewhere): the last
+        block mixes, projects and decodes just those rows, the only ones an error reads.
         """
         b, D, Fw = tokens.shape
         M = masks.shape[0]
@@ -246,19 +251,58 @@ class GMLP(nn.Module):
             torch.add(enc.bias, enc.weight[:, Fw], out=rows[D * b :].view(d))  # encoder([0, ..., 0, 1])
         first = self.blocks[0]
         z1, z2 = first._tokenwise(rows)  # (D·b + n_hidden, f/2) each
-        # Row of ``rows`` that position p of snippet i under mask j reads, in (Δ, b, M) order:
-        # its visible token p·b + i, or its masked row (a gather is much faster than ``where``).
-        visible = torch.arange(D * b, device=tokens.device).view(D, b, 1)
+        # Row of ``rows`` that position p of snippet i under mask j reads, in mask-major (Δ, M, b)
+        # order (so each mask's rows are one contiguous block): its visible token p·b + i, or its
+        # masked row (a gather is much faster than ``where``).
+        visible = torch.arange(D * b, device=tokens.device).view(D, 1, b)
         hidden = visible + D * b if visible_cols else torch.full_like(visible, D * b)
-        index = torch.where(masks.t().reshape(D, 1, M), hidden, visible).reshape(-1)  # (Δ·b·M,)
+        index = torch.where(masks.t().reshape(D, M, 1), hidden, visible).reshape(-1)  # (Δ·M·b,)
 
-        def spread(u: torch.Tensor) -> torch.Tensor:  # (D·b + n_hidden, c) -> (Δ, b·M, c)
-            return u.index_select(0, index).view(D, b * M, u.shape[-1])
+        def spread(u: torch.Tensor) -> torch.Tensor:  # (D·b + n_hidden, c) -> (Δ, M·b, c)
+            return u.index_select(0, index).view(D, M * b, u.shape[-1])
 
-        h = first._mix(spread(rows), spread(z1), spread(z2))  # (Δ, b·M, d)
-        for block in self.blocks[1:]:
-            h = block(h)
-        return self.decode(h).transpose(0, 1)  # (b·M, Δ, d_out)
+        blocks = list(self.blocks)
+        last = blocks.pop() if masked_only else None
+        if blocks:
+            h = first._mix(spread(rows), spread(z1), spread(z2))  # (Δ, M·b, d)
+            for block in blocks[1:]:
+                h = block(h)
+            out = self.decode(h) if last is None else self._decode_masked(last, h, *last._tokenwise(h), masks, b)
+        else:  # one block, masked only: its per-token half is the shared one
+            out = self._decode_masked(last, spread(rows), spread(z1), spread(z2), masks, b)
+        # (Δ, M·b, O) in (mask, snippet) order -> (b·M, Δ, O), row i·M + j
+        return out.view(D, M, b, -1).permute(2, 1, 0, 3).reshape(b * M, D, -1)
+
+    def _decode_masked(
+        self, block: GMLPBlock, x: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor, masks: torch.Tensor, b: int,
+    ) -> torch.Tensor:
+        """The last block's mixing, ``V`` and the decoder at the masked positions only: ``x, z1, z2``
+        ``(Δ, M·b, ·)`` in mask-major order -> ``(Δ, M·b, d_out)``, zeros at visible positions.
+
+        Each mask's masked positions are padded to the largest count by repeating its first one
+        (the repeat computes and writes the same values), so all masks go through one batched
+        matmul per step."""
+        D, Mb, d = x.shape
+        M = masks.shape[0]
+        half = z2.shape[-1]
+        counts = masks.sum(dim=1)
+        width = int(counts.max())
+        order = torch.argsort((~masks).to(torch.int8), dim=1, stable=True)[:, :width]  # masked positions first
+        pos = torch.where(torch.arange(width, device=masks.device) < counts[:, None], order, order[:, :1])  # (M, H)
+        sgu = block.sgu
+        # (M, Δ, b·f/2): each mask's block of z2 as a strided batch (no copy)
+        z2m = z2.view(D, M, b * half).transpose(0, 1)
+        g = torch.bmm(sgu.weight[pos], z2m).view(M, width, b, half)  # rows of W at the masked positions
+        g.add_(sgu.bias[pos][:, :, None, None])
+        F.selu(g, inplace=True)
+        mask_ix = torch.arange(M, device=masks.device)[:, None]
+        g.mul_(z1.view(D, M, b, half)[pos, mask_ix])  # (M, H, b, f/2)
+        res = x.view(D, M, b, d)[pos, mask_ix]  # (M, H, b, d)
+        y = linear_add(g.view(-1, half), block.proj_out.weight, block.proj_out.bias, res.reshape(-1, d))
+        dec = self.decode(y).view(M, width, b, -1)
+        out = dec.new_zeros(D, M, b, dec.shape[-1])
+        out[pos, mask_ix] = dec
+        return out.view(D, Mb, -1)
 
     def flops_per_sequence(self) -> int:
         """Multiply-adds x 2 of one forward pass over one sequence (matmuls only), for GFLOP/s."""
