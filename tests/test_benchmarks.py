@@ -482,3 +482,34 @@ def test_whitened_forecast_smoke(tmp_path):
     assert len(table) == 1 and table[0]["change"] == "length=2" and len(table[0]) == 6
     for col in list(table[0])[2:]:
         assert all(0.0 <= float(x) <= 1.0 for x in table[0][col].split(" / "))
+
+
+def _seed_cell(f1: float, detected: float, fa_h: float) -> dict:
+    return {"level": 0.1, "perturbation": "rotation=90",
+            "ours": {"intervals": {"ood": {"f1": f1}, "step_auroc": 0.9}, "intervals_cal": {"ood": {"f1": f1 - 0.1}}},
+            "events": {"intervals": {"cusum": {"detected_share": detected, "delay_steps_median": 8.0}}},
+            "nominal_hour": {"ours": {"events": {"intervals": {"cusum": {"false_alarms_per_hour": fa_h}}}}}}
+
+
+def test_experiments_seeds_reports_each_seed_and_the_spread(tmp_path):
+    from benchmarks.experiments.experiments_seeds import main
+
+    for i, (f1, det, fa) in enumerate([(0.90, 1.0, 0.0), (0.94, 0.96, 2.0)]):
+        cells = {"p=0.1 rotation=90": _seed_cell(f1, det, fa)}
+        if i == 0:  # a cell only one seed ran is left out
+            cells["p=0.2 rotation=90"] = dict(_seed_cell(0.5, 1.0, 0.0), level=0.2)
+        (tmp_path / f"s{i}").mkdir()
+        (tmp_path / f"s{i}" / "gridworld.json").write_text(json.dumps({"cells": cells}))
+    out = tmp_path / "seeds.md"
+    assert main(["--env", "gridworld", f"seed 0={tmp_path / 's0'}", f"seed 1={tmp_path / 's1'}", "--out", str(out)]) == 0
+    (table,) = _tables(out.read_text())
+    assert [r["cell"] for r in table] == ["p=0.1 rotation=90"]
+    row = table[0]
+    assert row["OOD F1 intervals: seed 0 / seed 1"] == "0.900 / 0.940"
+    assert row["OOD F1 intervals: mean ± std"] == "0.920 ± 0.020"
+    assert row["OOD F1 intervals_cal: mean ± std"] == "0.820 ± 0.020"
+    assert row["CUSUM detected: mean ± std"] == "0.98 ± 0.02"
+    assert row["nominal hour: CUSUM false alarms / h: mean ± std"] == "1.00 ± 1.00"
+    assert "Largest std over the cells: OOD F1 intervals 0.020" in out.read_text()
+    with pytest.raises(SystemExit, match="not an experiment results file"):
+        main(["--env", "cartpole", f"a={tmp_path / 's0'}", f"b={tmp_path / 's1'}"])
