@@ -110,6 +110,15 @@ def rows(results_dir: str) -> list[str]:
     return out
 
 
+def _seed_pages(results_dir: str) -> list[str]:
+    """A line naming the pages of the cells' other training seeds, where they are in the folder."""
+    pages = [f"[{name}]({name})" for name in ("seeds_cartpole.md", "seeds_gridworld.md", "seeds_mountaincar.md")
+             if os.path.exists(os.path.join(results_dir, name))]
+    if not pages:
+        return []
+    return [f"The rows are training seed 0; the same cells over several training seeds: {', '.join(pages)}."]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", default=RESULTS)
@@ -121,6 +130,7 @@ def main() -> None:
         "Written by `python -m benchmarks.experiments.experiments_summary --out docs/results/summary.md` from the",
         "JSON files in this folder; the set-up and the discussion are in",
         "[docs/experiments.md](../experiments.md), every metric per cell in the per-experiment tables.",
+        *_seed_pages(args.results),
         "",
         "OOD F1 of the four threshold methods: `intervals` (the thesis's low-density intervals at the",
         "preset's per-detector rate), `intervals_cal` (the same, rate calibrated on validation data so",
