@@ -17,7 +17,7 @@ from typing import Any
 
 from benchmarks.experiments.experiments_spec import ENVS
 
-__all__ = ["load_results", "save_results", "write_reports", "render_markdown", "plot_env"]
+__all__ = ["load_results", "save_results", "write_reports", "render_markdown", "plot_env", "get_path", "cell_sort_key"]
 
 METHODS = ("intervals", "intervals_cal", "mean_std", "max")
 METHOD_LABEL = {"intervals": "intervals", "intervals_cal": "intervals, val-cal.", "mean_std": "μ+3σ", "max": "max"}
@@ -57,7 +57,8 @@ def _f(x: Any, nd: int = 3) -> str:
     return f"{x:.{nd}f}"
 
 
-def _get(d: dict, path: str) -> Any:
+def get_path(d: dict, path: str) -> Any:
+    """``d[a][b]...`` for the dotted ``path`` ``a.b...``, None where a level is missing."""
     for k in path.split("."):
         if d is None:
             return None
@@ -65,22 +66,23 @@ def _get(d: dict, path: str) -> Any:
     return d
 
 
-def _sort_key(cell: dict) -> tuple:
+def cell_sort_key(cell: dict) -> tuple:
+    """Cells in table order: level, then the perturbed parameter and its multiplier."""
     param, _, mult = cell["perturbation"].partition("=")
     return (cell["level"], param, float(mult))
 
 
 def _cells(doc: dict) -> list[dict]:
-    return sorted(doc["cells"].values(), key=_sort_key)
+    return sorted(doc["cells"].values(), key=cell_sort_key)
 
 
 def _pedm_rule(cell: dict, rule: str) -> dict | None:
-    return _get(cell, f"pedm.rules.{rule}")
+    return get_path(cell, f"pedm.rules.{rule}")
 
 
 def _peer_rule(cell: dict, peer: str, rule: str) -> dict | None:
     """One snippet rule's results of a peer (``pedm``, ``onestep``), or None where it has not run."""
-    return _get(cell, f"{peer}.rules.{rule}")
+    return get_path(cell, f"{peer}.rules.{rule}")
 
 
 #: the peers' snippet rules and the peers, as the tables name them
@@ -137,19 +139,19 @@ def render_markdown(env: str, doc: dict) -> str:
         ours = c.get("ours", {})
 
         def three(metric: str, ours: dict = ours) -> str:
-            return " / ".join(_f(_get(ours.get(m, {}), metric), 2) for m in METHODS)
+            return " / ".join(_f(get_path(ours.get(m, {}), metric), 2) for m in METHODS)
 
         def peer_f1(peer: str, c: dict = c) -> str:
             if not c.get(peer):
                 return "not run"
-            return " / ".join(_f(_get(_peer_rule(c, peer, r) or {}, "metrics.ood.f1"), 2) for r in PEER_RULES)
+            return " / ".join(_f(get_path(_peer_rule(c, peer, r) or {}, "metrics.ood.f1"), 2) for r in PEER_RULES)
 
-        auc = f"{_f(_get(ours.get('intervals', {}), 'step_auroc'), 2)} / {_f(_get(c, 'pedm.native_step_auroc'), 2)}"
+        auc = f"{_f(get_path(ours.get('intervals', {}), 'step_auroc'), 2)} / {_f(get_path(c, 'pedm.native_step_auroc'), 2)}"
         lines.append(
             f"| {c['level']:g} | {c['perturbation']} | {th.get('ood_f1', {}).get('text', '-')} | {three('ood.f1')} "
             f"| {th.get('id_precision', {}).get('text', '-')} | {three('id.precision')} "
             f"| {th.get('id_recall', {}).get('text', '-')} | {three('id.recall')} | {peer_f1('pedm')} | {auc} "
-            f"| {peer_f1('onestep')} | {_f(_get(c, 'onestep.native_step_auroc'), 2)} |"
+            f"| {peer_f1('onestep')} | {_f(get_path(c, 'onestep.native_step_auroc'), 2)} |"
         )
     lines.append("")
 
@@ -166,7 +168,7 @@ def render_markdown(env: str, doc: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
-        vfa = _get(c, "model.val_flag_share") or {}
+        vfa = get_path(c, "model.val_flag_share") or {}
         rows = [(METHOD_LABEL[m], c["ours"][m], c["false_alarms"][m], vfa.get(m)) for m in METHODS if m in c.get("ours", {})]
         for peer, label in PEERS:
             for rule in PEER_RULES:
@@ -197,7 +199,7 @@ def render_markdown(env: str, doc: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
-        pm = _get(c, "diagnostics.per_mask") or []
+        pm = get_path(c, "diagnostics.per_mask") or []
         if not pm:
             continue
 
@@ -263,15 +265,15 @@ def plot_env(env: str, doc: dict, out: str) -> bool:
             strict=True,
         ):
             for m, style in zip(METHODS, ("-o", "-*", "--s", ":^"), strict=True):
-                ys = [_get(next(c for c in cells if c["level"] == lv)["ours"].get(m, {}), metric) for lv in levels]
+                ys = [get_path(next(c for c in cells if c["level"] == lv)["ours"].get(m, {}), metric) for lv in levels]
                 if all(y is None for y in ys):
                     continue
                 ax.plot(levels, [math.nan if y is None else y for y in ys], style, label=f"ours ({METHOD_LABEL[m]})")
-            ys = [_get(_pedm_rule(next(c for c in cells if c["level"] == lv), "mean/quantile") or {}, "metrics." + metric)
+            ys = [get_path(_pedm_rule(next(c for c in cells if c["level"] == lv), "mean/quantile") or {}, "metrics." + metric)
                   for lv in levels]
             if any(y is not None for y in ys):
                 ax.plot(levels, [math.nan if y is None else y for y in ys], "-.d", color="grey", label="PEDM (mean)")
-            th = [_get(next(c for c in cells if c["level"] == lv), f"thesis.{thesis_key}.value") for lv in levels]
+            th = [get_path(next(c for c in cells if c["level"] == lv), f"thesis.{thesis_key}.value") for lv in levels]
             ax.plot(levels, [math.nan if y is None else y for y in th], "kx", ms=9, mew=2, label="thesis")
             ax.set_title(title)
             ax.set_xlabel("stochasticity p")
@@ -293,22 +295,22 @@ def plot_env(env: str, doc: dict, out: str) -> bool:
                 ax = axes[i][j]
                 for k, lv in enumerate(levels):
                     sel = sorted((c for c in cells if c["level"] == lv and c["perturbation"].startswith(param + "=")),
-                                 key=_sort_key)
+                                 key=cell_sort_key)
                     if not sel:
                         continue
                     xs = [float(c["perturbation"].partition("=")[2]) for c in sel]
                     col = colours[k % len(colours)]
-                    ys = [_get(c["ours"]["intervals"], metric) for c in sel]
+                    ys = [get_path(c["ours"]["intervals"], metric) for c in sel]
                     ax.plot(xs, [math.nan if y is None else y for y in ys], "-o", color=col, label=f"σ={lv:g} ours")
-                    ys = [_get(c["ours"].get("intervals_cal", {}), metric) for c in sel]
+                    ys = [get_path(c["ours"].get("intervals_cal", {}), metric) for c in sel]
                     if any(y is not None for y in ys):
                         ax.plot(xs, [math.nan if y is None else y for y in ys], "--*", color=col, alpha=0.8,
                                 label=f"σ={lv:g} ours, val-cal.")
-                    ys = [_get(_pedm_rule(c, "median/quantile") or {}, "metrics." + metric) for c in sel]
+                    ys = [get_path(_pedm_rule(c, "median/quantile") or {}, "metrics." + metric) for c in sel]
                     if any(y is not None for y in ys):
                         ax.plot(xs, [math.nan if y is None else y for y in ys], ":", marker="d", color=col, alpha=0.6,
                                 label=f"σ={lv:g} PEDM")
-                    th = [_get(c, f"thesis.{thesis_key}.value") for c in sel]
+                    th = [get_path(c, f"thesis.{thesis_key}.value") for c in sel]
                     if any(t is not None for t in th):
                         ax.plot(xs, [math.nan if t is None else t for t in th], "x", color=col, ms=10, mew=2,
                                 label=f"σ={lv:g} thesis")

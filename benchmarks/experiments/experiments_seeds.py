@@ -14,43 +14,43 @@ false alarms in the group's nominal hour). The std is the population std over th
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import statistics
 
 from benchmarks.common import command_line, emit, labelled
+from benchmarks.experiments.experiments_report import cell_sort_key, get_path, load_results
 from benchmarks.experiments.experiments_spec import ENVS
 
 
-def _get(d: dict | None, *keys: str) -> float | None:
-    for k in keys:
-        if not isinstance(d, dict):
-            return None
-        d = d.get(k)
-    return None if d is None else float(d)
+def _num(cell: dict, path: str) -> float | None:
+    v = get_path(cell, path)
+    return None if v is None else float(v)
 
 
-#: (column title, digits, getter of one cell's value)
+#: (column title, digits, dotted path of one cell's value)
 METRICS = (
-    ("OOD F1 intervals", 3, lambda c: _get(c, "ours", "intervals", "ood", "f1")),
-    ("OOD F1 intervals_cal", 3, lambda c: _get(c, "ours", "intervals_cal", "ood", "f1")),
-    ("per-step AUROC", 3, lambda c: _get(c, "ours", "intervals", "step_auroc")),
-    ("CUSUM detected", 2, lambda c: _get(c, "events", "intervals", "cusum", "detected_share")),
-    ("CUSUM median delay (steps)", 0, lambda c: _get(c, "events", "intervals", "cusum", "delay_steps_median")),
-    ("nominal hour: CUSUM false alarms / h", 2,
-     lambda c: _get(c, "nominal_hour", "ours", "events", "intervals", "cusum", "false_alarms_per_hour")),
+    ("OOD F1 intervals", 3, "ours.intervals.ood.f1"),
+    ("OOD F1 intervals_cal", 3, "ours.intervals_cal.ood.f1"),
+    ("per-step AUROC", 3, "ours.intervals.step_auroc"),
+    ("CUSUM detected", 2, "events.intervals.cusum.detected_share"),
+    ("CUSUM median delay (steps)", 0, "events.intervals.cusum.delay_steps_median"),
+    ("nominal hour: CUSUM false alarms / h", 2, "nominal_hour.ours.events.intervals.cusum.false_alarms_per_hour"),
 )
 
 
 def load_cells(results_dir: str, env: str) -> dict[str, dict]:
-    """Cell key -> cell of ``{env}.json`` in ``results_dir``; SystemExit naming the file if it is absent."""
-    path = os.path.join(results_dir, f"{env}.json")
+    """Cell key -> cell of the experiment's results in ``results_dir``; SystemExit naming the file
+    if it holds none."""
     try:
-        with open(path) as f:
-            return json.load(f)["cells"]
+        cells = load_results(results_dir, env)["cells"]
     except (OSError, ValueError, KeyError) as exc:
-        raise SystemExit(f"{path}: not an experiment results file ({exc})") from None
+        cells, why = {}, f" ({exc})"
+    else:
+        why = ""
+    if not cells:
+        raise SystemExit(f"{os.path.join(results_dir, env + '.json')}: not an experiment results file{why}")
+    return cells
 
 
 def spread(values: list[float | None]) -> tuple[float, float] | None:
@@ -64,13 +64,11 @@ def _fmt(v: float | None, nd: int) -> str:
     return "n/a" if v is None or math.isnan(v) else f"{v:.{nd}f}"
 
 
-def seed_table(env: str, runs: list[tuple[str, dict[str, dict]]]) -> tuple[str, dict[str, float]]:
+def seed_table(runs: list[tuple[str, dict[str, dict]]]) -> tuple[str, dict[str, float]]:
     """Markdown table of every shared cell, and each metric's largest std over the cells."""
     names = [n for n, _ in runs]
-    spec = ENVS[env]
-    keys = [k for k in runs[0][1] if all(k in cells for _, cells in runs)]
-    keys.sort(key=lambda k: (runs[0][1][k]["level"], spec.perturbations.index(runs[0][1][k]["perturbation"])
-                             if runs[0][1][k]["perturbation"] in spec.perturbations else 99))
+    first = runs[0][1]
+    keys = sorted((k for k in first if all(k in cells for _, cells in runs)), key=lambda k: cell_sort_key(first[k]))
     head = ["cell"]
     for title, _, _ in METRICS:
         head += [f"{title}: {' / '.join(names)}", f"{title}: mean ± std"]
@@ -78,8 +76,8 @@ def seed_table(env: str, runs: list[tuple[str, dict[str, dict]]]) -> tuple[str, 
     worst: dict[str, float] = {}
     for k in keys:
         row = [k]
-        for title, nd, get in METRICS:
-            vals = [get(cells[k]) for _, cells in runs]
+        for title, nd, path in METRICS:
+            vals = [_num(cells[k], path) for _, cells in runs]
             row.append(" / ".join(_fmt(v, nd) for v in vals))
             s = spread(vals)
             row.append("n/a" if s is None else f"{s[0]:.{nd}f} ± {s[1]:.{nd or 1}f}")
@@ -103,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     for item in args.runs:
         name, folder = labelled(item)
         runs.append((name or folder, load_cells(folder, args.env)))
-    table, worst = seed_table(args.env, runs)
+    table, worst = seed_table(runs)
     largest = "; ".join(f"{t} {v:.3f}" for t, v in worst.items())
     text = "\n".join([
         f"# {args.env}: every cell over {len(runs)} {args.what}", "",

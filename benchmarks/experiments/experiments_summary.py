@@ -112,8 +112,8 @@ def rows(results_dir: str) -> list[str]:
 
 def _seed_pages(results_dir: str) -> list[str]:
     """A line naming the pages of the cells' other training seeds, where they are in the folder."""
-    pages = [f"[{name}]({name})" for name in ("seeds_cartpole.md", "seeds_gridworld.md", "seeds_mountaincar.md")
-             if os.path.exists(os.path.join(results_dir, name))]
+    pages = [f"[{name}]({name})" for name in sorted(os.listdir(results_dir))
+             if name.startswith("seeds_") and name.endswith(".md")]
     if not pages:
         return []
     return [f"The rows are training seed 0; the same cells over several training seeds: {', '.join(pages)}."]
