@@ -267,17 +267,27 @@ class GMLP(nn.Module):
             h = first._mix(spread(rows), spread(z1), spread(z2))  # (Δ, M·b, d)
             for block in blocks[1:]:
                 h = block(h)
-            out = self.decode(h) if last is None else self._decode_masked(last, h, *last._tokenwise(h), masks, b)
+            if last is None:
+                out = self.decode(h)
+            else:  # the last block's Z2 at every position (W mixes them all), Z1 only where masked
+                hn = last.norm(h)
+                half = last.proj_in.out_features // 2
+                w, bias = last.proj_in.weight, last.proj_in.bias
+                z2_last = last.sgu.norm(linear_gelu(hn, w[half:], bias[half:]))
+                out = self._decode_masked(last, h, None, z2_last, masks, b, hn=hn)
         else:  # one block, masked only: its per-token half is the shared one
             out = self._decode_masked(last, spread(rows), spread(z1), spread(z2), masks, b)
         # (Δ, M·b, O) in (mask, snippet) order -> (b·M, Δ, O), row i·M + j
         return out.view(D, M, b, -1).permute(2, 1, 0, 3).reshape(b * M, D, -1)
 
     def _decode_masked(
-        self, block: GMLPBlock, x: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor, masks: torch.Tensor, b: int,
+        self, block: GMLPBlock, x: torch.Tensor, z1: torch.Tensor | None, z2: torch.Tensor, masks: torch.Tensor, b: int,
+        *, hn: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The last block's mixing, ``V`` and the decoder at the masked positions only: ``x, z1, z2``
         ``(Δ, M·b, ·)`` in mask-major order -> ``(Δ, M·b, d_out)``, zeros at visible positions.
+        With ``z1`` None, ``Z1 = GELU(U₁ hn)`` is computed from the block's normed input ``hn``
+        at the masked rows only, the only rows the gate product reads.
 
         Each mask's masked positions are padded to the largest count by repeating its first one
         (the repeat computes and writes the same values), so all masks go through one batched
@@ -296,7 +306,14 @@ class GMLP(nn.Module):
         g.add_(sgu.bias[pos][:, :, None, None])
         F.selu(g, inplace=True)
         mask_ix = torch.arange(M, device=masks.device)[:, None]
-        g.mul_(z1.view(D, M, b, half)[pos, mask_ix])  # (M, H, b, f/2)
+        if z1 is None:
+            assert hn is not None, "give z1 or the normed input hn"
+            rows = hn.view(D, M, b, d)[pos, mask_ix].reshape(-1, d)  # (M·H·b, d)
+            w, bias = block.proj_in.weight, block.proj_in.bias
+            z1_masked = linear_gelu(rows, w[:half], bias[:half]).view(M, width, b, half)
+        else:
+            z1_masked = z1.view(D, M, b, half)[pos, mask_ix]
+        g.mul_(z1_masked)  # (M, H, b, f/2)
         res = x.view(D, M, b, d)[pos, mask_ix]  # (M, H, b, d)
         y = linear_add(g.view(-1, half), block.proj_out.weight, block.proj_out.bias, res.reshape(-1, d))
         dec = self.decode(y).view(M, width, b, -1)
