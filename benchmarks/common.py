@@ -56,12 +56,17 @@ def command_line(module: str) -> str:
     so a table names no folder of the machine it ran on."""
     work = os.environ.get("WORK", "").rstrip("/")
 
+    def esc(text: str) -> str:  # for the inside of a double-quoted shell word
+        return "".join("\\" + c if c in '"\\$`' else c for c in text)
+
     def show(arg: str) -> str:
-        key, eq, value = arg.partition("=")
-        for prefix in ("", key + eq) if eq else ("",):
+        # the path may follow any "=": OPTION=PATH, or LABEL=PATH with "=" inside the label
+        for prefix in ("", *(arg[: i + 1] for i, c in enumerate(arg) if c == "=")):
             if work and (arg == prefix + work or arg.startswith(prefix + work + "/")):
                 rest = arg[len(prefix) + len(work):]
-                return prefix + "$WORK" + (rest if not rest or shlex.quote(rest) == rest else f'"{rest}"')
+                if not prefix + rest or shlex.quote(prefix + rest) == prefix + rest:
+                    return prefix + "$WORK" + rest
+                return f'"{esc(prefix)}$WORK{esc(rest)}"'
         return shlex.quote(arg)
 
     return f"python -m {module} " + " ".join(show(a) for a in sys.argv[1:])

@@ -19,6 +19,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -422,9 +423,14 @@ def test_commands_in_tables_name_the_scratch_folder_not_the_machine_s(monkeypatc
 
     monkeypatch.setenv("WORK", "/scratch/run1/")
     monkeypatch.setattr(sys, "argv", ["x", "--work", "/scratch/run1/exp", "--results=/scratch/run1/a b", "/other/log.mcap",
-                                      "0.005=/scratch/run1/m.pt", "/scratch/run1"])
-    assert command_line("m") == ('python -m m --work $WORK/exp --results=$WORK"/a b" /other/log.mcap '
-                                 "0.005=$WORK/m.pt $WORK")
+                                      "0.005=/scratch/run1/m.pt", "/scratch/run1", "Cart σ=0.01=/scratch/run1/c"])
+    shown = command_line("m")
+    assert shown == ('python -m m --work $WORK/exp "--results=$WORK/a b" /other/log.mcap '
+                     '0.005=$WORK/m.pt $WORK "Cart σ=0.01=$WORK/c"')
+    # the shell gives back the arguments it was given
+    out = subprocess.run(["bash", "-c", 'printf "%s\\n" ' + shown.removeprefix("python -m m ")], capture_output=True,
+                         text=True, env={"WORK": "/scratch/run1"}, check=True).stdout.splitlines()
+    assert out == sys.argv[1:]
     monkeypatch.delenv("WORK")
     assert command_line("m").startswith("python -m m --work /scratch/run1/exp '--results=/scratch/run1/a b' /other/log.mcap")
 
@@ -513,3 +519,31 @@ def test_experiments_seeds_reports_each_seed_and_the_spread(tmp_path):
     assert "Largest std over the cells: OOD F1 intervals 0.020" in out.read_text()
     with pytest.raises(SystemExit, match="not an experiment results file"):
         main(["--env", "cartpole", f"a={tmp_path / 's0'}", f"b={tmp_path / 's1'}"])
+
+
+def test_alarm_pool_smoke(tmp_path):
+    """One row per pooling of the detector scores, each a rule fitted on the calibration log and
+    judged on the perturbed and nominal logs of the toy cell."""
+    from benchmarks.experiments.alarm_pool import POOLS
+
+    out = tmp_path / "pool.md"
+    proc, _ = _run(["benchmarks.experiments.alarm_pool", "--smoke", "--out", str(out)])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (rows,) = _tables(out.read_text())
+    assert [r["pooling"] for r in rows] == list(POOLS)
+    for r in rows:
+        assert _num(r["h"]) > 0
+        m = re.fullmatch(r"length=3: (\d+)/(\d+) · (\S+) · (\d+)", r["perturbed: detected / scorable · median delay (steps) · pre-onset alarms"])
+        assert m and int(m.group(1)) <= int(m.group(2)) <= 3, r
+        assert re.fullmatch(r"\d+ in \d+\.\d\d h", r["nominal hour: false alarms"])
+
+
+def test_every_pooling_lies_between_the_masks_least_and_largest_score():
+    from benchmarks.experiments.alarm_pool import POOLS
+
+    s = np.random.default_rng(0).lognormal(size=(50, 10))
+    for name, pool in POOLS.items():
+        p = pool(s)
+        assert p.shape == (50,) and np.all(p <= s.max(axis=1) + 1e-12) and np.all(p >= s.min(axis=1) - 1e-12), name
+        np.testing.assert_allclose(pool(s[:, :1]), s[:, 0], err_msg=name)
+    np.testing.assert_array_equal(POOLS["max (the fitted rule's)"](s), s.max(axis=1))
