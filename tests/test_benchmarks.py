@@ -129,9 +129,12 @@ def _table(runs, name: str, columns: list[str], rows: int | None = None) -> list
 
 def test_scan_speed_single(runs):
     t = _table(runs, "scan_speed single", ["log steps", "steps/s wall (median)", "steps per CPU-s", "read",
-                                           "inference", "writing"], rows=2)
+                                           "inference", "writing", "model GFLOP per CPU-s", "of fp32 mm"], rows=2)
     assert [r["precision"] for r in t] == ["fp32", "bf16"]
     assert all(_num(r["steps/s wall (median)"]) > 0 for r in t)
+    # the share of the machine's matmul rate is the achieved rate over the reference printed above it
+    ref = float(re.search(r"fp32 (\d+) GFLOP/s", _output(runs, "scan_speed single").read_text()).group(1))
+    assert all(abs(_num(r["model GFLOP per CPU-s"]) / ref * 100 - _num(r["of fp32 mm"])) < 0.6 for r in t)
     assert "bf16 vs fp32 on" in _output(runs, "scan_speed single").read_text()
 
 

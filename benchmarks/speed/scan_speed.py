@@ -64,33 +64,47 @@ def _scan_once(model, log, batch_size, precision, out_dir, threads, keep=False):
 
 
 def cmd_single(args) -> None:
+    from benchmarks.speed.scan_hour import reference_gflops
     from oodd_logs.model.artifact import Artifact
 
     art = Artifact.load(args.model)
+    per_snippet = float(art.model.net.flops_per_sequence() * art.inference.num_masks)  # matmul FLOPs, all masks
+    size, seconds = (256, 0.05) if args.smoke else (2048, 1.0)
     out = tempfile.mkdtemp(prefix="scan_speed_")
     lines: list[str] = []
     combos = [(t, b, p) for t in args.threads for b in args.batch_sizes for p in args.precisions]
     lines.append(f"<!-- single: {args.label}, {args.log}, start {_load()} -->")
     runs: dict[tuple[int, int, str], list] = {c: [] for c in combos}
+    refs = [reference_gflops(seconds, size)]
     if args.warmup:
         _scan_once(art, args.log, combos[0][1], combos[0][2], out, combos[0][0])  # caches, allocator
     for _ in range(args.repeats):
         for c in combos:  # interleaved: a change of load hits every setting alike
             # arrays kept: the bf16 / fp32 comparison below reuses the last repeat's errors
             runs[c].append(_scan_once(art, args.log, c[1], c[2], out, c[0], keep=True))
+    refs.append(reference_gflops(seconds, size))
+    ref32, ref16 = statistics.median(r[0] for r in refs), statistics.median(r[1] for r in refs)
     lines.append(
-        "| preset | log steps | threads | batch | precision | steps/s wall (median) | steps per CPU-s | read | inference "
-        "| writing | 180k steps: wall at this rate |"
+        f"Reference, same run: one-thread torch.mm {size}x{size} fp32 {ref32:.0f} GFLOP/s, bf16 {ref16:.0f} GFLOP/s "
+        f"(medians of {len(refs)}, before and after the scans); the model's matmuls are {per_snippet / 1e6:.1f} MFLOP "
+        "a snippet (all masks).\n"
     )
-    lines.append("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+    lines.append(
+        "| preset | log steps | threads | batch | precision | steps/s wall (median) | steps per CPU-s | model GFLOP per CPU-s "
+        "| of fp32 mm | of bf16 mm | read | inference | writing | 180k steps: wall at this rate |"
+    )
+    lines.append("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for (t, b, p), os_ in runs.items():
         steps = os_[0].steps
+        snippets = sum(e.num_snippets for e in os_[0].scan.episodes)
         tot = statistics.median(o.timings.total for o in os_)
         cpu = statistics.median(o.cpu_s for o in os_)
+        gf = snippets * per_snippet / cpu / 1e9
         share = {k: statistics.median(getattr(o.timings, k) / o.timings.total for o in os_) for k in ("read", "inference", "write")}
         lines.append(
-            f"| {args.label} | {steps} | {t} | {b} | {p} | {steps / tot:.0f} | {steps / cpu:.0f} | {share['read']:.1%} "
-            f"| {share['inference']:.1%} | {share['write']:.1%} | {180_000 / (steps / tot):.0f} s |"
+            f"| {args.label} | {steps} | {t} | {b} | {p} | {steps / tot:.0f} | {steps / cpu:.0f} | {gf:.1f} | {gf / ref32:.1%} "
+            f"| {gf / ref16:.1%} | {share['read']:.1%} | {share['inference']:.1%} | {share['write']:.1%} "
+            f"| {180_000 / (steps / tot):.0f} s |"
         )
     if "bf16" in args.precisions and "fp32" in args.precisions:
         first = (args.threads[0], args.batch_sizes[0])
