@@ -113,6 +113,9 @@ def run_cell(label: str, folder: str) -> list[list[str]]:
     from oodd_logs.detect.inference import fitted_state
     from oodd_logs.model.artifact import Artifact
 
+    for need in ("model.fitted.pt", "calib.mcap"):
+        if not os.path.exists(os.path.join(folder, need)):
+            raise SystemExit(f"error: {folder}: no {need}; give a harness cell folder (experiments --work)")
     art = Artifact.load(os.path.join(folder, "model.fitted.pt"))
     state = fitted_state(art)
     method = state.resolve_method(None)
