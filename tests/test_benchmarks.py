@@ -139,9 +139,11 @@ def test_scan_speed_single(runs):
 
 
 def test_scan_speed_workers(runs):
-    t = _table(runs, "scan_speed workers", ["files", "steps", "wall s (median)", "steps/s", "vs pool"], rows=3)
+    t = _table(runs, "scan_speed workers", ["files", "steps", "wall s (median)", "steps/s", "vs pool",
+                                            "model GFLOP/s (wall)", "of the cores' fp32 mm"], rows=3)
     assert {_num(r["steps"]) for r in t} == {80.0}  # 2 files x 1 episode x 40 steps
     assert _num(t[-1]["vs pool"]) == 1.0
+    assert all(_num(r["model GFLOP/s (wall)"]) > 0 for r in t)
 
 
 def test_scan_speed_memory(runs):

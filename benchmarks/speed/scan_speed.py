@@ -127,8 +127,16 @@ def cmd_single(args) -> None:
 
 # ----------------------------------------------------------------------------- (b) many files
 def cmd_workers(args) -> None:
+    from benchmarks.speed.scan_hour import reference_gflops
+    from oodd_logs.model.artifact import Artifact
     from oodd_logs.scan.core import ScanConfig
-    from oodd_logs.scan.job import ScanJob, run_scan
+    from oodd_logs.scan.job import ScanJob, run_scan, usable_cores
+
+    art = Artifact.load(args.model)
+    per_snippet = float(art.model.net.flops_per_sequence() * art.inference.num_masks)  # matmul FLOPs, all masks
+    size, seconds = (256, 0.05) if args.smoke else (2048, 1.0)
+    refs = [reference_gflops(seconds, size)]
+    snippets = 0
 
     root = tempfile.mkdtemp(prefix="scan_workers_")
     lines: list[str] = []
@@ -161,6 +169,7 @@ def cmd_workers(args) -> None:
                 rep = run_scan([logs], j)
                 assert not rep.failed, [r.error for r in rep.failed]
                 walls[name].append(rep.wall_s)
+                snippets = sum(int(f.counts.get("snippets") or 0) for f in rep.files)
                 continue
             from distributed import LocalCluster
 
@@ -179,15 +188,28 @@ def cmd_workers(args) -> None:
                 warm.append(run_scan([logs], dj).wall_s)
     if starts:
         lines.append(f"<!-- Dask LocalCluster({args.pool} workers) start-up {statistics.median(starts):.1f} s (median, not counted) -->")
+    refs.append(reference_gflops(seconds, size))
+    ref32, ref16 = statistics.median(r[0] for r in refs), statistics.median(r[1] for r in refs)
+    cores = usable_cores()
+    lines.append(
+        f"Reference, same run: one-thread torch.mm {size}x{size} fp32 {ref32:.0f} GFLOP/s, bf16 {ref16:.0f} GFLOP/s "
+        f"(medians of {len(refs)}, before and after the scans), times the {cores} usable cores for the machine's limit; "
+        f"the model's matmuls are {per_snippet / 1e6:.1f} MFLOP a snippet (all masks), {snippets} snippets a scan.\n"
+    )
     base = statistics.median(walls[f"pool, {args.pool} workers x 1 thread"])
-    lines.append("| how | files | steps | wall s (median) | files/s | steps/s | vs pool |")
-    lines.append("|---|---:|---:|---:|---:|---:|---:|")
+    lines.append("| how | files | steps | wall s (median) | files/s | steps/s | vs pool | model GFLOP/s (wall) "
+                 "| of the cores' fp32 mm | of their bf16 mm |")
+    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+
+    def row(name: str, m: float) -> str:
+        gf = snippets * per_snippet / m / 1e9
+        return (f"| {name} | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x "
+                f"| {gf:.1f} | {gf / (cores * ref32):.1%} | {gf / (cores * ref16):.1%} |")
+
     for name, w in walls.items():
-        m = statistics.median(w)
-        lines.append(f"| {name} | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x |")
+        lines.append(row(name, statistics.median(w)))
     if warm:
-        m = statistics.median(warm)
-        lines.append(f"| Dask, warm (model already loaded in the workers) | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x |")
+        lines.append(row("Dask, warm (model already loaded in the workers)", statistics.median(warm)))
     lines.append(f"<!-- end {_load()} -->")
     shutil.rmtree(root, ignore_errors=True)
     emit("\n".join(lines), args.out)
