@@ -204,7 +204,7 @@ def cmd_workers(args) -> None:
     def row(name: str, m: float) -> str:
         gf = snippets * per_snippet / m / 1e9
         return (f"| {name} | {args.files} | {steps} | {m:.1f} | {args.files / m:.2f} | {steps / m:.0f} | {m / base:.2f}x "
-                f"| {gf:.1f} | {gf / (cores * ref32):.1%} | {gf / (cores * ref16):.1%} |")
+                f"| {gf:.4g} | {gf / (cores * ref32):.1%} | {gf / (cores * ref16):.1%} |")
 
     for name, w in walls.items():
         lines.append(row(name, statistics.median(w)))
