@@ -113,12 +113,18 @@ class GMLPBlock(nn.Module):
     def _tokenwise(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The per-token half of the block (no mixing across positions): ``x (..., d)`` ->
         ``Z1 = GELU(U₁ LN(x))`` and the SGU-normed ``LN(Z2)``, each ``(..., f/2)``."""
-        half = self.proj_in.out_features // 2
         h = self.norm(x)
-        w, b = self.proj_in.weight, self.proj_in.bias
-        z1 = linear_gelu(h, w[:half], b[:half])
-        z2 = self.sgu.norm(linear_gelu(h, w[half:], b[half:]))
-        return z1, z2
+        return self._z1(h), self._z2(h)
+
+    def _z1(self, h: torch.Tensor) -> torch.Tensor:
+        """``GELU(U₁ h)`` of the normed input ``h``: the gate product's other factor."""
+        half = self.proj_in.out_features // 2
+        return linear_gelu(h, self.proj_in.weight[:half], self.proj_in.bias[:half])
+
+    def _z2(self, h: torch.Tensor) -> torch.Tensor:
+        """``LN(GELU(U₂ h))`` of the normed input ``h``: what the spatial projection mixes."""
+        half = self.proj_in.out_features // 2
+        return self.sgu.norm(linear_gelu(h, self.proj_in.weight[half:], self.proj_in.bias[half:]))
 
     def _mix(self, x: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
         """The rest, from :meth:`_tokenwise`'s output: ``x + V(Z1 ⊙ SELU(W·LN(Z2) + b))``, all
@@ -271,10 +277,7 @@ class GMLP(nn.Module):
                 out = self.decode(h)
             else:  # the last block's Z2 at every position (W mixes them all), Z1 only where masked
                 hn = last.norm(h)
-                half = last.proj_in.out_features // 2
-                w, bias = last.proj_in.weight, last.proj_in.bias
-                z2_last = last.sgu.norm(linear_gelu(hn, w[half:], bias[half:]))
-                out = self._decode_masked(last, h, None, z2_last, masks, b, hn=hn)
+                out = self._decode_masked(last, h, None, last._z2(hn), masks, b, hn=hn)
         else:  # one block, masked only: its per-token half is the shared one
             out = self._decode_masked(last, spread(rows), spread(z1), spread(z2), masks, b)
         # (Δ, M·b, O) in (mask, snippet) order -> (b·M, Δ, O), row i·M + j
@@ -309,8 +312,7 @@ class GMLP(nn.Module):
         if z1 is None:
             assert hn is not None, "give z1 or the normed input hn"
             rows = hn.view(D, M, b, d)[pos, mask_ix].reshape(-1, d)  # (M·H·b, d)
-            w, bias = block.proj_in.weight, block.proj_in.bias
-            z1_masked = linear_gelu(rows, w[:half], bias[:half]).view(M, width, b, half)
+            z1_masked = block._z1(rows).view(M, width, b, half)
         else:
             z1_masked = z1.view(D, M, b, half)[pos, mask_ix]
         g.mul_(z1_masked)  # (M, H, b, f/2)
