@@ -45,15 +45,21 @@ POOLS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 
 @dataclass
 class Scored:
-    """One episode: per-detector scores ``(S, M)``, region features, snippet starts (recorded
-    steps), onset (first perturbed observation's step, or None), first step and log times."""
+    """One episode: per-detector scores ``(S, M)`` and region features of its snippets, and what
+    :func:`~oodd_logs.evaluation.events.episode_events` reads of a scanned episode (snippet starts
+    in recorded steps, first step, log times, ground truth)."""
 
+    episode_id: int
     scores: np.ndarray
     features: np.ndarray
-    starts: np.ndarray
-    onset: int | None
+    snippet_start: np.ndarray
     first_step: int
     log_times_ns: np.ndarray
+    observation_perturbed: np.ndarray | None
+
+    @property
+    def num_snippets(self) -> int:
+        return len(self.snippet_start)
 
 
 def score_log(art, state, method: str, path: str) -> list[Scored]:
@@ -67,43 +73,44 @@ def score_log(art, state, method: str, path: str) -> list[Scored]:
     D = state.snippet_len
     dets = state.detectors_for(method)
     out = []
-    for ep in iter_episodes(path):
+    for i, ep in enumerate(iter_episodes(path)):
         if ep.num_observations < D:
             continue
         encoded = art.encoder.encode(ep)
         rel = snippet_starts(ep.num_observations, D, 1)
         errors = snippet_errors(art.model, make_snippets(encoded, D, 1), state.masks, batch_size=256,
                                 precision=state.precision, whitening=state.whitening)
-        pert = ep.observation_perturbed
-        hit = np.flatnonzero(pert) if pert is not None else np.zeros(0, dtype=np.int64)
         out.append(Scored(
+            episode_id=i,
             scores=judge_errors(errors, dets).scores,
             features=episode_region_features(art.encoder, ep, D, rel, tokens=encoded),
-            starts=rel + ep.first_step,
-            onset=int(hit[0]) + ep.first_step if hit.size else None,
+            snippet_start=rel + ep.first_step,
             first_step=ep.first_step,
             log_times_ns=np.asarray(ep.log_times_ns),
+            observation_perturbed=ep.observation_perturbed,
         ))
     return out
 
 
 def judge(rule, pool: Callable[[np.ndarray], np.ndarray], episodes: list[Scored], snippet_len: int) -> dict:
-    """Detected / scorable perturbed episodes, their delays, pre-onset and nominal alarms."""
+    """Detected / scorable perturbed episodes, their delays, pre-onset and nominal alarms, judged
+    as ``evaluate`` judges them (:func:`~oodd_logs.evaluation.events.episode_events`)."""
+    from oodd_logs.evaluation.events import episode_events
+
     detected, scorable, delays, pre, nominal = 0, 0, [], 0, 0
-    for i, e in enumerate(episodes):
-        spans = rule.events(i, e.starts, pool(e.scores), snippet_len, e.first_step, e.log_times_ns, features=e.features)
-        at = sorted(s.detected_at for s in spans)
-        if e.onset is None:
-            nominal += len(at)
+    for e in episodes:
+        spans = rule.events(e.episode_id, e.snippet_start, pool(e.scores), snippet_len, e.first_step, e.log_times_ns,
+                            features=e.features)
+        ev = episode_events(e, spans, snippet_len)
+        if ev.onset is None:
+            nominal += ev.false_alarms
             continue
-        pre += sum(1 for a in at if a < e.onset)
-        if e.starts[-1] + snippet_len - 1 < e.onset:
-            continue
-        scorable += 1
-        after = [a for a in at if a >= e.onset]
-        if after:
-            detected += 1
-            delays.append(after[0] - e.onset)
+        pre += ev.false_alarms
+        if ev.scorable:
+            scorable += 1
+            if ev.delay_steps is not None:
+                detected += 1
+                delays.append(ev.delay_steps)
     return {"detected": detected, "scorable": scorable, "delays": delays, "pre": pre, "nominal": nominal}
 
 

@@ -55,6 +55,18 @@ def reference_gflops(seconds: float, size: int) -> tuple[float, float]:
         torch.set_num_threads(threads)
 
 
+def reference_rates(refs: list[tuple[float, float]], size: int, per_snippet: float, *, cores: int | None = None,
+                    extra: str = "") -> tuple[float, float, str]:
+    """The medians ``(fp32, bf16)`` of :func:`reference_gflops` runs taken around a measurement
+    and the table's "Reference, same run" sentence; ``cores``: say the limit is that many times one core's."""
+    ref32, ref16 = statistics.median(r[0] for r in refs), statistics.median(r[1] for r in refs)
+    limit = f", times the {cores} usable cores for the machine's limit" if cores else ""
+    text = (f"Reference, same run: one-thread torch.mm {size}x{size} fp32 {ref32:.0f} GFLOP/s, bf16 {ref16:.0f} GFLOP/s "
+            f"(medians of {len(refs)}, before and after the scans){limit}; the model's matmuls are "
+            f"{per_snippet / 1e6:.1f} MFLOP a snippet (all masks){extra}.")
+    return ref32, ref16, text
+
+
 def _children_cpu() -> float:
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
     return r.ru_utime + r.ru_stime
@@ -121,15 +133,13 @@ def main() -> None:
             print(f"[repeat {rep + 1}] {name}: {r['wall']:.1f} s wall, {r['steps'] / r['wall']:.0f} steps/s, "
                   f"CPU {r['cpu']:.1f} s, load {r['load0']:.1f} -> {r['load1']:.1f}", file=sys.stderr, flush=True)
     refs.append(reference_gflops(seconds, size))
-    ref32, ref16 = statistics.median(r[0] for r in refs), statistics.median(r[1] for r in refs)
+    ref32, ref16, ref_text = reference_rates(refs, size, per_snippet)
     base = None
     lines = [
         f"Log `{os.path.basename(args.log)}`, model `{os.path.basename(args.model)}`; median of {args.repeats} "
         f"interleaved run(s); {machine()}; {load_start} at the start, {load_avg()} at the end.",
         "",
-        f"Reference, same run: one-thread torch.mm {size}x{size} fp32 {ref32:.0f} GFLOP/s, bf16 {ref16:.0f} GFLOP/s "
-        f"(medians of {len(refs)}, before and after the scans); the model's matmuls are "
-        f"{per_snippet / 1e6:.1f} MFLOP a snippet (all masks).",
+        ref_text,
         "",
         "| setting | scan options | steps | snippets | wall s (whole command) | steps/s | vs first | CPU s (all processes) "
         "| model GFLOP per CPU-s | of fp32 mm | of bf16 mm | read / inference / write s | load avg at start → end |",

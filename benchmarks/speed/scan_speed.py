@@ -64,11 +64,11 @@ def _scan_once(model, log, batch_size, precision, out_dir, threads, keep=False):
 
 
 def cmd_single(args) -> None:
-    from benchmarks.speed.scan_hour import reference_gflops
+    from benchmarks.speed.scan_hour import model_flops_per_snippet, reference_gflops, reference_rates
     from oodd_logs.model.artifact import Artifact
 
     art = Artifact.load(args.model)
-    per_snippet = float(art.model.net.flops_per_sequence() * art.inference.num_masks)  # matmul FLOPs, all masks
+    per_snippet = model_flops_per_snippet(args.model)
     size, seconds = (256, 0.05) if args.smoke else (2048, 1.0)
     out = tempfile.mkdtemp(prefix="scan_speed_")
     lines: list[str] = []
@@ -83,12 +83,8 @@ def cmd_single(args) -> None:
             # arrays kept: the bf16 / fp32 comparison below reuses the last repeat's errors
             runs[c].append(_scan_once(art, args.log, c[1], c[2], out, c[0], keep=True))
     refs.append(reference_gflops(seconds, size))
-    ref32, ref16 = statistics.median(r[0] for r in refs), statistics.median(r[1] for r in refs)
-    lines.append(
-        f"Reference, same run: one-thread torch.mm {size}x{size} fp32 {ref32:.0f} GFLOP/s, bf16 {ref16:.0f} GFLOP/s "
-        f"(medians of {len(refs)}, before and after the scans); the model's matmuls are {per_snippet / 1e6:.1f} MFLOP "
-        "a snippet (all masks).\n"
-    )
+    ref32, ref16, ref_text = reference_rates(refs, size, per_snippet)
+    lines.append(ref_text + "\n")
     lines.append(
         "| preset | log steps | threads | batch | precision | steps/s wall (median) | steps per CPU-s | model GFLOP per CPU-s "
         "| of fp32 mm | of bf16 mm | read | inference | writing | 180k steps: wall at this rate |"
@@ -127,13 +123,11 @@ def cmd_single(args) -> None:
 
 # ----------------------------------------------------------------------------- (b) many files
 def cmd_workers(args) -> None:
-    from benchmarks.speed.scan_hour import reference_gflops
-    from oodd_logs.model.artifact import Artifact
+    from benchmarks.speed.scan_hour import model_flops_per_snippet, reference_gflops, reference_rates
     from oodd_logs.scan.core import ScanConfig
     from oodd_logs.scan.job import ScanJob, run_scan, usable_cores
 
-    art = Artifact.load(args.model)
-    per_snippet = float(art.model.net.flops_per_sequence() * art.inference.num_masks)  # matmul FLOPs, all masks
+    per_snippet = model_flops_per_snippet(args.model)
     size, seconds = (256, 0.05) if args.smoke else (2048, 1.0)
     refs = [reference_gflops(seconds, size)]
     snippets = 0
@@ -189,13 +183,9 @@ def cmd_workers(args) -> None:
     if starts:
         lines.append(f"<!-- Dask LocalCluster({args.pool} workers) start-up {statistics.median(starts):.1f} s (median, not counted) -->")
     refs.append(reference_gflops(seconds, size))
-    ref32, ref16 = statistics.median(r[0] for r in refs), statistics.median(r[1] for r in refs)
     cores = usable_cores()
-    lines.append(
-        f"Reference, same run: one-thread torch.mm {size}x{size} fp32 {ref32:.0f} GFLOP/s, bf16 {ref16:.0f} GFLOP/s "
-        f"(medians of {len(refs)}, before and after the scans), times the {cores} usable cores for the machine's limit; "
-        f"the model's matmuls are {per_snippet / 1e6:.1f} MFLOP a snippet (all masks), {snippets} snippets a scan.\n"
-    )
+    ref32, ref16, ref_text = reference_rates(refs, size, per_snippet, cores=cores, extra=f", {snippets} snippets a scan")
+    lines.append(ref_text + "\n")
     base = statistics.median(walls[f"pool, {args.pool} workers x 1 thread"])
     lines.append("| how | files | steps | wall s (median) | files/s | steps/s | vs pool | model GFLOP/s (wall) "
                  "| of the cores' fp32 mm | of their bf16 mm |")
