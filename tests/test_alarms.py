@@ -155,6 +155,34 @@ def test_cusum_detects_a_shift_after_it_and_quickly():
     assert np.median(delays) <= 10
 
 
+def test_a_fixed_reference_quantile_sets_k_and_a_higher_k_reacts_to_a_strong_change_sooner():
+    """``reference_quantile`` pins ``k`` to that quantile of the nominal log scores; the threshold
+    is still fitted to the budget on the excursions at that ``k``, which grow rarer as it rises."""
+    rng = np.random.default_rng(4)
+    cal = [_nominal(rng, 500) for _ in range(360)]  # 1 h at 50 Hz
+    hours = _hours(cal)
+    x = np.log(np.concatenate(cal))
+    low = CusumRule(alarms_per_hour=1.0).fit(cal, hours, reference_quantile=0.9)
+    high = CusumRule(alarms_per_hour=1.0).fit(cal, hours, reference_quantile=0.995)
+    assert low.k_ == pytest.approx(np.quantile(x, 0.9)) and high.k_ == pytest.approx(np.quantile(x, 0.995))
+    assert high.calibration_excursions_ < low.calibration_excursions_
+    assert high.h_ < low.h_ and high.calibration_alarms_ <= calibration_allowance(1.0, hours)
+    assert CusumRule.from_dict(high.to_dict()).calibration_excursions_ == high.calibration_excursions_
+
+    def delay(rule):
+        out = []
+        for _ in range(20):
+            s = _nominal(rng, 400)
+            s[250:] *= 40.0  # a strong change: scores far past every nominal one
+            ev = [e for e in rule.events(0, np.arange(400), s, D, 0, np.arange(400 + D)) if e.detected_at >= 250 + D - 1]
+            out.append(ev[0].detected_at - (250 + D - 1))
+        return np.median(out)
+
+    assert delay(high) < delay(low)
+    with pytest.raises(ConfigError):
+        CusumRule().fit(cal, hours, reference_quantile=1.0)
+
+
 def test_round_trip_and_bad_values():
     rng = np.random.default_rng(3)
     cal = [_nominal(rng, 300) for _ in range(20)]

@@ -543,6 +543,24 @@ def test_alarm_pool_smoke(tmp_path):
         assert re.fullmatch(r"\d+ in \d+\.\d\d h", r["nominal hour: false alarms"])
 
 
+def test_alarm_reference_smoke(tmp_path):
+    """The fitted rule, then one rule per fixed reference quantile, with k rising with the quantile,
+    each judged on the toy cell's perturbed log and its held-out nominal log."""
+    out = tmp_path / "ref.md"
+    proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--quantiles", "0.5", "0.9", "--out", str(out)])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (rows,) = _tables(out.read_text())
+    assert [r["rule"] for r in rows] == ["fitted (design score)", "k at q0.5", "k at q0.9"]
+    assert _num(rows[1]["k"]) < _num(rows[2]["k"])
+    for r in rows:
+        assert _num(r["h"]) > 0 and int(r["calibration excursions"]) >= 0
+        m = re.fullmatch(r"length=3: (\d+)/(\d+) · (\S+)", r["perturbed: detected / scorable · median delay (steps)"])
+        assert m and int(m.group(1)) <= int(m.group(2)) <= 3, r
+        assert re.fullmatch(r"nominal-hour: \d+ in \d+\.\d\d h \(\d+\.\d/h\)", r["held-out nominal: false alarms"])
+    proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--held-out", "calib"])
+    assert proc.returncode != 0 and "cannot both calibrate and judge" in proc.stderr
+
+
 def test_every_pooling_lies_between_the_masks_least_and_largest_score():
     from benchmarks.experiments.alarm_pool import POOLS
 

@@ -203,6 +203,8 @@ class CusumRule:
         stride_: stride of the calibration snippets (scans at another stride are re-weighted).
         calibration_hours_: hours of nominal operation the rule was fitted on.
         calibration_alarms_: alarms the fitted rule raises on those episodes.
+        calibration_excursions_: excursions of the statistic above 0 on those episodes at ``k_``,
+            the peaks the threshold's tail model was fitted on.
         tail_h_: the threshold the tail model alone gave; ``h_`` is above it where the calibration
             episodes would otherwise raise more alarms than the budget allows them.
         expected_per_hour_: false alarms per hour the tail model predicts at ``h_`` (NaN where the
@@ -223,6 +225,7 @@ class CusumRule:
     stride_: int = field(default=1, init=False)
     calibration_hours_: float = field(default=math.nan, init=False)
     calibration_alarms_: int = field(default=0, init=False)
+    calibration_excursions_: int = field(default=0, init=False)
     tail_h_: float = field(default=math.nan, init=False)
     expected_per_hour_: float = field(default=math.nan, init=False)
     predicted_delay_: float = field(default=math.nan, init=False)
@@ -261,6 +264,7 @@ class CusumRule:
 
     def fit(
         self, scores: Sequence[np.ndarray], hours: float, stride: int = 1, features: Sequence[np.ndarray] | None = None,
+        *, reference_quantile: float | None = None,
     ) -> CusumRule:
         """Fit on the combined scores of nominal episodes.
 
@@ -271,8 +275,13 @@ class CusumRule:
             features: per episode, ``(S_i, G)`` region features of the same snippets
                 (:func:`~oodd_logs.detect.baseline.region_features`): the rule then tries a region
                 baseline and keeps it where it explains the held-out nominal scores.
+            reference_quantile: fit ``h`` for the reference value ``k`` at this quantile of the
+                nominal log scores instead of choosing ``k`` by the design score (to measure how
+                the budget and the delay move with ``k``).
         """
         self._check_params()
+        if reference_quantile is not None and not 0 < reference_quantile < 1:
+            raise ConfigError(f"the CUSUM reference quantile must be in (0, 1), got {reference_quantile}")
         self.baseline_, self.baseline_r2_ = None, math.nan
         if features is not None:
             kept = [(np.asarray(s, dtype=np.float64), f) for s, f in zip(scores, features, strict=True) if len(s)]
@@ -290,24 +299,28 @@ class CusumRule:
         top = math.log(self.design_score)
         grid = sorted({float(q) for q in np.quantile(x, [0.95, 0.98, 0.99]) if q < top})
         grid += [top - d for d in (0.5, 0.25, 0.1) if top - d > x.min()]
+        if reference_quantile is not None:
+            grid = [float(np.quantile(x, reference_quantile))]
         best = None
         for k in sorted(set(grid)):
             peaks = excursion_peaks(scores, k)
             if len(peaks) < 5:
                 continue
             h, expected, tail_h = self._threshold(peaks, hours)
-            delay = h / (top - k)
+            delay = h / (top - k) if top > k else math.inf
             if best is None or delay < best[2]:
                 best = (k, h, delay, expected, tail_h)
         if best is None:  # too few excursions to model a tail: half again above the largest one seen
-            k = float(np.quantile(x, 0.5))
+            k = grid[0] if reference_quantile is not None else float(np.quantile(x, 0.5))
             peaks = excursion_peaks(scores, k)
             h = float(peaks.max()) * 1.5 if len(peaks) else 1.0
             best = (k, h, h / max(top - k, 1e-9), math.nan, h)
         self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_, self.tail_h_ = (float(v) for v in best)
         self.stride_ = int(stride)
         self.calibration_hours_ = float(hours)
-        self.calibration_alarms_ = int(sum(1 for p in excursion_peaks(scores, self.k_) if p > self.h_))
+        peaks = excursion_peaks(scores, self.k_)
+        self.calibration_alarms_ = int((peaks > self.h_).sum())
+        self.calibration_excursions_ = int(len(peaks))
         self.h_by_stride_ = self._fit_strides(scores, hours) if self.stride_ == 1 else {}
         return self
 
@@ -404,6 +417,7 @@ class CusumRule:
             "stride": self.stride_,
             "calibration_hours": self.calibration_hours_,
             "calibration_alarms": self.calibration_alarms_,
+            "calibration_excursions": self.calibration_excursions_,
             "tail_h": None if math.isnan(self.tail_h_) else self.tail_h_,
             # None where the tail was not modelled: stored artifacts hold no NaN
             "expected_per_hour": None if math.isnan(self.expected_per_hour_) else self.expected_per_hour_,
@@ -430,6 +444,7 @@ class CusumRule:
         rule.stride_ = int(d["stride"])
         rule.calibration_hours_ = float(d["calibration_hours"])
         rule.calibration_alarms_ = int(d["calibration_alarms"])
+        rule.calibration_excursions_ = int(d.get("calibration_excursions", 0))  # none in rules fitted before it
         rule.tail_h_ = math.nan if d.get("tail_h") is None else float(d["tail_h"])  # none in rules fitted before it
         rule.expected_per_hour_ = math.nan if d["expected_per_hour"] is None else float(d["expected_per_hour"])
         rule.predicted_delay_ = float(d["predicted_delay"])

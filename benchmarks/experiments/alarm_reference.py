@@ -1,0 +1,124 @@
+"""How the CUSUM alarm rule's reference value trades detection delay against false alarms, and
+whether the calibration's tail model holds the budget on nominal hours it never saw.
+
+The fitted rule chooses its reference value ``k`` for the fastest alarm on a window scoring the
+design score (2 by default, a detector's threshold passed twice over), then fits the threshold
+``h`` to the false-alarm budget on the calibration episodes. A larger ``k`` ignores the
+moderately high scores that nominal operation produces and reacts to a few very high ones, so a
+strong change is caught sooner; but its threshold is then set by the rarest nominal windows,
+which a short calibration log samples poorly. This script scores a harness cell's logs at
+stride 1 with its fitted model (as :mod:`benchmarks.experiments.alarm_pool` does), fits the rule
+on the calibration logs named by ``--calibrate`` both the way ``fit`` does and at ``k`` fixed to
+each of ``--quantiles`` of the nominal log scores, and reports per rule the calibration
+excursions its threshold was fitted on, the perturbed episodes detected, the median delay and
+the false alarms on every nominal log named by ``--held-out``::
+
+    python -m benchmarks.experiments.alarm_reference \\
+        "MountainCar σ=0.01=$WORK/exp-mc/mountaincar/noise0.01" \\
+        --calibrate calib nominal-hour --held-out nominal-hour-8 --out "$WORK/alarm_reference.md"
+
+``--smoke`` runs a tiny model on short logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+
+import numpy as np
+
+from benchmarks.common import command_line, emit, labelled, machine, smoke_folder
+from benchmarks.experiments.alarm_pool import _smoke_cell, judge, score_log
+
+#: quantiles of the nominal log scores the reference value is fixed at
+QUANTILES = (0.95, 0.98, 0.99, 0.995, 0.998, 0.999)
+
+
+def _largest(s: np.ndarray) -> np.ndarray:
+    """The combined score the fitted rule accumulates: the largest detector score."""
+    return s.max(axis=1)
+
+
+def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str], quantiles: list[float]) -> list[list[str]]:
+    """The table rows of one harness cell folder: the fitted rule, then one per fixed quantile."""
+    from oodd_logs.detect.alarms import CusumRule, nominal_hours
+    from oodd_logs.detect.inference import fitted_state
+    from oodd_logs.model.artifact import Artifact
+
+    def path(name: str) -> str:
+        p = os.path.join(folder, f"{name}.mcap")
+        if not os.path.exists(p):
+            raise SystemExit(f"error: {folder}: no {name}.mcap")
+        return p
+
+    if not os.path.exists(os.path.join(folder, "model.fitted.pt")):
+        raise SystemExit(f"error: {folder}: no model.fitted.pt; give a harness cell folder (experiments --work)")
+    art = Artifact.load(os.path.join(folder, "model.fitted.pt"))
+    state = fitted_state(art)
+    method = state.resolve_method(None)
+    fitted = state.cusum_rule(method)
+    budget, design = (fitted.alarms_per_hour, fitted.design_score) if fitted is not None else (1.0, 2.0)
+    use_region = bool((state.fit_config or {}).get("region_baseline", True))
+    D = state.snippet_len
+    cal = [e for name in calibrate for e in score_log(art, state, method, path(name))]
+    tests = sorted(p for p in glob.glob(os.path.join(folder, "test-*.mcap")) if not p.endswith("test-id.mcap"))
+    scored = {os.path.basename(p)[5:-5]: score_log(art, state, method, p) for p in tests}
+    nominal = {n: score_log(art, state, method, path(n)) for n in held_out}
+    hours = nominal_hours([e.log_times_ns for e in cal])
+    scores = [_largest(e.scores) for e in cal]
+    features = [e.features for e in cal] if use_region else None
+    rules = [("fitted (design score)", CusumRule(alarms_per_hour=budget, design_score=design).fit(scores, hours, 1, features))]
+    for q in quantiles:
+        rules.append((f"k at q{q:g}", CusumRule(alarms_per_hour=budget, design_score=design).fit(
+            scores, hours, 1, features, reference_quantile=q)))
+    rows = []
+    for name, rule in rules:
+        cells = []
+        for test, eps in scored.items():
+            r = judge(rule, _largest, eps, D)
+            med = f"{np.median(r['delays']):.0f}" if r["delays"] else "-"
+            cells.append(f"{test}: {r['detected']}/{r['scorable']} · {med}")
+        noms = []
+        for n, eps in nominal.items():
+            r = judge(rule, _largest, eps, D)
+            h = nominal_hours([e.log_times_ns for e in eps])
+            noms.append(f"{n}: {r['nominal']} in {h:.2f} h ({r['nominal'] / h:.1f}/h)")
+        expected = "-" if np.isnan(rule.expected_per_hour_) else f"{rule.expected_per_hour_:.2f}"
+        rows.append([label, f"{hours:.2f} h", name, f"{rule.k_:.2f}", f"{rule.h_:.1f}", str(rule.calibration_excursions_),
+                     expected, "; ".join(cells), "; ".join(noms)])
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("cells", nargs="*", help="LABEL=FOLDER of a harness cell (model.fitted.pt, test-*.mcap, the named logs)")
+    ap.add_argument("--calibrate", nargs="+", default=["calib"], help="logs of the cell the rules are fitted on (names without .mcap)")
+    ap.add_argument("--held-out", nargs="+", default=["nominal-hour"], help="nominal logs of the cell the false alarms are counted on")
+    ap.add_argument("--quantiles", nargs="+", type=float, default=list(QUANTILES), help="quantiles the reference value is fixed at")
+    ap.add_argument("--out", help="write the markdown table to this file too")
+    ap.add_argument("--smoke", action="store_true", help="a tiny model on short logs: checks the script runs")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    cells = [labelled(c) for c in args.cells]
+    if args.smoke:
+        cells = [("smoke", _smoke_cell(smoke_folder(args.out)))]
+    if not cells:
+        ap.error("give LABEL=FOLDER cells (or --smoke)")
+    overlap = set(args.calibrate) & set(args.held_out)
+    if overlap:
+        ap.error(f"a log cannot both calibrate and judge the rules: {', '.join(sorted(overlap))}")
+    head = ["cell", "calibration", "rule", "k", "h", "calibration excursions", "expected false alarms / h",
+            "perturbed: detected / scorable · median delay (steps)", "held-out nominal: false alarms"]
+    lines = [f"{machine()}", "", f"Command: `{command_line('benchmarks.experiments.alarm_reference')}`", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for label, folder in cells:
+        for row in run_cell(label or os.path.basename(folder.rstrip("/")), folder, args.calibrate, args.held_out, args.quantiles):
+            lines.append("| " + " | ".join(row) + " |")
+    emit("\n".join(lines) + "\n", args.out)
+
+
+if __name__ == "__main__":
+    main()
