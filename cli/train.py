@@ -55,6 +55,9 @@ def _short_ratios(ctx: click.Context, param: click.Parameter, value: str | None)
 @click.option("--val-stride", type=click.IntRange(min=1), help="Steps between validation snippet starts.")
 @click.option("--max-epoch-snippets", type=click.IntRange(min=0),
               help="Training snippets per epoch, a fresh random subset each epoch (0 = all).")
+@click.option("--hard-share", type=click.FloatRange(min=0, max=1, max_open=True),
+              help="Share of each epoch's snippets taken as those with the largest loss when last trained on "
+                   "(the rest drawn uniformly; 0 = uniform).")
 @click.option("--actions/--no-actions", "use_actions", default=None, help="Use actions as inputs.")
 @click.option("--mask-actions/--keep-actions", "mask_actions", default=None,
               help="Whether a masked step hides its action too (--keep-actions: actions are always visible).")

@@ -101,6 +101,38 @@ def test_max_epoch_snippets_caps_each_epoch():
     assert art.history[0]["train_loss"] != full.history[0]["train_loss"]
 
 
+def test_hard_share_draws_the_largest_losses_first_and_the_rest_uniformly():
+    from oodd_logs.train.loop import _epoch_draw
+
+    rng = np.random.default_rng(0)
+    last = np.full(100, np.inf)
+    last[:60] = np.arange(60.0)  # 40 snippets not yet trained on, then losses 0..59
+    draw = _epoch_draw(100, 50, 0.4, last, rng)
+    assert len(draw) == len(set(draw.tolist())) == 50
+    assert set(range(60, 100)) > set(draw[last[draw] == np.inf].tolist()) and (last[draw] == np.inf).sum() >= 20
+    last = np.arange(100.0)
+    counts = np.zeros(100)
+    for _ in range(200):
+        counts[_epoch_draw(100, 50, 0.4, last, rng)] += 1
+    assert np.all(counts[80:] == 200)  # the 20 largest losses every epoch
+    assert 0.3 < counts[:80].mean() / 200 < 0.45  # the other 30 spread over the rest
+    np.testing.assert_array_equal(np.sort(_epoch_draw(10, 10, 0.0, None, np.random.default_rng(1))), np.arange(10))
+
+
+def test_hard_share_trains_seeded_and_learns():
+    tr, va = oscillator_episodes(16, 40, 0), oscillator_episodes(4, 40, 1)
+    a = train_model(tr, va, OSC_HEADER, _tiny(epochs=6, hard_share=0.5, max_epoch_snippets=200))
+    b = train_model(tr, va, OSC_HEADER, _tiny(epochs=6, hard_share=0.5, max_epoch_snippets=200))
+    assert [h["val_loss"] for h in a.history] == [h["val_loss"] for h in b.history]
+    uniform = train_model(tr, va, OSC_HEADER, _tiny(epochs=6, max_epoch_snippets=200))
+    assert [h["train_loss"] for h in a.history] != [h["train_loss"] for h in uniform.history]
+    assert a.summary["best_val_loss"] < 0.75 * a.history[0]["val_loss"]
+    assert a.summary["best_val_loss"] < 2.0 * uniform.summary["best_val_loss"], (a.summary, uniform.summary)
+    assert TrainConfig.from_dict(a.config.to_dict()).hard_share == 0.5
+    with pytest.raises(ConfigError, match="hard_share"):
+        _tiny(hard_share=1.0).validate()
+
+
 def test_early_stopping_and_restored_best_weights():
     tr, va = oscillator_episodes(6, 20, 0), oscillator_episodes(2, 20, 1)
     # lr so high that validation cannot keep improving: training must stop after `patience` bad epochs
@@ -176,6 +208,11 @@ def test_train_cli_writes_a_loadable_artifact(tmp_path):
     assert art.sha256() == doc["sha256"] and art.preset == "tiny" and art.encoder.layout.action_width == 3
     res = CliRunner().invoke(main, args + ["-q"])
     assert res.exit_code == 0 and "best val loss" in res.stdout and res.stderr == ""
+    res = CliRunner().invoke(main, args + ["--hard-share", "0.5", "--json", "--force"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["config"]["hard_share"] == 0.5
+    res = CliRunner().invoke(main, args + ["--hard-share", "1", "--force"])
+    assert res.exit_code == 2 and "--hard-share" in res.output
 
 
 def test_train_cli_refuses_logs_with_different_spaces(tmp_path):

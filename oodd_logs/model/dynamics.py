@@ -554,9 +554,10 @@ class MaskedDynamics(nn.Module):
             return total, None
         return total, parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
 
-    def loss(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def loss(self, tokens: torch.Tensor, mask: torch.Tensor, *, per_snippet: bool = False) -> torch.Tensor:
         """Training loss: the per-position loss averaged over the WHOLE snippet (visible positions
-        included, as the thesis does) and the batch. Scalar.
+        included, as the thesis does) and the batch. Scalar; with ``per_snippet``, ``(B,)``, each
+        snippet's own (their mean is the scalar loss).
 
         With noise weighting, a call in training mode first moves ``noise_var`` 1% of the way to
         this batch's squared error per variable, and the loss adds :meth:`loss_offset`, so it is
@@ -567,7 +568,7 @@ class MaskedDynamics(nn.Module):
             with torch.no_grad():
                 level = (pred[..., :c].detach() - tokens[..., :c].float()).pow(2).mean(dim=(0, 1))  # (c,)
                 self.noise_var.lerp_(level.clamp_min(1e-12), NOISE_MOMENTUM)
-        loss = self.position_losses(pred, tokens).mean()
+        loss = self.position_losses(pred, tokens).mean(dim=1) if per_snippet else self.position_losses(pred, tokens).mean()
         return loss + self.noise_var.log().mean() if self.noise_weighting else loss
 
     def loss_offset(self) -> float:

@@ -57,6 +57,11 @@ class TrainConfig:
     #: Windows of long episodes overlap heavily, so this bounds the time per epoch by the budget,
     #: not by the data size (CartPole gives 4x MountainCar's snippets); None = all every epoch.
     max_epoch_snippets: int | None = None
+    #: share of each epoch's snippets taken as those with the largest loss when last trained on
+    #: (snippets not yet trained on first), the rest drawn uniformly: rare states, such as a
+    #: controller's second swing at a velocity limit, are then revisited more often than their
+    #: share of the log. 0 = uniform draws only.
+    hard_share: float = 0.0
     #: append actions to the tokens as inputs (the thesis did for grid world, not classic control).
     use_actions: bool = False
     #: hide a masked step's action together with its state (the thesis's masking). False keeps
@@ -132,6 +137,7 @@ class TrainConfig:
             (self.early_stop_patience is None or self.early_stop_patience >= 1, "early_stop_patience must be >= 1"),
             (self.stride >= 1 and self.val_stride >= 1, "stride and val_stride must be >= 1"),
             (self.max_epoch_snippets is None or self.max_epoch_snippets >= 1, "max_epoch_snippets must be >= 1"),
+            (0 <= self.hard_share < 1, "hard_share must be in [0, 1)"),
             (self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda"),
             (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
             (self.grad_clip is None or self.grad_clip > 0, "grad_clip must be > 0"),

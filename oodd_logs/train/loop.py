@@ -215,6 +215,8 @@ def _train(
         frac = min(1.0, step / max(1, total_steps))
         return config.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
+    # each training snippet's loss when last trained on (inf: not yet), for hard_share's draws
+    last_loss = np.full(S_all, np.inf) if config.hard_share > 0 else None
     history: list[dict[str, Any]] = []
     best_loss, best_state, best_epoch, since_best = math.inf, None, 0, 0
     step = 0
@@ -222,7 +224,7 @@ def _train(
     for epoch in range(1, config.epochs + 1):
         model.train()
         t0 = time.perf_counter()
-        perm = torch.from_numpy(shuffle_rng.permutation(S_all)[:S]).to(dev)
+        perm = torch.from_numpy(_epoch_draw(S_all, S, config.hard_share, last_loss, shuffle_rng)).to(dev)
         masks = torch.from_numpy(
             training_masks(S, config.context_len, config.recon_len, config.mask_ratios, mask_rng)
         ).to(dev)  # (S, Δ), one per snippet, fresh each epoch
@@ -232,7 +234,13 @@ def _train(
             for g in opt.param_groups:
                 g["lr"] = lr_at(step)
             with autocast_context(dev, config.autocast):
-                loss = model.loss(x_train[idx], masks[i : i + B])
+                if last_loss is None:
+                    loss = model.loss(x_train[idx], masks[i : i + B])
+                else:
+                    per = model.loss(x_train[idx], masks[i : i + B], per_snippet=True)
+                    # without the noise-level term, which moves during the run and is the same for all
+                    last_loss[idx.cpu().numpy()] = per.detach().float().cpu().numpy() - model.loss_offset()
+                    loss = per.mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip is not None:
@@ -291,6 +299,19 @@ def _train(
             **({prior_key: prior_fit} if prior_fit is not None else {}),
         },
     )
+
+
+def _epoch_draw(n_all: int, n: int, hard_share: float, last_loss: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+    """One epoch's training snippet order: ``n`` of ``n_all`` drawn uniformly, or with
+    ``hard_share`` of them the snippets of largest ``last_loss`` (ties in random order) and the
+    rest uniformly from the others."""
+    if last_loss is None:
+        return rng.permutation(n_all)[:n]
+    order = rng.permutation(n_all)
+    ranked = order[np.argsort(-last_loss[order], kind="stable")]
+    n_hard = min(n, int(round(hard_share * n)))
+    rest = rng.permutation(ranked[n_hard:])[: n - n_hard]
+    return rng.permutation(np.concatenate([ranked[:n_hard], rest]))
 
 
 def read_training_logs(
