@@ -25,9 +25,21 @@ def _alive(pid: int) -> bool:
 def _children(pid: int) -> list[int]:
     out = []
     for task in os.listdir(f"/proc/{pid}/task"):
-        with open(f"/proc/{pid}/task/{task}/children") as f:
-            out += [int(x) for x in f.read().split()]
+        try:
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                out += [int(x) for x in f.read().split()]
+        except FileNotFoundError:  # a thread that ended while listed
+            continue
     return out
+
+
+def _cmdline(pid: int) -> str:
+    """A process's command line, or "" for one that has already gone."""
+    try:
+        with open(f"/proc/{pid}/cmdline") as f:
+            return f.read()
+    except (FileNotFoundError, ProcessLookupError):
+        return ""
 
 
 def _scan_with_workers(tmp_path, model):
@@ -45,7 +57,7 @@ def _scan_with_workers(tmp_path, model):
         time.sleep(0.05)
         if proc.poll() is not None:
             break
-        workers = [p for p in _children(proc.pid) if "spawn_main" in open(f"/proc/{p}/cmdline").read()]
+        workers = [p for p in _children(proc.pid) if "spawn_main" in _cmdline(p)]
     assert proc.poll() is None, "the scan ended before it could be interrupted"
     assert len(workers) == 2
     return proc, workers, out
