@@ -164,7 +164,9 @@ def _print_tables(doc: dict) -> None:
         rule = alarms["cusum"][method]
         hours = alarms["hours"]
         expected = rule["expected_per_hour"]
-        how = (f"expected {expected:.2g} false alarm(s) per hour of nominal operation" if expected is not None
+        n_exc = rule.get("calibration_excursions")
+        of = f" from the tail of {n_exc} nominal excursions" if n_exc is not None else ""
+        how = (f"expected {expected:.2g} false alarm(s) per hour of nominal operation{of}" if expected is not None
                else "too few nominal excursions to model the tail, so h is half again above the largest seen")
         out.print(
             f"alarm rule ({alarms['rule']} by default): CUSUM on the combined score, k={rule['k']:.3g}, "

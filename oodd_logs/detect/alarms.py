@@ -204,7 +204,7 @@ class CusumRule:
         calibration_hours_: hours of nominal operation the rule was fitted on.
         calibration_alarms_: alarms the fitted rule raises on those episodes.
         calibration_excursions_: excursions of the statistic above 0 on those episodes at ``k_``,
-            the peaks the threshold's tail model was fitted on.
+            the peaks the threshold's tail model was fitted on (None in rules stored before it was kept).
         tail_h_: the threshold the tail model alone gave; ``h_`` is above it where the calibration
             episodes would otherwise raise more alarms than the budget allows them.
         expected_per_hour_: false alarms per hour the tail model predicts at ``h_`` (NaN where the
@@ -225,7 +225,7 @@ class CusumRule:
     stride_: int = field(default=1, init=False)
     calibration_hours_: float = field(default=math.nan, init=False)
     calibration_alarms_: int = field(default=0, init=False)
-    calibration_excursions_: int = field(default=0, init=False)
+    calibration_excursions_: int | None = field(default=None, init=False)
     tail_h_: float = field(default=math.nan, init=False)
     expected_per_hour_: float = field(default=math.nan, init=False)
     predicted_delay_: float = field(default=math.nan, init=False)
@@ -444,7 +444,8 @@ class CusumRule:
         rule.stride_ = int(d["stride"])
         rule.calibration_hours_ = float(d["calibration_hours"])
         rule.calibration_alarms_ = int(d["calibration_alarms"])
-        rule.calibration_excursions_ = int(d.get("calibration_excursions", 0))  # none in rules fitted before it
+        n_exc = d.get("calibration_excursions")  # none in rules fitted before it
+        rule.calibration_excursions_ = None if n_exc is None else int(n_exc)
         rule.tail_h_ = math.nan if d.get("tail_h") is None else float(d["tail_h"])  # none in rules fitted before it
         rule.expected_per_hour_ = math.nan if d["expected_per_hour"] is None else float(d["expected_per_hour"])
         rule.predicted_delay_ = float(d["predicted_delay"])
