@@ -166,8 +166,9 @@ def _print_tables(doc: dict) -> None:
         expected = rule["expected_per_hour"]
         n_exc = rule.get("calibration_excursions")
         of = f" from the tail of {n_exc} nominal excursions" if n_exc is not None else ""
+        few = f" ({n_exc})" if n_exc is not None else ""
         how = (f"expected {expected:.2g} false alarm(s) per hour of nominal operation{of}" if expected is not None
-               else "too few nominal excursions to model the tail, so h is half again above the largest seen")
+               else f"too few nominal excursions{few} to model the tail, so h is half again above the largest seen")
         out.print(
             f"alarm rule ({alarms['rule']} by default): CUSUM on the combined score, k={rule['k']:.3g}, "
             f"h={rule['h']:.3g}; {how} (budget {rule['alarms_per_hour']:g}/h); it raised "

@@ -100,6 +100,11 @@ def _strides(pairs: list) -> str:
     return f"; h at stride {', '.join(shown)}" if shown else ""
 
 
+def _excursions(n: int | None) -> str:
+    """How many nominal excursions the expected rate was extrapolated from, where the rule kept it."""
+    return "" if n is None else f" from {n} nominal excursions"
+
+
 def _tail(rule: dict) -> str:
     """Where the calibration data's own alarms raised ``h`` above the tail model's."""
     t = rule.get("tail_h")
@@ -169,8 +174,9 @@ def _model_table(r: dict) -> None:
             for meth, rule in al["cusum"].items():
                 t.add_row(f"alarm rule ({meth})", f"CUSUM k={_num(rule['k'], '.3g')}, h={_num(rule['h'], '.3g')}; "
                                                   f"budget {_num(rule['alarms_per_hour'], 'g')}/h, expected "
-                                                  f"{_num(rule['expected_per_hour'], '.2g')}/h, "
-                                                  f"{rule['calibration_alarms']} on the calibration data"
+                                                  f"{_num(rule['expected_per_hour'], '.2g')}/h"
+                                                  + _excursions(rule.get("calibration_excursions"))
+                                                  + f", {rule['calibration_alarms']} on the calibration data"
                                                   + _tail(rule)
                                                   + _strides(rule.get("h_by_stride") or [])
                                                   + _baseline(rule.get("baseline")))

@@ -127,9 +127,10 @@ def test_fit_and_scan_commands(fitted, tiny_model, tmp_path):
     assert rule.tail_h_ <= rule.h_ and rule.calibration_alarms_ <= calibration_allowance(20, rule.calibration_hours_)
     # fit says when the calibration data's own alarms, not the tail model, set h
     assert ("h raised from the tail model's" in r.output) == (rule.h_ > rule.tail_h_)
-    assert rule.calibration_excursions_ >= 1
-    if not math.isnan(rule.expected_per_hour_):  # the tail was modelled: fit says on how many excursions
-        assert f"from the tail of {rule.calibration_excursions_} nominal excursions" in r.output
+    n = rule.calibration_excursions_
+    assert n >= 1  # fit says how many excursions the expected rate rests on, or that they were too few
+    assert (f"from the tail of {n} nominal excursions" if not math.isnan(rule.expected_per_hour_)
+            else f"too few nominal excursions ({n})") in r.output
     assert str(tiny_model.train) in r.output
     # the calibration log is an input of the run: fit refuses to write over it
     r = run_cli(["fit", d / "m.pt", tiny_model.val, "--calibrate", tiny_model.train, "-o", tiny_model.train,

@@ -92,6 +92,19 @@ def test_info_on_the_bundled_model_shows_its_training_detectors_and_alarm_budget
     t = CliRunner().invoke(main, ["info", str(path)])
     assert t.exit_code == 0 and "(an oodd-logs model)" in t.stdout and doc["sha256"] in t.stdout
     assert f"CUSUM k={rule.k_:.3g}, h={rule.h_:.3g}" in t.stdout and art.inference.mask_strings[0] in t.stdout
+    # stored before rules kept their excursion count: info says nothing rather than a wrong 0
+    assert stored.get("calibration_excursions") is rule.calibration_excursions_ is None
+    assert "nominal excursions" not in t.stdout
+
+
+def test_info_says_how_many_nominal_excursions_the_alarm_tail_was_fitted_on(tiny_model):
+    from oodd_logs.model.artifact import Artifact
+
+    rule = Artifact.load(tiny_model.fitted).inference.cusum_rule()
+    assert rule.calibration_excursions_ >= 1
+    t = CliRunner().invoke(main, ["info", tiny_model.fitted])
+    text = " ".join(t.stdout.replace("│", " ").split())  # the table's cell text, unwrapped
+    assert t.exit_code == 0 and f"from {rule.calibration_excursions_} nominal excursions" in text
 
 
 def test_info_on_an_unfitted_model_and_a_log_together(tiny_model):
