@@ -556,9 +556,30 @@ def test_alarm_reference_smoke(tmp_path):
         assert _num(r["h"]) > 0 and int(r["calibration excursions"]) >= 0
         m = re.fullmatch(r"length=3: (\d+)/(\d+) · (\S+)", r["perturbed: detected / scorable · median delay (steps)"])
         assert m and int(m.group(1)) <= int(m.group(2)) <= 3, r
-        assert re.fullmatch(r"nominal-hour: \d+ in \d+\.\d\d h \(\d+\.\d/h\)", r["held-out nominal: false alarms"])
+        m = re.fullmatch(r"nominal-hour: (\d+) in \d+\.\d\d h \(\d+\.\d/h; (\d+) at a range edge(: .+)?\)", r["held-out nominal: false alarms"])
+        assert m and int(m.group(2)) <= int(m.group(1)), r
     proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--held-out", "calib"])
     assert proc.returncode != 0 and "cannot both calibrate and judge" in proc.stderr
+
+
+def test_range_edges_are_the_calibration_extremes_and_reach_back_before_the_evidence():
+    from benchmarks.experiments.alarm_pool import _box_states
+    from benchmarks.experiments.alarm_reference import EDGE_LEAD, _edge_text, edges_hit
+
+    x = np.zeros((40, 2))
+    x[:, 0] = np.linspace(-1.0, 1.0, 40)
+    x[:, 1] = 0.5
+    edges = (np.array([-1.0, 0.0]), np.array([1.0, 1.0]))
+    assert edges_hit(x, 0, 3, edges) == [(0, "min")] and edges_hit(x, 36, 39, edges) == [(0, "max")]
+    assert edges_hit(x, 10 + EDGE_LEAD, 20, edges) == []  # the middle of both ranges
+    assert edges_hit(x, EDGE_LEAD, 20, edges) == [(0, "min")]  # the lead reaches the minimum at step 0
+    assert edges_hit(None, 0, 3, edges) == [] and edges_hit(x, 0, 3, None) == []
+    assert edges_hit(x, 0, 39, (np.array([-1.0, 0.5]), np.array([1.0, 0.5]))) == [(0, "min"), (0, "max"), (1, "min"), (1, "max")]
+    from collections import Counter
+
+    assert _edge_text(2, Counter({(0, "min"): 2, (1, "max"): 1}), ["position"]) == "2 at a range edge: position min 2, component 1 max 1"
+    assert _edge_text(0, Counter(), ["position"]) == "0 at a range edge"
+    assert _box_states(np.arange(5)) is None and _box_states(np.ones((5, 2), dtype=np.float32)).shape == (5, 2)
 
 
 def test_every_pooling_lies_between_the_masks_least_and_largest_score():

@@ -56,10 +56,23 @@ class Scored:
     first_step: int
     log_times_ns: np.ndarray
     observation_perturbed: np.ndarray | None
+    #: ``(n + 1, F)`` observations of a Box observation space (None for other spaces)
+    states: np.ndarray | None = None
 
     @property
     def num_snippets(self) -> int:
         return len(self.snippet_start)
+
+
+def _box_states(observations) -> np.ndarray | None:
+    """A Box space's observations as ``(n + 1, F)`` floats; None for discrete or structured ones."""
+    try:
+        x = np.asarray(observations)
+    except (TypeError, ValueError):
+        return None
+    if x.dtype.kind != "f":
+        return None
+    return x.reshape(len(x), -1)
 
 
 def score_log(art, state, method: str, path: str) -> list[Scored]:
@@ -88,6 +101,7 @@ def score_log(art, state, method: str, path: str) -> list[Scored]:
             first_step=ep.first_step,
             log_times_ns=np.asarray(ep.log_times_ns),
             observation_perturbed=ep.observation_perturbed,
+            states=_box_states(ep.observations),
         ))
     return out
 

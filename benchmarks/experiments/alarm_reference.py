@@ -11,7 +11,10 @@ stride 1 with its fitted model (as :mod:`benchmarks.experiments.alarm_pool` does
 on the calibration logs named by ``--calibrate`` both the way ``fit`` does and at ``k`` fixed to
 each of ``--quantiles`` of the nominal log scores, and reports per rule the calibration
 excursions its threshold was fitted on, the perturbed episodes detected, the median delay and
-the false alarms on every nominal log named by ``--held-out``::
+the false alarms on every nominal log named by ``--held-out``, with how many of them came at a
+state's range edge (within 2% of the calibration episodes' smallest or largest value of a Box
+state component, from 8 steps before the alarm's evidence to its alarm step: where a wall, a
+speed limit or another hard bound of the dynamics acts)::
 
     python -m benchmarks.experiments.alarm_reference \\
         "MountainCar σ=0.01=$WORK/exp-mc/mountaincar/noise0.01" \\
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import glob
 import os
+from collections import Counter
 
 import numpy as np
 
@@ -33,6 +37,54 @@ from benchmarks.experiments.alarm_pool import _smoke_cell, judge, score_log
 
 #: quantiles of the nominal log scores the reference value is fixed at
 QUANTILES = (0.95, 0.98, 0.99, 0.995, 0.998, 0.999)
+
+
+#: range-edge test: share of a component's calibration range, and steps before the evidence
+EDGE_SHARE, EDGE_LEAD = 0.02, 8
+
+
+def state_edges(episodes) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(lo, hi)`` per Box state component over the episodes, or None without Box states."""
+    states = [e.states for e in episodes if e.states is not None]
+    if not states:
+        return None
+    x = np.concatenate(states)
+    return x.min(axis=0), x.max(axis=0)
+
+
+def edges_hit(states: np.ndarray | None, first: int, last: int, edges) -> list[tuple[int, str]]:
+    """``(component, "min" or "max")`` of every range end that an observation ``first - EDGE_LEAD
+    .. last`` (episode indices) comes within :data:`EDGE_SHARE` of the calibration range of."""
+    if states is None or edges is None:
+        return []
+    lo, hi = edges
+    tol = EDGE_SHARE * np.maximum(hi - lo, 1e-12)
+    w = states[max(0, first - EDGE_LEAD) : last + 1]
+    low, high = (w <= lo + tol).any(axis=0), (w >= hi - tol).any(axis=0)
+    return [(j, end) for j in range(len(lo)) for end, hit in (("min", low[j]), ("max", high[j])) if hit]
+
+
+def nominal_alarms(rule, episodes, snippet_len: int, edges) -> tuple[int, int, Counter]:
+    """False alarms of ``rule`` on nominal episodes, how many of them were at a range edge, and
+    how many at each ``(component, end)``."""
+    n = edge = 0
+    ends: Counter = Counter()
+    for e in episodes:
+        for span in rule.events(e.episode_id, e.snippet_start, _largest(e.scores), snippet_len, e.first_step,
+                                e.log_times_ns, features=e.features):
+            n += 1
+            hit = edges_hit(e.states, span.evidence_start - e.first_step, span.detected_at - e.first_step, edges)
+            edge += bool(hit)
+            ends.update(hit)
+    return n, edge, ends
+
+
+def _edge_text(edge: int, ends: Counter, names: list[str]) -> str:
+    """``"3 at a range edge: position min 3"``."""
+    if not edge:
+        return "0 at a range edge"
+    parts = [f"{names[j] if j < len(names) else f'component {j}'} {end} {c}" for (j, end), c in sorted(ends.items())]
+    return f"{edge} at a range edge: " + ", ".join(parts)
 
 
 def _largest(s: np.ndarray) -> np.ndarray:
@@ -66,6 +118,8 @@ def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
     scored = {os.path.basename(p)[5:-5]: score_log(art, state, method, p) for p in tests}
     nominal = {n: score_log(art, state, method, path(n)) for n in held_out}
     hours = nominal_hours([e.log_times_ns for e in cal])
+    edges = state_edges(cal)
+    names = list(art.header.component_names[0]) if art.header.component_names else []
     scores = [_largest(e.scores) for e in cal]
     features = [e.features for e in cal] if use_region else None
     rules = [("fitted (design score)", CusumRule(alarms_per_hour=budget, design_score=design).fit(scores, hours, 1, features))]
@@ -82,8 +136,10 @@ def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
         noms = []
         for n, eps in nominal.items():
             r = judge(rule, _largest, eps, D)
+            count, edge, ends = nominal_alarms(rule, eps, D, edges)
+            assert count == r["nominal"], (count, r["nominal"])  # the same alarms, counted as evaluate counts them
             h = nominal_hours([e.log_times_ns for e in eps])
-            noms.append(f"{n}: {r['nominal']} in {h:.2f} h ({r['nominal'] / h:.1f}/h)")
+            noms.append(f"{n}: {count} in {h:.2f} h ({count / h:.1f}/h; {_edge_text(edge, ends, names)})")
         expected = "-" if np.isnan(rule.expected_per_hour_) else f"{rule.expected_per_hour_:.2f}"
         rows.append([label, f"{hours:.2f} h", name, f"{rule.k_:.2f}", f"{rule.h_:.1f}", str(rule.calibration_excursions_),
                      expected, "; ".join(cells), "; ".join(noms)])
