@@ -558,6 +558,8 @@ def test_alarm_reference_smoke(tmp_path):
         assert m and int(m.group(1)) <= int(m.group(2)) <= 3, r
         m = re.fullmatch(r"nominal-hour: (\d+) in \d+\.\d\d h \(\d+\.\d/h; (\d+) at a range edge(: .+)?\)", r["held-out nominal: false alarms"])
         assert m and int(m.group(2)) <= int(m.group(1)), r
+    base = re.search(r"^- smoke, nominal-hour: (\d+) of (\d+) episodes come to a range edge", out.read_text(), re.M)
+    assert base and 0 <= int(base.group(1)) <= int(base.group(2)) > 0
     proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--held-out", "calib"])
     assert proc.returncode != 0 and "cannot both calibrate and judge" in proc.stderr
 
@@ -579,6 +581,13 @@ def test_range_edges_are_the_calibration_extremes_and_reach_back_before_the_evid
 
     assert _edge_text(2, Counter({(0, "min"): 2, (1, "max"): 1}), ["position"]) == "2 at a range edge: position min 2, component 1 max 1"
     assert _edge_text(0, Counter(), ["position"]) == "0 at a range edge"
+    from types import SimpleNamespace
+
+    from benchmarks.experiments.alarm_reference import episodes_at_edges
+
+    inside = np.full((40, 2), 0.5)
+    eps = [SimpleNamespace(states=x), SimpleNamespace(states=inside), SimpleNamespace(states=None)]
+    assert episodes_at_edges(eps, edges) == (1, Counter({(0, "min"): 1, (0, "max"): 1}))
     assert _box_states(np.arange(5)) is None and _box_states(np.ones((5, 2), dtype=np.float32)).shape == (5, 2)
 
 

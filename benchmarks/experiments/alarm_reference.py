@@ -79,12 +79,26 @@ def nominal_alarms(rule, episodes, snippet_len: int, edges) -> tuple[int, int, C
     return n, edge, ends
 
 
+def episodes_at_edges(episodes, edges) -> tuple[int, Counter]:
+    """How many of the episodes come to a range edge at any step, and how many to each
+    ``(component, end)``: the base rate that the false alarms at an edge are read against."""
+    n = 0
+    ends: Counter = Counter()
+    for e in episodes:
+        hit = edges_hit(e.states, EDGE_LEAD, len(e.states) - 1, edges) if e.states is not None and len(e.states) else []
+        n += bool(hit)
+        ends.update(hit)
+    return n, ends
+
+
+def _ends_text(ends: Counter, names: list[str]) -> str:
+    """``"position min 3, velocity max 1"``."""
+    return ", ".join(f"{names[j] if j < len(names) else f'component {j}'} {end} {c}" for (j, end), c in sorted(ends.items()))
+
+
 def _edge_text(edge: int, ends: Counter, names: list[str]) -> str:
     """``"3 at a range edge: position min 3"``."""
-    if not edge:
-        return "0 at a range edge"
-    parts = [f"{names[j] if j < len(names) else f'component {j}'} {end} {c}" for (j, end), c in sorted(ends.items())]
-    return f"{edge} at a range edge: " + ", ".join(parts)
+    return f"{edge} at a range edge: {_ends_text(ends, names)}" if edge else "0 at a range edge"
 
 
 def _largest(s: np.ndarray) -> np.ndarray:
@@ -92,8 +106,10 @@ def _largest(s: np.ndarray) -> np.ndarray:
     return s.max(axis=1)
 
 
-def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str], quantiles: list[float]) -> list[list[str]]:
-    """The table rows of one harness cell folder: the fitted rule, then one per fixed quantile."""
+def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
+             quantiles: list[float]) -> tuple[list[list[str]], list[str]]:
+    """The table rows of one harness cell folder (the fitted rule, then one per fixed quantile)
+    and a line per held-out log: how many of its episodes come to a range edge at all."""
     from oodd_logs.detect.alarms import CusumRule, nominal_hours
     from oodd_logs.detect.inference import fitted_state
     from oodd_logs.model.artifact import Artifact
@@ -143,7 +159,12 @@ def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
         expected = "-" if np.isnan(rule.expected_per_hour_) else f"{rule.expected_per_hour_:.2f}"
         rows.append([label, f"{hours:.2f} h", name, f"{rule.k_:.2f}", f"{rule.h_:.1f}", str(rule.calibration_excursions_),
                      expected, "; ".join(cells), "; ".join(noms)])
-    return rows
+    notes = []
+    for n, eps in nominal.items():
+        with_edge, ends = episodes_at_edges(eps, edges)
+        where = f": {_ends_text(ends, names)}" if with_edge else ""
+        notes.append(f"{label}, {n}: {with_edge} of {len(eps)} episodes come to a range edge{where}")
+    return rows, notes
 
 
 def main() -> None:
@@ -170,9 +191,13 @@ def main() -> None:
             "perturbed: detected / scorable · median delay (steps)", "held-out nominal: false alarms"]
     lines = [f"{machine()}", "", f"Command: `{command_line('benchmarks.experiments.alarm_reference')}`", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    notes: list[str] = []
     for label, folder in cells:
-        for row in run_cell(label or os.path.basename(folder.rstrip("/")), folder, args.calibrate, args.held_out, args.quantiles):
-            lines.append("| " + " | ".join(row) + " |")
+        rows, cell_notes = run_cell(label or os.path.basename(folder.rstrip("/")), folder, args.calibrate,
+                                    args.held_out, args.quantiles)
+        lines.extend("| " + " | ".join(row) + " |" for row in rows)
+        notes.extend(cell_notes)
+    lines += ["", *[f"- {n}" for n in notes]]
     emit("\n".join(lines) + "\n", args.out)
 
 
