@@ -170,9 +170,12 @@ def test_model_speed(runs):
 
 
 def test_op_profile(runs):
+    from oodd_logs.model import gmlp
+
     speed, ops = _tables(_output(runs, "op_profile").read_text())
+    bf16_fused = [("bf16", "fused oneDNN")] if gmlp._onednn_bf16() else []  # no fused bf16 without bf16 kernels
     assert [(r["precision"], r["kernels"]) for r in speed] == [
-        ("fp32", "fused oneDNN"), ("fp32", "separate ops"), ("bf16", "fused oneDNN"), ("bf16", "separate ops")]
+        ("fp32", "fused oneDNN"), ("fp32", "separate ops"), *bf16_fused, ("bf16", "separate ops")]
     for r in speed:
         assert _num(r["snippets per CPU-s (median)"]) > 0 and 0 < _num(r["of fp32 mm"]) and 0 < _num(r["of bf16 mm"])
     assert _num(speed[1]["max relative error change vs fp32 fused"]) < 1e-3  # the same formula, rounding only

@@ -107,6 +107,20 @@ def test_fused_kernels_are_the_plain_ops():
                                    torch.nn.functional.gelu(xb.float() @ wb.float().t() + bb.float()), rtol=0.02, atol=0.05)
 
 
+def test_bf16_takes_the_plain_ops_where_onednn_has_no_bf16_kernels(monkeypatch):
+    """A CPU without bf16 units cannot build a fused bf16 matmul: bf16 inputs then run as separate
+    torch ops, with the same result, while fp32 keeps the fused kernels."""
+    monkeypatch.setattr(gmlp, "_onednn_bf16", lambda: False)
+    g = torch.Generator().manual_seed(0)
+    x, w, b = torch.randn(20, 8, generator=g), torch.randn(12, 8, generator=g), torch.randn(12, generator=g)
+    r = torch.randn(20, 12, generator=g)
+    xb, wb, bb, rb = (t.bfloat16() for t in (x, w, b, r))
+    assert not gmlp._fused(xb) and gmlp._fused(x) == (torch.backends.mkldnn.is_available() and gmlp.FUSED_CPU_KERNELS)
+    with torch.inference_mode():
+        torch.testing.assert_close(gmlp.linear_gelu(xb, wb, bb), torch.nn.functional.gelu(torch.nn.functional.linear(xb, wb, bb)))
+        torch.testing.assert_close(gmlp.linear_add(xb, wb, bb, rb), torch.addmm(rb, xb, wb.t()) + bb)
+
+
 def _masked_case() -> tuple[GMLP, torch.Tensor, torch.Tensor, torch.Tensor]:
     """A network with non-trivial spatial weights, 6 snippets of 9 tokens (F = 4), 3 masks, and
     every (snippet, mask) pair as the plain forward's input ``(6·3, 9, 5)``, row ``i·M + j``."""

@@ -113,7 +113,9 @@ def main() -> None:
     M, n = masks.shape[0], len(tokens)
     flops = model.net.flops_per_sequence() * M * n  # matmul FLOPs of one call
     precisions = args.precisions.split(",")
-    variants = [(p, fused) for p in precisions for fused in (True, False)]
+    # without bf16 kernels in oneDNN a "fused" bf16 call runs the separate ops: no row of its own
+    variants = [(p, fused) for p in precisions for fused in (True, False)
+                if not (fused and p == "bf16" and not gmlp._onednn_bf16())]
 
     def call(precision: str) -> torch.Tensor:
         return model.masked_errors(tokens, masks, precision=precision)

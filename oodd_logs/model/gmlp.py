@@ -8,6 +8,7 @@ Shapes: ``B`` batch, ``Δ`` snippet length (``seq_len``), ``d`` model width, ``f
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -21,8 +22,17 @@ __all__ = ["SpatialGatingUnit", "GMLPBlock", "GMLP", "linear_gelu", "linear_add"
 FUSED_CPU_KERNELS = True
 
 
+@functools.cache
+def _onednn_bf16() -> bool:
+    """Whether oneDNN has bf16 kernels on this CPU: without AVX-512-bf16 or AMX it cannot build
+    a fused bf16 matmul at all, and bf16 runs as separate (emulated) torch ops instead."""
+    probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(probe is not None and probe())
+
+
 def _fused(x: torch.Tensor) -> bool:
-    return (FUSED_CPU_KERNELS and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16)
+    return (FUSED_CPU_KERNELS and x.device.type == "cpu"
+            and (x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and _onednn_bf16()))
             and torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
 
 
