@@ -101,6 +101,20 @@ def test_the_region_rule_meets_its_budget_and_catches_what_the_plain_rule_misses
     assert np.mean(found) >= 0.9 and np.mean(missed) <= 0.5, (np.mean(found), np.mean(missed))
 
 
+def test_the_rule_s_baseline_keeps_as_many_windows_as_asked():
+    """``baseline_windows`` bounds the nominal windows the rule's baseline keeps; by default it
+    keeps the baseline's own bound."""
+    cal = _set(8, 60)
+    scores, feats = [s for _, _, s in cal], [f for _, f, _ in cal]
+    n = sum(len(s) for s in scores)
+    small = CusumRule(alarms_per_hour=5.0).fit(scores, _hours(cal), features=feats, baseline_windows=512)
+    default = CusumRule(alarms_per_hour=5.0).fit(scores, _hours(cal), features=feats)
+    assert small.baseline_ is not None and default.baseline_ is not None
+    assert small.baseline_.max_reference == 512 and len(small.baseline_.log_score_) <= 512
+    assert default.baseline_.max_reference == RegionBaseline().max_reference
+    assert len(default.baseline_.log_score_) == min(n, math.ceil(n / math.ceil(n / RegionBaseline().max_reference)))
+
+
 def test_a_region_rule_round_trips_and_needs_the_features():
     cal = _set(7, 60)
     rule = CusumRule(alarms_per_hour=5.0).fit([s for _, _, s in cal], _hours(cal), features=[f for _, f, _ in cal])

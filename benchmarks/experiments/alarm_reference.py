@@ -107,7 +107,7 @@ def _largest(s: np.ndarray) -> np.ndarray:
 
 
 def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
-             quantiles: list[float]) -> tuple[list[list[str]], list[str]]:
+             quantiles: list[float], baseline_windows: int | None = None) -> tuple[list[list[str]], list[str]]:
     """The table rows of one harness cell folder (the fitted rule, then one per fixed quantile)
     and a line per held-out log: how many of its episodes come to a range edge at all."""
     from oodd_logs.detect.alarms import CusumRule, nominal_hours
@@ -138,10 +138,11 @@ def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
     names = list(art.header.component_names[0]) if art.header.component_names else []
     scores = [_largest(e.scores) for e in cal]
     features = [e.features for e in cal] if use_region else None
-    rules = [("fitted (design score)", CusumRule(alarms_per_hour=budget, design_score=design).fit(scores, hours, 1, features))]
+    rules = [("fitted (design score)", CusumRule(alarms_per_hour=budget, design_score=design).fit(
+        scores, hours, 1, features, baseline_windows=baseline_windows))]
     for q in quantiles:
         rules.append((f"k at q{q:g}", CusumRule(alarms_per_hour=budget, design_score=design).fit(
-            scores, hours, 1, features, reference_quantile=q)))
+            scores, hours, 1, features, reference_quantile=q, baseline_windows=baseline_windows)))
     rows = []
     for name, rule in rules:
         cells = []
@@ -173,6 +174,7 @@ def main() -> None:
     ap.add_argument("--calibrate", nargs="+", default=["calib"], help="logs of the cell the rules are fitted on (names without .mcap)")
     ap.add_argument("--held-out", nargs="+", default=["nominal-hour"], help="nominal logs of the cell the false alarms are counted on")
     ap.add_argument("--quantiles", nargs="+", type=float, default=list(QUANTILES), help="quantiles the reference value is fixed at")
+    ap.add_argument("--baseline-windows", type=int, help="nominal windows the region baseline keeps (default: the rule's own)")
     ap.add_argument("--out", help="write the markdown table to this file too")
     ap.add_argument("--smoke", action="store_true", help="a tiny model on short logs: checks the script runs")
     args = ap.parse_args()
@@ -194,7 +196,7 @@ def main() -> None:
     notes: list[str] = []
     for label, folder in cells:
         rows, cell_notes = run_cell(label or os.path.basename(folder.rstrip("/")), folder, args.calibrate,
-                                    args.held_out, args.quantiles)
+                                    args.held_out, args.quantiles, args.baseline_windows)
         lines.extend("| " + " | ".join(row) + " |" for row in rows)
         notes.extend(cell_notes)
     lines += ["", *[f"- {n}" for n in notes]]

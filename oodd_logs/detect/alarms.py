@@ -264,7 +264,7 @@ class CusumRule:
 
     def fit(
         self, scores: Sequence[np.ndarray], hours: float, stride: int = 1, features: Sequence[np.ndarray] | None = None,
-        *, reference_quantile: float | None = None,
+        *, reference_quantile: float | None = None, baseline_windows: int | None = None,
     ) -> CusumRule:
         """Fit on the combined scores of nominal episodes.
 
@@ -278,6 +278,8 @@ class CusumRule:
             reference_quantile: fit ``h`` for the reference value ``k`` at this quantile of the
                 nominal log scores instead of choosing ``k`` by the design score (to measure how
                 the budget and the delay move with ``k``).
+            baseline_windows: nominal windows the region baseline keeps (its ``max_reference``;
+                default its own), to measure how finely it needs to resolve thin regions.
         """
         self._check_params()
         if reference_quantile is not None and not 0 < reference_quantile < 1:
@@ -285,7 +287,7 @@ class CusumRule:
         self.baseline_, self.baseline_r2_ = None, math.nan
         if features is not None:
             kept = [(np.asarray(s, dtype=np.float64), f) for s, f in zip(scores, features, strict=True) if len(s)]
-            base = RegionBaseline()
+            base = RegionBaseline() if baseline_windows is None else RegionBaseline(max_reference=int(baseline_windows))
             if len(kept) >= 2 and sum(len(s) for s, _ in kept) >= 2 * base.neighbours:  # what its fit needs
                 base.fit([f for _, f in kept], [s for s, _ in kept])
                 self.baseline_r2_ = base.r2_
