@@ -14,7 +14,8 @@ excursions its threshold was fitted on, the perturbed episodes detected, the med
 the false alarms on every nominal log named by ``--held-out``, with how many of them came at a
 state's range edge (within 2% of the calibration episodes' smallest or largest value of a Box
 state component, from 8 steps before the alarm's evidence to its alarm step: where a wall, a
-speed limit or another hard bound of the dynamics acts)::
+speed limit or another hard bound of the dynamics acts), and below the table how many episodes
+of each held-out log come to a range edge at all, the base rate to read those against::
 
     python -m benchmarks.experiments.alarm_reference \\
         "MountainCar σ=0.01=$WORK/exp-mc/mountaincar/noise0.01" \\
