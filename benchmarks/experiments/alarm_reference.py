@@ -85,8 +85,8 @@ def episodes_at_edges(episodes, edges) -> tuple[int, Counter]:
     ``(component, end)``: the base rate that the false alarms at an edge are read against."""
     n = 0
     ends: Counter = Counter()
-    for e in episodes:
-        hit = edges_hit(e.states, EDGE_LEAD, len(e.states) - 1, edges) if e.states is not None and len(e.states) else []
+    for e in episodes:  # first = EDGE_LEAD: the lead reaches back to step 0, the whole episode
+        hit = edges_hit(e.states, EDGE_LEAD, len(e.states) - 1, edges) if e.states is not None else []
         n += bool(hit)
         ends.update(hit)
     return n, ends

@@ -24,8 +24,9 @@ FUSED_CPU_KERNELS = True
 
 @functools.cache
 def _onednn_bf16() -> bool:
-    """Whether oneDNN has bf16 kernels on this CPU: without AVX-512-bf16 or AMX it cannot build
-    a fused bf16 matmul at all, and bf16 runs as separate (emulated) torch ops instead."""
+    """Whether oneDNN can build bf16 kernels on this CPU (it needs AVX-512 at least; elsewhere a
+    fused bf16 matmul fails and bf16 runs as separate torch ops). Not
+    :func:`~oodd_logs.runtime.precision.bf16_units`, which asks for native bf16 units."""
     probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
     return bool(probe is not None and probe())
 
