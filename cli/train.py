@@ -69,6 +69,9 @@ def _short_ratios(ctx: click.Context, param: click.Parameter, value: str | None)
 @click.option("--prior-features", type=click.Choice(["linear", "poly"]),
               help="The prior's regressors: linear, or poly (state, sin/cos, squares and their products, "
                    "each also times each action) for nonlinear physics.")
+@click.option("--predicted-noise/--no-predicted-noise", "predicted_noise", default=None,
+              help="The network also predicts each hidden state's error level; errors count against it "
+                   "(continuous states).")
 @click.option("--relative", "relative_features", multiple=True, metavar="NAME",
               help="State component the dynamics do not depend on the absolute value of (repeat; a name "
                    "such as 'cart position', or an index), read relative to the last context step. "

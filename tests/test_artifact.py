@@ -156,3 +156,26 @@ def test_loaded_models_rebuild_their_column_buffers(tmp_path):
     torch.testing.assert_close(loaded.model._rel_cols, torch.tensor([0.0, 1.0]))
     torch.testing.assert_close(loaded.model._hidden_cols, art.model._hidden_cols)
     torch.testing.assert_close(loaded.model.noise_var, art.model.noise_var.cpu())
+
+
+def test_a_model_predicting_its_noise_loads_as_one(tmp_path):
+    """The predicted error levels are part of the network's shape: a saved model loads with them and
+    gives the same errors; a model file from before they existed loads without them."""
+    import torch
+    from _dynamics_data import OSC_HEADER, oscillator_episodes
+
+    from oodd_logs.model.artifact import Artifact
+    from oodd_logs.train.loop import TrainConfig, train_model
+
+    cfg = TrainConfig(context_len=2, recon_len=4, n_blocks=1, d_model=8, d_ffn=16, epochs=1, noise_weighting=True,
+                      predicted_noise=True, num_threads=1)
+    art = train_model(oscillator_episodes(3, 20, 0), oscillator_episodes(1, 20, 1), OSC_HEADER, cfg)
+    loaded = Artifact.load(art.save(tmp_path / "m.pt"))
+    assert loaded.model.predicted_noise and loaded.config.predicted_noise
+    x = torch.randn(5, 6, 2)
+    masks = torch.zeros(1, 6, dtype=torch.bool)
+    masks[0, 3:] = True
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.model.masked_errors(x, masks), art.model.cpu().masked_errors(x, masks))
+    old = TrainConfig.from_dict({k: v for k, v in cfg.to_dict().items() if k != "predicted_noise"})
+    assert old.predicted_noise is False

@@ -499,3 +499,75 @@ def test_whitened_errors_need_continuous_states():
     masks[0, C:] = True
     with pytest.raises(ConfigError, match="continuous"):
         fit_whitening(model, x.numpy(), masks)
+
+
+def _noise_model(seed: int = 0) -> tuple[MaskedDynamics, torch.Tensor]:
+    eps = oscillator_episodes(4, 30, seed=seed)
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32, noise_weighting=True,
+                           predicted_noise=True, generator=torch.Generator().manual_seed(seed))
+    return model.eval(), torch.from_numpy(build_snippets(eps, enc, D).snippets[:20])
+
+
+def test_predicted_noise_counts_each_error_against_its_predicted_level():
+    model, x = _noise_model()
+    assert model.net.decoder.out_features == model.layout.output_width + 2  # one log level per continuous state
+    with torch.no_grad():
+        model.noise_var.copy_(torch.tensor([0.5, 4.0]))
+        model.net.decoder.bias[2:] += torch.tensor([1.0, -2.0])  # the log levels' outputs
+    mask = torch.zeros(len(x), D, dtype=torch.bool)
+    mask[:, [4, 7]] = True
+    with torch.no_grad():
+        pred = model(x, mask)
+        s = model.log_scale(pred)
+        torch.testing.assert_close(s, 6.0 * torch.tanh(pred[..., 2:] / 6.0))
+        assert float(s[..., 0].mean()) > float(s[..., 1].mean())
+        sq = (pred[..., :2] - x).pow(2) / torch.tensor([0.5, 4.0]) / s.exp()
+        torch.testing.assert_close(model.position_losses(pred, x), sq.mean(-1))
+        torch.testing.assert_close(model.position_nll(pred, x), sq.mean(-1) + s.mean(-1))
+        # the shared-pass inference path gives the per-mask loop's errors
+        masks = torch.from_numpy(training_masks(5, C, R, (0.3, 0.6, 0.9), np.random.default_rng(2)))
+        torch.testing.assert_close(model.masked_errors(x, masks), _loop_errors(model, x, masks), rtol=1e-5, atol=1e-6)
+        # reconstructions are the state outputs only, in raw units
+        assert model.reconstruct(x, mask[0]).shape == (len(x), D, 2)
+
+
+def test_predicted_noise_learns_where_reconstruction_is_hard():
+    """Trained on oscillators observed 20x noisier wherever the first state is positive, the model
+    predicts a higher error level there, and its errors there no longer stand above the rest."""
+    rng = np.random.default_rng(0)
+    eps = oscillator_episodes(12, 40, seed=1)
+    for ep in eps:
+        hard = ep.observations[:, 0] > 0
+        ep.observations += rng.normal(0, 1, ep.observations.shape) * np.where(hard, 0.2, 0.01)[:, None]
+    enc = FeatureEncoder(SpaceSpec.box([-9, -9], [9, 9]), None).fit(eps)
+    x = torch.from_numpy(build_snippets(eps, enc, D).snippets)
+    hard = x[..., 0] > float(torch.from_numpy(-enc.obs_mean_[:1] / enc.obs_std_[:1]))  # raw x > 0, standardised
+
+    def trained(predicted_noise: bool) -> MaskedDynamics:
+        model = MaskedDynamics(enc, context_len=C, recon_len=R, n_blocks=2, d_model=16, d_ffn=32, noise_weighting=True,
+                               predicted_noise=predicted_noise, generator=torch.Generator().manual_seed(0))
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        gen = np.random.default_rng(2)
+        model.train()
+        for _ in range(600):
+            idx = torch.from_numpy(gen.integers(0, len(x), 64))
+            loss = model.loss(x[idx], torch.from_numpy(training_masks(64, C, R, (0.5,), gen)))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return model.eval()
+
+    mask = torch.from_numpy(training_masks(len(x), C, R, (0.5,), np.random.default_rng(3)))
+    ratios = {}
+    for predicted_noise in (False, True):
+        model = trained(predicted_noise)
+        with torch.no_grad():
+            pred = model(x, mask)
+            pos = model.position_losses(pred, x)
+            if predicted_noise:
+                s = model.log_scale(pred).mean(-1)
+                assert float(s[mask & hard].mean()) > float(s[mask & ~hard].mean()) + 1.0, (float(s[mask & hard].mean()), float(s[mask & ~hard].mean()))
+        ratios[predicted_noise] = float(pos[mask & hard].mean() / pos[mask & ~hard].mean())
+    assert ratios[False] > 3
+    assert ratios[True] < 1.5

@@ -41,6 +41,10 @@ GPU_CHUNK_ROWS = 16384
 #: constant of 100 steps, about one epoch of the CPU presets)
 NOISE_MOMENTUM = 0.01
 
+#: a predicted log error level is held within this bound (a factor of about 400 either way), so
+#: that no position can be written off entirely nor dominate the loss on its own
+LOG_SCALE_BOUND = 6.0
+
 #: one-step prior feature maps: ``linear`` (state, action, 1) or ``poly`` (a closed library of
 #: products of state, sin / cos of the raw state and squares, each also times each action)
 PRIOR_FEATURES = ("linear", "poly")
@@ -154,6 +158,12 @@ class MaskedDynamics(nn.Module):
             smooth nonlinear physics such as a pendulum's ``sin θ`` or a hill's slope, so a long
             hidden stretch rolls forward without the drift of a linear map. Its nonlinear terms
             read the state held to the training range; the linear term extrapolates beyond it.
+        predicted_noise: the network also predicts, per position, each continuous state's error
+            level against ``noise_var`` (a log scale, the last outputs), and every squared error
+            counts against it; training adds the log scale, so the loss stays a Gaussian
+            likelihood. A hidden stretch whose reconstruction is uncertain however well the model
+            knows the dynamics (a car that nearly stops on a hilltop, a wall contact) then scores
+            like any other nominal stretch instead of like a change.
         generator: seeds the initial weights.
     """
 
@@ -172,6 +182,7 @@ class MaskedDynamics(nn.Module):
             relative=tuple(getattr(config, "relative_features", None) or ()),
             linear_prior=bool(getattr(config, "linear_prior", False)),
             prior_features=getattr(config, "prior_features", "linear"),
+            predicted_noise=bool(getattr(config, "predicted_noise", False)),
             generator=generator,
         )
 
@@ -189,6 +200,7 @@ class MaskedDynamics(nn.Module):
         relative: Sequence[int] = (),
         linear_prior: bool = False,
         prior_features: str = "linear",
+        predicted_noise: bool = False,
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -204,9 +216,10 @@ class MaskedDynamics(nn.Module):
         self.mask_actions = bool(mask_actions) or lay.action_width == 0
         # per token column: 1 where a mask hides it (state columns, and action columns when masked)
         self.register_buffer("_hidden_cols", torch.ones(lay.token_width), persistent=False)
+        self.predicted_noise = bool(predicted_noise) and lay.num_continuous > 0
         self.net = GMLP(
             d_in=lay.token_width + 1,
-            d_out=lay.output_width,
+            d_out=lay.output_width + (lay.num_continuous if self.predicted_noise else 0),
             seq_len=self.snippet_len,
             n_blocks=n_blocks,
             d_model=d_model,
@@ -518,6 +531,20 @@ class MaskedDynamics(nn.Module):
         """State variables the model reconstructs: one per continuous feature, one per discrete group."""
         return self._n_cont + len(self._groups)
 
+    def log_scale(self, pred: torch.Tensor) -> torch.Tensor:
+        """``(B, Δ, c)`` predicted log error level of each continuous state against ``noise_var``
+        (held within ``±LOG_SCALE_BOUND``); zeros without :attr:`predicted_noise`."""
+        c = self._n_cont
+        if not self.predicted_noise:
+            return pred.new_zeros(*pred.shape[:-1], c)
+        return LOG_SCALE_BOUND * torch.tanh(pred[..., -c:].float() / LOG_SCALE_BOUND)
+
+    def position_nll(self, pred: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """Per-position training loss ``(B, Δ)``: :meth:`position_losses` plus, with
+        :attr:`predicted_noise`, the mean predicted log scale (the likelihood's variance term)."""
+        pos = self.position_losses(pred, tokens)
+        return pos + self.log_scale(pred).mean(dim=-1) if self.predicted_noise else pos
+
     def position_losses(self, pred: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """Per-position loss ``(B, Δ)``: MSE over continuous state features (mean) + CE over
         discrete state groups (mean); targets are the state columns of ``tokens``."""
@@ -537,6 +564,8 @@ class MaskedDynamics(nn.Module):
             sq = (pred[..., :c] - tokens[..., :c].float()).pow(2)  # (B, Δ, c)
             if self.noise_weighting:
                 sq = sq / self.noise_var
+            if self.predicted_noise:
+                sq = sq * torch.exp(-self.log_scale(pred))
             total = total + sq.mean(dim=-1)  # (B, Δ)
             if per_variable:
                 parts.append(sq)
@@ -568,7 +597,8 @@ class MaskedDynamics(nn.Module):
             with torch.no_grad():
                 level = (pred[..., :c].detach() - tokens[..., :c].float()).pow(2).mean(dim=(0, 1))  # (c,)
                 self.noise_var.lerp_(level.clamp_min(1e-12), NOISE_MOMENTUM)
-        loss = self.position_losses(pred, tokens).mean(dim=1) if per_snippet else self.position_losses(pred, tokens).mean()
+        pos = self.position_nll(pred, tokens)
+        loss = pos.mean(dim=1) if per_snippet else pos.mean()
         return loss + self.noise_var.log().mean() if self.noise_weighting else loss
 
     def loss_offset(self) -> float:
@@ -753,12 +783,16 @@ def snippet_errors(
 def mask_residuals(model: MaskedDynamics, tokens: torch.Tensor, mask: torch.Tensor, precision: str = "fp32") -> torch.Tensor:
     """``(B, H·c)`` float32 residuals (prediction minus observation) of the continuous states at
     the ``H`` hidden steps of ``mask (Δ,)``, step by step, each variable in units of its error
-    level (``noise_var`` where the model weights by it)."""
+    level (``noise_var`` where the model weights by it, times the predicted level with
+    :attr:`~MaskedDynamics.predicted_noise`)."""
     if model._groups:
         raise ConfigError("whitened errors need continuous (Box) states only")
     c = model._n_cont
-    pred = model._predict(model.inference_net(precision), tokens, mask.expand(len(tokens), -1))[..., :c]
-    r = (pred - tokens[..., :c].float())[:, mask]
+    out = model._predict(model.inference_net(precision), tokens, mask.expand(len(tokens), -1))
+    r = (out[..., :c] - tokens[..., :c].float())
+    if model.predicted_noise:
+        r = r * torch.exp(-0.5 * model.log_scale(out))
+    r = r[:, mask]
     if model.noise_weighting:
         r = r / model.noise_var.sqrt()
     return r.reshape(len(tokens), -1)

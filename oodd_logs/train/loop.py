@@ -70,8 +70,9 @@ def _evaluate(model: MaskedDynamics, val: _ValSet, use_autocast: bool) -> tuple[
     with torch.inference_mode(), autocast_context(val.tokens.device, use_autocast):
         for i in range(0, len(val.tokens), val.batch):
             t, m = val.tokens[i : i + val.batch], val.masks[i : i + val.batch]
-            pos = model.position_losses(model(t, m), t)  # (b, Δ)
-            total += float(pos.mean(dim=1).sum())
+            pred = model(t, m)
+            pos = model.position_losses(pred, t)  # (b, Δ)
+            total += float(model.position_nll(pred, t).mean(dim=1).sum())
             masked += float(((pos * m).sum(dim=1) / m.sum(dim=1)).sum())
             n += len(t)
     return total / n + model.loss_offset(), masked / n
