@@ -137,7 +137,8 @@ def _model_table(r: dict) -> None:
     t.add_row("sha256", r["sha256"])
     t.add_row("preset", r["preset"] or "none")
     t.add_row("model", f"gMLP, {cfg['n_blocks']} blocks, width {cfg['d_model']}, {m['parameters']:,} parameters; "
-                       f"snippets of {m['snippet_len']} steps (context {m['context_len']})")
+                       f"snippets of {m['snippet_len']} steps (context {m['context_len']})"
+                       f"{'; predicts its error levels' if cfg.get('predicted_noise') else ''}")
     t.add_row("trained on", f"{d['env_id']}: observations {_space(d['observation_space'])}, actions "
                             f"{_space(d['action_space']) if d['action_space'] else 'none'}"
                             f"{' (model inputs)' if cfg.get('use_actions') else ''}; step {d['dt_ns'] / 1e6:g} ms")

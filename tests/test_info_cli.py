@@ -124,3 +124,17 @@ def test_info_on_a_sidecar_points_at_annotations(tiny_model, tmp_path):
     r = CliRunner().invoke(main, ["info", str(out)])
     assert r.exit_code == 1 and r.stderr.count("\n") == 1
     assert f"oodd-logs annotations {out}" in r.stderr and "--state" not in r.stderr
+
+
+def test_train_predicted_noise_reaches_the_model_and_info_says_so(tiny_model, tmp_path):
+    out = tmp_path / "pn.pt"
+    r = CliRunner().invoke(main, ["train", tiny_model.train, "--val", tiny_model.val, "-o", str(out), "--preset", "tiny",
+                                  "--epochs", "1", "--num-threads", "1", "--predicted-noise", "-q"])
+    assert r.exit_code == 0, r.output
+    from oodd_logs.model.artifact import Artifact
+
+    assert Artifact.load(out).model.predicted_noise
+    r = CliRunner().invoke(main, ["info", str(out)])
+    assert r.exit_code == 0 and "predicts its error levels" in r.output
+    r = CliRunner().invoke(main, ["info", tiny_model.model])
+    assert r.exit_code == 0 and "predicts its error levels" not in r.output
