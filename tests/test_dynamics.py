@@ -525,6 +525,14 @@ def test_predicted_noise_counts_each_error_against_its_predicted_level():
         sq = (pred[..., :2] - x).pow(2) / torch.tensor([0.5, 4.0]) / s.exp()
         torch.testing.assert_close(model.position_losses(pred, x), sq.mean(-1))
         torch.testing.assert_close(model.position_nll(pred, x), sq.mean(-1) + s.mean(-1))
+        # with the mask, the levels apply at the hidden positions only: a visible state's
+        # prediction is its own input, and training must not buy likelihood there
+        plain = (pred[..., :2] - x).pow(2) / torch.tensor([0.5, 4.0])
+        m = mask.unsqueeze(-1)
+        torch.testing.assert_close(model.position_losses(pred, x, mask), torch.where(m, sq, plain).mean(-1))
+        torch.testing.assert_close(model.position_nll(pred, x, mask),
+                                   torch.where(m, sq, plain).mean(-1) + (s * m).mean(-1))
+        torch.testing.assert_close(model.loss(x, mask), model.position_nll(pred, x, mask).mean() + model.loss_offset())
         # the shared-pass inference path gives the per-mask loop's errors
         masks = torch.from_numpy(training_masks(5, C, R, (0.3, 0.6, 0.9), np.random.default_rng(2)))
         torch.testing.assert_close(model.masked_errors(x, masks), _loop_errors(model, x, masks), rtol=1e-5, atol=1e-6)

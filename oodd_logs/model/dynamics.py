@@ -531,27 +531,31 @@ class MaskedDynamics(nn.Module):
         """State variables the model reconstructs: one per continuous feature, one per discrete group."""
         return self._n_cont + len(self._groups)
 
-    def log_scale(self, pred: torch.Tensor) -> torch.Tensor:
+    def log_scale(self, pred: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """``(B, Δ, c)`` predicted log error level of each continuous state against ``noise_var``
-        (held within ``±LOG_SCALE_BOUND``); zeros without :attr:`predicted_noise`."""
+        (held within ``±LOG_SCALE_BOUND``); zeros without :attr:`predicted_noise`. With ``mask``
+        ``(B, Δ)``, zero at the visible positions: a level says how well a hidden state can be
+        reconstructed, and a visible state's prediction is its own input."""
         c = self._n_cont
         if not self.predicted_noise:
             return pred.new_zeros(*pred.shape[:-1], c)
-        return LOG_SCALE_BOUND * torch.tanh(pred[..., -c:].float() / LOG_SCALE_BOUND)
+        s = LOG_SCALE_BOUND * torch.tanh(pred[..., -c:].float() / LOG_SCALE_BOUND)
+        return s if mask is None else s * mask.unsqueeze(-1).to(s.dtype)
 
-    def position_nll(self, pred: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+    def position_nll(self, pred: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Per-position training loss ``(B, Δ)``: :meth:`position_losses` plus, with
-        :attr:`predicted_noise`, the mean predicted log scale (the likelihood's variance term)."""
-        pos = self.position_losses(pred, tokens)
-        return pos + self.log_scale(pred).mean(dim=-1) if self.predicted_noise else pos
+        :attr:`predicted_noise`, the mean predicted log level (the likelihood's variance term)."""
+        pos = self.position_losses(pred, tokens, mask)
+        return pos + self.log_scale(pred, mask).mean(dim=-1) if self.predicted_noise else pos
 
-    def position_losses(self, pred: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+    def position_losses(self, pred: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Per-position loss ``(B, Δ)``: MSE over continuous state features (mean) + CE over
-        discrete state groups (mean); targets are the state columns of ``tokens``."""
-        return self._position_terms(pred, tokens, False)[0]
+        discrete state groups (mean); targets are the state columns of ``tokens``. ``mask``: the
+        hidden positions, where predicted error levels apply (all positions when None)."""
+        return self._position_terms(pred, tokens, False, mask)[0]
 
     def _position_terms(
-        self, pred: torch.Tensor, tokens: torch.Tensor, per_variable: bool
+        self, pred: torch.Tensor, tokens: torch.Tensor, per_variable: bool, mask: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The per-position loss ``(B, Δ)`` and, when ``per_variable``, each state variable's own
         term ``(B, Δ, V)`` (squared error or cross-entropy), taken from the same tensors so the
@@ -565,7 +569,7 @@ class MaskedDynamics(nn.Module):
             if self.noise_weighting:
                 sq = sq / self.noise_var
             if self.predicted_noise:
-                sq = sq * torch.exp(-self.log_scale(pred))
+                sq = sq * torch.exp(-self.log_scale(pred, mask))
             total = total + sq.mean(dim=-1)  # (B, Δ)
             if per_variable:
                 parts.append(sq)
@@ -597,7 +601,7 @@ class MaskedDynamics(nn.Module):
             with torch.no_grad():
                 level = (pred[..., :c].detach() - tokens[..., :c].float()).pow(2).mean(dim=(0, 1))  # (c,)
                 self.noise_var.lerp_(level.clamp_min(1e-12), NOISE_MOMENTUM)
-        pos = self.position_nll(pred, tokens)
+        pos = self.position_nll(pred, tokens, mask)
         loss = pos.mean(dim=1) if per_snippet else pos.mean()
         return loss + self.noise_var.log().mean() if self.noise_weighting else loss
 

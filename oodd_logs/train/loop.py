@@ -71,8 +71,8 @@ def _evaluate(model: MaskedDynamics, val: _ValSet, use_autocast: bool) -> tuple[
         for i in range(0, len(val.tokens), val.batch):
             t, m = val.tokens[i : i + val.batch], val.masks[i : i + val.batch]
             pred = model(t, m)
-            pos = model.position_losses(pred, t)  # (b, Δ)
-            total += float(model.position_nll(pred, t).mean(dim=1).sum())
+            pos = model.position_losses(pred, t, m)  # (b, Δ)
+            total += float(model.position_nll(pred, t, m).mean(dim=1).sum())
             masked += float(((pos * m).sum(dim=1) / m.sum(dim=1)).sum())
             n += len(t)
     return total / n + model.loss_offset(), masked / n
