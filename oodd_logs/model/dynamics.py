@@ -159,11 +159,11 @@ class MaskedDynamics(nn.Module):
             hidden stretch rolls forward without the drift of a linear map. Its nonlinear terms
             read the state held to the training range; the linear term extrapolates beyond it.
         predicted_noise: the network also predicts, per position, each continuous state's error
-            level against ``noise_var`` (a log scale, the last outputs), and every squared error
-            counts against it; training adds the log scale, so the loss stays a Gaussian
-            likelihood. A hidden stretch whose reconstruction is uncertain however well the model
-            knows the dynamics (a car that nearly stops on a hilltop, a wall contact) then scores
-            like any other nominal stretch instead of like a change.
+            level against ``noise_var`` (a log level, the last outputs), and every squared error
+            at a hidden position counts against it; training adds the log level, so the loss
+            stays a Gaussian likelihood. A hidden stretch whose reconstruction is uncertain
+            however well the model knows the dynamics (a car that nearly stops on a hilltop) can
+            then score like the rest of nominal operation instead of like a change.
         generator: seeds the initial weights.
     """
 

@@ -92,8 +92,8 @@ class TrainConfig:
     #: action), which follows smooth nonlinear physics over long hidden stretches.
     prior_features: str = "linear"
     #: the network also predicts each hidden state's own error level, and errors count against
-    #: it: stretches that are hard to reconstruct in nominal operation (a wall contact, a car
-    #: nearly stopping on a hilltop) stop reading as changes. Continuous states only.
+    #: it, so stretches that are hard to reconstruct in nominal operation (a car nearly stopping
+    #: on a hilltop) need not read as changes. Continuous states only.
     predicted_noise: bool = False
     #: seeds the weights, the shuffling and the training / validation masks.
     seed: int = 0
