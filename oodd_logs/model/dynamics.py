@@ -542,11 +542,14 @@ class MaskedDynamics(nn.Module):
         s = LOG_SCALE_BOUND * torch.tanh(pred[..., -c:].float() / LOG_SCALE_BOUND)
         return s if mask is None else s * mask.unsqueeze(-1).to(s.dtype)
 
+    def level_term(self, pred: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor | float:
+        """The likelihood's variance term per position ``(B, Δ)``: the mean predicted log level
+        with :attr:`predicted_noise`, else 0."""
+        return self.log_scale(pred, mask).mean(dim=-1) if self.predicted_noise else 0.0
+
     def position_nll(self, pred: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Per-position training loss ``(B, Δ)``: :meth:`position_losses` plus, with
-        :attr:`predicted_noise`, the mean predicted log level (the likelihood's variance term)."""
-        pos = self.position_losses(pred, tokens, mask)
-        return pos + self.log_scale(pred, mask).mean(dim=-1) if self.predicted_noise else pos
+        """Per-position training loss ``(B, Δ)``: :meth:`position_losses` plus :meth:`level_term`."""
+        return self.position_losses(pred, tokens, mask) + self.level_term(pred, mask)
 
     def position_losses(self, pred: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Per-position loss ``(B, Δ)``: MSE over continuous state features (mean) + CE over

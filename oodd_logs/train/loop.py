@@ -72,7 +72,7 @@ def _evaluate(model: MaskedDynamics, val: _ValSet, use_autocast: bool) -> tuple[
             t, m = val.tokens[i : i + val.batch], val.masks[i : i + val.batch]
             pred = model(t, m)
             pos = model.position_losses(pred, t, m)  # (b, Δ)
-            total += float(model.position_nll(pred, t, m).mean(dim=1).sum())
+            total += float((pos + model.level_term(pred, m)).mean(dim=1).sum())  # position_nll, pos computed once
             masked += float(((pos * m).sum(dim=1) / m.sum(dim=1)).sum())
             n += len(t)
     return total / n + model.loss_offset(), masked / n
