@@ -12,6 +12,9 @@ from oodd_logs.detect.alarms import (
     cusum_path,
     events_any_detector,
     onset_delay,
+    tail_fit,
+    tail_quantile,
+    tail_survival,
 )
 from oodd_logs.errors import ConfigError
 from oodd_logs.scan.results import Span
@@ -110,7 +113,7 @@ def test_cusum_meets_its_budget_far_beyond_the_calibration_data():
 
 
 def test_the_calibration_episodes_never_alarm_above_the_budget():
-    """A few nominal windows far above the rest (heavier than the exponential tail): the tail model
+    """Six nominal windows far above the rest, too many for the tail model at some budgets: it
     alone would put h below them; the fitted rule raises no more alarms on its own calibration
     episodes than the budget's expected count there, rounded up, at every fitted stride."""
     assert [calibration_allowance(1.0, h) for h in (0.05, 0.557, 1.0, 2.13)] == [1, 1, 1, 3]
@@ -118,8 +121,8 @@ def test_the_calibration_episodes_never_alarm_above_the_budget():
     cal = [_nominal(rng, 500) for _ in range(90)]  # 0.25 h at 50 Hz
     for i in range(0, 90, 3):  # moderate nominal spikes that shape the tail ...
         cal[i][100] = math.exp(5.0)
-    for i in (4, 40, 77):  # ... and three far beyond it
-        cal[i][250] = math.exp(30.0)
+    for j in range(6):  # ... and six far beyond it
+        cal[4 + 7 * j][250] = math.exp(30.0 + 0.2 * j)
     hours = _hours(cal)
     for budget in (1.0, 8.0, 20.0):
         rule = CusumRule(alarms_per_hour=budget).fit(cal, hours)
@@ -130,11 +133,11 @@ def test_the_calibration_episodes_never_alarm_above_the_budget():
             over = sum(len(rule.events(0, np.arange(o, len(x), s), x[o::s], D, 0, np.arange(len(x) + D), stride=s))
                        for x in cal for o in range(s))
             assert over <= calibration_allowance(budget, hours * s), (s, h, over)
-    # at a budget of 1 per hour the 0.25 h allow one alarm, so at most one of the three outliers
-    # alarms; the tail model alone put h below them, and the rule keeps that figure to say
-    # why h is where it is
-    rule = CusumRule(alarms_per_hour=1.0).fit(cal, hours)
-    assert rule.calibration_alarms_ == 1 and rule.tail_h_ < rule.h_
+    # at a budget of 8 per hour the 0.25 h allow three alarms, so at most three of the six
+    # outliers alarm; the tail model alone put h below more of them, and the rule keeps that
+    # figure to say why h is where it is
+    rule = CusumRule(alarms_per_hour=8.0).fit(cal, hours)
+    assert rule.calibration_alarms_ == 3 and rule.tail_h_ < rule.h_
     assert CusumRule.from_dict(rule.to_dict()).tail_h_ == rule.tail_h_
 
 
@@ -241,3 +244,44 @@ def test_a_coarser_scan_gets_its_own_threshold_and_keeps_the_budget():
     assert 0.2 < rate(rule) / 5.0 < 4.0, rate(rule)
     assert rate(plain) > 3 * rate(rule)
     assert CusumRule.from_dict(rule.to_dict()).to_dict() == rule.to_dict()
+
+
+def test_the_tail_fit_tells_an_exponential_tail_from_a_heavy_one():
+    """Exponential excesses fit a shape near 0 (the plain CUSUM tail); generalized Pareto ones of
+    shape 0.5 a shape near it, lowered by about one standard error; quantile and survival invert."""
+    rng = np.random.default_rng(3)
+    shape, scale = tail_fit(rng.exponential(2.0, 4000))
+    assert shape < 0.05 and scale == pytest.approx(2.0, rel=0.1)
+    u = rng.uniform(size=4000)
+    heavy = 1.5 / 0.5 * (u ** -0.5 - 1.0)  # GPD(ξ = 0.5, σ = 1.5) by inversion
+    shape, scale = tail_fit(heavy)
+    assert 0.35 < shape < 0.55, shape
+    for xi in (0.0, 0.3, 0.8):
+        x = tail_quantile(40.0, xi, 1.7)
+        assert tail_survival(x, xi, 1.7) == pytest.approx(1 / 40.0)
+    assert tail_fit(np.zeros(0)) == (0.0, 0.0)
+
+
+def test_a_heavy_nominal_tail_still_meets_its_budget():
+    """Nominal bursts of Pareto-distributed heights (a rare kind of nominal event): fitted on 0.25 h,
+    the rule models a heavy tail and holds the budget on 5 fresh hours."""
+    def episodes(rng, count):
+        out = []
+        for _ in range(count):
+            s = _nominal(rng, 500)
+            if rng.uniform() < 0.3:  # a burst of 20 windows, its height heavy-tailed
+                at = int(rng.integers(50, 430))
+                s[at : at + 20] *= math.exp(1.0 + rng.pareto(1.5))
+            out.append(s)
+        return out
+
+    rates = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        cal = episodes(rng, 90)
+        rule = CusumRule(alarms_per_hour=5.0).fit(cal, _hours(cal))
+        assert rule.tail_shape_ > 0.15, rule.tail_shape_
+        test = episodes(rng, 1800)
+        alarms = sum(len(rule.events(0, np.arange(len(s)), s, D, 0, np.arange(len(s) + D))) for s in test)
+        rates.append(alarms / _hours(test))
+    assert np.median(rates) < 5.0 * 1.5 and max(rates) < 5.0 * 2.5, rates

@@ -33,6 +33,7 @@ from oodd_logs.scan.results import Span
 __all__ = [
     "RULES", "alarm_groups", "events_any_detector", "onset_delay", "CusumRule", "cusum_path", "excursion_peaks",
     "step_seconds", "nominal_hours", "fit_cusum_rules", "alarm_spans", "MIN_BASELINE_R2", "calibration_allowance",
+    "tail_fit", "tail_quantile", "tail_survival",
 ]
 
 #: decision rules, in the order tables show them.
@@ -177,16 +178,59 @@ def excursion_peaks(scores: Sequence[np.ndarray], k: float) -> np.ndarray:
     return np.asarray(peaks, dtype=np.float64)
 
 
+#: the largest tail shape a fit keeps: beyond it the peaks' mean excess is not finite
+MAX_TAIL_SHAPE = 0.9
+#: standard errors the shape estimate is lowered by: a tail is taken as heavier than
+#: exponential only where its peaks say so
+TAIL_SHAPE_MARGIN = 1.0
+
+
+def tail_fit(excess: np.ndarray) -> tuple[float, float]:
+    """``(ξ, σ)`` of a generalized Pareto distribution fitted to excesses over a threshold, by
+    probability-weighted moments, with ``ξ`` held to ``[0, MAX_TAIL_SHAPE]``: never lighter than
+    the exponential tail a CUSUM's excursions have where nominal windows are alike, heavier where
+    a rare kind of nominal window (a wall contact, say) makes its own excursions."""
+    y = np.sort(np.asarray(excess, dtype=np.float64))
+    if y.size == 0:
+        return 0.0, 0.0
+    a0 = float(y.mean())
+    a1 = float(np.mean((1.0 - (np.arange(1, y.size + 1) - 0.35) / y.size) * y))
+    d = a0 - 2.0 * a1
+    if y.size < 3 or a0 <= 0 or d <= 0:
+        return 0.0, a0
+    xi = 2.0 - a0 / d
+    k = -min(max(xi, 0.0), 0.45)  # the estimate's standard error, in Hosking and Wallis's k = -ξ
+    se = math.sqrt((1 - k) * (2 - k) ** 2 * (1 - k + 2 * k * k) / ((1 - 2 * k) * (3 - 2 * k) * y.size))
+    shape = float(np.clip(xi - TAIL_SHAPE_MARGIN * se, 0.0, MAX_TAIL_SHAPE))
+    # the scale for the clipped shape, from the mean excess σ / (1 - ξ)
+    return shape, a0 * (1.0 - shape)
+
+
+def tail_quantile(ratio: float, shape: float, scale: float) -> float:
+    """Excess over the threshold that a ``1 / ratio`` share of the excursions pass."""
+    if shape < 1e-9:
+        return scale * math.log(ratio)
+    return scale / shape * (ratio**shape - 1.0)
+
+
+def tail_survival(excess: float, shape: float, scale: float) -> float:
+    """Share of the excursions over the threshold that pass it by more than ``excess``."""
+    if shape < 1e-9:
+        return math.exp(-excess / scale)
+    return (1.0 + shape * excess / scale) ** (-1.0 / shape)
+
+
 @dataclass
 class CusumRule:
     """One-sided CUSUM on the log combined score, fitted to a false-alarm budget.
 
     ``fit`` tries reference values ``k`` (quantiles of the nominal log scores below
     ``log(design_score)``); for each, the excursions of the statistic on the nominal episodes are
-    counted and the tail of their peaks is modelled as exponential above the ``tail_peaks``-th
-    largest (a CUSUM's excursion maxima have an exponential tail), which gives the threshold ``h``
-    whose expected alarms per hour equal the budget even where the calibration data cover far less
-    than an hour. ``h`` is never below the level at which the calibration episodes themselves would
+    counted and the tail of their peaks above the ``tail_peaks``-th largest is modelled as
+    generalized Pareto (:func:`tail_fit`: exponential, as a CUSUM's excursion maxima are where
+    nominal windows are alike, or heavier, where rare nominal events make excursions of their
+    own), which gives the threshold ``h`` whose expected alarms per hour equal the budget even
+    where the calibration data cover far less than an hour. ``h`` is never below the level at which the calibration episodes themselves would
     raise more alarms than the budget's expected count over their hours, rounded up
     (:func:`calibration_allowance`). The ``k`` kept is the one
     with the shortest predicted delay ``h / (log(design_score) - k)`` for windows whose score stays
@@ -196,7 +240,7 @@ class CusumRule:
         alarms_per_hour: the false-alarm budget per hour of nominal operation.
         design_score: combined score of the change the rule is tuned to catch fastest (a score
             of 1 is a detector's threshold; 2 is an error twice past it).
-        tail_peaks: excursion peaks the exponential tail is fitted on (at least 5).
+        tail_peaks: excursion peaks the tail is fitted on (at least 5).
 
     Attributes:
         k_, h_: the fitted reference value and decision threshold.
@@ -207,6 +251,7 @@ class CusumRule:
             the peaks the threshold's tail model was fitted on (None in rules stored before it was kept).
         tail_h_: the threshold the tail model alone gave; ``h_`` is above it where the calibration
             episodes would otherwise raise more alarms than the budget allows them.
+        tail_shape_: the shape ``ξ`` of the fitted tail (0: exponential; NaN where not modelled).
         expected_per_hour_: false alarms per hour the tail model predicts at ``h_`` (NaN where the
             calibration episodes had too few excursions to model the tail).
         predicted_delay_: snippets from the change to the alarm at ``design_score``.
@@ -227,6 +272,7 @@ class CusumRule:
     calibration_alarms_: int = field(default=0, init=False)
     calibration_excursions_: int | None = field(default=None, init=False)
     tail_h_: float = field(default=math.nan, init=False)
+    tail_shape_: float = field(default=math.nan, init=False)
     expected_per_hour_: float = field(default=math.nan, init=False)
     predicted_delay_: float = field(default=math.nan, init=False)
     h_by_stride_: dict[int, float] = field(default_factory=dict, init=False)
@@ -241,26 +287,28 @@ class CusumRule:
         if int(self.tail_peaks) < 5:
             raise ConfigError(f"the CUSUM tail needs at least 5 peaks, got {self.tail_peaks}")
 
-    def _threshold(self, peaks: np.ndarray, hours: float) -> tuple[float, float, float]:
-        """``(h, expected alarms per hour at h, the h of the tail model alone)`` for these excursion peaks."""
+    def _threshold(self, peaks: np.ndarray, hours: float) -> tuple[float, float, float, float]:
+        """``(h, expected alarms per hour at h, the h of the tail model alone, the tail's shape ξ)``
+        for these excursion peaks."""
         p = np.sort(peaks)[::-1]
         n_u = min(int(self.tail_peaks), len(p))
         u = float(p[n_u - 1])
-        excess = p[: n_u - 1] - u
-        scale = float(excess.mean()) if excess.size and excess.mean() > 0 else max(abs(u), 1e-3) * 0.1
-        # the upper 90% confidence bound of the exponential scale: a budget is a ceiling, so the
-        # threshold errs high where few peaks pin the tail down
-        scale *= 1.0 + 1.2816 / math.sqrt(max(excess.size, 1))
+        shape, scale = tail_fit(p[: n_u - 1] - u)
+        if scale <= 0:
+            scale = max(abs(u), 1e-3) * 0.1
+        # the upper 90% confidence bound of the scale: a budget is a ceiling, so the threshold
+        # errs high where few peaks pin the tail down
+        scale *= 1.0 + 1.2816 / math.sqrt(max(n_u - 1, 1))
         rate_u = n_u / hours  # excursions per hour reaching u
-        h = u + scale * math.log(rate_u / self.alarms_per_hour) if rate_u > self.alarms_per_hour else u
+        h = u + tail_quantile(rate_u / self.alarms_per_hour, shape, scale) if rate_u > self.alarms_per_hour else u
         h = tail_h = max(h, 1e-9)
         # the floor: the fitted rule's own calibration episodes raise no more alarms than the
         # budget allows over their hours; a tail model that says otherwise is too light there
         allowed = calibration_allowance(self.alarms_per_hour, hours)
         if len(p) > allowed and p[allowed] > h:
             h = float(p[allowed])
-        expected = rate_u * math.exp(-(h - u) / scale) if h > u else float((p > h).sum() / hours)
-        return h, expected, tail_h
+        expected = rate_u * tail_survival(h - u, shape, scale) if h > u else float((p > h).sum() / hours)
+        return h, expected, tail_h, shape
 
     def fit(
         self, scores: Sequence[np.ndarray], hours: float, stride: int = 1, features: Sequence[np.ndarray] | None = None,
@@ -308,16 +356,17 @@ class CusumRule:
             peaks = excursion_peaks(scores, k)
             if len(peaks) < 5:
                 continue
-            h, expected, tail_h = self._threshold(peaks, hours)
+            h, expected, tail_h, shape = self._threshold(peaks, hours)
             delay = h / (top - k) if top > k else math.inf
             if best is None or delay < best[2]:
-                best = (k, h, delay, expected, tail_h)
+                best = (k, h, delay, expected, tail_h, shape)
         if best is None:  # too few excursions to model a tail: half again above the largest one seen
             k = grid[0] if reference_quantile is not None else float(np.quantile(x, 0.5))
             peaks = excursion_peaks(scores, k)
             h = float(peaks.max()) * 1.5 if len(peaks) else 1.0
-            best = (k, h, h / max(top - k, 1e-9), math.nan, h)
-        self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_, self.tail_h_ = (float(v) for v in best)
+            best = (k, h, h / max(top - k, 1e-9), math.nan, h, math.nan)
+        self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_, self.tail_h_, self.tail_shape_ = (
+            float(v) for v in best)
         self.stride_ = int(stride)
         self.calibration_hours_ = float(hours)
         peaks = excursion_peaks(scores, self.k_)
@@ -421,6 +470,7 @@ class CusumRule:
             "calibration_alarms": self.calibration_alarms_,
             "calibration_excursions": self.calibration_excursions_,
             "tail_h": None if math.isnan(self.tail_h_) else self.tail_h_,
+            "tail_shape": None if math.isnan(self.tail_shape_) else self.tail_shape_,
             # None where the tail was not modelled: stored artifacts hold no NaN
             "expected_per_hour": None if math.isnan(self.expected_per_hour_) else self.expected_per_hour_,
             "predicted_delay": self.predicted_delay_,
@@ -449,6 +499,7 @@ class CusumRule:
         n_exc = d.get("calibration_excursions")  # none in rules fitted before it
         rule.calibration_excursions_ = None if n_exc is None else int(n_exc)
         rule.tail_h_ = math.nan if d.get("tail_h") is None else float(d["tail_h"])  # none in rules fitted before it
+        rule.tail_shape_ = math.nan if d.get("tail_shape") is None else float(d["tail_shape"])  # nor this
         rule.expected_per_hour_ = math.nan if d["expected_per_hour"] is None else float(d["expected_per_hour"])
         rule.predicted_delay_ = float(d["predicted_delay"])
         rule.h_by_stride_ = {int(k): float(v) for k, v in d.get("h_by_stride", [])}  # none in rules fitted before it
