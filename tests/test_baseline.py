@@ -142,3 +142,50 @@ def test_the_baseline_refuses_too_little_data():
         RegionBaseline().fit([f], [s])
     with pytest.raises(ConfigError, match="one per snippet"):
         RegionBaseline().fit([f, f[:-1]], [s, s])
+
+
+def _spread_episode(rng, n=240, wide=4.0):
+    """Like :func:`_episode` with no mean effect: windows that reach above 1.2 spread ``wide``
+    times as far in log score as the others."""
+    amp = rng.uniform(0.3, 1.6)
+    x = amp * np.sin(rng.uniform(0.02, 0.06) * np.arange(n) + rng.uniform(0, 2 * math.pi))
+    tokens = x[:, None].astype(np.float32)
+    starts = np.arange(n - L + 1)
+    rare = np.lib.stride_tricks.sliding_window_view(x, L)[starts].max(axis=1) > 1.2
+    noise = np.convolve(rng.normal(size=len(starts) + L - 1), np.ones(L) / math.sqrt(L), mode="valid")
+    log_score = -1.5 + 0.4 * noise * np.where(rare, wide, 1.0)
+    return tokens, region_features(tokens, L, starts), np.exp(log_score), rare
+
+
+def test_the_baseline_divides_by_the_spread_of_regions_that_spread_more():
+    rng = np.random.default_rng(11)
+    cal = [_spread_episode(rng) for _ in range(80)]
+    base = RegionBaseline().fit([f for _, f, _, _ in cal], [s for _, _, s, _ in cal])
+    assert base.spread_ and base.typical_sd_ > 0
+    new = [_spread_episode(rng) for _ in range(40)]
+    adj = np.concatenate([np.log(base.adjust(s, f)) for _, f, s, _ in new])
+    raw = np.concatenate([np.log(s) for _, _, s, _ in new])
+    rare = np.concatenate([r for *_, r in new])
+    assert raw[rare].std() / raw[~rare].std() > 3.0
+    assert adj[rare].std() / adj[~rare].std() < 1.6
+    # a window of the typical region keeps its score
+    assert np.median(np.abs(adj[~rare] - raw[~rare])) < 0.15
+    # where every region spreads alike, one spread describes them and none is applied
+    same = [_spread_episode(rng, wide=1.0) for _ in range(80)]
+    assert not RegionBaseline().fit([f for _, f, _, _ in same], [s for _, _, s, _ in same]).spread_
+
+
+def test_the_spread_round_trips_and_older_baselines_apply_none():
+    rng = np.random.default_rng(12)
+    cal = [_spread_episode(rng) for _ in range(40)]
+    base = RegionBaseline().fit([f for _, f, _, _ in cal], [s for _, _, s, _ in cal])
+    _, f, s, _ = _spread_episode(rng)
+    back = RegionBaseline.from_dict(base.to_dict())
+    np.testing.assert_array_equal(back.adjust(s, f), base.adjust(s, f))
+    old = base.to_dict()
+    del old["spread"]
+    plain = RegionBaseline.from_dict(old)
+    assert not plain.spread_
+    expected = np.log(s) - plain.weight_ * (plain.expected(f) - plain.centre_)
+    np.testing.assert_allclose(np.log(plain.adjust(s, f)), expected, atol=1e-9)
+    assert base.summary()["spread"] is True

@@ -7,7 +7,11 @@ long as the visit. A false-alarm budget fitted on the raw scores then needs a th
 enough to pass those runs, and real changes elsewhere stay below it for a long time. The
 baseline is the mean log combined score of the ``neighbours`` nearest nominal windows in a
 summary of the window's tokens (each feature's minimum, maximum and mean over the window); the
-alarm rule accumulates the score over that baseline instead of the raw score.
+alarm rule accumulates the score over that baseline instead of the raw score. Where nominal
+scores also spread more in some regions than in others (a car's rare hard hit on a wall among
+its gentle ones), each window's excess over the baseline is further divided by the spread of
+the log scores of a wider set of nearest nominal windows, so that one kind of rare nominal
+window does not set the threshold for all.
 """
 
 from __future__ import annotations
@@ -81,12 +85,23 @@ class RegionBaseline:
         centre_: the median nominal log score: a window at its region's baseline scores this.
         weight_: share of the baseline applied, fitted on held-out episodes.
         r2_: share of the nominal log scores' variance the baseline explains on held-out episodes.
+        spread_: whether each window's excess is divided by its region's spread: kept where that
+            makes the held-out excesses more probable under a normal model than one spread does.
+        spread_neighbours_: nominal windows the spread is taken over per query.
+        typical_sd_: the median region spread over the given windows: the scale a standardised
+            excess is put back on, so that a window of a typical region keeps its score.
+        global_var_: the variance of the kept windows' log scores: the prior the neighbours'
+            variance is shrunk towards.
         held_out_: after :meth:`fit`, the given episodes' scores over baselines of the other
             episodes (what a scan of new nominal logs sees); not stored.
     """
 
     neighbours: int = 32
     max_reference: int = 4096
+    #: the spread is taken over this many times the neighbours of the mean
+    spread_factor: int = 8
+    #: pseudo-windows of the global variance the neighbours' variance is shrunk with
+    spread_prior: float = 8.0
     mean_: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), init=False, repr=False)
     scale_: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32), init=False, repr=False)
     reference_: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32), init=False, repr=False)
@@ -96,14 +111,19 @@ class RegionBaseline:
     centre_: float = field(default=math.nan, init=False)
     weight_: float = field(default=1.0, init=False)
     r2_: float = field(default=math.nan, init=False)
+    spread_: bool = field(default=False, init=False)
+    spread_neighbours_: int = field(default=0, init=False)
+    typical_sd_: float = field(default=math.nan, init=False)
+    global_var_: float = field(default=math.nan, init=False)
     held_out_: list[np.ndarray] = field(default_factory=list, init=False, repr=False, compare=False)
 
     def fit(self, features: Sequence[np.ndarray], scores: Sequence[np.ndarray]) -> RegionBaseline:
         """Fit on nominal episodes: per episode ``(S_i, G)`` region features and ``(S_i,)`` combined scores.
 
         Each given window is then judged against the other episodes' windows (:attr:`held_out_`),
-        which measures how much of the nominal score the region predicts (:attr:`r2_`) and sets
-        :attr:`weight_`, the least-squares share of the baseline applied (in ``[0, 1]``).
+        which measures how much of the nominal score the region predicts (:attr:`r2_`), sets
+        :attr:`weight_`, the least-squares share of the baseline applied (in ``[0, 1]``), and
+        decides whether the regions' spreads are applied (:attr:`spread_`).
         """
         if int(self.neighbours) < 1 or int(self.max_reference) < 2 * int(self.neighbours):
             raise ConfigError(f"a region baseline needs 1 <= neighbours <= max_reference / 2, got {self.neighbours}, {self.max_reference}")
@@ -127,15 +147,35 @@ class RegionBaseline:
         self.log_score_ = y[::every].astype(np.float32)
         self.episode_ = ep[::every]
         self.centre_ = float(np.median(y))
-        expected = [self.expected(f, exclude_episode=i, every=LOOKUP_STEPS) for i, f in enumerate(feats)]
-        e = np.concatenate(expected) - self.centre_
+        self.spread_neighbours_ = min(len(y[::every]), self.neighbours_ * max(1, int(self.spread_factor)))
+        self.global_var_ = float(np.var(self.log_score_, dtype=np.float64))
+        self.spread_ = False
+        stats = [self._stats(f, exclude_episode=i, every=LOOKUP_STEPS) for i, f in enumerate(feats)]
+        e = np.concatenate([m for m, _ in stats]) - self.centre_
         r = y - self.centre_
         ee = float(np.dot(e, e))
         self.weight_ = float(np.clip(np.dot(r, e) / ee, 0.0, 1.0)) if ee > 0 else 0.0
         var = float(np.dot(r, r))
-        self.r2_ = 1.0 - float(np.dot(r - self.weight_ * e, r - self.weight_ * e)) / var if var > 0 else 0.0
-        self.held_out_ = [np.exp(v - self.weight_ * (ex - self.centre_)) for v, ex in zip(logs, expected, strict=True)]
+        excess = r - self.weight_ * e
+        self.r2_ = 1.0 - float(np.dot(excess, excess)) / var if var > 0 else 0.0
+        sd = np.concatenate([s for _, s in stats])
+        self.typical_sd_ = float(np.median(sd))
+        one_sd = float(np.std(excess))
+        if one_sd > 0 and np.all(sd > 0):
+            # normal log-likelihood of the held-out excesses: one spread against each region's own
+            centred = excess - excess.mean()
+            one = math.log(one_sd) + 0.5
+            own = float(np.mean(np.log(sd) + 0.5 * centred**2 / sd**2))
+            self.spread_ = own < one
+        self.held_out_ = [np.exp(self._standardised(v, m, s)) for v, (m, s) in zip(logs, stats, strict=True)]
         return self
+
+    def _standardised(self, log_score: np.ndarray, mean: np.ndarray, sd: np.ndarray) -> np.ndarray:
+        """Log scores over their regions' baseline, divided by the regions' spread where applied."""
+        excess = log_score - self.centre_ - self.weight_ * (mean - self.centre_)
+        if self.spread_:
+            excess = excess * (self.typical_sd_ / sd)
+        return self.centre_ + excess
 
     def _check_fitted(self) -> None:
         if not math.isfinite(self.centre_):
@@ -146,6 +186,17 @@ class RegionBaseline:
         windows in order; ``exclude_episode`` leaves that reference episode's windows out (a window
         is not its own neighbour); ``every``: look up every so many windows and interpolate."""
         self._check_fitted()
+        return self._stats(features, exclude_episode, every)[0]
+
+    def spread(self, features: np.ndarray, exclude_episode: int | None = None, every: int = 1) -> np.ndarray:
+        """``(S,)`` standard deviation of the log scores of each window's
+        :attr:`spread_neighbours_` nearest nominal windows, shrunk towards the global one
+        (arguments as :meth:`expected`)."""
+        self._check_fitted()
+        return self._stats(features, exclude_episode, every)[1]
+
+    def _stats(self, features: np.ndarray, exclude_episode: int | None, every: int) -> tuple[np.ndarray, np.ndarray]:
+        """(:meth:`expected`, :meth:`spread`) from one look-up of the nearest windows."""
         q = (np.asarray(features, np.float32) - self.mean_) / self.scale_
         if q.ndim != 2 or q.shape[1] != self.reference_.shape[1]:
             raise ConfigError(f"region features must be (S, {self.reference_.shape[1]}), got {q.shape}")
@@ -157,15 +208,22 @@ class RegionBaseline:
             keep = self.episode_ != exclude_episode
             ref, vals = ref[keep], vals[keep]
         k = min(int(self.neighbours_), len(vals))
+        wide = min(max(int(self.spread_neighbours_), k), len(vals))
         # plain numpy broadcasting, no BLAS or torch thread pool: a scan calls this between the
         # worker processes' forward passes, and a pool's idle threads would spin on their cores
-        out = np.empty(len(q), dtype=np.float64)
+        mean = np.empty(len(q), dtype=np.float64)
+        sd = np.empty(len(q), dtype=np.float64)
         for i in range(0, len(q), _BLOCK):
             diff = q[i : i + _BLOCK, None, :] - ref[None, :, :]
             d = np.einsum("qrg,qrg->qr", diff, diff)  # (block, R) squared distances
-            idx = np.argpartition(d, k - 1, axis=1)[:, :k] if k < d.shape[1] else np.broadcast_to(np.arange(d.shape[1]), d.shape)
-            out[i : i + _BLOCK] = vals[idx].mean(axis=1)
-        return out if len(at) == n else np.interp(np.arange(n), at, out)
+            idx = np.argpartition(d, wide - 1, axis=1)[:, :wide] if wide < d.shape[1] else np.broadcast_to(np.arange(d.shape[1]), d.shape)
+            near = np.take_along_axis(idx, np.argsort(np.take_along_axis(d, idx, axis=1), axis=1, kind="stable"), axis=1)
+            v = vals[near]
+            mean[i : i + _BLOCK] = v[:, :k].mean(axis=1)
+            sd[i : i + _BLOCK] = np.sqrt((wide * v.var(axis=1) + self.spread_prior * self.global_var_) / (wide + self.spread_prior))
+        if len(at) != n:
+            mean, sd = np.interp(np.arange(n), at, mean), np.interp(np.arange(n), at, sd)
+        return mean, sd
 
     def adjust(self, score: np.ndarray, features: np.ndarray, exclude_episode: int | None = None, every: int = 1) -> np.ndarray:
         """``score`` over its region's baseline (to the fitted :attr:`weight_`), on the scale of
@@ -173,12 +231,14 @@ class RegionBaseline:
         score = np.asarray(score, dtype=np.float64)
         if len(score) == 0:
             return score
-        base = self.expected(features, exclude_episode, every)
-        return np.exp(log_scores(score) - self.weight_ * (base - self.centre_))
+        self._check_fitted()
+        mean, sd = self._stats(features, exclude_episode, every)
+        return np.exp(self._standardised(log_scores(score), mean, sd))
 
     def summary(self) -> dict[str, Any]:
         """Its figures, for reports and ``--json``: held-out R², weight, windows and neighbours kept."""
-        return {"r2": self.r2_, "weight": self.weight_, "windows": len(self.log_score_), "neighbours": self.neighbours_}
+        return {"r2": self.r2_, "weight": self.weight_, "windows": len(self.log_score_), "neighbours": self.neighbours_,
+                "spread": self.spread_}
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types and tensors only: safe inside a ``weights_only`` checkpoint."""
@@ -198,6 +258,8 @@ class RegionBaseline:
             "centre": self.centre_,
             "weight": self.weight_,
             "r2": self.r2_,
+            "spread": {"applied": self.spread_, "neighbours": self.spread_neighbours_, "prior": float(self.spread_prior),
+                       "typical_sd": self.typical_sd_, "global_var": self.global_var_},
         }
 
     @classmethod
@@ -215,6 +277,15 @@ class RegionBaseline:
         b.centre_ = float(d["centre"])
         b.weight_ = float(d["weight"])
         b.r2_ = float(d["r2"])
+        spread = d.get("spread")  # none in baselines fitted before it: no spread applied
+        if spread is not None:
+            b.spread_ = bool(spread["applied"])
+            b.spread_neighbours_ = int(spread["neighbours"])
+            b.spread_prior = float(spread["prior"])
+            b.typical_sd_ = float(spread["typical_sd"])
+            b.global_var_ = float(spread["global_var"])
+            if b.spread_ and not (b.typical_sd_ > 0 and b.global_var_ >= 0 and b.spread_prior > 0):
+                raise ValueError(f"region baseline spread with sd {b.typical_sd_}, variance {b.global_var_}")
         g = b.mean_.shape
         r = len(b.log_score_)
         if not (b.scale_.shape == g and b.reference_.shape == (r, g[0]) and b.episode_.shape == (r,)
