@@ -165,7 +165,9 @@ def _print_tables(doc: dict) -> None:
         hours = alarms["hours"]
         expected = rule["expected_per_hour"]
         n_exc = rule.get("calibration_excursions")
-        of = f" from the tail of {n_exc} nominal excursions" if n_exc is not None else ""
+        shape = rule.get("tail_shape")
+        heavy = f" (tail shape ξ={shape:.2g}: heavier than exponential)" if shape else ""
+        of = f" from the tail of {n_exc} nominal excursions{heavy}" if n_exc is not None else ""
         few = f" ({n_exc})" if n_exc is not None else ""
         how = (f"expected {expected:.2g} false alarm(s) per hour of nominal operation{of}" if expected is not None
                else f"too few nominal excursions{few} to model the tail, so h is half again above the largest seen")
@@ -189,7 +191,8 @@ def _print_tables(doc: dict) -> None:
         if base is not None:
             out.print(
                 f"region baseline: each snippet judged against the nominal snippets of its state region "
-                f"(held-out R² {base['r2']:.2f}, weight {base['weight']:.2f}, {base['windows']} nominal windows)",
+                f"(held-out R² {base['r2']:.2f}, weight {base['weight']:.2f}, {base['windows']} nominal windows)"
+                + ("; each excess divided by its region's spread" if base.get("spread") else ""),
                 markup=False, highlight=False,
             )
         elif rule.get("baseline_r2") is not None:

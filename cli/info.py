@@ -106,17 +106,20 @@ def _excursions(n: int | None) -> str:
 
 
 def _tail(rule: dict) -> str:
-    """Where the calibration data's own alarms raised ``h`` above the tail model's."""
-    t = rule.get("tail_h")
-    return f" (h raised from the tail model's {float(t):.3g} to hold the calibration data to the budget)" \
-        if t is not None and rule["h"] > t else ""
+    """The tail's shape where heavier than exponential, and where the calibration data's own
+    alarms raised ``h`` above the tail model's."""
+    t, shape = rule.get("tail_h"), rule.get("tail_shape")
+    heavy = f" (tail shape ξ={float(shape):.2g})" if shape else ""
+    return heavy + (f" (h raised from the tail model's {float(t):.3g} to hold the calibration data to the budget)"
+                    if t is not None and rule["h"] > t else "")
 
 
 def _baseline(b: dict | None) -> str:
     """The region baseline of a CUSUM rule, if it has one."""
     if not b:
         return ""
-    return (f"; judged against the state region's nominal level (held-out R² {_num(b['r2'], '.2f')}, "
+    spread = " and spread" if b.get("spread") else ""
+    return (f"; judged against the state region's nominal level{spread} (held-out R² {_num(b['r2'], '.2f')}, "
             f"{b['windows']} nominal windows)")
 
 

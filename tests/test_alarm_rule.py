@@ -131,6 +131,8 @@ def test_fit_and_scan_commands(fitted, tiny_model, tmp_path):
     assert n >= 1  # fit says how many excursions the expected rate rests on, or that they were too few
     assert (f"from the tail of {n} nominal excursions" if not math.isnan(rule.expected_per_hour_)
             else f"too few nominal excursions ({n})") in r.output
+    # and whether the tail it modelled is heavier than exponential
+    assert ("heavier than exponential" in r.output) == bool(rule.tail_shape_ > 0)
     assert str(tiny_model.train) in r.output
     # the calibration log is an input of the run: fit refuses to write over it
     r = run_cli(["fit", d / "m.pt", tiny_model.val, "--calibrate", tiny_model.train, "-o", tiny_model.train,
