@@ -305,15 +305,16 @@ def test_experiments_runs_a_missing_peer_only(runs, tmp_path):
     for line in (": ours ", "PEDM fitted", "model.pt in", "model.fitted.pt in"):  # ours evaluated, PEDM or ours fitted
         assert line not in proc.stderr, line
     assert untouched
-    # the peer's results come out the same, its nominal hour (judged again with it) too, but for its wall time
-    assert {k for k in old if old[k] != new.get(k)} <= {"updated", "nominal_hour"}
-    assert _figures(new["nominal_hour"]) == _figures(old["nominal_hour"])
+    # the peer's results come out the same, its nominal hour (judged again with it) too, but for its wall times
+    assert {k for k in old if _timeless(old[k]) != _timeless(new.get(k))} <= {"updated", "nominal_hour"}
+    assert _timeless(new["nominal_hour"]) == _timeless(old["nominal_hour"])
 
 
-def _figures(nominal: dict) -> dict:
-    """A cell's nominal-hour results without the wall times."""
-    return {k: ({kk: vv for kk, vv in v.items() if kk != "seconds"} if isinstance(v, dict) else v)
-            for k, v in nominal.items()}
+def _timeless(v):
+    """A result without its wall times (``seconds``, ``*_seconds``), which vary with the machine's load."""
+    if isinstance(v, dict):
+        return {k: _timeless(x) for k, x in v.items() if k != "seconds" and not k.endswith("_seconds")}
+    return [_timeless(x) for x in v] if isinstance(v, list) else v
 
 
 def test_experiments_judges_a_missing_nominal_hour_only(runs, tmp_path):
@@ -325,8 +326,8 @@ def test_experiments_judges_a_missing_nominal_hour_only(runs, tmp_path):
     for line in (": ours ", "model.pt in", "model.fitted.pt in", "recorded "):
         assert line not in proc.stderr, line
     assert untouched
-    assert {k for k in old if old[k] != new.get(k)} <= {"updated", "nominal_hour"}
-    assert _figures(new["nominal_hour"]) == _figures(old["nominal_hour"])
+    assert {k for k in old if _timeless(old[k]) != _timeless(new.get(k))} <= {"updated", "nominal_hour"}
+    assert _timeless(new["nominal_hour"]) == _timeless(old["nominal_hour"])
 
 
 def test_experiments_analysis(runs):
