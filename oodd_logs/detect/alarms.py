@@ -230,9 +230,9 @@ class CusumRule:
     generalized Pareto (:func:`tail_fit`: exponential, as a CUSUM's excursion maxima are where
     nominal windows are alike, or heavier, where rare nominal events make excursions of their
     own), which gives the threshold ``h`` whose expected alarms per hour equal the budget even
-    where the calibration data cover far less than an hour. ``h`` is never below the level at which the calibration episodes themselves would
-    raise more alarms than the budget's expected count over their hours, rounded up
-    (:func:`calibration_allowance`). The ``k`` kept is the one
+    where the calibration data cover far less than an hour. ``h`` is never below the level at
+    which the calibration episodes themselves would raise more alarms than the budget's expected
+    count over their hours, rounded up (:func:`calibration_allowance`). The ``k`` kept is the one
     with the shortest predicted delay ``h / (log(design_score) - k)`` for windows whose score stays
     at ``design_score``.
 
