@@ -147,10 +147,10 @@ class RegionBaseline:
         self.log_score_ = y[::every].astype(np.float32)
         self.episode_ = ep[::every]
         self.centre_ = float(np.median(y))
-        self.spread_neighbours_ = min(len(y[::every]), self.neighbours_ * max(1, int(self.spread_factor)))
+        self.spread_neighbours_ = min(len(self.log_score_), self.neighbours_ * max(1, int(self.spread_factor)))
         self.global_var_ = float(np.var(self.log_score_, dtype=np.float64))
         self.spread_ = False
-        stats = [self._stats(f, exclude_episode=i, every=LOOKUP_STEPS) for i, f in enumerate(feats)]
+        stats = [self._stats(f, i, LOOKUP_STEPS, spread=True) for i, f in enumerate(feats)]
         e = np.concatenate([m for m, _ in stats]) - self.centre_
         r = y - self.centre_
         ee = float(np.dot(e, e))
@@ -186,17 +186,14 @@ class RegionBaseline:
         windows in order; ``exclude_episode`` leaves that reference episode's windows out (a window
         is not its own neighbour); ``every``: look up every so many windows and interpolate."""
         self._check_fitted()
-        return self._stats(features, exclude_episode, every)[0]
+        return self._stats(features, exclude_episode, every, spread=False)[0]
 
-    def spread(self, features: np.ndarray, exclude_episode: int | None = None, every: int = 1) -> np.ndarray:
-        """``(S,)`` standard deviation of the log scores of each window's
-        :attr:`spread_neighbours_` nearest nominal windows, shrunk towards the global one
-        (arguments as :meth:`expected`)."""
-        self._check_fitted()
-        return self._stats(features, exclude_episode, every)[1]
-
-    def _stats(self, features: np.ndarray, exclude_episode: int | None, every: int) -> tuple[np.ndarray, np.ndarray]:
-        """(:meth:`expected`, :meth:`spread`) from one look-up of the nearest windows."""
+    def _stats(
+        self, features: np.ndarray, exclude_episode: int | None, every: int, spread: bool,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`expected` and, with ``spread``, the standard deviation of the log scores of
+        each window's :attr:`spread_neighbours_` nearest nominal windows, shrunk towards the
+        global one, from one look-up (without it, the second array is the neighbours' own)."""
         q = (np.asarray(features, np.float32) - self.mean_) / self.scale_
         if q.ndim != 2 or q.shape[1] != self.reference_.shape[1]:
             raise ConfigError(f"region features must be (S, {self.reference_.shape[1]}), got {q.shape}")
@@ -208,7 +205,7 @@ class RegionBaseline:
             keep = self.episode_ != exclude_episode
             ref, vals = ref[keep], vals[keep]
         k = min(int(self.neighbours_), len(vals))
-        wide = min(max(int(self.spread_neighbours_), k), len(vals))
+        wide = min(max(int(self.spread_neighbours_), k), len(vals)) if spread else k
         # plain numpy broadcasting, no BLAS or torch thread pool: a scan calls this between the
         # worker processes' forward passes, and a pool's idle threads would spin on their cores
         mean = np.empty(len(q), dtype=np.float64)
@@ -232,7 +229,7 @@ class RegionBaseline:
         if len(score) == 0:
             return score
         self._check_fitted()
-        mean, sd = self._stats(features, exclude_episode, every)
+        mean, sd = self._stats(features, exclude_episode, every, spread=self.spread_)
         return np.exp(self._standardised(log_scores(score), mean, sd))
 
     def summary(self) -> dict[str, Any]:
