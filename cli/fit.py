@@ -50,7 +50,10 @@ _METHODS = ["intervals", "mean_std", "max"]
 @click.option("--alarm-rule", type=click.Choice(["cusum", "any-detector"]),
               help="Default alarm rule for scan.  [default: cusum]")
 @click.option("--alarm-design-score", type=click.FloatRange(min=1, min_open=True),
-              help="Combined score (error / threshold) of the change the CUSUM rule catches fastest.  [default: 2]")
+              help="Combined score (error / threshold) of the change the CUSUM rule catches fastest.  [default: 4]")
+@click.option("--alarm-confidence", type=click.FloatRange(min=0, max=1, max_open=True),
+              help="Confidence that the CUSUM rule's false alarms stay within the budget (its threshold's "
+                   "bootstrap quantile over the calibration episodes; 0: the point estimate).  [default: 0.9]")
 @click.option("--region-baseline/--no-region-baseline", default=None,
               help="Let the CUSUM rule judge each snippet against nominal snippets of the same state region, "
                    "where that explains the calibration scores.  [default: on]")
@@ -178,13 +181,20 @@ def _print_tables(doc: dict) -> None:
             f"{hours:.3g} h, {alarms['source']}",
             markup=False, highlight=False,
         )
-        if rule.get("tail_h") is not None and rule["h"] > rule["tail_h"]:
+        point = rule["h"] if rule.get("point_h") is None else rule["point_h"]
+        if rule.get("tail_h") is not None and point > rule["tail_h"]:
             from oodd_logs.detect.alarms import calibration_allowance
 
             allowed = calibration_allowance(rule["alarms_per_hour"], hours)
             out.print(
                 f"h raised from the tail model's {rule['tail_h']:.3g} so that the calibration data raise at most "
                 f"{allowed} alarm(s), the budget's count over their {hours:.3g} h rounded up",
+                markup=False, highlight=False,
+            )
+        if rule["h"] > point:
+            out.print(
+                f"h raised from {point:.3g} to the {rule['confidence']:.0%} bound of the thresholds fitted on "
+                f"{rule['resamples']} resamples of the calibration episodes: the budget holds with that confidence",
                 markup=False, highlight=False,
             )
         base = rule.get("baseline")

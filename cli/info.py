@@ -106,12 +106,16 @@ def _excursions(n: int | None) -> str:
 
 
 def _tail(rule: dict) -> str:
-    """The tail's shape where heavier than exponential, and where the calibration data's own
-    alarms raised ``h`` above the tail model's."""
+    """The tail's shape where heavier than exponential, where the calibration data's own alarms
+    raised ``h`` above the tail model's, and where the confidence bound raised it further."""
     t, shape = rule.get("tail_h"), rule.get("tail_shape")
+    point = rule["h"] if rule.get("point_h") is None else float(rule["point_h"])
     heavy = f" (tail shape ξ={float(shape):.2g})" if shape else ""
-    return heavy + (f" (h raised from the tail model's {float(t):.3g} to hold the calibration data to the budget)"
-                    if t is not None and rule["h"] > t else "")
+    floor = (f" (h raised from the tail model's {float(t):.3g} to hold the calibration data to the budget)"
+             if t is not None and point > t else "")
+    bound = (f" (h raised from {point:.3g} to its {float(rule['confidence']):.0%} bootstrap bound)"
+             if rule["h"] > point and rule.get("confidence") else "")
+    return heavy + floor + bound
 
 
 def _baseline(b: dict | None) -> str:

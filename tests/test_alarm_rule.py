@@ -125,8 +125,11 @@ def test_fit_and_scan_commands(fitted, tiny_model, tmp_path):
     assert "region baseline:" in r.output  # used or not, fit says which
     rule = Artifact.load(d / "m.fitted.pt").inference.cusum_rule()
     assert rule.tail_h_ <= rule.h_ and rule.calibration_alarms_ <= calibration_allowance(20, rule.calibration_hours_)
-    # fit says when the calibration data's own alarms, not the tail model, set h
-    assert ("h raised from the tail model's" in r.output) == (rule.h_ > rule.tail_h_)
+    # fit says when the calibration data's own alarms, not the tail model, set h, and when the
+    # confidence bound raised it above both
+    assert rule.tail_h_ <= rule.point_h_ <= rule.h_ and rule.confidence == 0.9
+    assert ("h raised from the tail model's" in r.output) == (rule.point_h_ > rule.tail_h_)
+    assert ("to the 90% bound of the thresholds fitted on 200 resamples" in r.output) == (rule.h_ > rule.point_h_)
     n = rule.calibration_excursions_
     assert n >= 1  # fit says how many excursions the expected rate rests on, or that they were too few
     assert (f"from the tail of {n} nominal excursions" if not math.isnan(rule.expected_per_hour_)

@@ -112,6 +112,54 @@ def test_cusum_meets_its_budget_far_beyond_the_calibration_data():
     assert max(ratios) < 6.0, ratios
 
 
+def _with_rare_runs(rng, n, share=0.1):
+    """Nominal scores where a ``share`` of the episodes holds one rare run of ten windows far
+    past the rest (a wall contact, say): the kind of nominal event a short calibration samples
+    a handful of times."""
+    s = _nominal(rng, n)
+    if rng.random() < share:
+        a = int(rng.integers(50, n - 60))
+        s[a : a + 10] *= math.exp(rng.normal(1.5, 0.7))
+    return s
+
+
+def test_the_confidence_bound_keeps_the_budget_a_ceiling_on_fresh_hours():
+    """On 0.25 h of calibration with rare runs, the tail model's point estimate puts most
+    thresholds where fresh hours raise more alarms than the budget; its bootstrap bound over
+    the calibration episodes keeps the median fresh rate within the budget and every rate near it."""
+    budget = 5.0
+    rates: dict[float, list[float]] = {0.0: [], 0.9: []}
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        cal = [_with_rare_runs(rng, 500) for _ in range(90)]  # 0.25 h at 50 Hz
+        test = [_with_rare_runs(rng, 500) for _ in range(1800)]  # 5 h
+        for confidence, out in rates.items():
+            rule = CusumRule(alarms_per_hour=budget, design_score=4.0, confidence=confidence).fit(cal, _hours(cal))
+            alarms = sum(len(rule.events(0, np.arange(len(s)), s, D, 0, np.arange(len(s) + D))) for s in test)
+            out.append(alarms / _hours(test))
+    assert np.median(rates[0.0]) > budget, rates[0.0]
+    assert np.median(rates[0.9]) <= budget and max(rates[0.9]) < 1.5 * budget, rates[0.9]
+    assert np.median(rates[0.9]) < 0.75 * np.median(rates[0.0])
+
+
+def test_the_confidence_bound_only_raises_the_threshold_and_is_reproducible():
+    rng = np.random.default_rng(11)
+    cal = [_with_rare_runs(rng, 500) for _ in range(90)]
+    hours = _hours(cal)
+    plain = CusumRule(confidence=0.0).fit(cal, hours, reference_quantile=0.99)
+    bound = CusumRule(confidence=0.9).fit(cal, hours, reference_quantile=0.99)
+    assert bound.k_ == plain.k_ and bound.h_ >= plain.h_
+    assert bound.expected_per_hour_ <= plain.expected_per_hour_ + 1e-12
+    assert all(bound.h_by_stride_[s] >= plain.h_by_stride_[s] for s in plain.h_by_stride_)
+    again = CusumRule(confidence=0.9).fit(cal, hours, reference_quantile=0.99)
+    assert again.to_dict() == bound.to_dict()  # the resamples come from the rule's seed
+    assert CusumRule.from_dict(bound.to_dict()).to_dict() == bound.to_dict()
+    old = {k: v for k, v in bound.to_dict().items() if k not in ("confidence", "resamples", "seed")}
+    assert CusumRule.from_dict(old).confidence == 0.0  # a rule stored before the bound
+    with pytest.raises(ConfigError):
+        CusumRule(confidence=1.0).fit(cal, hours)
+
+
 def test_the_calibration_episodes_never_alarm_above_the_budget():
     """Six nominal windows far above the rest, too many for the tail model at some budgets: it
     alone would put h below them; the fitted rule raises no more alarms on its own calibration
@@ -135,8 +183,9 @@ def test_the_calibration_episodes_never_alarm_above_the_budget():
             assert over <= calibration_allowance(budget, hours * s), (s, h, over)
     # at a budget of 8 per hour the 0.25 h allow three alarms, so at most three of the six
     # outliers alarm; the tail model alone put h below more of them, and the rule keeps that
-    # figure to say why h is where it is
-    rule = CusumRule(alarms_per_hour=8.0).fit(cal, hours)
+    # figure to say why h is where it is (the point estimate: a confidence bound would lift h
+    # above all six)
+    rule = CusumRule(alarms_per_hour=8.0, confidence=0.0).fit(cal, hours)
     assert rule.calibration_alarms_ == 3 and rule.tail_h_ < rule.h_
     assert CusumRule.from_dict(rule.to_dict()).tail_h_ == rule.tail_h_
 

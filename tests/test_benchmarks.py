@@ -551,11 +551,13 @@ def test_alarm_reference_smoke(tmp_path):
     """The fitted rule, then one rule per fixed reference quantile, with k rising with the quantile,
     each judged on the toy cell's perturbed log and its held-out nominal log."""
     out = tmp_path / "ref.md"
-    proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--quantiles", "0.5", "0.9", "--out", str(out)])
+    proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--quantiles", "0.5", "0.9", "--out", str(out),
+                    "--rules", "4:0.9", "2:0"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     (rows,) = _tables(out.read_text())
-    assert [r["rule"] for r in rows] == ["fitted (design score)", "k at q0.5", "k at q0.9"]
-    assert _num(rows[1]["k"]) < _num(rows[2]["k"])
+    assert [r["rule"] for r in rows] == ["fitted (design score 4, confidence 0.9)", "fitted (design score 2, confidence 0)",
+                                         "k at q0.5", "k at q0.9"]
+    assert _num(rows[2]["k"]) < _num(rows[3]["k"])
     for r in rows:
         assert _num(r["h"]) > 0 and int(r["calibration excursions"]) >= 0
         m = re.fullmatch(r"length=3: (\d+)/(\d+) · (\S+)", r["perturbed: detected / scorable · median delay (steps)"])
@@ -566,6 +568,8 @@ def test_alarm_reference_smoke(tmp_path):
     assert base and 0 <= int(base.group(1)) <= int(base.group(2)) > 0
     proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--held-out", "calib"])
     assert proc.returncode != 0 and "cannot both calibrate and judge" in proc.stderr
+    proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--rules", "4"])
+    assert proc.returncode != 0 and "DESIGN:CONFIDENCE" in proc.stderr
 
 
 def test_range_edges_are_the_calibration_extremes_and_reach_back_before_the_evidence():

@@ -141,7 +141,8 @@ def run_cell(label: str, folder: str) -> list[list[str]]:
     state = fitted_state(art)
     method = state.resolve_method(None)
     fitted = state.cusum_rule(method)
-    budget, design = (fitted.alarms_per_hour, fitted.design_score) if fitted is not None else (1.0, 2.0)
+    budget, design, confidence = ((fitted.alarms_per_hour, fitted.design_score, fitted.confidence)
+                                  if fitted is not None else (1.0, 2.0, 0.0))
     use_region = bool((state.fit_config or {}).get("region_baseline", True))
     D = state.snippet_len
     tests = sorted(p for p in glob.glob(os.path.join(folder, "test-*.mcap")) if not p.endswith("test-id.mcap"))
@@ -152,7 +153,7 @@ def run_cell(label: str, folder: str) -> list[list[str]]:
     hours = nominal_hours([e.log_times_ns for e in cal])
     rows = []
     for name, pool in POOLS.items():
-        rule = CusumRule(alarms_per_hour=budget, design_score=design).fit(
+        rule = CusumRule(alarms_per_hour=budget, design_score=design, confidence=confidence).fit(
             [pool(e.scores) for e in cal], hours, 1, [e.features for e in cal] if use_region else None)
         cells = []
         for test, eps in scored.items():

@@ -2,8 +2,9 @@
 whether the calibration's tail model holds the budget on nominal hours it never saw.
 
 The fitted rule chooses its reference value ``k`` for the fastest alarm on a window scoring the
-design score (2 by default, a detector's threshold passed twice over), then fits the threshold
-``h`` to the false-alarm budget on the calibration episodes. A larger ``k`` ignores the
+design score (4 by default, a detector's threshold passed four times over), then fits the
+threshold ``h`` to the false-alarm budget on the calibration episodes, at the upper confidence
+bound of its bootstrap over them (``--rules`` fits other design scores and confidences beside it). A larger ``k`` ignores the
 moderately high scores that nominal operation produces and reacts to a few very high ones, so a
 strong change is caught sooner; but its threshold is then set by the rarest nominal windows,
 which a short calibration log samples poorly. This script scores a harness cell's logs at
@@ -108,10 +109,14 @@ def _largest(s: np.ndarray) -> np.ndarray:
 
 
 def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
-             quantiles: list[float], baseline_windows: int | None = None) -> tuple[list[list[str]], list[str]]:
-    """The table rows of one harness cell folder (the fitted rule, then one per fixed quantile)
-    and a line per held-out log: how many of its episodes come to a range edge at all."""
+             quantiles: list[float], baseline_windows: int | None = None,
+             settings: list[tuple[float, float]] | None = None) -> tuple[list[list[str]], list[str]]:
+    """The table rows of one harness cell folder (the rule fitted with each ``(design score,
+    confidence)`` of ``settings``, default ``fit``'s, then one per fixed quantile at the first) and
+    a line per held-out log: how many of its episodes come to a range edge at all. The budget is
+    the model's."""
     from oodd_logs.detect.alarms import CusumRule, nominal_hours
+    from oodd_logs.detect.config import FitConfig
     from oodd_logs.detect.inference import fitted_state
     from oodd_logs.model.artifact import Artifact
 
@@ -127,7 +132,8 @@ def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
     state = fitted_state(art)
     method = state.resolve_method(None)
     fitted = state.cusum_rule(method)
-    budget, design = (fitted.alarms_per_hour, fitted.design_score) if fitted is not None else (1.0, 2.0)
+    budget = fitted.alarms_per_hour if fitted is not None else FitConfig.alarms_per_hour
+    settings = settings or [(FitConfig.alarm_design_score, FitConfig.alarm_confidence)]
     use_region = bool((state.fit_config or {}).get("region_baseline", True))
     D = state.snippet_len
     cal = [e for name in calibrate for e in score_log(art, state, method, path(name))]
@@ -139,10 +145,13 @@ def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
     names = list(art.header.component_names[0]) if art.header.component_names else []
     scores = [_largest(e.scores) for e in cal]
     features = [e.features for e in cal] if use_region else None
-    rules = [("fitted (design score)", CusumRule(alarms_per_hour=budget, design_score=design).fit(
-        scores, hours, 1, features, baseline_windows=baseline_windows))]
+    def rule(design: float, confidence: float) -> CusumRule:
+        return CusumRule(alarms_per_hour=budget, design_score=design, confidence=confidence)
+
+    rules = [(f"fitted (design score {d:g}, confidence {c:g})",
+              rule(d, c).fit(scores, hours, 1, features, baseline_windows=baseline_windows)) for d, c in settings]
     for q in quantiles:
-        rules.append((f"k at q{q:g}", CusumRule(alarms_per_hour=budget, design_score=design).fit(
+        rules.append((f"k at q{q:g}", rule(*settings[0]).fit(
             scores, hours, 1, features, reference_quantile=q, baseline_windows=baseline_windows)))
     rows = []
     for name, rule in rules:
@@ -176,6 +185,9 @@ def main() -> None:
     ap.add_argument("--held-out", nargs="+", default=["nominal-hour"], help="nominal logs of the cell the false alarms are counted on")
     ap.add_argument("--quantiles", nargs="+", type=float, default=list(QUANTILES), help="quantiles the reference value is fixed at")
     ap.add_argument("--baseline-windows", type=int, help="nominal windows the region baseline keeps (default: the rule's own)")
+    ap.add_argument("--rules", nargs="+", metavar="DESIGN:CONFIDENCE",
+                    help="fit the rule with each of these design scores and threshold confidences (default: fit's); "
+                         "the fixed quantiles use the first")
     ap.add_argument("--out", help="write the markdown table to this file too")
     ap.add_argument("--smoke", action="store_true", help="a tiny model on short logs: checks the script runs")
     args = ap.parse_args()
@@ -187,6 +199,10 @@ def main() -> None:
         cells = [("smoke", _smoke_cell(smoke_folder(args.out)))]
     if not cells:
         ap.error("give LABEL=FOLDER cells (or --smoke)")
+    try:
+        settings = [(float(d), float(c)) for d, c in (r.split(":") for r in args.rules or [])]
+    except ValueError:
+        ap.error(f"--rules takes DESIGN:CONFIDENCE pairs, got {' '.join(args.rules)}")
     overlap = set(args.calibrate) & set(args.held_out)
     if overlap:
         ap.error(f"a log cannot both calibrate and judge the rules: {', '.join(sorted(overlap))}")
@@ -197,7 +213,7 @@ def main() -> None:
     notes: list[str] = []
     for label, folder in cells:
         rows, cell_notes = run_cell(label or os.path.basename(folder.rstrip("/")), folder, args.calibrate,
-                                    args.held_out, args.quantiles, args.baseline_windows)
+                                    args.held_out, args.quantiles, args.baseline_windows, settings)
         lines.extend("| " + " | ".join(row) + " |" for row in rows)
         notes.extend(cell_notes)
     lines += ["", *[f"- {n}" for n in notes]]

@@ -110,6 +110,25 @@ def rows(results_dir: str) -> list[str]:
     return out
 
 
+def _rule_settings(results_dir: str) -> list[str]:
+    """A sentence on the CUSUM settings the cells' models were fitted with, where they are not
+    ``fit``'s current ones (rules stored before the confidence bound had none)."""
+    from oodd_logs.detect.config import FitConfig
+
+    now = (FitConfig.alarm_design_score, FitConfig.alarm_confidence)
+    stored = {(float(c["model"]["fit_config"].get("alarm_design_score", 2.0)),
+               float(c["model"]["fit_config"].get("alarm_confidence", 0.0)))
+              for _, c in _cells(results_dir) if c.get("model", {}).get("fit_config")}
+    if not stored or stored == {now}:
+        return []
+    dates = sorted(c.get("updated", "")[:10] for _, c in _cells(results_dir) if c.get("updated"))
+    was = " and ".join(f"design score {d:g}, confidence {c:g}" for d, c in sorted(stored))
+    when = f"on {dates[0]}" if dates[0] == dates[-1] else f"from {dates[0]} to {dates[-1]}"
+    return [f"These CUSUM columns are the rule as the cells' models were fitted when they ran ({when}: {was});",
+            f"`fit` now uses design score {now[0]:g} and confidence {now[1]:g}, measured on models of the same",
+            "cells in [alarm_reference.md](../../benchmarks/results/alarm_reference.md)."]
+
+
 def _seed_pages(results_dir: str) -> list[str]:
     """A line naming the pages of the cells' other training seeds, where they are in the folder."""
     pages = [f"[{name}]({name})" for name in sorted(os.listdir(results_dir))
@@ -161,6 +180,7 @@ def main() -> None:
         "`nominal-hour.mcap`, one more unperturbed log per group (seed 7, over an hour at the log's step",
         "rate; the same for every cell of the group), long enough to tell a rate of 1 per hour from 0:",
         "the cells' own nominal time is a fraction of an hour, where one false alarm reads as several.",
+        *_rule_settings(args.results),
         "",
         "| experiment | level | perturbation | OOD F1 (intervals) | ours, CUSUM | ours, thesis rule | PEDM, thesis rule "
         "| one-step, thesis rule | nominal hour: ours, CUSUM | nominal hour: ours, thesis rule "

@@ -178,6 +178,11 @@ def excursion_peaks(scores: Sequence[np.ndarray], k: float) -> np.ndarray:
     return np.asarray(peaks, dtype=np.float64)
 
 
+#: quantiles of the nominal log scores the reference value ``k`` is chosen among, with a few
+#: values just below the design score's log: above the 0.99 quantile the excursions a short
+#: calibration log holds become too few to place a threshold by
+REFERENCE_QUANTILES = (0.95, 0.98, 0.99)
+
 #: the largest tail shape a fit keeps: beyond it the peaks' mean excess is not finite
 MAX_TAIL_SHAPE = 0.9
 #: standard errors the shape estimate is lowered by: a tail is taken as heavier than
@@ -232,15 +237,21 @@ class CusumRule:
     own), which gives the threshold ``h`` whose expected alarms per hour equal the budget even
     where the calibration data cover far less than an hour. ``h`` is never below the level at
     which the calibration episodes themselves would raise more alarms than the budget's expected
-    count over their hours, rounded up (:func:`calibration_allowance`). The ``k`` kept is the one
-    with the shortest predicted delay ``h / (log(design_score) - k)`` for windows whose score stays
-    at ``design_score``.
+    count over their hours, rounded up (:func:`calibration_allowance`). A budget is a ceiling, so
+    ``h`` is then raised to the ``confidence`` quantile of the thresholds the same fit gives on
+    bootstrap resamples of the calibration episodes: where a handful of excursions set ``h``, as
+    at a large ``k``, it moves up with their uncertainty, and a ``k`` that too many resamples
+    cannot fit at all is not tried. The ``k`` kept is the one with the shortest predicted delay
+    ``h / (log(design_score) - k)`` for windows whose score stays at ``design_score``.
 
     Args:
         alarms_per_hour: the false-alarm budget per hour of nominal operation.
         design_score: combined score of the change the rule is tuned to catch fastest (a score
-            of 1 is a detector's threshold; 2 is an error twice past it).
+            of 1 is a detector's threshold; 4 is an error four times past it).
         tail_peaks: excursion peaks the tail is fitted on (at least 5).
+        confidence: quantile of the resampled thresholds ``h`` is raised to (0: the tail model's
+            point estimate, as rules fitted before the bound have).
+        resamples, seed: size and seed of the episode bootstrap.
 
     Attributes:
         k_, h_: the fitted reference value and decision threshold.
@@ -251,9 +262,12 @@ class CusumRule:
             the peaks the threshold's tail model was fitted on (None in rules stored before it was kept).
         tail_h_: the threshold the tail model alone gave; ``h_`` is above it where the calibration
             episodes would otherwise raise more alarms than the budget allows them.
+        point_h_: the threshold before the confidence bound (the tail model's, or the floor's
+            above it); ``h_`` is above it where the bound raised it (NaN in rules stored before it).
         tail_shape_: the shape ``ξ`` of the fitted tail (0: exponential; NaN where not modelled).
-        expected_per_hour_: false alarms per hour the tail model predicts at ``h_`` (NaN where the
-            calibration episodes had too few excursions to model the tail).
+        expected_per_hour_: false alarms per hour the tail model predicts at ``h_``, below the
+            budget where the confidence bound raised ``h_`` (NaN where the calibration episodes had
+            too few excursions to model the tail).
         predicted_delay_: snippets from the change to the alarm at ``design_score``.
         h_by_stride_: the threshold for scans at another stride (:data:`FITTED_STRIDES`), fitted
             to the same budget on every offset of the calibration snippets taken at that stride.
@@ -263,8 +277,11 @@ class CusumRule:
     """
 
     alarms_per_hour: float = 1.0
-    design_score: float = 2.0
+    design_score: float = 4.0
     tail_peaks: int = 30
+    confidence: float = 0.9
+    resamples: int = 200
+    seed: int = 0
     k_: float = field(default=math.nan, init=False)
     h_: float = field(default=math.nan, init=False)
     stride_: int = field(default=1, init=False)
@@ -272,6 +289,7 @@ class CusumRule:
     calibration_alarms_: int = field(default=0, init=False)
     calibration_excursions_: int | None = field(default=None, init=False)
     tail_h_: float = field(default=math.nan, init=False)
+    point_h_: float = field(default=math.nan, init=False)
     tail_shape_: float = field(default=math.nan, init=False)
     expected_per_hour_: float = field(default=math.nan, init=False)
     predicted_delay_: float = field(default=math.nan, init=False)
@@ -286,11 +304,17 @@ class CusumRule:
             raise ConfigError(f"the CUSUM design score must be > 0, got {self.design_score}")
         if int(self.tail_peaks) < 5:
             raise ConfigError(f"the CUSUM tail needs at least 5 peaks, got {self.tail_peaks}")
+        if not (0 <= self.confidence < 1) or (self.confidence > 0 and int(self.resamples) < 10):
+            raise ConfigError(f"the CUSUM threshold's confidence must be in [0, 1) with at least 10 resamples, "
+                              f"got {self.confidence} with {self.resamples}")
 
-    def _threshold(self, peaks: np.ndarray, hours: float) -> tuple[float, float, float, float]:
-        """``(h, expected alarms per hour at h, the h of the tail model alone, the tail's shape ξ)``
-        for these excursion peaks."""
-        p = np.sort(peaks)[::-1]
+    def _tail(self, peaks: np.ndarray, hours: float) -> tuple[np.ndarray, float, float, float, float]:
+        """``(largest peaks in descending order, u, ξ, σ, excursions per hour reaching u)``: the
+        generalized Pareto model of the peaks above the ``tail_peaks``-th largest, ``u``."""
+        m = max(int(self.tail_peaks), calibration_allowance(self.alarms_per_hour, hours) + 1)
+        p = np.asarray(peaks, dtype=np.float64)
+        # only the largest peaks enter: the tail's and the floor's
+        p = np.sort(np.partition(p, p.size - m)[p.size - m :] if p.size > m else p)[::-1]
         n_u = min(int(self.tail_peaks), len(p))
         u = float(p[n_u - 1])
         shape, scale = tail_fit(p[: n_u - 1] - u)
@@ -299,7 +323,19 @@ class CusumRule:
         # the upper 90% confidence bound of the scale: a budget is a ceiling, so the threshold
         # errs high where few peaks pin the tail down
         scale *= 1.0 + 1.2816 / math.sqrt(max(n_u - 1, 1))
-        rate_u = n_u / hours  # excursions per hour reaching u
+        return p, u, shape, scale, n_u / hours
+
+    @staticmethod
+    def _rate(tail: tuple[np.ndarray, float, float, float, float], h: float, hours: float) -> float:
+        """Alarms per hour the tail model predicts at threshold ``h``."""
+        p, u, shape, scale, rate_u = tail
+        return rate_u * tail_survival(h - u, shape, scale) if h > u else float((p > h).sum() / hours)
+
+    def _threshold(self, peaks: np.ndarray, hours: float) -> tuple[float, float, float, float]:
+        """``(h, expected alarms per hour at h, the h of the tail model alone, the tail's shape ξ)``
+        for these excursion peaks."""
+        tail = self._tail(peaks, hours)
+        p, u, shape, scale, rate_u = tail
         h = u + tail_quantile(rate_u / self.alarms_per_hour, shape, scale) if rate_u > self.alarms_per_hour else u
         h = tail_h = max(h, 1e-9)
         # the floor: the fitted rule's own calibration episodes raise no more alarms than the
@@ -307,8 +343,35 @@ class CusumRule:
         allowed = calibration_allowance(self.alarms_per_hour, hours)
         if len(p) > allowed and p[allowed] > h:
             h = float(p[allowed])
-        expected = rate_u * tail_survival(h - u, shape, scale) if h > u else float((p > h).sum() / hours)
-        return h, expected, tail_h, shape
+        return h, self._rate(tail, h, hours), tail_h, shape
+
+    def _bounded_threshold(
+        self, per_episode: Sequence[np.ndarray], episode_hours: np.ndarray, resamples: np.ndarray,
+    ) -> tuple[float, float, float, float, float] | None:
+        """:meth:`_threshold` on the pooled peaks of every episode with ``h`` raised to the
+        ``confidence`` quantile of the thresholds fitted on episode resamples (``resamples``:
+        ``(B, n)`` episode indices), and last the point estimate of ``h`` below that bound; None
+        with fewer than 5 peaks, or where more than a ``1 - confidence`` share of the resamples
+        have fewer."""
+        pooled = np.concatenate(per_episode) if len(per_episode) else np.zeros(0)
+        if pooled.size < 5:
+            return None
+        hours = float(episode_hours.sum())
+        h, expected, tail_h, shape = self._threshold(pooled, hours)
+        if self.confidence <= 0 or not len(resamples):
+            return h, expected, tail_h, shape, h
+        counts = np.array([len(x) for x in per_episode])
+        boot = [
+            self._threshold(np.concatenate([per_episode[i] for i in pick]), float(episode_hours[pick].sum()))[0]
+            if counts[pick].sum() >= 5 else math.inf  # too few peaks to model: no bound from this resample
+            for pick in resamples
+        ]
+        bound = float(np.quantile(np.asarray(boot), self.confidence, method="higher"))
+        if not math.isfinite(bound):  # too few peaks for the bound: this k cannot keep the budget
+            return None
+        if bound <= h:
+            return h, expected, tail_h, shape, h
+        return bound, self._rate(self._tail(pooled, hours), bound, hours), tail_h, shape, h
 
     def fit(
         self, scores: Sequence[np.ndarray], hours: float, stride: int = 1, features: Sequence[np.ndarray] | None = None,
@@ -347,48 +410,64 @@ class CusumRule:
             raise ConfigError("the alarm budget needs nominal episodes with at least one snippet to fit on")
         x = np.concatenate([log_scores(s) for s in scores])
         top = math.log(self.design_score)
-        grid = sorted({float(q) for q in np.quantile(x, [0.95, 0.98, 0.99]) if q < top})
+        grid = sorted({float(q) for q in np.quantile(x, REFERENCE_QUANTILES) if q < top})
         grid += [top - d for d in (0.5, 0.25, 0.1) if top - d > x.min()]
         if reference_quantile is not None:
             grid = [float(np.quantile(x, reference_quantile))]
+        episode_hours, resamples = self._resampling(scores, hours)
         best = None
         for k in sorted(set(grid)):
-            peaks = excursion_peaks(scores, k)
-            if len(peaks) < 5:
+            fitted = self._bounded_threshold([excursion_peaks([s], k) for s in scores], episode_hours, resamples)
+            if fitted is None:
                 continue
-            h, expected, tail_h, shape = self._threshold(peaks, hours)
+            h, expected, tail_h, shape, point_h = fitted
             delay = h / (top - k) if top > k else math.inf
             if best is None or delay < best[2]:
-                best = (k, h, delay, expected, tail_h, shape)
+                best = (k, h, delay, expected, tail_h, shape, point_h)
         if best is None:  # too few excursions to model a tail: half again above the largest one seen
             k = grid[0] if reference_quantile is not None else float(np.quantile(x, 0.5))
             peaks = excursion_peaks(scores, k)
             h = float(peaks.max()) * 1.5 if len(peaks) else 1.0
-            best = (k, h, h / max(top - k, 1e-9), math.nan, h, math.nan)
-        self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_, self.tail_h_, self.tail_shape_ = (
-            float(v) for v in best)
+            best = (k, h, h / max(top - k, 1e-9), math.nan, h, math.nan, h)
+        (self.k_, self.h_, self.predicted_delay_, self.expected_per_hour_, self.tail_h_, self.tail_shape_,
+         self.point_h_) = (float(v) for v in best)
         self.stride_ = int(stride)
         self.calibration_hours_ = float(hours)
         peaks = excursion_peaks(scores, self.k_)
         self.calibration_alarms_ = int((peaks > self.h_).sum())
         self.calibration_excursions_ = int(len(peaks))
-        self.h_by_stride_ = self._fit_strides(scores, hours) if self.stride_ == 1 else {}
+        self.h_by_stride_ = self._fit_strides(scores, episode_hours, resamples) if self.stride_ == 1 else {}
         return self
 
-    def _fit_strides(self, scores: Sequence[np.ndarray], hours: float) -> dict[int, float]:
+    def _resampling(self, scores: Sequence[np.ndarray], hours: float) -> tuple[np.ndarray, np.ndarray]:
+        """Each episode's share of ``hours`` (by its snippets) and the ``(resamples, n)`` episode
+        indices of the bootstrap behind the threshold's confidence bound (none where it is off)."""
+        n = np.array([len(s) for s in scores], dtype=np.float64)
+        episode_hours = hours * n / n.sum()
+        if self.confidence <= 0:
+            return episode_hours, np.zeros((0, len(scores)), dtype=np.int64)
+        rng = np.random.default_rng(self.seed)
+        return episode_hours, rng.integers(0, len(scores), size=(int(self.resamples), len(scores)))
+
+    def _fit_strides(self, scores: Sequence[np.ndarray], episode_hours: np.ndarray,
+                     resamples: np.ndarray) -> dict[int, float]:
         """``h`` per scan stride ``s``: the snippets at each of the ``s`` offsets are one pass over
         the calibration hours, judged with ``s`` steps' evidence each, as a scan at ``s`` judges them."""
         out = {}
         for s in FITTED_STRIDES:
-            parts = [sc[o::s] for sc in scores for o in range(s) if len(sc) > o]
-            peaks = []
-            for x in parts:
-                path = cusum_path(x, self.k_, float(s))
-                peaks.extend(float(path[a : b + 1].max()) for a, b in _excursions(path))
-            if len(peaks) >= 5:
-                out[s] = float(self._threshold(np.asarray(peaks), hours * s)[0])
+            per_episode = []
+            for sc in scores:
+                peaks = []
+                for o in range(min(s, len(sc))):
+                    path = cusum_path(sc[o::s], self.k_, float(s))
+                    peaks.extend(float(path[a : b + 1].max()) for a, b in _excursions(path))
+                per_episode.append(np.asarray(peaks, dtype=np.float64))
+            fitted = self._bounded_threshold(per_episode, episode_hours * s, resamples)
+            if fitted is not None:
+                out[s] = float(fitted[0])
             else:
-                out[s] = max(float(max(peaks)) * 1.5 if peaks else self.h_ * s, self.h_)
+                peaks = np.concatenate(per_episode)
+                out[s] = max(float(peaks.max()) * 1.5 if peaks.size else self.h_ * s, self.h_)
         return out
 
     def threshold(self, stride: int | None = None) -> float:
@@ -463,6 +542,9 @@ class CusumRule:
             "alarms_per_hour": float(self.alarms_per_hour),
             "design_score": float(self.design_score),
             "tail_peaks": int(self.tail_peaks),
+            "confidence": float(self.confidence),
+            "resamples": int(self.resamples),
+            "seed": int(self.seed),
             "k": self.k_,
             "h": self.h_,
             "stride": self.stride_,
@@ -470,6 +552,7 @@ class CusumRule:
             "calibration_alarms": self.calibration_alarms_,
             "calibration_excursions": self.calibration_excursions_,
             "tail_h": None if math.isnan(self.tail_h_) else self.tail_h_,
+            "point_h": None if math.isnan(self.point_h_) else self.point_h_,
             "tail_shape": None if math.isnan(self.tail_shape_) else self.tail_shape_,
             # None where the tail was not modelled: stored artifacts hold no NaN
             "expected_per_hour": None if math.isnan(self.expected_per_hour_) else self.expected_per_hour_,
@@ -491,7 +574,9 @@ class CusumRule:
         """Inverse of :meth:`to_dict`; raises ``ValueError`` on values that cannot be a fitted rule."""
         if d.get("kind") != "cusum":
             raise ValueError(f"not a CUSUM rule: kind {d.get('kind')!r}")
-        rule = cls(float(d["alarms_per_hour"]), float(d["design_score"]), int(d["tail_peaks"]))
+        # rules stored before the threshold had a confidence bound hold the point estimate
+        rule = cls(float(d["alarms_per_hour"]), float(d["design_score"]), int(d["tail_peaks"]),
+                   float(d.get("confidence", 0.0)), int(d.get("resamples", 200)), int(d.get("seed", 0)))
         rule.k_, rule.h_ = float(d["k"]), float(d["h"])
         rule.stride_ = int(d["stride"])
         rule.calibration_hours_ = float(d["calibration_hours"])
@@ -500,6 +585,7 @@ class CusumRule:
         rule.calibration_excursions_ = None if n_exc is None else int(n_exc)
         rule.tail_h_ = math.nan if d.get("tail_h") is None else float(d["tail_h"])  # none in rules fitted before it
         rule.tail_shape_ = math.nan if d.get("tail_shape") is None else float(d["tail_shape"])  # nor this
+        rule.point_h_ = math.nan if d.get("point_h") is None else float(d["point_h"])  # nor this
         rule.expected_per_hour_ = math.nan if d["expected_per_hour"] is None else float(d["expected_per_hour"])
         rule.predicted_delay_ = float(d["predicted_delay"])
         rule.h_by_stride_ = {int(k): float(v) for k, v in d.get("h_by_stride", [])}  # none in rules fitted before it
@@ -529,6 +615,7 @@ def fit_cusum_rules(
     *,
     alarms_per_hour: float,
     design_score: float,
+    confidence: float = 0.0,
     stride: int = 1,
     features: Sequence[np.ndarray] | None = None,
 ) -> dict[str, CusumRule]:
@@ -536,7 +623,8 @@ def fit_cusum_rules(
     the same nominal calibration episodes (``scores[method]``: one ``(S_i,)`` array per episode;
     ``features``: their snippets' region features, to try a region baseline)."""
     return {
-        method: CusumRule(alarms_per_hour=alarms_per_hour, design_score=design_score).fit(s, hours, stride, features)
+        method: CusumRule(alarms_per_hour=alarms_per_hour, design_score=design_score, confidence=confidence).fit(
+            s, hours, stride, features)
         for method, s in scores.items()
     }
 

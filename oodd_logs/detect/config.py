@@ -74,7 +74,11 @@ class FitConfig:
     #: false-alarm budget of the CUSUM rule, per hour of nominal operation at the log's step rate.
     alarms_per_hour: float = 1.0
     #: combined score (error / threshold) of the change the CUSUM rule is tuned to catch fastest.
-    alarm_design_score: float = 2.0
+    alarm_design_score: float = 4.0
+    #: confidence that the CUSUM rule's false alarms stay within the budget: its threshold is
+    #: this quantile of the thresholds fitted on bootstrap resamples of the calibration episodes
+    #: (0: the tail model's point estimate).
+    alarm_confidence: float = 0.9
     #: let the CUSUM rule judge each snippet against nominal snippets of the same state region
     #: (:class:`~oodd_logs.detect.baseline.RegionBaseline`), kept only where that explains the
     #: held-out nominal scores: where a model errs more in thinly covered regions, their nominal
@@ -119,6 +123,7 @@ class FitConfig:
             (self.alarm_rule in ("cusum", "any-detector"), "alarm_rule must be cusum or any-detector"),
             (math.isfinite(self.alarms_per_hour) and self.alarms_per_hour > 0, "alarms_per_hour must be > 0"),
             (math.isfinite(self.alarm_design_score) and self.alarm_design_score > 1, "alarm_design_score must be > 1"),
+            (0 <= self.alarm_confidence < 1, "alarm_confidence must be in [0, 1)"),
             (0 <= self.calibration_share < 1, "calibration_share must be in [0, 1)"),
             (self.stride is None or self.stride >= 1, "stride must be >= 1"),
             (self.batch_size >= 1, "batch_size must be >= 1"),

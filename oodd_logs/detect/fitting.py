@@ -482,7 +482,7 @@ def _fit_alarm_rules(
     if not times or hours <= 0:
         raise ConfigError(f"{source}: no calibration episode is long enough for a snippet ({D} observations)")
     rules = fit_cusum_rules(scores, hours, alarms_per_hour=config.alarms_per_hour,
-                            design_score=config.alarm_design_score, stride=1,
+                            design_score=config.alarm_design_score, confidence=config.alarm_confidence, stride=1,
                             features=regions if config.region_baseline else None)
     by_method = {m: r.to_dict() for m, r in rules.items()}
     stored = {"cusum": {"by_method": by_method, "source": source, "episodes": len(times), "hours": hours}}

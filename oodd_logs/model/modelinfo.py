@@ -83,7 +83,8 @@ def _inference(inf: Any) -> dict[str, Any]:
             "calibration_hours": cusum.get("hours"),
             "cusum": {
                 meth: {**{k: r.get(k) for k in ("k", "h", "alarms_per_hour", "expected_per_hour", "calibration_alarms",
-                                                "calibration_excursions", "tail_h", "design_score", "predicted_delay", "stride", "h_by_stride")},
+                                                "calibration_excursions", "tail_h", "point_h", "confidence", "design_score",
+                                                "predicted_delay", "stride", "h_by_stride")},
                        "baseline": _baseline_summary(r.get("baseline"))}
                 for meth, r in cusum.get("by_method", {}).items()
             },
