@@ -92,9 +92,17 @@ def test_info_on_the_bundled_model_shows_its_training_detectors_and_alarm_budget
     t = CliRunner().invoke(main, ["info", str(path)])
     assert t.exit_code == 0 and "(an oodd-logs model)" in t.stdout and doc["sha256"] in t.stdout
     assert f"CUSUM k={rule.k_:.3g}, h={rule.h_:.3g}" in t.stdout and art.inference.mask_strings[0] in t.stdout
-    # stored before rules kept their excursion count: info says nothing rather than a wrong 0
-    assert stored.get("calibration_excursions") is rule.calibration_excursions_ is None
-    assert "nominal excursions" not in t.stdout
+    # how many nominal excursions the expected rate rests on, and the bound that raised h
+    text = " ".join(t.stdout.replace("│", " ").split())  # the table's cell text, unwrapped
+    assert stored["calibration_excursions"] == rule.calibration_excursions_ >= 1
+    assert f"from {rule.calibration_excursions_} nominal excursions" in text
+    assert rule.h_ > rule.point_h_ and f"(h raised from {rule.point_h_:.3g} to its 90% bootstrap bound)" in text
+    # a rule stored before rules kept their excursion count: info says nothing rather than a wrong 0
+    from oodd_logs.cli.info import _excursions
+    from oodd_logs.detect.alarms import CusumRule
+
+    old = {k: v for k, v in rule.to_dict().items() if k not in ("calibration_excursions",)}
+    assert CusumRule.from_dict(old).calibration_excursions_ is None and _excursions(None) == ""
 
 
 def test_info_says_how_many_nominal_excursions_the_alarm_tail_was_fitted_on(tiny_model):
