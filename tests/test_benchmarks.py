@@ -562,8 +562,13 @@ def test_alarm_reference_smoke(tmp_path):
         assert _num(r["h"]) > 0 and int(r["calibration excursions"]) >= 0
         m = re.fullmatch(r"length=3: (\d+)/(\d+) · (\S+)", r["perturbed: detected / scorable · median delay (steps)"])
         assert m and int(m.group(1)) <= int(m.group(2)) <= 3, r
-        m = re.fullmatch(r"nominal-hour: (\d+) in \d+\.\d\d h \(\d+\.\d/h; (\d+) at a range edge(: .+)?\)", r["held-out nominal: false alarms"])
+        m = re.fullmatch(r"nominal-hour: (\d+) in \d+\.\d\d h \(\d+\.\d/h; (\d+) at a range edge(: .+)?; "
+                         r"largest excursion (\d+\.\d)\)", r["held-out nominal: false alarms"])
         assert m and int(m.group(2)) <= int(m.group(1)), r
+        # a held-out log alarms exactly where its statistic climbs past h (both shown to 0.1)
+        largest, h = float(m.group(4)), _num(r["h"])
+        assert largest >= h if int(m.group(1)) else largest <= h, r
+        assert _num(r["largest calibration excursion"]) >= 0
     base = re.search(r"^- smoke, nominal-hour: (\d+) of (\d+) episodes come to a range edge", out.read_text(), re.M)
     assert base and 0 <= int(base.group(1)) <= int(base.group(2)) > 0
     proc, _ = _run(["benchmarks.experiments.alarm_reference", "--smoke", "--held-out", "calib"])

@@ -11,8 +11,9 @@ which a short calibration log samples poorly. This script scores a harness cell'
 stride 1 with its fitted model (as :mod:`benchmarks.experiments.alarm_pool` does), fits the rule
 on the calibration logs named by ``--calibrate`` both the way ``fit`` does and at ``k`` fixed to
 each of ``--quantiles`` of the nominal log scores, and reports per rule the calibration
-excursions its threshold was fitted on, the perturbed episodes detected, the median delay and
-the false alarms on every nominal log named by ``--held-out``, with how many of them came at a
+excursions its threshold was fitted on and the largest of them, the perturbed episodes detected,
+the median delay and the false alarms on every nominal log named by ``--held-out`` (with the
+largest excursion there, to read against ``h``), with how many of them came at a
 state's range edge (within 2% of the calibration episodes' smallest or largest value of a Box
 state component, from 8 steps before the alarm's evidence to its alarm step: where a wall, a
 speed limit or another hard bound of the dynamics acts), and below the table how many episodes
@@ -103,6 +104,21 @@ def _edge_text(edge: int, ends: Counter, names: list[str]) -> str:
     return f"{edge} at a range edge: {_ends_text(ends, names)}" if edge else "0 at a range edge"
 
 
+def largest_excursion(rule, episodes) -> float:
+    """The highest the rule's statistic climbs on these episodes (0 where it never leaves 0)."""
+    return max((float(rule.statistic(_largest(e.scores), features=e.features).max(initial=0.0)) for e in episodes),
+               default=0.0)
+
+
+def calibration_excursion(rule, scores: list[np.ndarray]) -> float:
+    """The largest excursion peak the rule's threshold was fitted on: each calibration episode
+    judged against the other episodes' regions, as the fit judges it."""
+    from oodd_logs.detect.alarms import excursion_peaks
+
+    peaks = excursion_peaks(rule.baseline_.held_out_ if rule.baseline_ is not None else scores, rule.k_)
+    return float(peaks.max()) if peaks.size else 0.0
+
+
 def _largest(s: np.ndarray) -> np.ndarray:
     """The combined score the fitted rule accumulates: the largest detector score."""
     return s.max(axis=1)
@@ -166,10 +182,11 @@ def run_cell(label: str, folder: str, calibrate: list[str], held_out: list[str],
             count, edge, ends = nominal_alarms(rule, eps, D, edges)
             assert count == r["nominal"], (count, r["nominal"])  # the same alarms, counted as evaluate counts them
             h = nominal_hours([e.log_times_ns for e in eps])
-            noms.append(f"{n}: {count} in {h:.2f} h ({count / h:.1f}/h; {_edge_text(edge, ends, names)})")
+            noms.append(f"{n}: {count} in {h:.2f} h ({count / h:.1f}/h; {_edge_text(edge, ends, names)}; "
+                        f"largest excursion {largest_excursion(rule, eps):.1f})")
         expected = "-" if np.isnan(rule.expected_per_hour_) else f"{rule.expected_per_hour_:.2f}"
         rows.append([label, f"{hours:.2f} h", name, f"{rule.k_:.2f}", f"{rule.h_:.1f}", str(rule.calibration_excursions_),
-                     expected, "; ".join(cells), "; ".join(noms)])
+                     f"{calibration_excursion(rule, scores):.1f}", expected, "; ".join(cells), "; ".join(noms)])
     notes = []
     for n, eps in nominal.items():
         with_edge, ends = episodes_at_edges(eps, edges)
@@ -206,7 +223,8 @@ def main() -> None:
     overlap = set(args.calibrate) & set(args.held_out)
     if overlap:
         ap.error(f"a log cannot both calibrate and judge the rules: {', '.join(sorted(overlap))}")
-    head = ["cell", "calibration", "rule", "k", "h", "calibration excursions", "expected false alarms / h",
+    head = ["cell", "calibration", "rule", "k", "h", "calibration excursions", "largest calibration excursion",
+            "expected false alarms / h",
             "perturbed: detected / scorable · median delay (steps)", "held-out nominal: false alarms"]
     lines = [f"{machine()}", "", f"Command: `{command_line('benchmarks.experiments.alarm_reference')}`", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
