@@ -131,6 +131,7 @@ def judge(rule, pool: Callable[[np.ndarray], np.ndarray], episodes: list[Scored]
 def run_cell(label: str, folder: str) -> list[list[str]]:
     """The table rows of one harness cell folder, one per pooling."""
     from oodd_logs.detect.alarms import CusumRule, nominal_hours
+    from oodd_logs.detect.config import FitConfig
     from oodd_logs.detect.inference import fitted_state
     from oodd_logs.model.artifact import Artifact
 
@@ -141,8 +142,8 @@ def run_cell(label: str, folder: str) -> list[list[str]]:
     state = fitted_state(art)
     method = state.resolve_method(None)
     fitted = state.cusum_rule(method)
-    budget, design, confidence = ((fitted.alarms_per_hour, fitted.design_score, fitted.confidence)
-                                  if fitted is not None else (1.0, 2.0, 0.0))
+    budget, design, confidence = ((fitted.alarms_per_hour, fitted.design_score, fitted.confidence) if fitted is not None
+                                  else (FitConfig.alarms_per_hour, FitConfig.alarm_design_score, FitConfig.alarm_confidence))
     use_region = bool((state.fit_config or {}).get("region_baseline", True))
     D = state.snippet_len
     tests = sorted(p for p in glob.glob(os.path.join(folder, "test-*.mcap")) if not p.endswith("test-id.mcap"))

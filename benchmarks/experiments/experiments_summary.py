@@ -116,12 +116,13 @@ def _rule_settings(results_dir: str) -> list[str]:
     from oodd_logs.detect.config import FitConfig
 
     now = (FitConfig.alarm_design_score, FitConfig.alarm_confidence)
+    cells = [c for _, c in _cells(results_dir)]
     stored = {(float(c["model"]["fit_config"].get("alarm_design_score", 2.0)),
                float(c["model"]["fit_config"].get("alarm_confidence", 0.0)))
-              for _, c in _cells(results_dir) if c.get("model", {}).get("fit_config")}
+              for c in cells if c.get("model", {}).get("fit_config")}
     if not stored or stored == {now}:
         return []
-    dates = sorted(c.get("updated", "")[:10] for _, c in _cells(results_dir) if c.get("updated"))
+    dates = sorted(c.get("updated", "")[:10] for c in cells if c.get("updated"))
     was = " and ".join(f"design score {d:g}, confidence {c:g}" for d, c in sorted(stored))
     when = f"on {dates[0]}" if dates[0] == dates[-1] else f"from {dates[0]} to {dates[-1]}"
     return [f"These CUSUM columns are the rule as the cells' models were fitted when they ran ({when}: {was});",

@@ -334,7 +334,11 @@ class CusumRule:
     def _threshold(self, peaks: np.ndarray, hours: float) -> tuple[float, float, float, float]:
         """``(h, expected alarms per hour at h, the h of the tail model alone, the tail's shape ξ)``
         for these excursion peaks."""
-        tail = self._tail(peaks, hours)
+        return self._threshold_of(self._tail(peaks, hours), hours)
+
+    def _threshold_of(self, tail: tuple[np.ndarray, float, float, float, float], hours: float,
+                      ) -> tuple[float, float, float, float]:
+        """:meth:`_threshold` from the peaks' fitted :meth:`_tail`."""
         p, u, shape, scale, rate_u = tail
         h = u + tail_quantile(rate_u / self.alarms_per_hour, shape, scale) if rate_u > self.alarms_per_hour else u
         h = tail_h = max(h, 1e-9)
@@ -357,8 +361,9 @@ class CusumRule:
         if pooled.size < 5:
             return None
         hours = float(episode_hours.sum())
-        h, expected, tail_h, shape = self._threshold(pooled, hours)
-        if self.confidence <= 0 or not len(resamples):
+        tail = self._tail(pooled, hours)
+        h, expected, tail_h, shape = self._threshold_of(tail, hours)
+        if not len(resamples):  # the bound is off
             return h, expected, tail_h, shape, h
         counts = np.array([len(x) for x in per_episode])
         boot = [
@@ -371,7 +376,7 @@ class CusumRule:
             return None
         if bound <= h:
             return h, expected, tail_h, shape, h
-        return bound, self._rate(self._tail(pooled, hours), bound, hours), tail_h, shape, h
+        return bound, self._rate(tail, bound, hours), tail_h, shape, h
 
     def fit(
         self, scores: Sequence[np.ndarray], hours: float, stride: int = 1, features: Sequence[np.ndarray] | None = None,
@@ -615,7 +620,7 @@ def fit_cusum_rules(
     *,
     alarms_per_hour: float,
     design_score: float,
-    confidence: float = 0.0,
+    confidence: float,
     stride: int = 1,
     features: Sequence[np.ndarray] | None = None,
 ) -> dict[str, CusumRule]:
